@@ -1,0 +1,136 @@
+"""The spring-loaded door: parameters, geometry, and its MJCF parts.
+
+World layout (shared by every part of quadmanip):
+- the robot starts at the world origin facing +x;
+- the closed door leaf lies in the plane x = ``DoorParams.distance`` (the robot-side face is at
+  ``distance - thickness/2``), centred on y = 0;
+- the hinge is on the robot's left (+y), at y = +width/2; the free edge at y = -width/2;
+- the door opens away from the robot: ``door_hinge`` has axis +z and a positive angle moves the free edge to +x;
+- the lever handle sits on the robot's side, its pivot ``handle_inset`` from the free edge; the lever points
+  towards the hinge (+y when closed) and ``door_handle`` turns it down for positive angles (axis -x of the leaf).
+
+The latch is an equality constraint ``door_latch`` (joint ``door_hinge`` held at 0) that
+:func:`update_latch` switches every simulation step: it releases once the handle is past ``unlatch_angle``
+and engages again when the leaf is back at the frame with the handle up. The closing spring and the handle
+spring are MuJoCo joint springs with a shifted reference angle, so that torque = -(preload + stiffness * angle).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+
+@dataclass(frozen=True)
+class DoorParams:
+    """Door parameters. Field names are the keys of a ``--door FILE.toml``."""
+
+    width: float = 0.9
+    height: float = 2.0
+    thickness: float = 0.04
+    mass: float = 25.0
+    distance: float = 1.0
+    hinge_preload: float = 3.0
+    hinge_stiffness: float = 8.0
+    hinge_damping: float = 2.0
+    hinge_max: float = 2.0
+    handle_length: float = 0.12
+    handle_height: float = 0.90
+    handle_inset: float = 0.07
+    handle_standoff: float = 0.06
+    handle_radius: float = 0.011
+    handle_preload: float = 0.3
+    handle_stiffness: float = 1.2
+    handle_damping: float = 0.02
+    handle_max: float = 1.0
+    unlatch_angle: float = 0.6
+    relatch_angle: float = 0.01
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise ValueError(f"DoorParams.{f.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"DoorParams.{f.name} must be finite, got {value!r}")
+        positive = ("width", "height", "thickness", "mass", "distance", "handle_length", "handle_height",
+                    "handle_standoff", "handle_radius", "handle_max", "unlatch_angle", "hinge_max", "relatch_angle")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"DoorParams.{name} must be positive, got {getattr(self, name)!r}")
+        non_negative = ("hinge_preload", "hinge_stiffness", "hinge_damping", "handle_inset", "handle_preload",
+                        "handle_stiffness", "handle_damping")
+        for name in non_negative:
+            if getattr(self, name) < 0:
+                raise ValueError(f"DoorParams.{name} must not be negative, got {getattr(self, name)!r}")
+        if self.handle_height >= self.height:
+            raise ValueError(f"DoorParams.handle_height {self.handle_height} must be below the leaf's height {self.height}")
+        if self.handle_inset + self.handle_length >= self.width:
+            raise ValueError(f"DoorParams.handle_inset + handle_length must fit on the leaf (width {self.width})")
+        if self.unlatch_angle >= self.handle_max:
+            raise ValueError(f"DoorParams.unlatch_angle {self.unlatch_angle} must be below handle_max {self.handle_max}")
+        if self.hinge_max > math.pi:
+            raise ValueError(f"DoorParams.hinge_max {self.hinge_max} must be at most pi")
+
+    @classmethod
+    def from_toml(cls, path: str) -> "DoorParams":
+        """Read a door from a TOML file whose keys are this dataclass's field names."""
+        import tomllib
+
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+        data = data.get("door", data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown door field(s) in {path}: {', '.join(unknown)}")
+        return cls(**data)
+
+
+@dataclass(frozen=True)
+class DoorGeometry:
+    """What a perception system would report about a door: geometry only, never springs.
+
+    All vectors are in the world frame (metres). ``hinge_point`` is on the hinge axis at floor height.
+    """
+
+    hinge_point: np.ndarray  # (3,)
+    hinge_axis: np.ndarray  # (3,) unit, +z: positive angles open the door
+    closed_normal: np.ndarray  # (3,) unit normal of the closed leaf pointing towards the robot (-x)
+    width: float
+    thickness: float
+    handle_pivot: np.ndarray  # (3,) handle pivot (on its axis) with the door closed
+    handle_axis: np.ndarray  # (3,) unit axis of the handle joint with the door closed; positive turns it down
+    handle_direction: np.ndarray  # (3,) unit direction from pivot to lever tip with handle up, door closed
+    handle_length: float
+    handle_radius: float
+
+    def handle_point(self, door_angle: float, handle_angle: float, along: float) -> np.ndarray:
+        """World position of the point ``along`` metres out on the lever, for given door and handle angles."""
+        rz = pin.exp3(self.hinge_axis * door_angle)
+        rh = pin.exp3(self.handle_axis * handle_angle)
+        local = (self.handle_pivot - self.hinge_point) + rh @ (self.handle_direction * along)
+        return self.hinge_point + rz @ local
+
+
+def door_geometry(door: DoorParams | None = None) -> DoorGeometry:
+    """The door's geometry in the world frame (see the module docstring for the layout)."""
+    door = door or DoorParams()
+    face_x = door.distance - door.thickness / 2.0
+    hinge_y = door.width / 2.0
+    return DoorGeometry(
+        hinge_point=np.array([door.distance, hinge_y, 0.0]),
+        hinge_axis=np.array([0.0, 0.0, 1.0]),
+        closed_normal=np.array([-1.0, 0.0, 0.0]),
+        width=door.width,
+        thickness=door.thickness,
+        handle_pivot=np.array([face_x - door.handle_standoff, -door.width / 2.0 + door.handle_inset, door.handle_height]),
+        handle_axis=np.array([-1.0, 0.0, 0.0]),
+        handle_direction=np.array([0.0, 1.0, 0.0]),
+        handle_length=door.handle_length,
+        handle_radius=door.handle_radius,
+    )
