@@ -1,0 +1,720 @@
+"""The quadmanip bus: key expressions, message schemas, validation and the Zenoh session config.
+
+Every message on the bus is JSON and has exactly one definition here, a ``msgspec.Struct``; the same class
+gives validation (:func:`decode`), encoding (:func:`encode`) and the JSON Schema (:func:`schema`) that MCAP
+channels carry. Key expressions are functions of the robot name ``r`` (default ``aliengo``):
+
+==================================  ===========  ==========================================
+``quadmanip/{r}/state``             publisher    :class:`State`, 100 Hz
+``quadmanip/{r}/plan``              publisher    :class:`Plan`, on change
+``quadmanip/{r}/cmd/keypoints``     subscriber   :class:`KeypointsCmd`
+``quadmanip/{r}/cmd/gripper``       subscriber   :class:`GripperCmd`
+``quadmanip/{r}/cmd/sim``           subscriber   :class:`SimCmd`
+``quadmanip/{r}/cmd/estop``         subscriber   :class:`EstopCmd`
+``quadmanip/{r}/events``            publisher    :class:`Event`
+``quadmanip/{r}/q/status``          queryable    :class:`Status`
+``quadmanip/{r}/q/model``           queryable    :class:`ModelDescription`
+``quadmanip/{r}/alive/**``          liveliness   ``alive/sim``, ``alive/operator/<id>``, ``alive/mission/<id>``
+==================================  ===========  ==========================================
+
+Validation of commands (:func:`parse_command`) turns raw bytes into a typed command or raises
+:class:`CommandError` (a ``ValueError``) whose message names the problem: bytes that are not JSON, wrong
+types or unknown fields, NaN/inf, zero quaternions (other quaternions are normalised), negative or
+non-increasing keypoint times, targets out of the workspace, more than :data:`MAX_KEYPOINTS` keypoints or
+more than :data:`MAX_PAYLOAD` bytes.
+
+zenoh-python has no asyncio API; its callbacks run on Zenoh's threads and must neither block nor call Zenoh.
+:func:`to_loop` wraps a handler so that each sample is handed to an asyncio loop with
+``loop.call_soon_threadsafe``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+from typing import Annotated, Any, Callable, Literal, TypeVar, Union
+
+import msgspec
+import numpy as np
+
+# --------------------------------------------------------------------------------------------------------------
+# Key expressions
+# --------------------------------------------------------------------------------------------------------------
+
+PREFIX = "quadmanip"
+DEFAULT_ROBOT = "aliengo"
+
+
+def _check_robot(r: str) -> str:
+    """A robot name must be one non-empty key chunk without wildcards."""
+    if not isinstance(r, str) or not r or any(c in r for c in "/*$?#") or r.strip() != r:
+        raise ValueError(f"robot name must be a non-empty key chunk without '/', '*', '$', '?', '#': {r!r}")
+    return r
+
+
+def key_state(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/state``: :class:`State` at 100 Hz."""
+    return f"{PREFIX}/{_check_robot(r)}/state"
+
+
+def key_plan(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/plan``: :class:`Plan`, published when the active plan changes."""
+    return f"{PREFIX}/{_check_robot(r)}/plan"
+
+
+def key_cmd(r: str = DEFAULT_ROBOT, what: str = "keypoints") -> str:
+    """``quadmanip/{r}/cmd/{what}`` with what in keypoints, gripper, sim, estop."""
+    if what not in COMMAND_TYPES:
+        raise ValueError(f"unknown command kind {what!r}; expected one of {sorted(COMMAND_TYPES)}")
+    return f"{PREFIX}/{_check_robot(r)}/cmd/{what}"
+
+
+def key_cmd_keypoints(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/keypoints``: :class:`KeypointsCmd`."""
+    return key_cmd(r, "keypoints")
+
+
+def key_cmd_gripper(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/gripper``: :class:`GripperCmd`."""
+    return key_cmd(r, "gripper")
+
+
+def key_cmd_sim(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/sim``: :class:`SimCmd`."""
+    return key_cmd(r, "sim")
+
+
+def key_cmd_estop(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/estop``: :class:`EstopCmd`."""
+    return key_cmd(r, "estop")
+
+
+def key_cmd_all(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/*``: every command kind (what the sim node subscribes to)."""
+    return f"{PREFIX}/{_check_robot(r)}/cmd/*"
+
+
+def key_events(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/events``: :class:`Event`."""
+    return f"{PREFIX}/{_check_robot(r)}/events"
+
+
+def key_q_status(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/q/status``: queryable answering :class:`Status`."""
+    return f"{PREFIX}/{_check_robot(r)}/q/status"
+
+
+def key_q_model(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/q/model``: queryable answering :class:`ModelDescription`."""
+    return f"{PREFIX}/{_check_robot(r)}/q/model"
+
+
+def key_alive(r: str = DEFAULT_ROBOT, role: str = "**", ident: str | None = None) -> str:
+    """Liveliness keys: ``quadmanip/{r}/alive/sim``, ``.../alive/operator/<id>``, ``.../alive/mission/<id>``.
+
+    With the default ``role="**"`` this is the wildcard that matches every token of the robot.
+    """
+    base = f"{PREFIX}/{_check_robot(r)}/alive/{role}"
+    if ident is not None:
+        _check_robot(ident)
+        base += f"/{ident}"
+    return base
+
+
+def key_alive_sim(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/alive/sim``: held by the simulation node while it runs."""
+    return key_alive(r, "sim")
+
+
+def key_alive_operator(r: str = DEFAULT_ROBOT, ident: str | None = None) -> str:
+    """``quadmanip/{r}/alive/operator/<id>`` (or ``/*`` without id): one token per operator (UI, client)."""
+    if ident is None:
+        return f"{PREFIX}/{_check_robot(r)}/alive/operator/*"
+    return key_alive(r, "operator", ident)
+
+
+def key_alive_mission(r: str = DEFAULT_ROBOT, ident: str = "mission") -> str:
+    """``quadmanip/{r}/alive/mission/<id>``: held by a running mission."""
+    return key_alive(r, "mission", ident)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Messages
+# --------------------------------------------------------------------------------------------------------------
+
+Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3, description="[x, y, z] metres, world frame")]
+Quat = Annotated[list[float], msgspec.Meta(min_length=4, max_length=4, description="[w, x, y, z]")]
+Mode = Literal["decoupled", "screw", "smooth"]
+Scaling = Literal["cubic", "quintic"]
+Level = Literal["info", "warning", "error"]
+
+
+class Pose(msgspec.Struct, forbid_unknown_fields=True):
+    """A pose in the world frame: ``{"position": [x, y, z], "quaternion": [w, x, y, z]}``."""
+
+    position: Vec3
+    quaternion: Quat
+
+
+class Keypoint(msgspec.Struct, forbid_unknown_fields=True):
+    """One key pose ``t`` seconds after the command's start; ``mode``/``scaling`` override the command's
+    interpolation for the segment that ends at this keypoint."""
+
+    t: float
+    position: Vec3
+    quaternion: Quat
+    mode: Mode | None = None
+    scaling: Scaling | None = None
+
+
+class KeypointsCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``cmd/keypoints``: set the base and gripper keypoints.
+
+    ``start`` is ``"now"`` or a sim time in seconds; keypoint times count from it. The current pose is the
+    implicit keypoint at ``t = 0``, so keypoint times must be positive and strictly increasing. An empty
+    ``base`` list holds the base's pose in the world; an empty ``gripper`` list holds the gripper's pose
+    relative to the base. Gripper keypoints are world poses.
+    """
+
+    base: list[Keypoint] = []
+    gripper: list[Keypoint] = []
+    mode: Mode = "decoupled"
+    start: Union[Literal["now"], float] = "now"
+    scaling: Scaling = "cubic"
+    id: str = ""
+
+
+class GripperCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``cmd/gripper``: ``{"action": "open"|"close"|"width", "width": metres}`` (width only for ``"width"``)."""
+
+    action: Literal["open", "close", "width"]
+    width: float | None = None
+
+
+class SimCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``cmd/sim``: pause, resume, step ``n`` physics steps (while paused), reset, or set the pacing ``speed``."""
+
+    action: Literal["pause", "resume", "step", "reset", "speed"]
+    n: int = 1
+    speed: float = 1.0
+
+
+class EstopCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``cmd/estop``: ``engage`` damps every joint and refuses motion commands until ``clear``."""
+
+    action: Literal["engage", "clear"]
+    source: str = ""
+
+
+Command = Union[KeypointsCmd, GripperCmd, SimCmd, EstopCmd]
+
+
+class Event(msgspec.Struct):
+    """``events``: mission progress, warnings and every refused command with its reason."""
+
+    t: float
+    level: Level
+    what: str
+    detail: str = ""
+    source: str = "sim"
+
+
+class ControllerStatus(msgspec.Struct):
+    """The whole-body controller's last tick: solved or not, per-level costs, relaxed tasks, solve time."""
+
+    ok: bool = True
+    solve_ms: float = 0.0
+    message: str = ""
+    level_costs: list[float] = []
+    relaxed: list[str] = []
+
+
+class State(msgspec.Struct):
+    """``state``: what the sim node publishes at 100 Hz.
+
+    ``mode``: ``"stand"`` (holding, no plan), ``"track"`` (executing a plan), ``"hold"`` (operator lost: holding
+    the pose reached), ``"damping"`` (controller failure), ``"estop"``. ``body_poses`` is flat, 7 numbers per
+    body in the order of :attr:`ModelDescription.bodies`: ``x y z qw qx qy qz``. ``foot_forces`` are the
+    normal contact forces (N) of FL, FR, RL, RR. ``rtf`` is sim seconds per wall second over the last second.
+    """
+
+    t: float
+    base: Pose
+    gripper: Pose
+    door_angle: float
+    handle_angle: float
+    q: list[float]
+    v: list[float]
+    mode: str
+    paused: bool = False
+    estop: bool = False
+    gripper_width: float = 0.0
+    gripper_force: float = 0.0
+    foot_forces: list[float] = []
+    body_poses: list[float] = []
+    base_error: float = 0.0
+    gripper_error: float = 0.0
+    controller: ControllerStatus = msgspec.field(default_factory=ControllerStatus)
+    plan_id: int = 0
+    plan_progress: float = 0.0
+    missed_deadlines: int = 0
+    rtf: float = 0.0
+    wall_time: float = 0.0
+
+
+class Plan(msgspec.Struct):
+    """``plan``: the active plan: its keypoints (absolute sim times) and sampled paths for drawing.
+
+    ``base_path``/``gripper_path`` are sampled at ``times`` (absolute sim seconds); ``gripper_in_base`` is true
+    when the gripper has no keypoints and holds its pose relative to the base (its path is then empty).
+    """
+
+    id: int
+    t0: float
+    duration: float
+    mode: str
+    base: list[Keypoint] = []
+    gripper: list[Keypoint] = []
+    times: list[float] = []
+    base_path: list[Pose] = []
+    gripper_path: list[Pose] = []
+    gripper_in_base: bool = True
+    source_id: str = ""
+
+
+class Status(msgspec.Struct):
+    """``q/status``: the node's current status."""
+
+    robot: str
+    t: float
+    mode: str
+    paused: bool
+    estop: bool
+    speed: float
+    fast: bool
+    physics_hz: float
+    control_hz: float
+    state_hz: float
+    steps: int = 0
+    control_ticks: int = 0
+    missed_deadlines: int = 0
+    refused_commands: int = 0
+    rtf: float = 0.0
+    plan_id: int = 0
+    operators: list[str] = []
+    hold_on_operator_loss: bool = True
+    last_error: str = ""
+
+
+class Geom(msgspec.Struct):
+    """One visual geom: MuJoCo type name (``box``, ``sphere``, ``capsule``, ``cylinder``, ``plane``,
+    ``ellipsoid``, ``mesh``), MuJoCo ``size``, position and quaternion in its body's frame, and colour."""
+
+    body: str
+    name: str
+    type: str
+    size: list[float]
+    pos: list[float]
+    quat: list[float]
+    rgba: list[float]
+
+
+class ModelDescription(msgspec.Struct):
+    """``q/model``: what a UI needs to draw the scene: bodies (the order of :attr:`State.body_poses`),
+    their geoms, joint names (the order of ``State.q`` after the free joint), feet, door parameters."""
+
+    robot: str
+    bodies: list[str]
+    geoms: list[Geom]
+    joints: list[str]
+    actuators: list[str]
+    nq: int
+    nv: int
+    nu: int
+    feet: list[str] = []
+    door: dict[str, float] = {}
+    physics_hz: float = 1000.0
+    control_hz: float = 500.0
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    "state": State, "plan": Plan, "keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd,
+    "estop": EstopCmd, "events": Event, "status": Status, "model": ModelDescription,
+}
+COMMAND_TYPES: dict[str, type] = {"keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd, "estop": EstopCmd}
+
+# --------------------------------------------------------------------------------------------------------------
+# Encoding
+# --------------------------------------------------------------------------------------------------------------
+
+T = TypeVar("T")
+
+
+def _enc_hook(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+
+
+_np_encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
+
+
+def encode(msg: Any) -> bytes:
+    """JSON bytes of a message (numpy arrays and scalars become lists and numbers)."""
+    return _np_encoder.encode(msg)
+
+
+_decoders: dict[type, msgspec.json.Decoder] = {}
+
+
+def decode(data: bytes | str, type: type[T]) -> T:
+    """Decode and validate JSON into ``type`` (raises ``msgspec.ValidationError``/``DecodeError``)."""
+    dec = _decoders.get(type)
+    if dec is None:
+        dec = _decoders[type] = msgspec.json.Decoder(type)
+    return dec.decode(data)
+
+
+def schema(type: type) -> dict:
+    """The JSON Schema of a message (what an MCAP channel carries)."""
+    return msgspec.json.schema(type)
+
+
+def pose_from_matrix(X: np.ndarray) -> Pose:
+    """4x4 homogeneous matrix -> :class:`Pose` (quaternion [w, x, y, z], w >= 0)."""
+    import pinocchio as pin
+
+    X = np.asarray(X, dtype=float)
+    q = pin.Quaternion(X[:3, :3])  # coeffs() is [x, y, z, w]
+    c = q.coeffs()
+    quat = [float(c[3]), float(c[0]), float(c[1]), float(c[2])]
+    if quat[0] < 0:
+        quat = [-x for x in quat]
+    return Pose(position=[float(x) for x in X[:3, 3]], quaternion=quat)
+
+
+def matrix_from_pose(position: list[float], quaternion: list[float]) -> np.ndarray:
+    """``position`` and unit quaternion ``[w, x, y, z]`` -> 4x4 homogeneous matrix (R from the quaternion)."""
+    import pinocchio as pin
+
+    w, x, y, z = (float(v) for v in quaternion)
+    R = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
+    X = np.eye(4)
+    X[:3, :3] = R
+    X[:3, 3] = np.asarray(position, dtype=float)
+    return X
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------------------------
+
+MAX_PAYLOAD = 1_000_000  # bytes
+MAX_KEYPOINTS = 1000  # base + gripper
+MAX_COORD = 100.0  # m: no position further than this from the origin
+BASE_Z_RANGE = (0.2, 0.6)  # m: base (trunk centre) height
+GRIPPER_REACH = 0.9  # m: the gripper no further than this from the base centre
+MAX_DURATION = 3600.0  # s: the last keypoint of a command
+MAX_STEP_N = 1_000_000
+SPEED_RANGE = (0.01, 100.0)
+WIDTH_RANGE = (0.0, 0.2)
+
+
+class CommandError(ValueError):
+    """A refused command; the message names the problem (it becomes an error event's ``detail``)."""
+
+
+def _finite(x: float, where: str) -> None:
+    if not math.isfinite(x):
+        raise CommandError(f"{where} is not finite ({x!r})")
+
+
+def _normalise_quat(q: list[float], where: str) -> list[float]:
+    for i, x in enumerate(q):
+        _finite(x, f"{where}[{i}]")
+    n = math.sqrt(sum(x * x for x in q))
+    if n < 1e-9:
+        raise CommandError(f"{where} is a zero quaternion {q!r}; expected a unit quaternion [w, x, y, z]")
+    return [x / n for x in q]
+
+
+def _check_keypoints(kps: list[Keypoint], name: str) -> None:
+    prev = 0.0
+    for i, k in enumerate(kps):
+        where = f"{name}[{i}]"
+        _finite(k.t, f"{where}.t")
+        if k.t < 0:
+            raise CommandError(f"{where}.t = {k.t} is negative; keypoint times count from the start and must be > 0")
+        if k.t <= prev:
+            if i == 0:
+                raise CommandError(f"{where}.t = {k.t} must be > 0 (the current pose is the keypoint at t = 0)")
+            raise CommandError(f"{where}.t = {k.t} is not after {name}[{i - 1}].t = {prev}; times must increase")
+        if k.t > MAX_DURATION:
+            raise CommandError(f"{where}.t = {k.t} s is beyond the longest plan ({MAX_DURATION} s)")
+        prev = k.t
+        for j, x in enumerate(k.position):
+            _finite(x, f"{where}.position[{j}]")
+            if abs(x) > MAX_COORD:
+                raise CommandError(f"{where}.position[{j}] = {x} m is beyond {MAX_COORD} m: out of the workspace")
+        k.quaternion = _normalise_quat(k.quaternion, f"{where}.quaternion")
+
+
+def _base_position_at(t: float, base: list[Keypoint], current: np.ndarray | None) -> np.ndarray | None:
+    """Base position at keypoint time ``t``: linear interpolation of the base keypoints (with the current base
+    position at t = 0, if known); the last base keypoint after the end."""
+    ts: list[float] = []
+    ps: list[np.ndarray] = []
+    if current is not None:
+        ts.append(0.0)
+        ps.append(np.asarray(current, dtype=float))
+    for k in base:
+        ts.append(k.t)
+        ps.append(np.asarray(k.position, dtype=float))
+    if not ts:
+        return None
+    if t <= ts[0]:
+        return ps[0]
+    for i in range(1, len(ts)):
+        if t <= ts[i]:
+            s = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+            return ps[i - 1] + s * (ps[i] - ps[i - 1])
+    return ps[-1]
+
+
+def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None) -> KeypointsCmd:
+    """Check a :class:`KeypointsCmd` in place (quaternions normalised) or raise :class:`CommandError`.
+
+    Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`; every gripper keypoint within
+    :data:`GRIPPER_REACH` of the base position at that time (linear interpolation of the base keypoints,
+    starting from ``base_position`` when given); no coordinate beyond :data:`MAX_COORD`.
+    ``start``, when a number, must be finite and not before ``now - 0.5`` s when ``now`` is given.
+    """
+    n = len(cmd.base) + len(cmd.gripper)
+    if n > MAX_KEYPOINTS:
+        raise CommandError(f"{n} keypoints is more than the limit of {MAX_KEYPOINTS}")
+    if isinstance(cmd.start, float):
+        _finite(cmd.start, "start")
+        if cmd.start < 0:
+            raise CommandError(f"start = {cmd.start} is a negative sim time")
+        if now is not None and cmd.start < now - 0.5:
+            raise CommandError(f"start = {cmd.start} s is in the past (sim time is {now:.3f} s)")
+    _check_keypoints(cmd.base, "base")
+    _check_keypoints(cmd.gripper, "gripper")
+    lo, hi = BASE_Z_RANGE
+    for i, k in enumerate(cmd.base):
+        z = k.position[2]
+        if not lo <= z <= hi:
+            raise CommandError(f"base[{i}].position z = {z:.3f} m is out of the workspace ({lo}..{hi} m)")
+    for i, k in enumerate(cmd.gripper):
+        pb = _base_position_at(k.t, cmd.base, base_position)
+        if pb is None:
+            continue
+        d = float(np.linalg.norm(np.asarray(k.position) - pb))
+        if d > GRIPPER_REACH:
+            raise CommandError(f"gripper[{i}] is {d:.2f} m from the base: out of reach (at most {GRIPPER_REACH} m)")
+    return cmd
+
+
+def validate_gripper(cmd: GripperCmd) -> GripperCmd:
+    """``width`` is required for ``action="width"`` and must be finite within :data:`WIDTH_RANGE`."""
+    if cmd.action == "width":
+        if cmd.width is None:
+            raise CommandError("gripper action 'width' needs a 'width' in metres")
+        _finite(cmd.width, "width")
+        lo, hi = WIDTH_RANGE
+        if not lo <= cmd.width <= hi:
+            raise CommandError(f"gripper width {cmd.width} m is out of range ({lo}..{hi} m)")
+    elif cmd.width is not None:
+        _finite(cmd.width, "width")
+    return cmd
+
+
+def validate_sim(cmd: SimCmd) -> SimCmd:
+    """``n`` in 1..:data:`MAX_STEP_N` for ``step``; ``speed`` finite within :data:`SPEED_RANGE`."""
+    if cmd.action == "step" and not 1 <= cmd.n <= MAX_STEP_N:
+        raise CommandError(f"step n = {cmd.n} is out of range (1..{MAX_STEP_N})")
+    _finite(cmd.speed, "speed")
+    if cmd.action == "speed":
+        lo, hi = SPEED_RANGE
+        if not lo <= cmd.speed <= hi:
+            raise CommandError(f"speed {cmd.speed} is out of range ({lo}..{hi})")
+    return cmd
+
+
+def parse_command(kind: str, data: bytes | bytearray | memoryview | str,
+                  base_position: np.ndarray | None = None, now: float | None = None) -> Command:
+    """Bytes from ``cmd/{kind}`` -> a validated typed command, or :class:`CommandError` naming the problem."""
+    typ = COMMAND_TYPES.get(kind)
+    if typ is None:
+        raise CommandError(f"unknown command kind {kind!r}; expected one of {sorted(COMMAND_TYPES)}")
+    if isinstance(data, str):
+        data = data.encode("utf-8", errors="surrogatepass")
+    data = bytes(data)
+    if len(data) > MAX_PAYLOAD:
+        raise CommandError(f"{kind} command of {len(data)} bytes is larger than the limit of {MAX_PAYLOAD} bytes")
+    try:
+        cmd = decode(data, typ)
+    except msgspec.ValidationError as e:
+        raise CommandError(f"{kind} command has a wrong field: {e}") from None
+    except msgspec.DecodeError as e:
+        raise CommandError(f"{kind} command is not valid JSON: {e}") from None
+    except Exception as e:  # pragma: no cover - defensive: never let decoding raise anything else
+        raise CommandError(f"{kind} command could not be decoded: {type(e).__name__}: {e}") from None
+    if isinstance(cmd, KeypointsCmd):
+        return validate_keypoints(cmd, base_position, now)
+    if isinstance(cmd, GripperCmd):
+        return validate_gripper(cmd)
+    if isinstance(cmd, SimCmd):
+        return validate_sim(cmd)
+    return cmd
+
+
+def command_kind(cmd: Command) -> str:
+    """The ``cmd/{kind}`` a typed command is published on."""
+    for kind, typ in COMMAND_TYPES.items():
+        if isinstance(cmd, typ):
+            return kind
+    raise ValueError(f"not a command: {type(cmd).__name__}")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Zenoh session
+# --------------------------------------------------------------------------------------------------------------
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """An unused TCP port on ``host`` (asked of the OS; a tiny race with other processes remains)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/{host}:{free port}``: a listen endpoint that parallel tests do not share."""
+    return f"tcp/{host}:{free_port(host)}"
+
+
+def _check_endpoint(ep: str) -> str:
+    if not isinstance(ep, str) or "/" not in ep or not ep.split("/", 1)[1]:
+        raise ValueError(f"not a Zenoh endpoint (expected e.g. tcp/127.0.0.1:7447): {ep!r}")
+    return ep
+
+
+def make_config(listen: list[str] | str | None = None, connect: list[str] | str | None = None,
+                config_file: str | None = None, mode: str = "peer") -> "Any":
+    """A ``zenoh.Config``: peer mode, multicast scouting off, pinned listen endpoints.
+
+    ``listen`` defaults to one free port on ``tcp/127.0.0.1`` (so parallel tests do not collide);
+    ``connect`` endpoints are added as given (a ``zenohd`` router's endpoint works). With ``config_file`` the
+    file is loaded first and only endpoints given here override it.
+    """
+    import json
+
+    import zenoh
+
+    if isinstance(listen, str):
+        listen = [listen]
+    if isinstance(connect, str):
+        connect = [connect]
+    if config_file:
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if listen is None:
+            listen = [free_endpoint()]
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps([_check_endpoint(e) for e in listen]))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps([_check_endpoint(e) for e in connect]))
+    return conf
+
+
+def open_session(listen: list[str] | str | None = None, connect: list[str] | str | None = None,
+                 config_file: str | None = None) -> "Any":
+    """``zenoh.open(make_config(...))``; close it (or use it as a context manager) when done."""
+    import zenoh
+
+    return zenoh.open(make_config(listen, connect, config_file))
+
+
+def add_bus_arguments(parser: Any) -> None:
+    """Add ``--listen``, ``--connect`` (repeatable), ``--zenoh-config`` and ``--robot`` to an argparse parser."""
+    parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh endpoint to listen on (repeatable; default: a free port on tcp/127.0.0.1)")
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
+    parser.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot name in the key expressions (default {DEFAULT_ROBOT})")
+
+
+def session_from_args(args: Any) -> "Any":
+    """Open a session from the arguments :func:`add_bus_arguments` defined."""
+    return open_session(getattr(args, "listen", None), getattr(args, "connect", None),
+                        getattr(args, "zenoh_config", None))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# asyncio bridge
+# --------------------------------------------------------------------------------------------------------------
+
+
+def to_loop(loop: asyncio.AbstractEventLoop, handler: Callable[[str, bytes], Any]) -> Callable[[Any], None]:
+    """A Zenoh sample callback that copies ``(key, payload bytes)`` and hands them to ``handler`` on ``loop``.
+
+    It never blocks and never calls Zenoh: it only reads the sample and calls ``loop.call_soon_threadsafe``;
+    samples arriving after the loop closed are dropped.
+    """
+
+    def callback(sample: Any) -> None:
+        try:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            loop.call_soon_threadsafe(handler, key, payload)
+        except RuntimeError:  # loop closed
+            pass
+
+    return callback
+
+
+def liveliness_to_loop(loop: asyncio.AbstractEventLoop, handler: Callable[[str, bool], Any]) -> Callable[[Any], None]:
+    """A Zenoh liveliness callback handing ``(key, alive)`` to ``handler`` on ``loop`` (``alive`` False on
+    a DELETE, i.e. the token's owner left or was lost)."""
+    import zenoh
+
+    def callback(sample: Any) -> None:
+        try:
+            loop.call_soon_threadsafe(handler, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+        except RuntimeError:
+            pass
+
+    return callback
+
+
+def query_to_loop(loop: asyncio.AbstractEventLoop, handler: Callable[[Any], Any]) -> Callable[[Any], None]:
+    """A queryable callback handing the ``zenoh.Query`` to ``handler`` on ``loop``; the handler replies
+    (from the loop's thread) and drops the query."""
+
+    def callback(query: Any) -> None:
+        try:
+            loop.call_soon_threadsafe(handler, query)
+        except RuntimeError:
+            pass
+
+    return callback
+
+
+def query_one(session: Any, key: str, type: type[T], timeout: float = 5.0) -> T:
+    """``session.get(key)`` and decode the first reply into ``type``; ``TimeoutError`` when none came.
+
+    Blocking: call it from a plain thread, never from inside a Zenoh callback.
+    """
+    replies = session.get(key, timeout=timeout)
+    for reply in replies:
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), type)
+    raise TimeoutError(f"no reply on {key} within {timeout} s")
