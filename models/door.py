@@ -134,3 +134,113 @@ def door_geometry(door: DoorParams | None = None) -> DoorGeometry:
         handle_length=door.handle_length,
         handle_radius=door.handle_radius,
     )
+
+
+WALL_RGBA = (0.82, 0.8, 0.76, 1.0)
+LEAF_RGBA = (0.55, 0.36, 0.2, 1.0)
+HANDLE_RGBA = (0.75, 0.75, 0.78, 1.0)
+
+
+def _world_geom(body, kind, size, pos, rgba, name=None, quat=None):
+    """A geom that robot geoms collide with (contype 0, conaffinity 1) and that carries no mass."""
+    g = body.add_geom(type=kind, size=list(size), pos=list(pos), rgba=list(rgba))
+    if name:
+        g.name = name
+    if quat is not None:
+        g.quat = list(quat)
+    g.contype, g.conaffinity = 0, 1
+    g.density = 0.0
+    return g
+
+
+def add_door(spec, door: DoorParams) -> None:
+    """Add the wall with its door frame, the leaf on ``door_hinge``, the lever on ``door_handle`` and the latch.
+
+    Springs: MuJoCo's joint spring is -k (q - q_ref). With q_ref = -preload / k it gives
+    -(preload + k q): a closing torque of ``preload`` at the closed position growing by ``stiffness`` per radian.
+    The closed leaf rests against the frame (the hinge's lower limit at 0).
+    """
+    import mujoco
+
+    G = mujoco.mjtGeom
+    geo = door_geometry(door)
+    world = spec.worldbody
+    wall_half = 1.2  # wall extends this far beyond each side of the opening
+    t = door.thickness
+    frame_top = door.height + 0.02
+    for side, y0, y1 in (("left", door.width / 2 + 0.005, door.width / 2 + wall_half),
+                         ("right", -door.width / 2 - wall_half, -door.width / 2 - 0.005)):
+        _world_geom(world, G.mjGEOM_BOX, [t, (y1 - y0) / 2, (frame_top + 0.3) / 2],
+                    [door.distance, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA, name=f"wall_{side}")
+    _world_geom(world, G.mjGEOM_BOX, [t, door.width / 2 + 0.005, 0.15], [door.distance, 0, frame_top + 0.15],
+                WALL_RGBA, name="wall_top")
+
+    hinge = geo.hinge_point
+    leaf = world.add_body(name="door_leaf", pos=hinge.tolist())
+    leaf.explicitinertial = True
+    leaf.mass = door.mass
+    leaf.ipos = [0.0, -door.width / 2, door.height / 2]
+    # a thin plate about its own centre: Ixx = m(h^2 + t^2)/12, Iyy = m(w^2 + h^2)/12, Izz = m(w^2 + t^2)/12
+    leaf.inertia = [door.mass * (door.height**2 + t**2) / 12, door.mass * (door.width**2 + door.height**2) / 12,
+                    door.mass * (door.width**2 + t**2) / 12]
+    j = leaf.add_joint(name="door_hinge", axis=geo.hinge_axis.tolist(), range=[0.0, door.hinge_max])
+    j.damping = [door.hinge_damping, 0.0, 0.0]
+    if door.hinge_stiffness > 0:
+        j.stiffness = [door.hinge_stiffness, 0.0, 0.0]
+        j.springref = -door.hinge_preload / door.hinge_stiffness
+    j.armature = 0.0
+    _world_geom(leaf, G.mjGEOM_BOX, [t / 2, door.width / 2 - 0.004, door.height / 2 - 0.005],
+                [0, -door.width / 2, door.height / 2], LEAF_RGBA, name="door_leaf")
+    # handle: rose (fixed) + lever (on door_handle), on the robot's (-x) side
+    pivot_local = geo.handle_pivot - hinge
+    _world_geom(leaf, G.mjGEOM_CYLINDER, [0.025, door.handle_standoff / 2],
+                [pivot_local[0] + door.handle_standoff / 2, pivot_local[1], pivot_local[2]], HANDLE_RGBA,
+                name="handle_rose", quat=[np.sqrt(0.5), 0, np.sqrt(0.5), 0])
+    lever = leaf.add_body(name="door_handle", pos=pivot_local.tolist())
+    lever.explicitinertial = True
+    lever.mass = 0.3
+    lever.ipos = [0.0, door.handle_length / 2, 0.0]
+    lever.inertia = [0.3 * door.handle_length**2 / 12, 1e-5, 0.3 * door.handle_length**2 / 12]
+    h = lever.add_joint(name="door_handle", axis=geo.handle_axis.tolist(), range=[0.0, door.handle_max])
+    h.damping = [door.handle_damping, 0.0, 0.0]
+    if door.handle_stiffness > 0:
+        h.stiffness = [door.handle_stiffness, 0.0, 0.0]
+        h.springref = -door.handle_preload / door.handle_stiffness
+    lg = _world_geom(lever, G.mjGEOM_CAPSULE, [door.handle_radius, door.handle_length / 2],
+                     [0, door.handle_length / 2, 0], HANDLE_RGBA, name="handle_lever",
+                     quat=[np.sqrt(0.5), -np.sqrt(0.5), 0, 0])
+    lg.friction = [1.0, 0.02, 0.001]
+    lever.add_site(name="handle_grasp", pos=[0.0, door.handle_length * 0.7, 0.0])
+    # the latch: an equality that holds door_hinge at 0, switched by update_latch()
+    eq = spec.add_equality(name="door_latch", type=mujoco.mjtEq.mjEQ_JOINT, name1="door_hinge")
+    eq.data[:5] = [0.0, 0.0, 0.0, 0.0, 0.0]
+    eq.active = True
+
+
+def door_angles(model, data) -> tuple[float, float]:
+    """(door_angle, handle_angle) in radians."""
+    return (float(data.qpos[model.jnt_qposadr[model.joint("door_hinge").id]]),
+            float(data.qpos[model.jnt_qposadr[model.joint("door_handle").id]]))
+
+
+def latch_engaged(model, data) -> bool:
+    """Whether the latch currently holds the leaf closed."""
+    return bool(data.eq_active[model.equality("door_latch").id])
+
+
+def update_latch(model, data, door: DoorParams | None = None) -> None:
+    """Switch the latch: release past ``unlatch_angle`` of the handle, catch again when the leaf is back
+    at the frame (door angle below ``relatch_angle``) with the handle up (below ``unlatch_angle``).
+
+    The thresholds are read from the model's numeric fields written by :func:`models.build_scene`, so
+    callers need not pass ``door``.
+    """
+    eq = model.equality("door_latch").id
+    door_angle, handle_angle = door_angles(model, data)
+    unlatch = float(model.numeric("door_unlatch_angle").data[0]) if door is None else door.unlatch_angle
+    relatch = float(model.numeric("door_relatch_angle").data[0]) if door is None else door.relatch_angle
+    if data.eq_active[eq]:
+        if handle_angle > unlatch:
+            data.eq_active[eq] = 0
+    elif door_angle < relatch and handle_angle < unlatch:
+        data.eq_active[eq] = 1

@@ -1,0 +1,77 @@
+"""The world: floor, robot at its start pose, and the door; plus the simulation step that runs the latch."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from models import figures as F
+from models.door import DoorParams, add_door, update_latch
+from models.robot import RobotParams, add_robot, standing_qpos
+
+TIMESTEP = 0.001
+
+
+def scene_spec(door: DoorParams | None = None, robot: RobotParams | None = None,
+               start: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> mujoco.MjSpec:
+    """The scene as an editable spec. ``start`` = (x, y, yaw) of the robot's start pose."""
+    door = door or DoorParams()
+    robot = robot or RobotParams()
+    spec = mujoco.MjSpec()
+    spec.modelname = f"quadmanip_{robot.name}"
+    spec.compiler.degree = False
+    spec.option.timestep = TIMESTEP
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    floor = spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10, 10, 0.05],
+                                    rgba=[0.45, 0.5, 0.55, 1])
+    floor.contype, floor.conaffinity = 0, 1
+    floor.friction = [1.0, 0.005, 0.0001]
+    light = spec.worldbody.add_light(name="sun", pos=[0, 0, 4], dir=[0, 0, -1])
+    light.castshadow = False
+    qpos0 = standing_qpos(robot, pose=(start[0], start[1], 0.0, start[2]))
+    add_robot(spec.worldbody, robot, spec, pos=(0.0, 0.0, 0.0))
+    add_door(spec, door)
+    spec.add_numeric(name="door_unlatch_angle", data=[door.unlatch_angle], size=1)
+    spec.add_numeric(name="door_relatch_angle", data=[door.relatch_angle], size=1)
+    key = spec.add_key(name="stand", qpos=list(qpos0) + [0.0, 0.0])
+    key.time = 0.0
+    return spec
+
+
+def build_scene(door: DoorParams | None = None, robot: RobotParams | None = None,
+                start: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> mujoco.MjModel:
+    """Floor, the robot standing at ``start`` (x, y, yaw) facing +x, and the closed, latched door."""
+    return scene_spec(door, robot, start).compile()
+
+
+def reset_to_stand(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Reset the world to the standing keyframe, door closed and latched."""
+    mujoco.mj_resetDataKeyframe(model, data, model.key("stand").id)
+    data.eq_active[model.equality("door_latch").id] = 1
+    mujoco.mj_forward(model, data)
+
+
+def sim_step(model: mujoco.MjModel, data: mujoco.MjData, nstep: int = 1) -> None:
+    """Advance the world ``nstep`` physics steps, switching the door latch before each."""
+    for _ in range(nstep):
+        update_latch(model, data)
+        mujoco.mj_step(model, data)
+
+
+def foot_contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+    """Normal force (N) of the floor on each foot, FL FR RL RR."""
+    out = np.zeros(4)
+    floor = model.geom("floor").id
+    feet = [model.geom(f"{leg}_foot").id for leg in F.LEGS]
+    force = np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        pair = (c.geom1, c.geom2)
+        if floor in pair:
+            other = pair[1] if pair[0] == floor else pair[0]
+            if other in feet:
+                mujoco.mj_contactForce(model, data, i, force)
+                out[feet.index(other)] += abs(force[0])
+    return out
