@@ -1,0 +1,1011 @@
+"""Recording the quadmanip bus to MCAP, reading recordings back, and recovering a crashed recording.
+
+File layout (what :class:`McapSink` writes; ``{r}`` is the robot name):
+
+- one channel per key expression (``quadmanip/{r}/state``, ``.../plan``, ``.../cmd/keypoints``, ...), JSON
+  message encoding, each with a ``jsonschema`` schema generated from the message's msgspec Struct
+  (``msgspec.json.schema``; the schema's name is the Struct's name);
+- ``quadmanip/{r}/applied``: every command exactly as the simulation applied it, with the sim time of
+  application (:class:`AppliedCmd`), and ``quadmanip/{r}/fullstate``: the full MuJoCo state
+  (``mjSTATE_INTEGRATION``) every 0.1 s of sim time (:class:`FullState`). These two make a recording
+  re-simulable (``quadmanip play FILE --verify``) and branchable;
+- ``quadmanip/{r}/tf`` (schema ``foxglove.FrameTransforms``): one transform ``world -> body`` per body of the
+  model (trunk, leg links, arm links, fingers, door leaf, handle) and ``world -> gripper`` (the gripper site),
+  derived from each :class:`server.bus.State`; ``quadmanip/{r}/scene`` (schema ``foxglove.SceneUpdate``): the
+  geometry of every body from :class:`server.bus.ModelDescription`, locked to the body frames, so that
+  Foxglove's (or Lichtblick's) 3D panel shows the robot and the door moving;
+- metadata records: ``quadmanip`` (format, software versions, robot, model and door parameters, seeds, the
+  simulation configuration; every value a JSON string) and ``initial_state`` (sim time ``t`` and the full
+  MuJoCo state ``state``, a JSON list of float64 numbers whose decimal form round-trips exactly);
+- log time = wall-clock time in ns when the message was recorded; publish time = the sim time of the message
+  in ns (its own ``t`` where it has one, else the sim time of the latest state); every state and event also
+  carries its sim time ``t`` inside the message;
+- chunked (at most :data:`CHUNK_SIZE` bytes of records per chunk) and zstd-compressed; the writer also closes
+  a chunk every :data:`FLUSH_INTERVAL` seconds and flushes it to the OS.
+
+Recovering a recording after a crash (this text is for the README):
+
+    A recording stopped with Ctrl-C or SIGTERM is a finished MCAP file. A recorder that was killed (SIGKILL,
+    power loss of the process) leaves a file without its summary and footer; every chunk written before the
+    kill (the writer closes a chunk at least every 0.5 s) can still be read. ``quadmanip play`` and
+    ``--verify`` read such a file directly. To turn it into a finished, indexed MCAP file that any MCAP tool
+    opens, run
+        python -c "from server.recorder import recover; print(recover('crashed.mcap', 'fixed.mcap'))"
+    (or ``mcap recover crashed.mcap -o fixed.mcap`` with the MCAP CLI). Only the chunk being written when the
+    process died is lost: at most the last 0.5 s.
+
+Zenoh callbacks never block: :class:`Recorder`'s subscriber callback copies the key and the payload into a
+``queue.SimpleQueue`` and returns; a writer thread does the encoding, the compression and the file I/O.
+"""
+
+from __future__ import annotations
+
+import atexit
+import datetime
+import importlib.metadata
+import io
+import json
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import msgspec
+from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from server import bus
+
+CHUNK_SIZE = 256 * 1024  # bytes of uncompressed records per chunk
+FLUSH_INTERVAL = 0.5  # s of wall time: the longest a message waits before its chunk reaches the file
+FULLSTATE_PERIOD = 0.1  # s of sim time between two full states
+FORMAT = "quadmanip-mcap/1"
+STATE_SPEC = "mjSTATE_INTEGRATION"
+WORLD_FRAME = "world"
+
+# ----------------------------------------------------------------------------------------------------------------
+# Messages this module adds to the bus (to be moved into server/bus.py by its owner)
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class FullState(msgspec.Struct):
+    """``quadmanip/{r}/fullstate``: the full MuJoCo state ``mj_getState(model, data, state, spec)`` at sim time
+    ``t``, with ``spec`` = ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm start, ctrl, applied forces,
+    equality activations, mocap, user data, plugin state). ``mj_setState`` of these numbers, then the same
+    inputs, reproduces the simulation bit for bit. Floats are written in their shortest round-trip form."""
+
+    t: float
+    state: list[float]
+    spec: str = STATE_SPEC
+    reason: str = "periodic"  # "periodic" | "initial" | "reset" | "restore"
+
+
+class AppliedCmd(msgspec.Struct):
+    """``quadmanip/{r}/applied``: a command as the simulation applied it.
+
+    ``kind`` is the ``cmd/{kind}`` it came from (keypoints, gripper, sim, estop); ``cmd`` the JSON of the
+    typed command object passed to ``Simulation.apply`` (``bus.encode`` of it, after validation); ``t`` the
+    sim time at which it was applied (before the physics step that starts at ``t``); ``seq`` counts applied
+    commands from 0; ``accepted`` is False for a command the simulation refused (then ``detail`` says why).
+    """
+
+    t: float
+    kind: str
+    cmd: msgspec.Raw
+    seq: int = 0
+    accepted: bool = True
+    detail: str = ""
+
+
+class PlaybackCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``quadmanip/{r}/cmd/playback``: control a running ``quadmanip play``.
+
+    ``action``: ``pause``, ``resume``, ``seek`` (to sim time ``t``), ``speed`` (``speed`` x real time),
+    ``takeover`` (stop the playback at sim time ``t``, or now when ``t`` is None, and start a live simulation
+    from the recorded state at that time).
+    """
+
+    action: str
+    t: float | None = None
+    speed: float | None = None
+
+
+class PlaybackStatus(msgspec.Struct):
+    """``quadmanip/{r}/playback``: published by ``quadmanip play`` at 10 Hz and on every change.
+
+    ``source`` is ``"playback"`` (``"live"`` after a takeover); ``t`` the sim time being shown; ``t_start``,
+    ``t_end`` the recording's sim time range (for a timeline slider); ``speed``, ``paused`` the player's state.
+    """
+
+    file: str
+    t: float
+    t_start: float
+    t_end: float
+    speed: float = 1.0
+    paused: bool = False
+    source: str = "playback"
+    finished: bool = False
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Foxglove message types (field names as in Foxglove's own schemas)
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class FgTime(msgspec.Struct):
+    """``time``: seconds and nanoseconds."""
+
+    sec: int
+    nsec: int
+
+
+class FgVector3(msgspec.Struct):
+    """``foxglove.Vector3``."""
+
+    x: float
+    y: float
+    z: float
+
+
+class FgQuaternion(msgspec.Struct):
+    """``foxglove.Quaternion`` (x, y, z, w)."""
+
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class FgFrameTransform(msgspec.Struct):
+    """``foxglove.FrameTransform``: the pose of ``child_frame_id`` in ``parent_frame_id``."""
+
+    timestamp: FgTime
+    parent_frame_id: str
+    child_frame_id: str
+    translation: FgVector3
+    rotation: FgQuaternion
+
+
+class FgFrameTransforms(msgspec.Struct):
+    """``foxglove.FrameTransforms``."""
+
+    transforms: list[FgFrameTransform]
+
+
+class FgPose(msgspec.Struct):
+    """``foxglove.Pose``."""
+
+    position: FgVector3
+    orientation: FgQuaternion
+
+
+class FgColor(msgspec.Struct):
+    """``foxglove.Color`` (0..1)."""
+
+    r: float
+    g: float
+    b: float
+    a: float
+
+
+class FgCube(msgspec.Struct):
+    """``foxglove.CubePrimitive``: ``size`` = full edge lengths."""
+
+    pose: FgPose
+    size: FgVector3
+    color: FgColor
+
+
+class FgSphere(msgspec.Struct):
+    """``foxglove.SpherePrimitive``: ``size`` = diameters along each axis."""
+
+    pose: FgPose
+    size: FgVector3
+    color: FgColor
+
+
+class FgCylinder(msgspec.Struct):
+    """``foxglove.CylinderPrimitive``: axis z, ``size`` = (diameter x, diameter y, length)."""
+
+    pose: FgPose
+    size: FgVector3
+    bottom_scale: float
+    top_scale: float
+    color: FgColor
+
+
+class FgSceneEntity(msgspec.Struct):
+    """``foxglove.SceneEntity``: primitives in frame ``frame_id``; ``frame_locked`` makes them follow it."""
+
+    timestamp: FgTime
+    frame_id: str
+    id: str
+    lifetime: FgTime
+    frame_locked: bool
+    metadata: list[dict[str, str]] = []
+    arrows: list[dict[str, Any]] = []
+    cubes: list[FgCube] = []
+    spheres: list[FgSphere] = []
+    cylinders: list[FgCylinder] = []
+    lines: list[dict[str, Any]] = []
+    triangles: list[dict[str, Any]] = []
+    texts: list[dict[str, Any]] = []
+    models: list[dict[str, Any]] = []
+
+
+class FgSceneUpdate(msgspec.Struct):
+    """``foxglove.SceneUpdate``."""
+
+    deletions: list[dict[str, Any]]
+    entities: list[FgSceneEntity]
+
+
+FOXGLOVE_SCHEMAS: dict[str, type] = {"foxglove.FrameTransforms": FgFrameTransforms, "foxglove.SceneUpdate": FgSceneUpdate}
+
+
+def _fg_schema(name: str, typ: type) -> bytes:
+    """JSON Schema of a Foxglove message, inlined (no ``$ref``) and titled with Foxglove's name."""
+    raw = msgspec.json.schema(typ)
+    defs = raw.get("$defs", {})
+
+    def inline(node: Any) -> Any:
+        if isinstance(node, dict):
+            if "$ref" in node:
+                return inline(defs[node["$ref"].rsplit("/", 1)[1]])
+            return {k: inline(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [inline(v) for v in node]
+        return node
+
+    top = inline(raw)
+    top["title"] = name
+    return json.dumps(top).encode()
+
+
+def fg_time(t: float) -> FgTime:
+    """Seconds (>= 0) -> Foxglove time (sec, nsec)."""
+    ns = max(0, int(round(t * 1e9)))
+    return FgTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def frame_transforms(state: bus.State, bodies: list[str] | None) -> FgFrameTransforms:
+    """``foxglove.FrameTransforms`` of a state: ``world -> body`` for every body whose pose the state carries
+    (``State.body_poses``, 7 numbers per body ``x y z qw qx qy qz`` in the order of ``bodies``), plus
+    ``world -> trunk`` from ``State.base`` when ``bodies`` is unknown and ``world -> gripper`` from
+    ``State.gripper``. Quaternions are reordered from [w, x, y, z] to Foxglove's (x, y, z, w)."""
+    stamp = fg_time(state.t)
+    out: list[FgFrameTransform] = []
+
+    def add(child: str, p: list[float], q: list[float]) -> None:
+        out.append(FgFrameTransform(stamp, WORLD_FRAME, child, FgVector3(p[0], p[1], p[2]),
+                                    FgQuaternion(q[1], q[2], q[3], q[0])))
+
+    bp = state.body_poses
+    if bodies and len(bp) == 7 * len(bodies):
+        for i, name in enumerate(bodies):
+            k = 7 * i
+            add(name, bp[k:k + 3], bp[k + 3:k + 7])
+    else:
+        add("trunk", state.base.position, state.base.quaternion)
+    add("gripper", state.gripper.position, state.gripper.quaternion)
+    return FgFrameTransforms(out)
+
+
+def scene_update(model: bus.ModelDescription, t: float = 0.0) -> FgSceneUpdate:
+    """``foxglove.SceneUpdate`` with one entity per body holding its geoms, in the body's frame, frame-locked.
+
+    MuJoCo sizes are half-sizes: box (hx, hy, hz) -> cube 2h; sphere r -> sphere 2r; ellipsoid radii -> sphere
+    2r; cylinder (r, h) -> cylinder (2r, 2r, 2h); capsule (r, h) -> a cylinder (2r, 2r, 2h) and a sphere 2r at
+    each end (z = +-h); plane (hx, hy) -> a 1 mm thick cube (a zero size means infinite in MuJoCo: 20 m).
+    Meshes are not drawn."""
+    stamp = fg_time(t)
+    entities: dict[str, FgSceneEntity] = {}
+
+    def pose(pos: list[float], quat: list[float]) -> FgPose:
+        w, x, y, z = quat if len(quat) == 4 else (1.0, 0.0, 0.0, 0.0)
+        return FgPose(FgVector3(*pos[:3]), FgQuaternion(x, y, z, w))
+
+    for g in model.geoms:
+        ent = entities.get(g.body)
+        if ent is None:
+            ent = entities[g.body] = FgSceneEntity(stamp, g.body if g.body != "world" else WORLD_FRAME,
+                                                  f"body/{g.body}", FgTime(0, 0), True)
+        c = FgColor(*(list(g.rgba) + [1.0, 1.0, 1.0, 1.0])[:4])
+        s = list(g.size) + [0.0, 0.0, 0.0]
+        P = pose(list(g.pos), list(g.quat))
+        if g.type == "box":
+            ent.cubes.append(FgCube(P, FgVector3(2 * s[0], 2 * s[1], 2 * s[2]), c))
+        elif g.type == "sphere":
+            ent.spheres.append(FgSphere(P, FgVector3(2 * s[0], 2 * s[0], 2 * s[0]), c))
+        elif g.type == "ellipsoid":
+            ent.spheres.append(FgSphere(P, FgVector3(2 * s[0], 2 * s[1], 2 * s[2]), c))
+        elif g.type == "cylinder":
+            ent.cylinders.append(FgCylinder(P, FgVector3(2 * s[0], 2 * s[0], 2 * s[1]), 1.0, 1.0, c))
+        elif g.type == "capsule":
+            ent.cylinders.append(FgCylinder(P, FgVector3(2 * s[0], 2 * s[0], 2 * s[1]), 1.0, 1.0, c))
+            X = bus.matrix_from_pose(list(g.pos), list(g.quat) if len(g.quat) == 4 else [1.0, 0, 0, 0])
+            for sign in (1.0, -1.0):
+                end = X[:3, 3] + sign * s[1] * X[:3, 2]
+                ent.spheres.append(FgSphere(pose([float(v) for v in end], list(g.quat)),
+                                            FgVector3(2 * s[0], 2 * s[0], 2 * s[0]), c))
+        elif g.type == "plane":
+            hx = s[0] if s[0] > 0 else 10.0
+            hy = s[1] if s[1] > 0 else 10.0
+            ent.cubes.append(FgCube(P, FgVector3(2 * hx, 2 * hy, 0.001), c))
+    return FgSceneUpdate(deletions=[], entities=list(entities.values()))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Topics and schemas
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def key(robot: str, suffix: str) -> str:
+    """``quadmanip/{robot}/{suffix}``."""
+    bus._check_robot(robot)
+    return f"{bus.PREFIX}/{robot}/{suffix}"
+
+
+def message_types() -> dict[str, type]:
+    """Key-expression suffix -> the msgspec Struct of the messages on it."""
+    return {
+        "state": bus.State, "plan": bus.Plan, "events": bus.Event,
+        "cmd/keypoints": bus.KeypointsCmd, "cmd/gripper": bus.GripperCmd, "cmd/sim": bus.SimCmd,
+        "cmd/estop": bus.EstopCmd, "q/status": bus.Status, "q/model": bus.ModelDescription,
+        "fullstate": FullState, "applied": AppliedCmd, "cmd/playback": PlaybackCmd, "playback": PlaybackStatus,
+    }
+
+
+def split_key(topic: str) -> tuple[str, str] | None:
+    """``quadmanip/{r}/{suffix}`` -> (r, suffix), or None for a key outside the quadmanip tree."""
+    parts = topic.split("/", 2)
+    if len(parts) != 3 or parts[0] != bus.PREFIX:
+        return None
+    return parts[1], parts[2]
+
+
+def _package_version() -> str:
+    try:
+        return importlib.metadata.version("quadmanip")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - running from a plain checkout
+        return "0+unknown"
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of quadmanip and of the libraries that decide the simulation's numbers."""
+    out = {"quadmanip": _package_version(), "python": sys.version.split()[0]}
+    for dist in ("mujoco", "pin", "piqp", "numpy", "msgspec", "mcap", "eclipse-zenoh"):
+        try:
+            out[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The writer
+# ----------------------------------------------------------------------------------------------------------------
+
+_STOP = object()
+_FLUSH = object()
+
+
+@dataclass
+class _Item:
+    topic: str
+    data: bytes
+    log_ns: int
+    sim_t: float | None
+
+
+class McapSink:
+    """A thread-safe MCAP writer: :meth:`put` only enqueues; a writer thread encodes, derives the Foxglove
+    channels, compresses and writes. Use :meth:`start` then :meth:`close` (or ``with``).
+
+    ``metadata`` becomes the ``quadmanip`` metadata record (values that are not strings are JSON-encoded);
+    ``initial_state`` (a :class:`FullState`), if given, the ``initial_state`` record; otherwise the first
+    ``fullstate`` message of the recording is written as ``initial_state`` when it arrives.
+    ``tf_every``: write ``tf`` for every n-th state (1 = all).
+    """
+
+    def __init__(self, path: str | os.PathLike, robot: str = bus.DEFAULT_ROBOT, metadata: dict[str, Any] | None = None,
+                 *, initial_state: FullState | None = None, model: bus.ModelDescription | None = None,
+                 chunk_size: int = CHUNK_SIZE, flush_interval: float = FLUSH_INTERVAL, tf_every: int = 1) -> None:
+        bus._check_robot(robot)
+        if chunk_size <= 0 or not math.isfinite(flush_interval) or flush_interval <= 0:
+            raise ValueError(f"chunk_size ({chunk_size}) and flush_interval ({flush_interval}) must be positive")
+        if tf_every < 1:
+            raise ValueError(f"tf_every must be >= 1, got {tf_every}")
+        self.path = os.fspath(path)
+        self.robot = robot
+        self.metadata = dict(metadata or {})
+        self._initial_state = initial_state
+        self._model = model
+        self._chunk_size = chunk_size
+        self._flush_interval = flush_interval
+        self._tf_every = tf_every
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+        self._types = message_types()
+        self.counts: dict[str, int] = {}
+        self.error: BaseException | None = None
+        self._started = False
+
+    # -- public API (any thread) --------------------------------------------------------------------------------
+
+    def start(self) -> "McapSink":
+        """Open the file, write the header and metadata, start the writer thread."""
+        with self._lock:
+            if self._started:
+                return self
+            self._started = True
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"quadmanip/{_package_version()}")
+        meta = {"format": FORMAT, "robot": self.robot, "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+                "software": software_versions()}
+        meta.update(self.metadata)
+        self._writer.add_metadata("quadmanip", {k: v if isinstance(v, str) else json.dumps(v) for k, v in meta.items()})
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._sim_t = 0.0
+        self._n_state = 0
+        self._initial_written = False
+        self._last_scene_ns = 0
+        if self._initial_state is not None:
+            self._write_initial(self._initial_state)
+        self._thread = threading.Thread(target=self._run, name=f"mcap-writer:{os.path.basename(self.path)}", daemon=True)
+        self._thread.start()
+        if self._model is not None:
+            self.put_message("q/model", self._model)
+        return self
+
+    def put(self, topic: str, data: bytes, log_ns: int | None = None, sim_t: float | None = None) -> None:
+        """Queue one message (``topic`` a full key expression, ``data`` its JSON bytes). Never blocks."""
+        if self._closed:
+            return
+        self._queue.put(_Item(topic, bytes(data), time.time_ns() if log_ns is None else log_ns, sim_t))
+
+    def put_message(self, suffix: str, msg: Any, sim_t: float | None = None) -> None:
+        """Queue a msgspec message on ``quadmanip/{robot}/{suffix}`` (encoded with :func:`server.bus.encode`)."""
+        self.put(key(self.robot, suffix), bus.encode(msg), sim_t=sim_t)
+
+    def flush(self) -> None:
+        """Ask the writer thread to close the current chunk and flush it to the OS."""
+        if not self._closed:
+            self._queue.put(_FLUSH)
+
+    def close(self) -> None:
+        """Write everything queued, the summary and the footer; close the file. Idempotent."""
+        with self._lock:
+            if self._closed or not self._started:
+                self._closed = True
+                return
+            self._closed = True
+        self._queue.put(_STOP)
+        if self._thread is not None:
+            self._thread.join()
+
+    def __enter__(self) -> "McapSink":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- writer thread ------------------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self._flush_interval
+        dirty = False
+        try:
+            while True:
+                try:
+                    item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    break
+                if item is _FLUSH:
+                    next_flush = 0.0
+                elif item is not None:
+                    try:
+                        self._write(item)
+                        dirty = True
+                    except Exception as e:  # a bad message must not stop the recording
+                        self._note_error(e)
+                if time.monotonic() >= next_flush:
+                    if dirty:
+                        self._writer.flush()
+                        dirty = False
+                    next_flush = time.monotonic() + self._flush_interval
+            while True:  # drain what was queued before close()
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if isinstance(item, _Item):
+                    try:
+                        self._write(item)
+                    except Exception as e:
+                        self._note_error(e)
+        except BaseException as e:  # pragma: no cover - I/O failure
+            self._note_error(e)
+        finally:
+            try:
+                self._writer.finish()
+            finally:
+                self._file.close()
+
+    def _note_error(self, e: BaseException) -> None:
+        if self.error is None:
+            self.error = e
+            print(f"recorder: {type(e).__name__}: {e}", file=sys.stderr)
+
+    def _channel(self, topic: str, schema_name: str, schema_data: bytes) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._schemas[schema_name] = self._writer.register_schema(schema_name, "jsonschema", schema_data)
+            cid = self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+        return cid
+
+    def _add(self, topic: str, cid: int, data: bytes, log_ns: int, sim_t: float) -> None:
+        seq = self._seq.get(cid, 0)
+        self._seq[cid] = seq + 1
+        self._writer.add_message(cid, log_time=log_ns, data=data, publish_time=max(0, int(round(sim_t * 1e9))),
+                                 sequence=seq)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def _write_initial(self, fs: FullState) -> None:
+        self._writer.add_metadata("initial_state", {"t": repr(float(fs.t)), "spec": fs.spec,
+                                                    "state": msgspec.json.encode(fs.state).decode()})
+        self._initial_written = True
+
+    def _write(self, item: _Item) -> None:
+        split = split_key(item.topic)
+        suffix = split[1] if split else ""
+        typ = self._types.get(suffix)
+        decoded: Any = None
+        if typ is not None:
+            name = typ.__name__
+            sdata = json.dumps(bus.schema(typ)).encode()
+            if suffix in ("state", "fullstate", "q/model", "applied", "events"):
+                decoded = bus.decode(item.data, typ)
+        else:  # an unknown key under quadmanip/{r}/**: recorded with a permissive schema
+            name, sdata = "quadmanip.Any", b'{"title": "quadmanip.Any"}'
+        sim_t = item.sim_t
+        if sim_t is None:
+            t = getattr(decoded, "t", None)
+            sim_t = float(t) if isinstance(t, (int, float)) and math.isfinite(t) else self._sim_t
+        if suffix == "state":
+            self._sim_t = sim_t
+        cid = self._channel(item.topic, name, sdata)
+        self._add(item.topic, cid, item.data, item.log_ns, sim_t)
+        if suffix == "state":
+            if self._n_state % self._tf_every == 0:
+                tf = frame_transforms(decoded, self._model.bodies if self._model else None)
+                topic = key(split[0], "tf")
+                tcid = self._channel(topic, "foxglove.FrameTransforms", _FG_TF_SCHEMA)
+                self._add(topic, tcid, msgspec.json.encode(tf), item.log_ns, sim_t)
+            self._n_state += 1
+            if self._model is not None and item.log_ns - self._last_scene_ns > 2_000_000_000:
+                self._write_scene(split[0], item.log_ns, sim_t)
+        elif suffix == "q/model":
+            self._model = decoded
+            self._write_scene(split[0], item.log_ns, sim_t)
+        elif suffix == "fullstate" and not self._initial_written:
+            self._write_initial(decoded)
+
+    def _write_scene(self, robot: str, log_ns: int, sim_t: float) -> None:
+        """The scene again every 2 s, so that a viewer that seeks into the middle still draws it."""
+        topic = key(robot, "scene")
+        cid = self._channel(topic, "foxglove.SceneUpdate", _FG_SCENE_SCHEMA)
+        self._add(topic, cid, msgspec.json.encode(scene_update(self._model, sim_t)), log_ns, sim_t)
+        self._last_scene_ns = log_ns
+
+
+_FG_TF_SCHEMA = _fg_schema("foxglove.FrameTransforms", FgFrameTransforms)
+_FG_SCENE_SCHEMA = _fg_schema("foxglove.SceneUpdate", FgSceneUpdate)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Recording from the bus
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class Recorder:
+    """Records every sample under ``quadmanip/{robot}/**`` of a Zenoh ``session`` to ``path``.
+
+    Usable inside any node (``--record FILE`` of ``run``, ``sim``, ``mission``): ``start()`` declares the
+    subscriber (its callback only enqueues) and, in a helper thread, asks ``q/model`` and ``q/status`` once so
+    that the file carries the scene and the node's configuration; ``close()`` undeclares it and finishes the
+    file. ``metadata`` goes into the ``quadmanip`` metadata record (door and robot parameters, seeds, ...).
+    A sim node that records itself can pass ``initial_state`` (a :class:`FullState`) and ``model``.
+    """
+
+    def __init__(self, session: Any, robot: str, path: str | os.PathLike, metadata: dict[str, Any] | None = None,
+                 *, initial_state: FullState | None = None, model: bus.ModelDescription | None = None,
+                 query_model: bool = True, **sink_options: Any) -> None:
+        self.session = session
+        self.robot = robot
+        self.sink = McapSink(path, robot, metadata, initial_state=initial_state, model=model, **sink_options)
+        self._sub: Any = None
+        self._query_model = query_model and model is None
+        self._closed = False
+
+    @property
+    def path(self) -> str:
+        return self.sink.path
+
+    def start(self, handle_sigterm: bool = True) -> "Recorder":
+        """Start recording. With ``handle_sigterm`` (and in the main thread, with SIGTERM at its default action)
+        SIGTERM raises ``KeyboardInterrupt`` so the node's Ctrl-C path runs; an ``atexit`` hook closes the file
+        in any case."""
+        self.sink.start()
+        sink = self.sink
+
+        def callback(sample: Any) -> None:  # zenoh's thread: copy and enqueue, nothing else
+            sink.put(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._sub = self.session.declare_subscriber(key(self.robot, "**"), callback)
+        if self._query_model:
+            threading.Thread(target=self._ask, name="recorder-query", daemon=True).start()
+        atexit.register(self.close)
+        if handle_sigterm:
+            install_sigterm_as_interrupt()
+        return self
+
+    def _ask(self) -> None:
+        for suffix, typ in (("q/model", bus.ModelDescription), ("q/status", bus.Status)):
+            deadline = time.monotonic() + 10.0
+            while not self._closed and time.monotonic() < deadline:
+                try:
+                    msg = bus.query_one(self.session, key(self.robot, suffix), typ, timeout=1.0)
+                except TimeoutError:
+                    continue
+                except Exception:  # session closed or a bad reply
+                    return
+                self.sink.put_message(suffix, msg)
+                break
+
+    def close(self) -> None:
+        """Stop recording and finish the file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._sub is not None:
+            try:
+                self._sub.undeclare()
+            except Exception:
+                pass
+        self.sink.close()
+
+    def __enter__(self) -> "Recorder":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def install_sigterm_as_interrupt() -> None:
+    """Make SIGTERM raise ``KeyboardInterrupt`` in the main thread (if SIGTERM still has its default action),
+    so that a terminated node finishes its recording like one stopped with Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Recording a Simulation in-process (embedded missions, no Zenoh)
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def full_state_of(sim: Any, reason: str = "periodic") -> FullState:
+    """The :class:`FullState` of a ``Simulation`` (``sim.get_full_state()``, ``sim.t``)."""
+    return FullState(t=float(sim_time(sim)), state=[float(x) for x in sim.get_full_state()], reason=reason)
+
+
+def sim_time(sim: Any) -> float:
+    """A Simulation's sim time (``sim.t``, else ``sim.time``, else ``sim.data.time``)."""
+    for name in ("t", "time"):
+        v = getattr(sim, name, None)
+        if isinstance(v, (int, float)):
+            return float(v)
+    return float(sim.data.time)
+
+
+class SimulationRecorder:
+    """Record a ``Simulation`` directly, without a bus: wrap it, then drive the wrapper instead of the sim.
+
+    ``rec = SimulationRecorder(sim, "run.mcap", metadata={...}); rec.start()``, then ``rec.apply(cmd)`` and
+    ``rec.step()`` (every other attribute is the simulation's), ``rec.close()`` at the end. It writes the model
+    description, the initial full state, every applied command (``applied`` and its ``cmd/{kind}`` channel),
+    the state at ``state_hz`` of sim time, the full state every ``fullstate_period`` and after a reset, and
+    whatever :meth:`publish` is given (plans, events). The file is the same as a bus recording's.
+    """
+
+    def __init__(self, sim: Any, path: str | os.PathLike, robot: str = bus.DEFAULT_ROBOT,
+                 metadata: dict[str, Any] | None = None, *, state_hz: float = 100.0,
+                 fullstate_period: float = FULLSTATE_PERIOD, **sink_options: Any) -> None:
+        if not (state_hz > 0 and fullstate_period > 0):
+            raise ValueError(f"state_hz ({state_hz}) and fullstate_period ({fullstate_period}) must be positive")
+        self.sim = sim
+        self.robot = robot
+        self._state_dt = 1.0 / state_hz
+        self._fs_dt = fullstate_period
+        model = sim.model_description() if hasattr(sim, "model_description") else None
+        self.sink = McapSink(path, robot, metadata, model=model, **sink_options)
+        self._seq = 0
+
+    def start(self) -> "SimulationRecorder":
+        """Open the file; write the initial full state and state."""
+        self.sink.start()
+        fs = full_state_of(self.sim, "initial")
+        self.sink.put_message("fullstate", fs, sim_t=fs.t)
+        self._write_state()
+        self._next_state = sim_time(self.sim) + self._state_dt
+        self._next_fs = sim_time(self.sim) + self._fs_dt
+        return self
+
+    def _write_state(self) -> None:
+        st = self.sim.state()
+        self.sink.put_message("state", st, sim_t=float(st.t))
+
+    def apply(self, cmd: Any) -> Any:
+        """``sim.apply(cmd)``, recorded with the sim time of application; a refusal (ValueError) is recorded as
+        not accepted and re-raised."""
+        t = sim_time(self.sim)
+        kind = bus.command_kind(cmd)
+        raw = bus.encode(cmd)
+        self.sink.put(key(self.robot, f"cmd/{kind}"), raw, sim_t=t)
+        seq, self._seq = self._seq, self._seq + 1
+        try:
+            out = self.sim.apply(cmd)
+        except ValueError as e:
+            self.sink.put_message("applied", AppliedCmd(t, kind, msgspec.Raw(raw), seq, False, str(e)), sim_t=t)
+            raise
+        self.sink.put_message("applied", AppliedCmd(t, kind, msgspec.Raw(raw), seq), sim_t=t)
+        if kind == "sim" and getattr(cmd, "action", "") == "reset":
+            fs = full_state_of(self.sim, "reset")
+            self.sink.put_message("fullstate", fs, sim_t=fs.t)
+            self._next_state = fs.t
+            self._next_fs = fs.t + self._fs_dt
+        return out
+
+    def step(self, *args: Any, **kwargs: Any) -> Any:
+        """``sim.step()``, then the state and the full state when they are due."""
+        out = self.sim.step(*args, **kwargs)
+        t = sim_time(self.sim)
+        if t >= self._next_state - 1e-9:
+            self._write_state()
+            self._next_state += self._state_dt * max(1, math.floor((t - self._next_state) / self._state_dt + 1e-9) + 1)
+        if t >= self._next_fs - 1e-9:
+            fs = full_state_of(self.sim)
+            self.sink.put_message("fullstate", fs, sim_t=fs.t)
+            self._next_fs += self._fs_dt * max(1, math.floor((t - self._next_fs) / self._fs_dt + 1e-9) + 1)
+        return out
+
+    def publish(self, suffix: str, msg: Any) -> None:
+        """Record any other message (``plan``, ``events``) at the current sim time."""
+        self.sink.put_message(suffix, msg, sim_t=sim_time(self.sim))
+
+    def close(self) -> None:
+        """Finish the file."""
+        self.sink.close()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.sim, name)
+
+    def __enter__(self) -> "SimulationRecorder":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Reading back, tolerant of a missing footer
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RecordedMessage:
+    """One message of a recording: its key expression, log time (wall ns), sim time (s) and JSON bytes."""
+
+    topic: str
+    log_ns: int
+    sim_t: float
+    data: bytes
+    schema: str = ""
+
+
+@dataclass
+class ReadResult:
+    """Everything read from a recording: messages in file order, metadata records, the schemas by name,
+    whether the file ended with a valid footer, and the error that stopped reading, if any."""
+
+    messages: list[RecordedMessage] = field(default_factory=list)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)
+    channels: dict[str, str] = field(default_factory=dict)  # topic -> schema name
+    complete: bool = False
+    stopped_by: str = ""
+    _raw: list[Any] = field(default_factory=list, repr=False)
+
+    def topic(self, suffix: str) -> list[RecordedMessage]:
+        """The messages whose key expression ends with ``/{suffix}``, in file order."""
+        end = "/" + suffix
+        return [m for m in self.messages if m.topic.endswith(end)]
+
+
+def iter_records(path: str | os.PathLike, validate_crcs: bool = True) -> Iterator[Any]:
+    """MCAP records of a file in order, chunks opened, stopping quietly where the file is cut or damaged
+    (the generator's ``stopped_by`` attribute is not available; use :func:`read_recording` for that)."""
+    with open(path, "rb") as fh:
+        reader = StreamReader(fh, validate_crcs=validate_crcs)
+        yield from reader.records
+
+
+def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadResult:
+    """Read a recording (finished or cut short by a crash): every complete chunk's messages, the metadata
+    and the schemas. A file that ends early or has a damaged chunk is read up to that point and
+    ``stopped_by`` names what stopped the reading; ``complete`` is True only with a valid footer."""
+    out = ReadResult()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    try:
+        with open(path, "rb") as fh:
+            for rec in StreamReader(fh, validate_crcs=True).records:
+                if keep_records:
+                    out._raw.append(rec)
+                if isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        raise ValueError(f"message on unknown channel {rec.channel_id}")
+                    sname = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+                    out.messages.append(RecordedMessage(ch.topic, rec.log_time, rec.publish_time / 1e9, rec.data, sname))
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                    out.schemas[rec.name] = (rec.encoding, rec.data)
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                    out.channels[rec.topic] = schemas[rec.schema_id].name if rec.schema_id in schemas else ""
+                elif isinstance(rec, Metadata):
+                    out.metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Footer):
+                    out.complete = True
+    except Exception as e:  # EndOfFile, struct.error, CRC or zstd errors: the file was cut or damaged here
+        out.stopped_by = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    if not out.complete and not out.stopped_by:
+        out.stopped_by = "no footer"
+    return out
+
+
+@dataclass
+class RecoveryReport:
+    """What :func:`recover` kept: messages per topic, metadata records, and what stopped the reading."""
+
+    messages: int
+    per_topic: dict[str, int]
+    metadata: list[str]
+    complete: bool
+    stopped_by: str
+
+
+def recover(path: str | os.PathLike, out: str | os.PathLike) -> RecoveryReport:
+    """Rewrite a recording cut short by a crash (no summary, no footer, maybe half a chunk at its end) as a
+    finished, indexed MCAP file ``out``: every schema, channel, metadata record and message of every
+    complete chunk, in the original order with the original times. Works on finished files too (a copy).
+    ``out`` must differ from ``path``."""
+    if os.path.abspath(os.fspath(path)) == os.path.abspath(os.fspath(out)):
+        raise ValueError("recover: the output file must differ from the input file")
+    res = read_recording(path, keep_records=True)
+    per_topic: dict[str, int] = {}
+    with open(out, "wb") as fh:
+        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w.start(profile="", library=f"quadmanip/{_package_version()} recover")
+        sids: dict[int, int] = {}
+        cids: dict[int, int] = {}
+        topics: dict[int, str] = {}
+        n = 0
+        for rec in res._raw:
+            if isinstance(rec, Schema) and rec.id not in sids:
+                sids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in cids:
+                cids[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sids.get(rec.schema_id, 0),
+                                                  dict(rec.metadata))
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Message) and rec.channel_id in cids:
+                w.add_message(cids[rec.channel_id], log_time=rec.log_time, data=rec.data,
+                              publish_time=rec.publish_time, sequence=rec.sequence)
+                per_topic[topics[rec.channel_id]] = per_topic.get(topics[rec.channel_id], 0) + 1
+                n += 1
+        w.finish()
+    return RecoveryReport(n, per_topic, sorted(res.metadata), res.complete, res.stopped_by)
+
+
+def recording_metadata(res: ReadResult) -> dict[str, Any]:
+    """The ``quadmanip`` metadata record with its JSON values decoded."""
+    out: dict[str, Any] = {}
+    for k, v in res.metadata.get("quadmanip", {}).items():
+        try:
+            out[k] = json.loads(v)
+        except ValueError:
+            out[k] = v
+    return out
+
+
+def initial_full_state(res: ReadResult) -> FullState | None:
+    """The recording's initial full state (the ``initial_state`` metadata record), or None."""
+    rec = res.metadata.get("initial_state")
+    if not rec:
+        return None
+    return FullState(t=float(rec["t"]), state=json.loads(rec["state"]), spec=rec.get("spec", STATE_SPEC),
+                     reason="initial")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# CLI: quadmanip record
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: Any) -> None:
+    """``quadmanip record`` options (the bus options come from :func:`server.bus.add_bus_arguments`)."""
+    parser.add_argument("--output", "-o", required=True, metavar="FILE.mcap", help="the MCAP file to write")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop after S seconds of wall time (default: until Ctrl-C or SIGTERM)")
+
+
+def main(args: Any = None) -> int:
+    """``quadmanip record --connect EP --output FILE.mcap``: record the bus until Ctrl-C/SIGTERM (or
+    ``--duration``); the file is finished in both cases."""
+    if args is None or isinstance(args, list):
+        import argparse
+
+        p = argparse.ArgumentParser(prog="quadmanip record", description="Record the quadmanip bus to MCAP")
+        bus.add_bus_arguments(p)
+        add_arguments(p)
+        args = p.parse_args(args)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    robot = getattr(args, "robot", bus.DEFAULT_ROBOT)
+    duration = getattr(args, "duration", None)
+    try:
+        with bus.session_from_args(args) as session:
+            rec = Recorder(session, robot, args.output, {"recorded_by": "quadmanip record"})
+            rec.start(handle_sigterm=False)
+            print(f"recording quadmanip/{robot}/** to {args.output} (Ctrl-C to stop)", flush=True)
+            t_end = None if duration is None else time.monotonic() + duration
+            while not stop.wait(0.1):
+                if t_end is not None and time.monotonic() >= t_end:
+                    break
+            rec.close()
+            counts = rec.sink.counts
+        print(json.dumps({"output": args.output, "messages": sum(counts.values()), "per_topic": counts}), flush=True)
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+    return 0
