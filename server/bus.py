@@ -211,13 +211,15 @@ Command = Union[KeypointsCmd, GripperCmd, SimCmd, EstopCmd]
 
 
 class Event(msgspec.Struct):
-    """``events``: mission progress, warnings and every refused command with its reason."""
+    """``events``: mission progress, warnings and every refused command with its reason; ``step`` is the
+    sim's physics step count when it happened (-1 when not from the sim)."""
 
     t: float
     level: Level
     what: str
     detail: str = ""
     source: str = "sim"
+    step: int = -1
 
 
 class ControllerStatus(msgspec.Struct):
@@ -236,7 +238,10 @@ class State(msgspec.Struct):
     ``mode``: ``"stand"`` (holding, no plan), ``"track"`` (executing a plan), ``"hold"`` (operator lost: holding
     the pose reached), ``"damping"`` (controller failure), ``"estop"``. ``body_poses`` is flat, 7 numbers per
     body in the order of :attr:`ModelDescription.bodies`: ``x y z qw qx qy qz``. ``foot_forces`` are the
-    normal contact forces (N) of FL, FR, RL, RR. ``rtf`` is sim seconds per wall second over the last second.
+    normal contact forces (N) of FL, FR, RL, RR; ``gripper_force`` the magnitude (N) of the contact forces on
+    the hand from anything but the robot. ``q``/``v`` are MuJoCo's full qpos/qvel (robot free joint, robot
+    joints, door joints); ``tau`` the 19 actuator commands. ``rtf`` is sim seconds per wall second over the
+    last ~0.4 s; ``steps`` the physics step count; ``wall_time`` Unix seconds at publication.
     """
 
     t: float
@@ -256,10 +261,12 @@ class State(msgspec.Struct):
     base_error: float = 0.0
     gripper_error: float = 0.0
     controller: ControllerStatus = msgspec.field(default_factory=ControllerStatus)
+    tau: list[float] = []
     plan_id: int = 0
     plan_progress: float = 0.0
     missed_deadlines: int = 0
     rtf: float = 0.0
+    steps: int = 0
     wall_time: float = 0.0
 
 

@@ -1,0 +1,895 @@
+"""The simulation node: a deterministic core (:class:`Simulation`) and its Zenoh wrapper (:class:`SimNode`).
+
+:class:`Simulation` owns the MuJoCo model and data, the whole-body controller and the active plan. Time is sim
+time only: :meth:`Simulation.step` advances one physics step of ``1/physics_hz`` s (1 kHz) and runs the
+controller every ``control_every`` steps (2, i.e. 500 Hz) *before* that step, holding its torques in between
+(zero-order hold). Commands are applied with :meth:`Simulation.apply` at the current step; with the same start
+state and the same commands at the same steps, two runs are bit-identical.
+
+:class:`SimNode` runs a :class:`Simulation` in an asyncio loop, paced to wall time (sim time = speed x wall
+time) or as fast as it can (``fast``); it publishes ``state`` at 100 Hz, ``plan`` on change and ``events``,
+subscribes to ``cmd/*``, answers ``q/status`` and ``q/model`` and holds the liveliness token ``alive/sim``.
+Zenoh callbacks only hand bytes to the loop (:func:`server.bus.to_loop`); all work happens on the loop.
+
+Safety:
+- e-stop: damping torques ``tau = -kd * qdot`` from the control tick the command is applied at; motion
+  commands (keypoints, gripper) are refused until ``clear``.
+- controller failure (an exception, a non-finite torque, or ``status.ok`` false for ``max_failed_ticks``
+  ticks in a row): damping mode and an error event; cleared by ``estop clear`` or ``sim reset``.
+- operator lost (a token under ``alive/operator/*`` disappears) while a plan executes: hold the reference
+  pose reached (``hold_on_operator_loss``, default on).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import mujoco
+import numpy as np
+
+import models
+from server import bus
+
+log = logging.getLogger("quadmanip.sim")
+
+GRIPPER_OPEN_WIDTH = 0.114  # m between the fingers: 2 x the finger travel's upper end (0.057)
+GRIPPER_CLOSED_WIDTH = 0.0  # m: close until the fingers stop (on the object or at their lower end)
+DAMPING_KD = 2.0  # N m s/rad of the damping mode on every robot joint
+
+
+def _mat_to_quat(R: np.ndarray) -> list[float]:
+    """Rotation matrix -> unit quaternion [w, x, y, z] with w >= 0 (MuJoCo's mju_mat2Quat)."""
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
+    if q[0] < 0:
+        q = -q
+    return [float(x) for x in q]
+
+
+def _pose(pos: np.ndarray, R: np.ndarray) -> bus.Pose:
+    return bus.Pose(position=[float(x) for x in pos], quaternion=_mat_to_quat(R))
+
+
+def _homogeneous(pos: np.ndarray, R: np.ndarray) -> np.ndarray:
+    X = np.eye(4)
+    X[:3, :3] = np.asarray(R, dtype=float).reshape(3, 3)
+    X[:3, 3] = pos
+    return X
+
+
+class JointHoldController:
+    """A joint-space PD hold, ``tau = kp (q_ref - q) - kd qdot`` on the 19 robot joints, with ``q_ref`` the
+    posture at :meth:`reset`. It ignores Cartesian targets. For tests of the runtime and as a diagnostic
+    stand-in; the node's default is :class:`control.wbc.WholeBodyController`.
+    """
+
+    def __init__(self, robot: Any = None, kp: float = 200.0, kd: float = 8.0) -> None:
+        self.kp, self.kd = kp, kd
+        self.q_ref = np.zeros(models.NU)
+        self.width = GRIPPER_OPEN_WIDTH
+        self.targets: tuple = (None, None, True)
+
+    def reset(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Hold the posture of ``qpos`` (its robot joints)."""
+        self.q_ref = np.array(qpos[7:7 + models.NU], dtype=float)
+
+    def set_targets(self, base: Any, gripper: Any, gripper_in_base: bool) -> None:
+        """Remember the targets (not tracked by this controller)."""
+        self.targets = (base, gripper, gripper_in_base)
+
+    def set_gripper(self, width: float) -> None:
+        """Finger reference = width / 2 each."""
+        self.width = width
+
+    def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, Any]:
+        """PD torques and a status with ``ok=True``."""
+        q = qpos[7:7 + models.NU]
+        v = qvel[6:6 + models.NU]
+        ref = self.q_ref.copy()
+        ref[-2:] = np.clip(self.width / 2.0, 0.021, 0.057)
+        tau = self.kp * (ref - q) - self.kd * v
+        return tau, _SimpleStatus()
+
+
+@dataclass
+class _SimpleStatus:
+    ok: bool = True
+    level_costs: tuple = ()
+    relaxed: tuple = ()
+    solve_ms: float = 0.0
+    message: str = ""
+    base_error: float = 0.0
+    gripper_error: float = 0.0
+
+
+class Simulation:
+    """The deterministic core: MuJoCo world + whole-body controller + planner, on sim time only.
+
+    Public API: :attr:`t`, :attr:`steps`, :attr:`control_ticks`, :attr:`mode`, :attr:`estop`,
+    :meth:`apply`, :meth:`submit` (bytes -> parse -> apply, refusals become error events), :meth:`step`,
+    :meth:`state`, :meth:`plan_message`, :meth:`describe`, :meth:`status`, :meth:`reset`,
+    :meth:`get_full_state`/:meth:`set_full_state` and :meth:`pop_events`.
+
+    Modes: ``stand`` (no plan: hold the pose of the last reset/plan end), ``track``, ``hold`` (operator lost),
+    ``damping`` (controller failure), ``estop``. Base keypoints are world poses; gripper keypoints are world
+    poses; an empty gripper list holds the gripper's pose relative to the base.
+    """
+
+    def __init__(self, door: models.DoorParams | None = None, robot: models.RobotParams | None = None, *,
+                 controller: Any = None, physics_hz: float = 1000.0, control_every: int = 2,
+                 robot_name: str | None = None, max_failed_ticks: int = 3,
+                 hold_on_operator_loss: bool = True, model: mujoco.MjModel | None = None) -> None:
+        self.door = door or models.DoorParams()
+        self.robot = robot or models.RobotParams()
+        self.robot_name = robot_name or self.robot.name
+        self.model = model if model is not None else models.build_scene(self.door, self.robot)
+        if physics_hz <= 0 or not math.isfinite(physics_hz):
+            raise ValueError(f"physics_hz must be positive, got {physics_hz}")
+        if int(control_every) < 1:
+            raise ValueError(f"control_every must be >= 1, got {control_every}")
+        self.model.opt.timestep = 1.0 / physics_hz
+        self.physics_hz = float(physics_hz)
+        self.control_every = int(control_every)
+        self.data = mujoco.MjData(self.model)
+        if controller is None:
+            from control.wbc import WholeBodyController
+
+            controller = WholeBodyController(self.robot)
+        self.controller = controller
+        self.max_failed_ticks = int(max_failed_ticks)
+        self.hold_on_operator_loss = hold_on_operator_loss
+        self._state_size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
+        self._trunk = self.model.body("trunk").id
+        self._grip_site = self.model.site("gripper").id
+        self._floor = self.model.geom("floor").id
+        self._feet = [self.model.geom(f).id for f in models.FEET]
+        self._hand_geoms = self._subtree_geoms(self.model.site_bodyid[self._grip_site])
+        self._robot_geoms = self._subtree_geoms(self._trunk)
+        self._kd = np.full(models.NU, DAMPING_KD)
+        self._kd[-2:] = 20.0  # fingers (N s/m)
+        self._events: collections.deque[bus.Event] = collections.deque(maxlen=10000)
+        self.reset()
+
+    # ---------------------------------------------------------------------------------------------- basics
+
+    def _subtree_geoms(self, root: int) -> set[int]:
+        bodies = {root}
+        for b in range(self.model.nbody):
+            p = b
+            while p > 0:
+                if p == root:
+                    bodies.add(b)
+                    break
+                p = self.model.body_parentid[p]
+        return {g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in bodies}
+
+    @property
+    def t(self) -> float:
+        """Sim time (s)."""
+        return float(self.data.time)
+
+    @property
+    def dt(self) -> float:
+        """Physics step (s)."""
+        return float(self.model.opt.timestep)
+
+    @property
+    def control_dt(self) -> float:
+        """Control period (s) = control_every / physics_hz."""
+        return self.control_every * self.dt
+
+    def reset(self) -> None:
+        """Standing keyframe, door closed and latched, no plan, gripper open; e-stop is kept as it was."""
+        estop = getattr(self, "estop", False)
+        models.reset_to_stand(self.model, self.data)
+        self.steps = 0
+        self.control_ticks = 0
+        self.estop = estop
+        self.damping = False
+        self.failed_ticks = 0
+        self.missed_deadlines = 0
+        self.refused = 0
+        self.last_error = ""
+        self.last_status: Any = _SimpleStatus()
+        self.tau = np.zeros(models.NU)
+        self.base_traj: Any = None
+        self.gripper_traj: Any = None
+        self.plan: bus.Plan | None = None
+        self.plan_id = 0
+        self.plan_end = 0.0
+        self.plan_changed = True
+        self.holding = False
+        self.gripper_width = GRIPPER_OPEN_WIDTH
+        self.estop_tick: int | None = None
+        self.command_log: list[tuple[int, str, bytes]] = []
+        self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
+        self.controller.set_targets(None, None, True)
+        self.controller.set_gripper(self.gripper_width)
+
+    @property
+    def mode(self) -> str:
+        """``estop`` > ``damping`` > ``hold`` > ``track`` (a plan not yet finished) > ``stand``."""
+        if self.estop:
+            return "estop"
+        if self.damping:
+            return "damping"
+        if self.holding:
+            return "hold"
+        if self.plan is not None and self.t < self.plan_end:
+            return "track"
+        return "stand"
+
+    def event(self, level: str, what: str, detail: str = "") -> bus.Event:
+        """Queue an event (see :meth:`pop_events`) and return it."""
+        ev = bus.Event(t=self.t, level=level, what=what, detail=detail, source="sim", step=self.steps)
+        self._events.append(ev)
+        if level == "error":
+            self.last_error = f"{what}: {detail}"
+        return ev
+
+    def pop_events(self) -> list[bus.Event]:
+        """The events queued since the last call."""
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    # ---------------------------------------------------------------------------------------------- poses
+
+    def base_matrix(self) -> np.ndarray:
+        """Measured 4x4 pose of the trunk."""
+        return _homogeneous(self.data.xpos[self._trunk], self.data.xmat[self._trunk])
+
+    def gripper_matrix(self) -> np.ndarray:
+        """Measured 4x4 pose of the ``gripper`` site."""
+        return _homogeneous(self.data.site_xpos[self._grip_site], self.data.site_xmat[self._grip_site])
+
+    def _reference(self, traj: Any, measured: np.ndarray) -> np.ndarray:
+        """The reference pose of ``traj`` now (no jump when replanning), else the measured pose."""
+        if traj is None:
+            return measured
+        try:
+            X, _, _ = traj.sample(self.t)
+            X = np.asarray(X, dtype=float)
+            if X.shape == (4, 4) and np.all(np.isfinite(X)):
+                return X
+        except Exception:  # a broken trajectory never stops the loop
+            pass
+        return measured
+
+    # ---------------------------------------------------------------------------------------------- commands
+
+    def submit(self, kind: str, payload: bytes | str) -> bool:
+        """Parse, validate and apply raw command bytes from ``cmd/{kind}``. A refusal becomes an error event
+        naming the problem (never an exception); returns whether the command was applied."""
+        try:
+            cmd = bus.parse_command(kind, payload, base_position=self.data.xpos[self._trunk].copy(), now=self.t)
+            self.apply(cmd)
+        except bus.CommandError as e:
+            self.refused += 1
+            self.event("error", f"refused {kind} command", str(e))
+            return False
+        except Exception as e:  # anything else is a bug: report it, keep stepping
+            self.refused += 1
+            log.exception("applying %s command", kind)
+            self.event("error", f"refused {kind} command", f"internal error: {type(e).__name__}: {e}")
+            return False
+        self.command_log.append((self.steps, kind, bus.encode(cmd)))
+        return True
+
+    def apply(self, cmd: bus.Command) -> None:
+        """Apply a typed command at the current sim time; raises :class:`server.bus.CommandError` if refused."""
+        if isinstance(cmd, bus.EstopCmd):
+            self._apply_estop(cmd)
+        elif isinstance(cmd, bus.SimCmd):
+            if cmd.action == "reset":
+                self.reset()
+                self.event("info", "sim reset", "")
+            # pause/resume/step/speed are about pacing: the node handles them
+        elif isinstance(cmd, bus.GripperCmd):
+            self._refuse_if_stopped("gripper")
+            if cmd.action == "open":
+                width = GRIPPER_OPEN_WIDTH
+            elif cmd.action == "close":
+                width = GRIPPER_CLOSED_WIDTH
+            else:
+                width = float(cmd.width)
+            self.gripper_width = width
+            self.controller.set_gripper(width)
+            self.event("info", "gripper", f"{cmd.action} (width {width:.3f} m)")
+        elif isinstance(cmd, bus.KeypointsCmd):
+            self._refuse_if_stopped("keypoints")
+            self._apply_keypoints(cmd)
+        else:
+            raise bus.CommandError(f"unknown command type {type(cmd).__name__}")
+
+    def _refuse_if_stopped(self, kind: str) -> None:
+        if self.estop:
+            raise bus.CommandError(f"{kind} refused: e-stop engaged (send estop clear first)")
+        if self.damping:
+            raise bus.CommandError(f"{kind} refused: damping mode after a controller failure "
+                                   f"({self.last_error}); send estop clear or sim reset")
+
+    def _apply_estop(self, cmd: bus.EstopCmd) -> None:
+        if cmd.action == "engage":
+            if not self.estop:
+                self.estop = True
+                self.estop_tick = self.control_ticks
+                self.tau = self._damping_torque()
+                self.data.ctrl[:] = self.tau
+                self.event("warning", "e-stop engaged", f"damping from step {self.steps}" +
+                           (f" (by {cmd.source})" if cmd.source else ""))
+        else:
+            was = self.estop or self.damping
+            self.estop = False
+            self.damping = False
+            self.failed_ticks = 0
+            if was:
+                self._hold_here()
+                self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
+                self._set_controller_targets()
+                self.event("info", "e-stop cleared", "holding the current pose")
+
+    def _hold_here(self) -> None:
+        """Replace the plan by a hold of the current measured base and gripper poses."""
+        self.base_traj = self._hold_traj(self.base_matrix())
+        self.gripper_traj = None
+        self.plan = None
+        self.plan_end = self.t
+        self.plan_changed = True
+        self.holding = False
+
+    def _hold_traj(self, X: np.ndarray) -> Any:
+        from planner import Trajectory
+
+        return Trajectory.from_keypoints([self.t, self.t + 1e-3], [X, X.copy()], mode="decoupled")
+
+    def _set_controller_targets(self) -> None:
+        self.controller.set_targets(self.base_traj, self.gripper_traj, self.gripper_traj is None)
+
+    def _build(self, old: Any, measured: np.ndarray, t0: float, kps: list[bus.Keypoint], cmd: bus.KeypointsCmd) -> Any:
+        """Trajectory from the current reference (``old`` sampled now, else ``measured``) through ``kps``.
+
+        With a segment before ``t0`` (``start`` later than now) the pose is held until ``t0``.
+        """
+        from planner import Trajectory
+
+        X_now = self._reference(old, measured)
+        times = [self.t]
+        poses = [X_now]
+        modes = []
+        scalings = []
+        if t0 > self.t + 1e-9:
+            times.append(t0)
+            poses.append(X_now.copy())
+            modes.append(cmd.mode)
+            scalings.append(cmd.scaling)
+        for k in kps:
+            times.append(t0 + k.t)
+            poses.append(bus.matrix_from_pose(k.position, k.quaternion))
+            modes.append(k.mode or cmd.mode)
+            scalings.append(k.scaling or cmd.scaling)
+        mode: Any = modes[0] if len(set(modes)) == 1 else modes
+        scaling: Any = scalings[0] if len(set(scalings)) == 1 else scalings
+        if old is not None and hasattr(old, "replan"):
+            try:
+                return old.replan(self.t, times[1:], poses[1:], mode=mode, scaling=scaling)
+            except TypeError:
+                pass
+        return Trajectory.from_keypoints(times, poses, mode=mode, scaling=scaling)
+
+    def _apply_keypoints(self, cmd: bus.KeypointsCmd) -> None:
+        t0 = self.t if cmd.start == "now" else max(float(cmd.start), self.t)
+        try:
+            if cmd.base:
+                base = self._build(self.base_traj, self.base_matrix(), t0, cmd.base, cmd)
+            else:
+                base = self._hold_traj(self._reference(self.base_traj, self.base_matrix()))
+            gripper = None
+            if cmd.gripper:
+                measured = self.gripper_matrix()
+                gripper = self._build(self.gripper_traj, measured, t0, cmd.gripper, cmd)
+        except bus.CommandError:
+            raise
+        except (ValueError, ArithmeticError) as e:
+            raise bus.CommandError(f"the planner refused the keypoints: {e}") from None
+        self.base_traj, self.gripper_traj = base, gripper
+        self._set_controller_targets()
+        self.holding = False
+        ends = [t0 + cmd.base[-1].t if cmd.base else t0, t0 + cmd.gripper[-1].t if cmd.gripper else t0]
+        self.plan_end = max(ends)
+        self.plan_id += 1
+        self.plan = self._plan_message(cmd, t0)
+        self.plan_changed = True
+        self.event("info", "plan accepted",
+                   f"plan {self.plan_id}: {len(cmd.base)} base, {len(cmd.gripper)} gripper keypoints, "
+                   f"{cmd.mode}, {self.plan_end - self.t:.2f} s")
+
+    def _plan_message(self, cmd: bus.KeypointsCmd, t0: float, samples: int = 60) -> bus.Plan:
+        t_end = max(self.plan_end, self.t + 1e-3)
+        times = list(np.linspace(self.t, t_end, samples))
+        base_path, grip_path = [], []
+        for t in times:
+            if self.base_traj is not None:
+                X, _, _ = self.base_traj.sample(t)
+                base_path.append(bus.pose_from_matrix(X))
+            if self.gripper_traj is not None:
+                X, _, _ = self.gripper_traj.sample(t)
+                grip_path.append(bus.pose_from_matrix(X))
+        shift = lambda ks: [bus.Keypoint(t=t0 + k.t, position=k.position, quaternion=k.quaternion,
+                                         mode=k.mode, scaling=k.scaling) for k in ks]
+        return bus.Plan(id=self.plan_id, t0=t0, duration=t_end - self.t, mode=cmd.mode, base=shift(cmd.base),
+                        gripper=shift(cmd.gripper), times=[float(t) for t in times], base_path=base_path,
+                        gripper_path=grip_path, gripper_in_base=self.gripper_traj is None, source_id=cmd.id)
+
+    def plan_message(self) -> bus.Plan | None:
+        """The active plan (keypoints at absolute sim times, sampled paths), or None."""
+        return self.plan
+
+    def operator_lost(self, who: str) -> bool:
+        """An operator's liveliness token vanished: while a plan executes, hold the reference pose reached
+        (if :attr:`hold_on_operator_loss`). Returns whether it now holds."""
+        if not self.hold_on_operator_loss or self.mode != "track":
+            self.event("warning", "operator lost", f"{who}; nothing executing" if self.mode != "track" else who)
+            return False
+        base = self._hold_traj(self._reference(self.base_traj, self.base_matrix()))
+        grip = None
+        if self.gripper_traj is not None:
+            grip = self._hold_traj(self._reference(self.gripper_traj, self.gripper_matrix()))
+        self.base_traj, self.gripper_traj = base, grip
+        self._set_controller_targets()
+        self.holding = True
+        self.plan = None
+        self.plan_end = self.t
+        self.plan_changed = True
+        self.event("warning", "operator lost: holding", f"{who} left during execution; holding the current pose")
+        return True
+
+    # ---------------------------------------------------------------------------------------------- stepping
+
+    def _damping_torque(self) -> np.ndarray:
+        return -self._kd * self.data.qvel[6:6 + models.NU]
+
+    def _enter_damping(self, reason: str) -> None:
+        if not self.damping:
+            self.damping = True
+            self.event("error", "controller failure: damping mode", reason)
+        self.tau = self._damping_torque()
+
+    def _control(self) -> None:
+        """One control tick: damping torques when stopped, else the controller's (failures -> damping)."""
+        self.control_ticks += 1
+        if self.estop or self.damping:
+            return
+        try:
+            tau, status = self.controller.compute(self.t, self.data.qpos, self.data.qvel)
+            tau = np.asarray(tau, dtype=float).reshape(-1)
+        except Exception as e:
+            self._enter_damping(f"controller raised {type(e).__name__}: {e}")
+            return
+        self.last_status = status
+        if tau.shape != (models.NU,) or not np.all(np.isfinite(tau)):
+            self._enter_damping(f"controller returned {'a non-finite' if tau.shape == (models.NU,) else 'a wrong-sized'} torque")
+            return
+        if not getattr(status, "ok", True):
+            self.failed_ticks += 1
+            if self.failed_ticks >= self.max_failed_ticks:
+                self._enter_damping(f"controller not ok for {self.failed_ticks} ticks: {getattr(status, 'message', '')}")
+                return
+        else:
+            self.failed_ticks = 0
+        if getattr(status, "solve_ms", 0.0) > 1000.0 * self.control_dt:
+            self.missed_deadlines += 1
+        self.tau = tau
+
+    def step(self, n: int = 1) -> None:
+        """Advance ``n`` physics steps; the controller runs before every ``control_every``-th step."""
+        for _ in range(n):
+            if self.steps % self.control_every == 0:
+                self._control()
+            if self.estop or self.damping:
+                self.tau = self._damping_torque()
+            self.data.ctrl[:] = self.tau
+            models.sim_step(self.model, self.data)
+            self.steps += 1
+            if not np.isfinite(self.data.qacc).all():  # physics blew up: reset it rather than crash
+                self.event("error", "physics diverged", "non-finite accelerations; resetting the world")
+                self.reset()
+
+    def run_until(self, t: float) -> None:
+        """Step until sim time reaches ``t``."""
+        n = int(round((t - self.t) / self.dt))
+        if n > 0:
+            self.step(n)
+
+    # ---------------------------------------------------------------------------------------------- messages
+
+    def _contact_forces(self) -> tuple[list[float], float]:
+        feet = [0.0] * 4
+        grip = 0.0
+        f6 = np.zeros(6)
+        for i in range(self.data.ncon):
+            c = self.data.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            if self._floor in (g1, g2):
+                other = g2 if g1 == self._floor else g1
+                if other in self._feet:
+                    mujoco.mj_contactForce(self.model, self.data, i, f6)
+                    feet[self._feet.index(other)] += abs(float(f6[0]))
+                continue
+            h1, h2 = g1 in self._hand_geoms, g2 in self._hand_geoms
+            if h1 != h2:
+                other = g2 if h1 else g1
+                if other not in self._robot_geoms:
+                    mujoco.mj_contactForce(self.model, self.data, i, f6)
+                    grip += float(np.linalg.norm(f6[:3]))
+        return feet, grip
+
+    def state(self, rtf: float = 0.0, wall_time: float | None = None) -> bus.State:
+        """The :class:`server.bus.State` message of now."""
+        d = self.data
+        door_angle, handle_angle = models.door_angles(self.model, d)
+        feet, grip = self._contact_forces()
+        st = self.last_status
+        progress = 0.0
+        if self.plan is not None and self.plan.duration > 0:
+            progress = float(min(1.0, max(0.0, 1.0 - (self.plan_end - self.t) / max(self.plan.duration, 1e-9))))
+        return bus.State(
+            t=self.t,
+            base=_pose(d.xpos[self._trunk], d.xmat[self._trunk]),
+            gripper=_pose(d.site_xpos[self._grip_site], d.site_xmat[self._grip_site]),
+            door_angle=door_angle, handle_angle=handle_angle,
+            q=d.qpos.tolist(), v=d.qvel.tolist(), mode=self.mode, estop=self.estop,
+            gripper_width=float(2.0 * d.qpos[7 + models.NU - 2:7 + models.NU].mean()),
+            gripper_force=grip, foot_forces=feet,
+            body_poses=np.hstack([d.xpos, d.xquat]).ravel().tolist(),
+            base_error=float(getattr(st, "base_error", 0.0) or 0.0),
+            gripper_error=float(getattr(st, "gripper_error", 0.0) or 0.0),
+            controller=bus.ControllerStatus(ok=bool(getattr(st, "ok", True)) and not self.damping,
+                                            solve_ms=float(getattr(st, "solve_ms", 0.0)),
+                                            message=str(getattr(st, "message", "")),
+                                            level_costs=[float(x) for x in getattr(st, "level_costs", [])],
+                                            relaxed=[str(x) for x in getattr(st, "relaxed", [])]),
+            tau=self.tau.tolist(), plan_id=self.plan_id, plan_progress=progress,
+            missed_deadlines=self.missed_deadlines, rtf=rtf, steps=self.steps,
+            wall_time=time.time() if wall_time is None else wall_time,
+        )
+
+    def describe(self) -> bus.ModelDescription:
+        """The :class:`server.bus.ModelDescription` for ``q/model``: bodies, visual geoms, joints, door."""
+        m = self.model
+        geoms = []
+        for g in range(m.ngeom):
+            rgba = m.geom_rgba[g]
+            if m.geom_matid[g] >= 0:
+                rgba = m.mat_rgba[m.geom_matid[g]]
+            geoms.append(bus.Geom(body=m.body(m.geom_bodyid[g]).name, name=m.geom(g).name,
+                                  type=mujoco.mjtGeom(m.geom_type[g]).name.replace("mjGEOM_", "").lower(),
+                                  size=m.geom_size[g].tolist(), pos=m.geom_pos[g].tolist(),
+                                  quat=m.geom_quat[g].tolist(), rgba=[float(x) for x in rgba]))
+        import dataclasses
+
+        return bus.ModelDescription(
+            robot=self.robot_name, bodies=[m.body(i).name for i in range(m.nbody)], geoms=geoms,
+            joints=[m.joint(i).name for i in range(m.njnt)], actuators=[m.actuator(i).name for i in range(m.nu)],
+            nq=m.nq, nv=m.nv, nu=m.nu, feet=list(models.FEET),
+            door={f.name: float(getattr(self.door, f.name)) for f in dataclasses.fields(self.door)},
+            physics_hz=self.physics_hz, control_hz=self.physics_hz / self.control_every)
+
+    # ---------------------------------------------------------------------------------------------- state I/O
+
+    def get_full_state(self) -> np.ndarray:
+        """MuJoCo's integration state (``mj_getState``, ``mjSTATE_INTEGRATION``: time, qpos, qvel, act,
+        warm start, ctrl, applied forces, equality activations (the latch), mocap, userdata)."""
+        out = np.empty(self._state_size)
+        mujoco.mj_getState(self.model, self.data, out, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return out
+
+    def set_full_state(self, state: np.ndarray, *, reset_controller: bool = True) -> None:
+        """Restore a :meth:`get_full_state` array (``mj_setState``); the plan is kept, the controller is
+        reset at the restored state (so a branch starts from exactly that physics state)."""
+        state = np.asarray(state, dtype=float)
+        if state.shape != (self._state_size,):
+            raise ValueError(f"full state must have {self._state_size} numbers, got shape {state.shape}")
+        if not np.all(np.isfinite(state)):
+            raise ValueError("full state has non-finite numbers")
+        mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+        self.steps = int(round(self.t / self.dt))
+        self.tau = np.array(self.data.ctrl, dtype=float)
+        if reset_controller:
+            self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
+            self._set_controller_targets()
+            self.controller.set_gripper(self.gripper_width)
+
+
+# ======================================================================================================
+# The node
+# ======================================================================================================
+
+
+class SimNode:
+    """A :class:`Simulation` on the bus.
+
+    Usage::
+
+        sim = Simulation()
+        with bus.open_session(listen=["tcp/127.0.0.1:7447"]) as session:
+            asyncio.run(SimNode(sim, session, robot="aliengo").run())
+
+    Pacing: sim time advances at ``speed`` x wall time, one control period at a time; with ``fast`` it runs
+    as fast as it can (yielding to the loop every control tick so commands are still served). A tick that
+    ends more than one control period after its wall deadline counts as a missed deadline (as does a
+    controller solve longer than the control period).
+    """
+
+    def __init__(self, sim: Simulation, session: Any, robot: str | None = None, *, fast: bool = False,
+                 speed: float = 1.0, state_hz: float = 100.0, paused: bool = False,
+                 on_state: Callable[[bus.State], None] | None = None) -> None:
+        self.sim = sim
+        self.session = session
+        self.robot = robot or sim.robot_name
+        bus._check_robot(self.robot)
+        self.fast = fast
+        self.speed = float(speed)
+        self.state_hz = float(state_hz)
+        self.paused = paused
+        self.pending_steps = 0
+        self.operators: set[str] = set()
+        self.on_state = on_state
+        self._stopping = False
+        self._rtf_window: collections.deque[tuple[float, float]] = collections.deque(maxlen=200)
+        self.rtf = 0.0
+        self._handles: list[Any] = []
+        self.published_states = 0
+        self._state_every = max(1, int(round(sim.physics_hz / self.state_hz)))
+
+    # --------------------------------------------------------------------------------------- bus handlers
+
+    def _on_command(self, key: str, payload: bytes) -> None:
+        kind = key.rsplit("/", 1)[-1]
+        if kind == "sim":
+            try:
+                cmd = bus.parse_command("sim", payload)
+            except bus.CommandError as e:
+                self.sim.refused += 1
+                self.sim.event("error", "refused sim command", str(e))
+                return
+            self._apply_sim(cmd)
+            self.sim.command_log.append((self.sim.steps, "sim", bus.encode(cmd)))
+            return
+        if kind not in bus.COMMAND_TYPES:
+            self.sim.refused += 1
+            self.sim.event("error", "refused command", f"unknown command key {key!r}")
+            return
+        self.sim.submit(kind, payload)
+
+    def _apply_sim(self, cmd: bus.SimCmd) -> None:
+        if cmd.action == "pause":
+            self.paused = True
+            self.sim.event("info", "paused", "")
+        elif cmd.action == "resume":
+            self.paused = False
+            self.pending_steps = 0
+            self._resync()
+            self.sim.event("info", "resumed", "")
+        elif cmd.action == "step":
+            if not self.paused:
+                self.sim.event("warning", "step ignored", "step N works while paused; send pause first")
+            else:
+                self.pending_steps += cmd.n
+        elif cmd.action == "speed":
+            self.speed = cmd.speed
+            self._resync()
+            self.sim.event("info", "speed", f"{cmd.speed:g}x wall time")
+        elif cmd.action == "reset":
+            self.sim.apply(cmd)
+            self._resync()
+
+    def _on_liveliness(self, key: str, alive: bool) -> None:
+        who = key.rsplit("/", 1)[-1]
+        if alive:
+            if who not in self.operators:
+                self.operators.add(who)
+                self.sim.event("info", "operator joined", who)
+        else:
+            self.operators.discard(who)
+            self.sim.operator_lost(who)
+
+    def _on_query(self, query: Any) -> None:
+        try:
+            key = str(query.key_expr)
+            if key.endswith("/q/model"):
+                payload = bus.encode(self.sim.describe())
+            else:
+                payload = bus.encode(self.status())
+            query.reply(query.key_expr, payload)
+        except Exception as e:  # never let a query break the loop
+            log.warning("query failed: %s", e)
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+    def status(self) -> bus.Status:
+        """The :class:`server.bus.Status` for ``q/status``."""
+        s = self.sim
+        return bus.Status(robot=self.robot, t=s.t, mode=s.mode, paused=self.paused, estop=s.estop, speed=self.speed,
+                          fast=self.fast, physics_hz=s.physics_hz, control_hz=s.physics_hz / s.control_every,
+                          state_hz=self.state_hz, steps=s.steps, control_ticks=s.control_ticks,
+                          missed_deadlines=s.missed_deadlines, refused_commands=s.refused, rtf=self.rtf,
+                          plan_id=s.plan_id, operators=sorted(self.operators),
+                          hold_on_operator_loss=s.hold_on_operator_loss, last_error=s.last_error)
+
+    # --------------------------------------------------------------------------------------- publishing
+
+    def _publish(self) -> None:
+        s = self.sim
+        for ev in s.pop_events():
+            self._pub_events.put(bus.encode(ev))
+            if ev.level == "error":
+                log.info("%s: %s", ev.what, ev.detail)
+        if s.plan_changed:
+            s.plan_changed = False
+            if s.plan is not None:
+                self._pub_plan.put(bus.encode(s.plan))
+
+    def publish_state(self) -> bus.State:
+        """Publish the state now (also called at ``state_hz`` by the loop)."""
+        st = self.sim.state(rtf=self.rtf)
+        st.paused = self.paused
+        self._pub_state.put(bus.encode(st))
+        self.published_states += 1
+        if self.on_state is not None:
+            self.on_state(st)
+        return st
+
+    # --------------------------------------------------------------------------------------- loop
+
+    def _resync(self) -> None:
+        self._wall0 = time.perf_counter()
+        self._sim0 = self.sim.t
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return after the current tick (thread-safe through the loop)."""
+        self._stopping = True
+
+    def declare(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Declare publishers, subscribers, queryables and the liveliness token."""
+        r, z = self.robot, self.session
+        self._pub_state = z.declare_publisher(bus.key_state(r))
+        self._pub_plan = z.declare_publisher(bus.key_plan(r))
+        self._pub_events = z.declare_publisher(bus.key_events(r))
+        self._handles += [
+            self._pub_state, self._pub_plan, self._pub_events,
+            z.declare_subscriber(bus.key_cmd_all(r), bus.to_loop(loop, self._on_command)),
+            z.declare_queryable(bus.key_q_status(r), bus.query_to_loop(loop, self._on_query)),
+            z.declare_queryable(bus.key_q_model(r), bus.query_to_loop(loop, self._on_query)),
+            z.liveliness().declare_subscriber(bus.key_alive_operator(r), bus.liveliness_to_loop(loop, self._on_liveliness),
+                                              history=True),
+            z.liveliness().declare_token(bus.key_alive_sim(r)),
+        ]
+
+    def undeclare(self) -> None:
+        """Undeclare everything :meth:`declare` made (the liveliness token goes first)."""
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()
+            except Exception:
+                pass
+        self._handles.clear()
+
+    async def run(self, duration: float | None = None) -> None:
+        """Step, pace and publish until :meth:`stop` (or until ``duration`` sim seconds have passed)."""
+        loop = asyncio.get_running_loop()
+        self.declare(loop)
+        s = self.sim
+        t_end = None if duration is None else s.t + duration
+        self._resync()
+        last_state_step = -10**9
+        self.sim.event("info", "sim started", f"robot {self.robot}, {'fast' if self.fast else f'{self.speed:g}x'}")
+        try:
+            while not self._stopping:
+                if t_end is not None and s.t >= t_end - 1e-12:
+                    break
+                if self.paused and self.pending_steps <= 0:
+                    self._publish()
+                    if s.steps - last_state_step != 0:
+                        last_state_step = s.steps
+                        self.publish_state()
+                    await asyncio.sleep(0.02)
+                    self._resync()
+                    continue
+                n = s.control_every
+                if self.paused:
+                    n = min(n, self.pending_steps)
+                    self.pending_steps -= n
+                s.step(n)
+                if s.steps - last_state_step >= self._state_every:
+                    last_state_step = s.steps
+                    self.publish_state()
+                self._publish()
+                now = time.perf_counter()
+                self._rtf_window.append((now, s.t))
+                if len(self._rtf_window) > 1:
+                    w0, t0 = self._rtf_window[0]
+                    if now - w0 > 0:
+                        self.rtf = (s.t - t0) / (now - w0)
+                if self.fast or self.paused:
+                    await asyncio.sleep(0)
+                    continue
+                deadline = self._wall0 + (s.t - self._sim0) / self.speed
+                delay = deadline - now
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                else:
+                    if -delay > s.control_dt / self.speed:
+                        s.missed_deadlines += 1
+                    if -delay > 0.25:  # far behind (a stall): do not try to catch up
+                        self._resync()
+                    await asyncio.sleep(0)
+        finally:
+            self._publish()
+            self.undeclare()
+
+
+# ======================================================================================================
+# quadmanip sim
+# ======================================================================================================
+
+
+def build_simulation(args: Any) -> Simulation:
+    """A :class:`Simulation` from CLI arguments (``--door FILE.toml``, ``--robot NAME``,
+    ``--no-hold-on-operator-loss``)."""
+    door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else None
+    return Simulation(door=door, robot_name=getattr(args, "robot", None) or bus.DEFAULT_ROBOT,
+                      hold_on_operator_loss=not getattr(args, "no_hold", False))
+
+
+def main(args: Any) -> int:
+    """``quadmanip sim``: run the node until Ctrl-C."""
+    import signal
+
+    sim = build_simulation(args)
+    session = bus.session_from_args(args)
+    listen = getattr(args, "listen", None)
+    node = SimNode(sim, session, args.robot, fast=getattr(args, "fast", False), speed=getattr(args, "speed", 1.0))
+    recorder = None
+    if getattr(args, "record", None):
+        try:
+            from server import recorder as rec_mod
+
+            recorder = rec_mod.start_embedded(session, args.robot, args.record)  # type: ignore[attr-defined]
+        except (ImportError, AttributeError):
+            print("quadmanip sim: --record needs server.recorder (not available yet); not recording",
+                  flush=True)
+
+    async def runner() -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, node.stop)
+            except (NotImplementedError, RuntimeError):
+                pass
+        await node.run(duration=getattr(args, "duration", None))
+
+    print(f"quadmanip sim: robot {args.robot}, listening on {', '.join(listen) if listen else 'a free port'}"
+          f"{', connecting to ' + ', '.join(args.connect) if getattr(args, 'connect', None) else ''}; "
+          f"{'fast' if node.fast else 'paced to wall time'}; Ctrl-C to stop", flush=True)
+    try:
+        asyncio.run(runner())
+    finally:
+        if recorder is not None:
+            try:
+                recorder.close()
+            except Exception:
+                pass
+        session.close()
+    return 0
