@@ -239,10 +239,39 @@ def robot_spec(params: RobotParams | None = None) -> mujoco.MjSpec:
     return spec
 
 
+def _set_xml_precision(digits: int) -> int:
+    """Set the significant digits MuJoCo's XML writer uses (default 6); returns the previous value.
+
+    MuJoCo exposes this only as the exported C symbol ``_mjPRIVATE__set_xml_precision`` (its own tests use
+    it for full-precision saves); returns -1 and changes nothing where the library lacks it.
+    """
+    import ctypes
+    import glob
+
+    libs = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*")))
+    if not libs:
+        return -1
+    lib = ctypes.CDLL(libs[0])
+    if not hasattr(lib, "_mjPRIVATE__set_xml_precision"):
+        return -1
+    previous = int(lib._mjPRIVATE__get_xml_precision())
+    lib._mjPRIVATE__set_xml_precision(int(digits))
+    return previous
+
+
 @functools.lru_cache(maxsize=8)
 def robot_xml(params: RobotParams | None = None) -> str:
-    """The robot's generated MJCF text."""
-    return robot_spec(params).to_xml()
+    """The robot's generated MJCF text, numbers written with 17 significant digits.
+
+    MuJoCo writes 6 digits by default, which would make the Pinocchio model read from this text differ
+    from the MuJoCo model compiled from the spec by ~1e-6 (e.g. the trunk's principal inertia).
+    """
+    previous = _set_xml_precision(17)
+    try:
+        return robot_spec(params).to_xml()
+    finally:
+        if previous > 0:
+            _set_xml_precision(previous)
 
 
 def build_pinocchio(robot: RobotParams | None = None) -> pin.Model:
