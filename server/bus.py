@@ -12,6 +12,8 @@ channels carry. Key expressions are functions of the robot name ``r`` (default `
 ``quadmanip/{r}/cmd/sim``           subscriber   :class:`SimCmd`
 ``quadmanip/{r}/cmd/estop``         subscriber   :class:`EstopCmd`
 ``quadmanip/{r}/events``            publisher    :class:`Event`
+``quadmanip/{r}/applied``           publisher    :class:`AppliedCmd` (every command applied or refused)
+``quadmanip/{r}/fullstate``         publisher    :class:`FullState`, every 0.1 s of sim time
 ``quadmanip/{r}/q/status``          queryable    :class:`Status`
 ``quadmanip/{r}/q/model``           queryable    :class:`ModelDescription`
 ``quadmanip/{r}/alive/**``          liveliness   ``alive/sim``, ``alive/operator/<id>``, ``alive/mission/<id>``
@@ -98,6 +100,16 @@ def key_cmd_all(r: str = DEFAULT_ROBOT) -> str:
 def key_events(r: str = DEFAULT_ROBOT) -> str:
     """``quadmanip/{r}/events``: :class:`Event`."""
     return f"{PREFIX}/{_check_robot(r)}/events"
+
+
+def key_fullstate(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/fullstate``: :class:`FullState` every 0.1 s of sim time (for re-simulation)."""
+    return f"{PREFIX}/{_check_robot(r)}/fullstate"
+
+
+def key_applied(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/applied``: :class:`AppliedCmd` for every command the sim applied or refused."""
+    return f"{PREFIX}/{_check_robot(r)}/applied"
 
 
 def key_q_status(r: str = DEFAULT_ROBOT) -> str:
@@ -345,9 +357,41 @@ class ModelDescription(msgspec.Struct):
     control_hz: float = 500.0
 
 
+STATE_SPEC = "mjSTATE_INTEGRATION"
+
+
+class FullState(msgspec.Struct):
+    """``fullstate``: the full MuJoCo state ``mj_getState(model, data, state, mjSTATE_INTEGRATION)`` at sim time
+    ``t`` (time, qpos, qvel, act, warm start, ctrl, applied forces, equality activations, mocap, user data,
+    plugin state); the sim node publishes one every 0.1 s of sim time and on start/reset. ``mj_setState`` of
+    these numbers, then the same inputs, reproduces the simulation bit for bit."""
+
+    t: float
+    state: list[float]
+    spec: str = STATE_SPEC
+    reason: str = "periodic"  # "periodic" | "initial" | "reset" | "restore"
+
+
+class AppliedCmd(msgspec.Struct):
+    """``applied``: a command as the simulation applied it (or refused it).
+
+    ``kind`` is the ``cmd/{kind}`` it came from; ``cmd`` the JSON of the validated typed command (``null`` for
+    bytes that did not decode); ``t`` the sim time of application (before the physics step that starts at
+    ``t``); ``seq`` counts commands from 0; ``accepted`` False for a refusal, with ``detail`` saying why.
+    """
+
+    t: float
+    kind: str
+    cmd: msgspec.Raw
+    seq: int = 0
+    accepted: bool = True
+    detail: str = ""
+
+
 MESSAGE_TYPES: dict[str, type] = {
     "state": State, "plan": Plan, "keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd,
-    "estop": EstopCmd, "events": Event, "status": Status, "model": ModelDescription,
+    "estop": EstopCmd, "events": Event, "status": Status, "model": ModelDescription, "fullstate": FullState,
+    "applied": AppliedCmd,
 }
 COMMAND_TYPES: dict[str, type] = {"keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd, "estop": EstopCmd}
 

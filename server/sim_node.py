@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import msgspec
 import mujoco
 import numpy as np
 
@@ -41,6 +42,7 @@ log = logging.getLogger("quadmanip.sim")
 
 GRIPPER_OPEN_WIDTH = 0.114  # m between the fingers: 2 x the finger travel's upper end (0.057)
 GRIPPER_CLOSED_WIDTH = 0.0  # m: close until the fingers stop (on the object or at their lower end)
+FULLSTATE_PERIOD = 0.1  # s of sim time between two published full states
 DAMPING_KD = 2.0  # N m s/rad of the damping mode on every robot joint
 
 
@@ -155,6 +157,8 @@ class Simulation:
         self._kd = np.full(models.NU, DAMPING_KD)
         self._kd[-2:] = 20.0  # fingers (N s/m)
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=10000)
+        self._applied: collections.deque[bus.AppliedCmd] = collections.deque(maxlen=10000)
+        self.applied_seq = 0
         self.reset()
 
     # ---------------------------------------------------------------------------------------------- basics
@@ -265,26 +269,58 @@ class Simulation:
 
     # ---------------------------------------------------------------------------------------------- commands
 
+    def log_applied(self, kind: str, cmd: Any, accepted: bool = True, detail: str = "") -> None:
+        """Remember an applied (or refused) command as an :class:`server.bus.AppliedCmd` (see :meth:`pop_applied`)."""
+        raw = msgspec.Raw(bus.encode(cmd)) if cmd is not None else msgspec.Raw(b"null")
+        self._applied.append(bus.AppliedCmd(t=self.t, kind=kind, cmd=raw, seq=self.applied_seq, accepted=accepted,
+                                            detail=detail))
+        self.applied_seq += 1
+        if accepted:
+            self.command_log.append((self.steps, kind, bytes(raw)))
+
+    def pop_applied(self) -> list[bus.AppliedCmd]:
+        """The commands applied or refused since the last call."""
+        out = list(self._applied)
+        self._applied.clear()
+        return out
+
+    def refuse(self, kind: str, reason: str, cmd: Any = None) -> None:
+        """Count a refusal, queue its error event (naming the problem) and its ``applied`` record."""
+        self.refused += 1
+        self.event("error", f"refused {kind} command", reason)
+        self.log_applied(kind, cmd, accepted=False, detail=reason)
+
     def submit(self, kind: str, payload: bytes | str) -> bool:
         """Parse, validate and apply raw command bytes from ``cmd/{kind}``. A refusal becomes an error event
         naming the problem (never an exception); returns whether the command was applied."""
         try:
             cmd = bus.parse_command(kind, payload, base_position=self.data.xpos[self._trunk].copy(), now=self.t)
-            self.apply(cmd)
         except bus.CommandError as e:
-            self.refused += 1
-            self.event("error", f"refused {kind} command", str(e))
+            self.refuse(kind, str(e))
             return False
+        try:
+            self.apply(cmd)
+        except bus.CommandError:
+            return False  # apply() already refused it
         except Exception as e:  # anything else is a bug: report it, keep stepping
-            self.refused += 1
             log.exception("applying %s command", kind)
-            self.event("error", f"refused {kind} command", f"internal error: {type(e).__name__}: {e}")
+            self.refuse(kind, f"internal error: {type(e).__name__}: {e}", cmd)
             return False
-        self.command_log.append((self.steps, kind, bus.encode(cmd)))
         return True
 
     def apply(self, cmd: bus.Command) -> None:
-        """Apply a typed command at the current sim time; raises :class:`server.bus.CommandError` if refused."""
+        """Apply a typed command at the current sim time; raises :class:`server.bus.CommandError` if refused
+        (after queuing the error event). Pacing commands (pause/resume/step/speed) are logged only: the node
+        paces."""
+        kind = bus.command_kind(cmd)
+        try:
+            self._apply(cmd)
+        except bus.CommandError as e:
+            self.refuse(kind, str(e), cmd)
+            raise
+        self.log_applied(kind, cmd)
+
+    def _apply(self, cmd: bus.Command) -> None:
         if isinstance(cmd, bus.EstopCmd):
             self._apply_estop(cmd)
         elif isinstance(cmd, bus.SimCmd):
@@ -561,6 +597,14 @@ class Simulation:
             wall_time=time.time() if wall_time is None else wall_time,
         )
 
+    def model_description(self) -> bus.ModelDescription:
+        """Same as :meth:`describe`."""
+        return self.describe()
+
+    def full_state_message(self, reason: str = "periodic") -> bus.FullState:
+        """:meth:`get_full_state` as a :class:`server.bus.FullState` message."""
+        return bus.FullState(t=self.t, state=self.get_full_state().tolist(), reason=reason)
+
     def describe(self) -> bus.ModelDescription:
         """The :class:`server.bus.ModelDescription` for ``q/model``: bodies, visual geoms, joints, door."""
         m = self.model
@@ -658,19 +702,18 @@ class SimNode:
             try:
                 cmd = bus.parse_command("sim", payload)
             except bus.CommandError as e:
-                self.sim.refused += 1
-                self.sim.event("error", "refused sim command", str(e))
+                self.sim.refuse("sim", str(e))
                 return
             self._apply_sim(cmd)
-            self.sim.command_log.append((self.sim.steps, "sim", bus.encode(cmd)))
             return
         if kind not in bus.COMMAND_TYPES:
-            self.sim.refused += 1
-            self.sim.event("error", "refused command", f"unknown command key {key!r}")
+            self.sim.refuse(kind, f"unknown command key {key!r}; expected cmd/ one of {sorted(bus.COMMAND_TYPES)}")
             return
         self.sim.submit(kind, payload)
 
     def _apply_sim(self, cmd: bus.SimCmd) -> None:
+        if cmd.action != "reset":
+            self.sim.log_applied("sim", cmd)
         if cmd.action == "pause":
             self.paused = True
             self.sim.event("info", "paused", "")
@@ -691,6 +734,8 @@ class SimNode:
         elif cmd.action == "reset":
             self.sim.apply(cmd)
             self._resync()
+            self._pub_full.put(bus.encode(self.sim.full_state_message("reset")))
+            self._next_full = self.sim.t + FULLSTATE_PERIOD
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         who = key.rsplit("/", 1)[-1]
@@ -732,6 +777,11 @@ class SimNode:
 
     def _publish(self) -> None:
         s = self.sim
+        for a in s.pop_applied():
+            self._pub_applied.put(bus.encode(a))
+        if s.t >= self._next_full - 1e-9:
+            self._pub_full.put(bus.encode(s.full_state_message("periodic")))
+            self._next_full = s.t + FULLSTATE_PERIOD
         for ev in s.pop_events():
             self._pub_events.put(bus.encode(ev))
             if ev.level == "error":
@@ -767,8 +817,10 @@ class SimNode:
         self._pub_state = z.declare_publisher(bus.key_state(r))
         self._pub_plan = z.declare_publisher(bus.key_plan(r))
         self._pub_events = z.declare_publisher(bus.key_events(r))
+        self._pub_applied = z.declare_publisher(bus.key_applied(r))
+        self._pub_full = z.declare_publisher(bus.key_fullstate(r))
         self._handles += [
-            self._pub_state, self._pub_plan, self._pub_events,
+            self._pub_state, self._pub_plan, self._pub_events, self._pub_applied, self._pub_full,
             z.declare_subscriber(bus.key_cmd_all(r), bus.to_loop(loop, self._on_command)),
             z.declare_queryable(bus.key_q_status(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_model(r), bus.query_to_loop(loop, self._on_query)),
@@ -793,6 +845,8 @@ class SimNode:
         s = self.sim
         t_end = None if duration is None else s.t + duration
         self._resync()
+        self._pub_full.put(bus.encode(s.full_state_message("initial")))
+        self._next_full = s.t + FULLSTATE_PERIOD
         last_state_step = -10**9
         self.sim.event("info", "sim started", f"robot {self.robot}, {'fast' if self.fast else f'{self.speed:g}x'}")
         try:
