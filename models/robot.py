@@ -290,7 +290,7 @@ def build_pinocchio(robot: RobotParams | None = None) -> pin.Model:
     return model
 
 
-def to_pinocchio(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def to_pinocchio(model: mujoco.MjModel | None, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Map the robot part of a MuJoCo state to Pinocchio's conventions.
 
     MuJoCo free joint: qpos = [p, qw qx qy qz], qvel = [v_world, w_body].
@@ -298,12 +298,14 @@ def to_pinocchio(model: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray) -> t
     """
     qpos = np.asarray(qpos, dtype=float)
     qvel = np.asarray(qvel, dtype=float)
-    jid = model.joint("root").id
-    qa, va = model.jnt_qposadr[jid], model.jnt_dofadr[jid]
+    if model is None:  # the robot comes first in every quadmanip scene
+        qa, va = 0, 0
+    else:
+        jid = model.joint("root").id
+        qa, va = model.jnt_qposadr[jid], model.jnt_dofadr[jid]
     qr = qpos[qa:qa + NQ]
     vr = qvel[va:va + NV]
     q = qr.copy()
-    q[3:7] = [qr[4], qr[5], qr[6], qr[3]]
     quat = qr[3:7] / np.linalg.norm(qr[3:7])
     q[3:7] = [quat[1], quat[2], quat[3], quat[0]]
     rot = pin.Quaternion(quat[0], quat[1], quat[2], quat[3]).toRotationMatrix()

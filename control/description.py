@@ -1,0 +1,138 @@
+"""The robot as the controller sees it (immutable) and the per-tick workspace (Pinocchio's model/data split).
+
+Decision variable of every task: x = [vdot (nv); lambda (3 * 4)], Pinocchio's generalised accelerations
+(free-flyer linear part in the base frame) followed by the world-frame contact force at each foot, in the
+order FL FR RL RR. Swing feet keep their lambda columns, held at zero by the contact task, so the problem
+shape never changes with the contact set (one allocation, warm starts across ticks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+import models
+from models import figures as F
+
+WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    """Immutable: the Pinocchio model, frame ids and published limits."""
+
+    model: pin.Model
+    params: models.RobotParams
+    foot_frames: tuple[int, ...]
+    base_frame: int
+    gripper_frame: int
+    effort: np.ndarray  # (nu,) torque limits, actuator order = v[6:]
+    speed: np.ndarray  # (nu,)
+    q_lower: np.ndarray  # (nu,)
+    q_upper: np.ndarray  # (nu,)
+    finger_dofs: tuple[int, ...]  # indices into v
+    arm_dofs: tuple[int, ...]
+    leg_dofs: tuple[int, ...]
+    mass: float
+
+    @property
+    def nv(self) -> int:
+        return self.model.nv
+
+    @property
+    def nu(self) -> int:
+        return self.model.nv - 6
+
+    @property
+    def ncontact(self) -> int:
+        return len(self.foot_frames)
+
+    @property
+    def nx(self) -> int:
+        return self.model.nv + 3 * len(self.foot_frames)
+
+    @classmethod
+    def build(cls, params: models.RobotParams | None = None) -> "RobotDescription":
+        """Describe the robot of ``params`` (the same generated MJCF as the simulation)."""
+        params = params or models.RobotParams()
+        model = models.build_pinocchio(params)
+        lower, upper = models.position_limits()
+        names = models.ROBOT_JOINTS
+        return cls(
+            model=model,
+            params=params,
+            foot_frames=tuple(model.getFrameId(f) for f in models.FEET),
+            base_frame=model.getFrameId("trunk"),
+            gripper_frame=model.getFrameId("gripper"),
+            effort=models.effort_limits(),
+            speed=models.speed_limits(),
+            q_lower=lower,
+            q_upper=upper,
+            finger_dofs=tuple(6 + names.index(j) for j in models.FINGER_JOINTS),
+            arm_dofs=tuple(6 + names.index(j) for j in models.ARM_JOINTS),
+            leg_dofs=tuple(6 + names.index(j) for j in models.LEG_JOINTS),
+            mass=float(sum(i.mass for i in model.inertias)),
+        )
+
+
+@dataclass
+class Workspace:
+    """Everything computed from (q, v) once per control tick; tasks only read it."""
+
+    robot: RobotDescription
+    data: pin.Data
+    q: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    v: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    M: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    h: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    foot_jacobians: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0)))  # (4, 3, nv)
+    foot_drift: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (4, 3): Jdot v
+    foot_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    foot_velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    stance: np.ndarray = field(default_factory=lambda: np.ones(4, dtype=bool))
+    t: float = 0.0
+
+    @classmethod
+    def create(cls, robot: RobotDescription) -> "Workspace":
+        return cls(robot=robot, data=robot.model.createData())
+
+    def update(self, q: np.ndarray, v: np.ndarray, stance: np.ndarray, t: float = 0.0) -> None:
+        """Pinocchio terms for this tick: M, h = C v + g, frame placements, Jacobians and drifts."""
+        model, data = self.robot.model, self.data
+        self.q, self.v, self.t = q, v, t
+        self.stance = np.asarray(stance, dtype=bool)
+        pin.computeAllTerms(model, data, q, v)
+        M = data.M
+        self.M = np.triu(M) + np.triu(M, 1).T
+        self.h = data.nle.copy()
+        pin.forwardKinematics(model, data, q, v, np.zeros(model.nv))
+        pin.updateFramePlacements(model, data)
+        n = self.robot.ncontact
+        self.foot_jacobians = np.empty((n, 3, model.nv))
+        self.foot_drift = np.empty((n, 3))
+        self.foot_positions = np.empty((n, 3))
+        self.foot_velocities = np.empty((n, 3))
+        for i, fid in enumerate(self.robot.foot_frames):
+            J = pin.getFrameJacobian(model, data, fid, WORLD)
+            self.foot_jacobians[i] = J[:3]
+            self.foot_drift[i] = pin.getFrameClassicalAcceleration(model, data, fid, WORLD).linear
+            self.foot_positions[i] = data.oMf[fid].translation
+            self.foot_velocities[i] = J[:3] @ v
+
+    def frame_pose(self, frame: int) -> np.ndarray:
+        """4x4 world pose of a frame."""
+        return self.data.oMf[frame].homogeneous
+
+    def frame_jacobian(self, frame: int) -> np.ndarray:
+        """6 x nv Jacobian [linear; angular] of the frame's origin, world-aligned."""
+        return pin.getFrameJacobian(self.robot.model, self.data, frame, WORLD)
+
+    def frame_drift(self, frame: int) -> np.ndarray:
+        """Jdot v of the frame (classical acceleration at vdot = 0), [linear; angular], world-aligned."""
+        return pin.getFrameClassicalAcceleration(self.robot.model, self.data, frame, WORLD).vector
+
+    def frame_twist(self, frame: int) -> np.ndarray:
+        """[velocity of the origin; angular velocity], world-aligned."""
+        return pin.getFrameVelocity(self.robot.model, self.data, frame, WORLD).vector

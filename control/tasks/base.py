@@ -1,0 +1,40 @@
+"""The task base class: each task writes rows over x = [vdot; lambda] (see control.description)."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.description import Workspace
+
+
+@dataclass
+class TaskRows:
+    """Equality rows A x = b and/or inequality rows C x <= d of one task for one tick."""
+
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
+    C: np.ndarray | None = None
+    d: np.ndarray | None = None
+
+
+class Task(ABC):
+    """A task: a name, a weight inside its priority level, and the rows it adds for the current tick."""
+
+    name: str = "task"
+    weight: float = 1.0
+
+    @abstractmethod
+    def compute(self, ws: Workspace) -> TaskRows:
+        """Rows of this task at the state held by ``ws``."""
+
+    def error(self) -> float:
+        """The task's last tracking error (task-specific units), 0 for constraints."""
+        return 0.0
+
+
+def split(nx: int, nv: int) -> tuple[slice, slice]:
+    """Slices of vdot and lambda in x."""
+    return slice(0, nv), slice(nv, nx)

@@ -1,0 +1,28 @@
+"""Stance-foot contact: a foot in stance does not accelerate, J_i vdot + Jdot_i v = 0; a swing foot carries
+no force, lambda_i = 0."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control.description import Workspace
+from control.tasks.base import Task, TaskRows
+
+
+class StanceContact(Task):
+    """Holds stance feet still and swing-foot forces at zero."""
+
+    name = "contact"
+
+    def compute(self, ws: Workspace) -> TaskRows:
+        nv, n = ws.robot.nv, ws.robot.ncontact
+        A = np.zeros((3 * n, ws.robot.nx))
+        b = np.zeros(3 * n)
+        for i in range(n):
+            rows = slice(3 * i, 3 * i + 3)
+            if ws.stance[i]:
+                A[rows, :nv] = ws.foot_jacobians[i]
+                b[rows] = -ws.foot_drift[i]
+            else:
+                A[rows, nv + 3 * i:nv + 3 * i + 3] = np.eye(3)
+        return TaskRows(A=A, b=b)

@@ -1,0 +1,78 @@
+"""Frame pose task: a frame tracks a planned pose with PD feedback plus the planner's feed-forward.
+
+Desired acceleration (world-aligned, [linear; angular]):
+  a* = a_ff + K_p e + K_d (twist_ff - twist),
+  e  = [p_d - p ; R log3(R^T R_d)],
+the SE(3) error log6(X^-1 X_d) with its translation taken as the world position difference (log6's own linear
+part mixes the rotation error into the translation, which would make masked rows such as the base's x and y
+depend on its orientation error). Rows: J vdot = a* - Jdot v, restricted to the selected directions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from control.description import Workspace
+from control.tasks.base import Task, TaskRows
+
+ALL_DIRECTIONS = (0, 1, 2, 3, 4, 5)
+
+
+def pose_error(X: np.ndarray, X_des: np.ndarray) -> np.ndarray:
+    """[p_d - p; R log3(R^T R_d)] in the world frame (Pinocchio's log)."""
+    R = X[:3, :3]
+    rot = pin.log6(pin.SE3(X).actInv(pin.SE3(X_des))).angular
+    return np.concatenate([X_des[:3, 3] - X[:3, 3], R @ rot])
+
+
+@dataclass
+class FramePose(Task):
+    """Track the pose of one Pinocchio frame in selected world directions (0-2 linear, 3-5 angular)."""
+
+    frame: int
+    name: str = "frame_pose"
+    kp: tuple[float, float] = (100.0, 100.0)  # (linear, angular)
+    kd: tuple[float, float] = (20.0, 20.0)
+    directions: tuple[int, ...] = ALL_DIRECTIONS
+    weight: float = 1.0
+    target: np.ndarray = field(default_factory=lambda: np.eye(4))
+    twist: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    accel: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    last_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
+
+    def __post_init__(self) -> None:
+        if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions):
+            raise ValueError(f"frame task directions must be a non-empty subset of 0..5, got {self.directions}")
+
+    def set_target(self, X: np.ndarray, twist: np.ndarray | None = None, accel: np.ndarray | None = None) -> None:
+        """Desired pose (4x4, world), twist and acceleration ([linear; angular], world)."""
+        X = np.asarray(X, dtype=float)
+        if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+            raise ValueError(f"{self.name}: target must be a finite 4x4 pose")
+        self.target = X
+        self.twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
+        self.accel = np.zeros(6) if accel is None else np.asarray(accel, dtype=float)
+
+    def desired_acceleration(self, ws: Workspace) -> np.ndarray:
+        """a* = a_ff + Kp e + Kd (twist_ff - twist), world-aligned."""
+        X = ws.frame_pose(self.frame)
+        e = pose_error(X, self.target)
+        self.last_error = e
+        kp = np.repeat(self.kp, 3)
+        kd = np.repeat(self.kd, 3)
+        return self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
+
+    def compute(self, ws: Workspace) -> TaskRows:
+        sel = list(self.directions)
+        J = ws.frame_jacobian(self.frame)[sel]
+        A = np.zeros((len(sel), ws.robot.nx))
+        A[:, :ws.robot.nv] = J
+        b = (self.desired_acceleration(ws) - ws.frame_drift(self.frame))[sel]
+        return TaskRows(A=A, b=b)
+
+    def error(self) -> float:
+        sel = [d for d in self.directions if d < 3]
+        return float(np.linalg.norm(self.last_error[sel])) if sel else 0.0

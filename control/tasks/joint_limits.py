@@ -1,0 +1,50 @@
+"""Joint position and velocity limits as acceleration bounds over a short horizon.
+
+For each actuated joint with position q, rate v and horizon dt:
+  velocity:  (-v_max - v) / dt_v <= vdot <= (v_max - v) / dt_v
+  position:  q + v dt + vdot dt^2 / 2 within [q_min, q_max]  =>  vdot <= 2 (q_max - q - v dt) / dt^2, and likewise below.
+The tighter bound of each side is kept; if they cross (the joint is already past a limit) the bound becomes the
+deceleration that brings it back.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control.description import Workspace
+from control.tasks.base import Task, TaskRows
+
+
+class JointLimits(Task):
+    """Acceleration bounds that keep the joints within their ranges and speed limits."""
+
+    name = "joint_limits"
+
+    def __init__(self, horizon: float = 0.05, velocity_horizon: float = 0.02, margin: float = 0.01) -> None:
+        if horizon <= 0 or velocity_horizon <= 0:
+            raise ValueError("joint-limit horizons must be positive")
+        self.horizon, self.velocity_horizon, self.margin = horizon, velocity_horizon, margin
+
+    def bounds(self, ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper acceleration bounds of the actuated joints."""
+        r = ws.robot
+        qa = ws.q[7:]
+        va = ws.v[6:]
+        dt, dv = self.horizon, self.velocity_horizon
+        qmin, qmax = r.q_lower + self.margin, r.q_upper - self.margin
+        upper = np.minimum((r.speed - va) / dv, 2 * (qmax - qa - va * dt) / dt**2)
+        lower = np.maximum((-r.speed - va) / dv, 2 * (qmin - qa - va * dt) / dt**2)
+        crossed = lower > upper
+        mid = 0.5 * (lower + upper)
+        lower = np.where(crossed, mid, lower)
+        upper = np.where(crossed, mid, upper)
+        return lower, upper
+
+    def compute(self, ws: Workspace) -> TaskRows:
+        nv = ws.robot.nv
+        lower, upper = self.bounds(ws)
+        nu = nv - 6
+        C = np.zeros((2 * nu, ws.robot.nx))
+        C[:nu, 6:nv] = np.eye(nu)
+        C[nu:, 6:nv] = -np.eye(nu)
+        return TaskRows(C=C, d=np.concatenate([upper, -lower]))

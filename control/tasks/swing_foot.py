@@ -1,0 +1,49 @@
+"""Swing-foot task: each foot in swing tracks its swing trajectory, a* = a_ff + K_p (p_d - p) + K_d (v_d - v);
+rows J_i vdot = a* - Jdot_i v. Stance feet contribute zero rows (the contact task holds them)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from control.description import Workspace
+from control.tasks.base import Task, TaskRows
+
+
+@dataclass
+class SwingFoot(Task):
+    """Position tracking of the swing feet, FL FR RL RR."""
+
+    name: str = "swing_feet"
+    kp: float = 300.0
+    kd: float = 35.0
+    weight: float = 1.0
+    position: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    acceleration: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    last_error: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+    def set_targets(self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> None:
+        """Targets of every foot (world, shape (4, 3)); only swing feet use them."""
+        self.position = np.asarray(position, dtype=float).reshape(4, 3)
+        self.velocity = np.asarray(velocity, dtype=float).reshape(4, 3)
+        self.acceleration = np.asarray(acceleration, dtype=float).reshape(4, 3)
+
+    def compute(self, ws: Workspace) -> TaskRows:
+        n, nv = ws.robot.ncontact, ws.robot.nv
+        A = np.zeros((3 * n, ws.robot.nx))
+        b = np.zeros(3 * n)
+        for i in range(n):
+            if ws.stance[i]:
+                self.last_error[i] = 0.0
+                continue
+            e = self.position[i] - ws.foot_positions[i]
+            self.last_error[i] = float(np.linalg.norm(e))
+            a = self.acceleration[i] + self.kp * e + self.kd * (self.velocity[i] - ws.foot_velocities[i])
+            A[3 * i:3 * i + 3, :nv] = ws.foot_jacobians[i]
+            b[3 * i:3 * i + 3] = a - ws.foot_drift[i]
+        return TaskRows(A=A, b=b)
+
+    def error(self) -> float:
+        return float(self.last_error.max())

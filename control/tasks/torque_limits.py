@@ -1,0 +1,34 @@
+"""Torque limits through eq (5): -tau_max <= M_a vdot + h_a - J_{c,a}^T lambda <= tau_max (actuated rows)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from control.description import Workspace
+from control.tasks.base import Task, TaskRows
+
+
+def actuated_rows(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
+    """(T, t0) with tau = T x + t0: eq (5) as an affine map of x = [vdot; lambda]."""
+    nv, n = ws.robot.nv, ws.robot.ncontact
+    T = np.zeros((nv - 6, ws.robot.nx))
+    T[:, :nv] = ws.M[6:]
+    for i in range(n):
+        T[:, nv + 3 * i:nv + 3 * i + 3] = -ws.foot_jacobians[i][:, 6:].T
+    return T, ws.h[6:].copy()
+
+
+class TorqueLimits(Task):
+    """Keeps every joint torque of eq (5) within the published limit (scaled by ``margin``)."""
+
+    name = "torque_limits"
+
+    def __init__(self, margin: float = 0.95) -> None:
+        if not 0 < margin <= 1:
+            raise ValueError(f"torque margin must be in (0, 1], got {margin}")
+        self.margin = margin
+
+    def compute(self, ws: Workspace) -> TaskRows:
+        T, t0 = actuated_rows(ws)
+        limit = self.margin * ws.robot.effort
+        return TaskRows(C=np.vstack([T, -T]), d=np.concatenate([limit - t0, limit + t0]))

@@ -1,0 +1,255 @@
+"""Whole-body controller: hierarchical inverse dynamics (eq 4 in control.hqp) and joint torques, eq (5).
+
+Each control tick:
+1. Pinocchio terms once (control.description.Workspace.update): M(q), h(q, v) = C(q, v) v + g(q), frame
+   placements, Jacobians and drifts.
+2. Tasks write rows over x = [vdot; lambda]; tasks of one priority are stacked (equality rows scaled by
+   sqrt(weight)) into one control.hqp.Level, levels ordered by ``WbcConfig.priorities``.
+3. The strict-priority QP of eq (4) gives x* = [vdot*; lambda*].
+4. Eq (5), the actuated rows of the equations of motion:
+       tau = M_a(q) vdot* + h_a(q, v) - J_{c,a}(q)^T lambda*.
+
+Default priorities (physics first, then the motion tasks, then the preferences):
+  0. floating-base dynamics, stance contact, friction cone, torque limits, joint limits;
+  1. base height, roll, pitch and yaw; the gripper's full pose; swing feet; fingers;
+  2. base x and y;
+  3. posture and force regularisation.
+When the base and the gripper conflict (a 5-DoF arm cannot reach every 6-D pose alone), the base's horizontal
+position yields: it moves under the gripper. The base's height and orientation keep their priority because
+balance and the legs' reach depend on them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+import models
+from control import hqp
+from control.description import RobotDescription, Workspace
+from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
+                           Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
+
+DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
+    ("floating_base", "contact", "friction_cone", "torque_limits", "joint_limits"),
+    ("base", "gripper", "swing_feet", "fingers"),
+    ("base_xy",),
+    ("posture", "force_regularization"),
+)
+
+
+@dataclass
+class WbcConfig:
+    """Gains, friction and the priority list of the whole-body controller."""
+
+    priorities: tuple[tuple[str, ...], ...] = DEFAULT_PRIORITIES
+    mu: float = models.figures.CONTROLLER_FRICTION
+    base_kp: tuple[float, float] = (150.0, 150.0)
+    base_kd: tuple[float, float] = (25.0, 25.0)
+    gripper_kp: tuple[float, float] = (250.0, 150.0)
+    gripper_kd: tuple[float, float] = (32.0, 25.0)
+    posture_kp: float = 20.0
+    posture_kd: float = 6.0
+    finger_kp: float = 400.0
+    finger_kd: float = 40.0
+    torque_margin: float = 0.95
+    arm_posture: tuple[float, ...] = models.robot.READY_ARM
+
+
+@dataclass
+class WbcStatus:
+    """What one control tick did."""
+
+    ok: bool = True
+    level_costs: list[float] = field(default_factory=list)
+    relaxed: list[str] = field(default_factory=list)
+    solve_ms: float = 0.0
+    tick_ms: float = 0.0
+    message: str = ""
+    base_error: float = 0.0
+    gripper_error: float = 0.0
+    vdot: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    forces: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+
+
+def compose_relative(base: tuple[np.ndarray, np.ndarray, np.ndarray], X_rel: np.ndarray):
+    """Pose, twist and acceleration of a frame rigidly attached to a moving base.
+
+    X = X_b X_rel; with r = p - p_b: v = v_b + w_b x r, w = w_b;
+    a = a_b + alpha_b x r + w_b x (w_b x r), alpha = alpha_b.
+    """
+    Xb, tb, ab = base
+    X = Xb @ X_rel
+    r = X[:3, 3] - Xb[:3, 3]
+    w, alpha = tb[3:], ab[3:]
+    twist = np.concatenate([tb[:3] + np.cross(w, r), w])
+    accel = np.concatenate([ab[:3] + np.cross(alpha, r) + np.cross(w, np.cross(w, r)), alpha])
+    return X, twist, accel
+
+
+class WholeBodyController:
+    """Tracks base and gripper trajectories with a strict-priority QP over [vdot; lambda], torques by eq (5)."""
+
+    def __init__(self, robot: models.RobotParams | None = None, config: WbcConfig | None = None) -> None:
+        self.config = config or WbcConfig()
+        self.robot = RobotDescription.build(robot)
+        self.ws = Workspace.create(self.robot)
+        r, c = self.robot, self.config
+        stand = models.standing_qpos(r.params, arm=c.arm_posture)
+        self.tasks: dict[str, Task] = {
+            "floating_base": FloatingBaseDynamics(),
+            "contact": StanceContact(),
+            "friction_cone": FrictionCone(mu=c.mu),
+            "torque_limits": TorqueLimits(margin=c.torque_margin),
+            "joint_limits": JointLimits(),
+            "base": FramePose(r.base_frame, name="base", kp=c.base_kp, kd=c.base_kd, directions=(2, 3, 4, 5)),
+            "base_xy": FramePose(r.base_frame, name="base_xy", kp=c.base_kp, kd=c.base_kd, directions=(0, 1)),
+            "gripper": FramePose(r.gripper_frame, name="gripper", kp=c.gripper_kp, kd=c.gripper_kd),
+            "swing_feet": SwingFoot(),
+            "fingers": Posture(r.finger_dofs, stand[[d + 1 for d in r.finger_dofs]], name="fingers",
+                               kp=c.finger_kp, kd=c.finger_kd),
+            "posture": Posture(tuple(range(6, r.nv)), stand[7:], name="posture", kp=c.posture_kp,
+                               kd=c.posture_kd, weight=0.1),
+            "force_regularization": ForceRegularization(),
+        }
+        names = [n for level in c.priorities for n in level]
+        unknown = sorted(set(names) - set(self.tasks))
+        if unknown:
+            raise ValueError(f"unknown task(s) in the priority list: {', '.join(unknown)}")
+        if len(set(names)) != len(names):
+            raise ValueError("a task appears more than once in the priority list")
+        self.solver = hqp.HierarchicalQP()
+        self.base_trajectory = None
+        self.gripper_trajectory = None
+        self.gripper_in_base = True
+        self.base_hold = np.eye(4)
+        self.gripper_hold = np.eye(4)  # world pose, or relative to the base when gripper_in_base
+        self.stance = np.ones(4, dtype=bool)
+        self.last_x = np.zeros(r.nx)
+
+    # ---- targets ---------------------------------------------------------------------------------
+    def reset(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Hold the current base pose and the gripper's current pose relative to the base."""
+        q, v = models.to_pinocchio(None, qpos, qvel)
+        self.ws.update(q, v, self.stance)
+        Xb = self.ws.frame_pose(self.robot.base_frame)
+        Xg = self.ws.frame_pose(self.robot.gripper_frame)
+        self.base_hold = self._level(Xb)
+        self.gripper_hold = np.linalg.inv(self.base_hold) @ Xg
+        self.gripper_in_base = True
+        self.base_trajectory = self.gripper_trajectory = None
+        self.solver = hqp.HierarchicalQP()
+
+    @staticmethod
+    def _level(X: np.ndarray) -> np.ndarray:
+        """The pose with its roll and pitch removed (yaw kept): what 'hold the base' means."""
+        yaw = math.atan2(X[1, 0], X[0, 0])
+        out = np.eye(4)
+        out[:3, :3] = pin.utils.rpyToMatrix(0.0, 0.0, yaw)
+        out[:3, 3] = X[:3, 3]
+        return out
+
+    def set_targets(self, base=None, gripper=None, gripper_in_base: bool = True) -> None:
+        """Base and gripper trajectories (planner.Trajectory or None to hold).
+
+        With ``gripper_in_base`` and no gripper trajectory, the gripper keeps its pose relative to the base target;
+        a gripper trajectory with ``gripper_in_base`` is expressed in the base frame, otherwise in the world.
+        """
+        self.base_trajectory = base
+        self.gripper_trajectory = gripper
+        self.gripper_in_base = gripper_in_base
+
+    def set_gripper(self, width: float) -> None:
+        """Finger opening (distance between the finger pads, m), clamped to the finger travel."""
+        if not math.isfinite(width):
+            raise ValueError("gripper width must be finite")
+        lo, hi = models.figures.FINGER.lower, models.figures.FINGER.upper
+        q = min(max(lo + width / 2.0, lo), hi)
+        self.tasks["fingers"].reference = np.array([q, q])
+
+    def base_target(self, t: float):
+        """(X, twist, accel) of the base at time t."""
+        if self.base_trajectory is None:
+            return self.base_hold, np.zeros(6), np.zeros(6)
+        X, tw, acc = self.base_trajectory.sample(t)
+        return X, tw, acc
+
+    def gripper_target(self, t: float):
+        """(X, twist, accel) of the gripper in the world at time t."""
+        base = self.base_target(t)
+        if self.gripper_trajectory is None:
+            return compose_relative(base, self.gripper_hold) if self.gripper_in_base else (
+                self.gripper_hold, np.zeros(6), np.zeros(6))
+        X, tw, acc = self.gripper_trajectory.sample(t)
+        if self.gripper_in_base:
+            return compose_relative(base, X)  # trajectory given in the base frame, base treated as rigid carrier
+        return X, tw, acc
+
+    # ---- the control tick ------------------------------------------------------------------------
+    def levels(self) -> list[hqp.Level]:
+        """Stack the tasks of each priority into one HQP level."""
+        out = []
+        for names in self.config.priorities:
+            As, bs, Cs, ds = [], [], [], []
+            for name in names:
+                task = self.tasks[name]
+                rows = task.compute(self.ws)
+                if rows.A is not None:
+                    w = math.sqrt(task.weight)
+                    As.append(w * rows.A)
+                    bs.append(w * rows.b)
+                if rows.C is not None:
+                    Cs.append(rows.C)
+                    ds.append(rows.d)
+            out.append(hqp.Level(
+                A=np.vstack(As) if As else None, b=np.concatenate(bs) if bs else None,
+                C=np.vstack(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name="+".join(names)))
+        return out
+
+    def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray, stance=None) -> tuple[np.ndarray, WbcStatus]:
+        """Joint torques (actuator order, (nu,)) for the MuJoCo state (qpos, qvel) at time t."""
+        start = time.perf_counter()
+        status = WbcStatus()
+        if stance is not None:
+            self.stance = np.asarray(stance, dtype=bool)
+        q, v = models.to_pinocchio(None, qpos, qvel)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+            status.ok, status.message = False, "state contains NaN or inf"
+            return np.zeros(self.robot.nu), status
+        self.ws.update(q, v, self.stance, t)
+        base, grip = self.tasks["base"], self.tasks["gripper"]
+        Xb, tb, ab = self.base_target(t)
+        base.set_target(Xb, tb, ab)
+        self.tasks["base_xy"].set_target(Xb, tb, ab)
+        Xg, tg, ag = self.gripper_target(t)
+        grip.set_target(Xg, tg, ag)
+        levels = self.levels()
+        x, qp_status = self.solver.solve(levels)
+        status.solve_ms = qp_status.solve_ms
+        status.level_costs = list(qp_status.level_costs)
+        status.relaxed = [lv.name for lv, r in zip(levels, qp_status.relaxed) if r]
+        if not np.all(np.isfinite(x)):
+            status.ok, status.message = False, "QP returned a non-finite solution"
+            return np.zeros(self.robot.nu), status
+        self.last_x = x
+        T, t0 = actuated_rows(self.ws)
+        tau = T @ x + t0  # eq (5)
+        limit = self.robot.effort
+        if np.any(np.abs(tau) > limit * 1.001):
+            status.message = "torque clipped to the limits"
+        tau = np.clip(tau, -limit, limit)
+        status.ok = bool(qp_status.ok)
+        if not qp_status.ok and not status.message:
+            status.message = qp_status.message
+        status.vdot = x[:self.robot.nv]
+        status.forces = x[self.robot.nv:].reshape(-1, 3)
+        base_err = self.tasks["base"].last_error
+        xy_err = self.tasks["base_xy"].last_error
+        status.base_error = float(np.linalg.norm([xy_err[0], xy_err[1], base_err[2]]))
+        status.gripper_error = grip.error()
+        status.tick_ms = (time.perf_counter() - start) * 1e3
+        return tau, status
