@@ -1,0 +1,7 @@
+"""Cartesian planner: time scaling (eq 1), SE(3) interpolation (eqs 2-3), keypoint trajectories, door key poses."""
+
+from .se3 import interpolate, interpolate_rates
+from .timescaling import cubic, quintic
+from .trajectory import Trajectory
+
+__all__ = ["Trajectory", "interpolate", "interpolate_rates", "cubic", "quintic"]

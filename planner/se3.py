@@ -1,0 +1,168 @@
+"""SE(3) interpolation between two poses, eqs (2) and (3) of the paper, with analytic rates.
+
+Poses are 4x4 homogeneous matrices X = (R, p) in the world frame. Twists and accelerations are
+6-vectors [linear, angular] in the world frame: the velocity of the frame's origin p_dot and the
+angular velocity omega (R_dot = [omega]x R), then p_ddot and omega_dot.
+
+Given a path parameter s(t) with rates sdot, sddot:
+
+- ``"decoupled"`` (eq 2): p(s) = p0 + s (p1 - p0), R(s) = R0 exp(s w), w = log(R0^T R1).
+  p_dot = sdot (p1 - p0), omega = sdot R0 w; p_ddot = sddot (p1 - p0), omega_dot = sddot R0 w
+  (R(s) w = R0 w because exp(s w) w = w, so the world angular velocity keeps its direction).
+- ``"screw"`` (eq 3): X(s) = X0 exp(s V), V = log(X0^-1 X1) = [v; w] (body twist, constant).
+  p_dot = sdot R(s) v, omega = sdot R0 w;
+  p_ddot = sddot R(s) v + sdot^2 R(s) (w x v), omega_dot = sddot R0 w.
+
+All exp/log maps are Pinocchio's (exp3/log3/exp6/log6).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+MODES = ("decoupled", "screw")
+ROTATION_TOL = 1e-6
+
+
+def check_pose(X: np.ndarray, name: str = "pose") -> np.ndarray:
+    """Return X as a float (4, 4) array after checking it is a rigid transform.
+
+    Raises ValueError naming the problem: wrong shape, NaN/inf, bottom row not [0 0 0 1],
+    R not orthonormal (|R^T R - I| > 1e-6) or det R != 1.
+    """
+    X = np.asarray(X, dtype=float)
+    if X.shape != (4, 4):
+        raise ValueError(f"{name} must be a 4x4 homogeneous matrix, got shape {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"{name} contains NaN or infinity")
+    if not np.allclose(X[3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOL, rtol=0.0):
+        raise ValueError(f"{name} bottom row must be [0, 0, 0, 1], got {X[3].tolist()}")
+    R = X[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > ROTATION_TOL:
+        raise ValueError(f"{name} rotation is not orthonormal (max |R^T R - I| = {err:.3g})")
+    if np.linalg.det(R) < 0.0:
+        raise ValueError(f"{name} rotation has det -1 (a reflection, not a rotation)")
+    return X
+
+
+def check_mode(mode: str) -> str:
+    """Return mode if it is "decoupled" or "screw", else raise ValueError."""
+    if mode not in MODES:
+        raise ValueError(f"unknown interpolation mode {mode!r}; expected one of {list(MODES)}")
+    return mode
+
+
+def _as_s(s: float | np.ndarray, name: str = "s") -> tuple[np.ndarray, bool]:
+    a = np.asarray(s, dtype=float)
+    if a.ndim > 1:
+        raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or infinity")
+    return np.atleast_1d(a), a.ndim == 0
+
+
+def _exp3_stack(w: np.ndarray) -> np.ndarray:
+    """pin.exp3 of each row of w (N, 3) -> (N, 3, 3)."""
+    out = np.empty((len(w), 3, 3))
+    for i in range(len(w)):
+        out[i] = pin.exp3(w[i])
+    return out
+
+
+def _exp6_stack(V: np.ndarray) -> np.ndarray:
+    """pin.exp6 of each row of V (N, 6) = [v; w] -> (N, 4, 4)."""
+    out = np.empty((len(V), 4, 4))
+    for i in range(len(V)):
+        out[i] = pin.exp6(V[i]).homogeneous
+    return out
+
+
+class Segment:
+    """An interpolation between X0 and X1 in one mode; the logs are computed once.
+
+    ``evaluate(s, sdot, sddot)`` gives poses and world-frame [linear, angular] twists and accelerations
+    (formulas in the module docstring).
+    """
+
+    def __init__(self, X0: np.ndarray, X1: np.ndarray, mode: str = "decoupled") -> None:
+        self.X0 = check_pose(X0, "X0").copy()
+        self.X1 = check_pose(X1, "X1").copy()
+        self.mode = check_mode(mode)
+        R0 = self.X0[:3, :3]
+        if mode == "decoupled":
+            self.w = np.asarray(pin.log3(R0.T @ self.X1[:3, :3]), dtype=float)
+            self.dp = self.X1[:3, 3] - self.X0[:3, 3]
+        else:
+            rel = pin.SE3(self.X0).actInv(pin.SE3(self.X1))  # X0^-1 X1
+            V = pin.log6(rel)
+            self.v = np.asarray(V.linear, dtype=float).copy()
+            self.w = np.asarray(V.angular, dtype=float).copy()
+            self.V = np.concatenate([self.v, self.w])
+        self.omega_dir = R0 @ self.w  # world angular velocity per unit sdot
+
+    def poses(self, s: np.ndarray) -> np.ndarray:
+        """X(s) for a 1-D array s -> (N, 4, 4)."""
+        s = np.asarray(s, dtype=float)
+        n = len(s)
+        if self.mode == "decoupled":
+            X = np.zeros((n, 4, 4))
+            X[:, :3, :3] = self.X0[:3, :3] @ _exp3_stack(s[:, None] * self.w)
+            X[:, :3, 3] = self.X0[:3, 3] + s[:, None] * self.dp
+            X[:, 3, 3] = 1.0
+            return X
+        return self.X0 @ _exp6_stack(s[:, None] * self.V)
+
+    def evaluate(self, s: np.ndarray, sdot: np.ndarray, sddot: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X (N,4,4), twist (N,6), accel (N,6)) for 1-D arrays s, sdot, sddot."""
+        s = np.asarray(s, dtype=float)
+        sdot = np.asarray(sdot, dtype=float)
+        sddot = np.asarray(sddot, dtype=float)
+        X = self.poses(s)
+        twist = np.empty((len(s), 6))
+        accel = np.empty((len(s), 6))
+        twist[:, 3:] = sdot[:, None] * self.omega_dir
+        accel[:, 3:] = sddot[:, None] * self.omega_dir
+        if self.mode == "decoupled":
+            twist[:, :3] = sdot[:, None] * self.dp
+            accel[:, :3] = sddot[:, None] * self.dp
+        else:
+            R = X[:, :3, :3]
+            Rv = R @ self.v
+            Rwv = R @ np.cross(self.w, self.v)
+            twist[:, :3] = sdot[:, None] * Rv
+            accel[:, :3] = sddot[:, None] * Rv + (sdot * sdot)[:, None] * Rwv
+        return X, twist, accel
+
+
+def interpolate(X0: np.ndarray, X1: np.ndarray, s: float | np.ndarray, mode: str = "decoupled") -> np.ndarray:
+    """X(s) between X0 (s = 0) and X1 (s = 1): eq (2) for "decoupled", eq (3) for "screw".
+
+    Scalar s gives a (4, 4) pose, a 1-D array of s gives (N, 4, 4).
+    """
+    seg = Segment(X0, X1, mode)
+    sa, scalar = _as_s(s)
+    X = seg.poses(sa)
+    return X[0] if scalar else X
+
+
+def interpolate_rates(X0: np.ndarray, X1: np.ndarray, s: float | np.ndarray, sdot: float | np.ndarray,
+                      sddot: float | np.ndarray, mode: str = "decoupled"
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose, world twist [p_dot, omega] and acceleration [p_ddot, omega_dot] along eq (2)/(3).
+
+    s, sdot, sddot are the path parameter and its time derivatives (e.g. from
+    :func:`planner.timescaling.cubic`); scalars give ((4,4), (6,), (6,)), arrays give stacks.
+    """
+    seg = Segment(X0, X1, mode)
+    sa, scalar = _as_s(s)
+    sd, _ = _as_s(sdot, "sdot")
+    sdd, _ = _as_s(sddot, "sddot")
+    sd = np.broadcast_to(sd, sa.shape)
+    sdd = np.broadcast_to(sdd, sa.shape)
+    X, V, A = seg.evaluate(sa, sd, sdd)
+    if scalar:
+        return X[0], V[0], A[0]
+    return X, V, A

@@ -1,0 +1,79 @@
+"""Time scalings s(t) on [t0, t1], eq (1) of the paper, and a quintic.
+
+With T = t1 - t0 and tau = (t - t0) / T clamped to [0, 1]:
+
+- cubic (eq 1, zero end rates):            s = 3 tau^2 - 2 tau^3
+- quintic (zero end rates and accelerations): s = 10 tau^3 - 15 tau^4 + 6 tau^5
+
+Both return (s, sdot, sddot) with sdot = ds/dt = s'(tau) / T and sddot = s''(tau) / T^2.
+Outside [t0, t1] the scaling holds (s = 0 before, s = 1 after) with zero rates.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+ScalarOrArray = float | np.ndarray
+
+
+def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """Validate and return (tau clamped, mask of t inside [t0, t1], T, scalar?)."""
+    if not (math.isfinite(t0) and math.isfinite(t1)):
+        raise ValueError(f"time scaling bounds must be finite, got t0={t0!r}, t1={t1!r}")
+    if not t1 > t0:
+        raise ValueError(f"time scaling needs t1 > t0, got t0={t0!r}, t1={t1!r}")
+    ta = np.asarray(t, dtype=float)
+    if not np.all(np.isfinite(ta)):
+        raise ValueError("time scaling: t contains NaN or infinity")
+    T = float(t1 - t0)
+    tau = (ta - t0) / T
+    inside = (tau >= 0.0) & (tau <= 1.0)
+    return np.clip(tau, 0.0, 1.0), inside, T, ta.ndim == 0
+
+
+def _finish(s: np.ndarray, sd: np.ndarray, sdd: np.ndarray, inside: np.ndarray,
+            scalar: bool) -> tuple[ScalarOrArray, ScalarOrArray, ScalarOrArray]:
+    sd = np.where(inside, sd, 0.0)
+    sdd = np.where(inside, sdd, 0.0)
+    if scalar:
+        return float(s), float(sd), float(sdd)
+    return s, sd, sdd
+
+
+def cubic(t0: float, t1: float, t: ScalarOrArray) -> tuple[ScalarOrArray, ScalarOrArray, ScalarOrArray]:
+    """Eq (1): s = 3 tau^2 - 2 tau^3, s(t0) = 0, s(t1) = 1, sdot(t0) = sdot(t1) = 0.
+
+    Returns (s, ds/dt, d2s/dt2); floats for scalar t, arrays for array t.
+    """
+    tau, inside, T, scalar = _prepare(t0, t1, t)
+    s = tau * tau * (3.0 - 2.0 * tau)
+    sd = 6.0 * tau * (1.0 - tau) / T
+    sdd = (6.0 - 12.0 * tau) / (T * T)
+    return _finish(s, sd, sdd, inside, scalar)
+
+
+def quintic(t0: float, t1: float, t: ScalarOrArray) -> tuple[ScalarOrArray, ScalarOrArray, ScalarOrArray]:
+    """s = 10 tau^3 - 15 tau^4 + 6 tau^5: zero rate and acceleration at both ends.
+
+    Returns (s, ds/dt, d2s/dt2); floats for scalar t, arrays for array t.
+    """
+    tau, inside, T, scalar = _prepare(t0, t1, t)
+    tau2 = tau * tau
+    s = tau2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+    sd = 30.0 * tau2 * (1.0 - tau) ** 2 / T
+    sdd = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / (T * T)
+    return _finish(s, sd, sdd, inside, scalar)
+
+
+SCALINGS: dict[str, Callable[[float, float, ScalarOrArray], tuple]] = {"cubic": cubic, "quintic": quintic}
+
+
+def get_scaling(name: str) -> Callable[[float, float, ScalarOrArray], tuple]:
+    """The time scaling called ``name`` ("cubic" or "quintic"); ValueError for anything else."""
+    try:
+        return SCALINGS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown time scaling {name!r}; expected one of {sorted(SCALINGS)}") from None

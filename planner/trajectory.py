@@ -1,0 +1,334 @@
+"""Piecewise SE(3) trajectories through keypoints, with exact world-frame rates and live replanning.
+
+A trajectory has keypoints (t_k, X_k), k = 0..n-1, and one mode per segment [t_k, t_k+1]:
+
+- ``"decoupled"`` / ``"screw"``: eq (2) / eq (3) of the paper with a time scaling s(t) (``"cubic"``,
+  eq (1), or ``"quintic"``), so the pose stops (zero twist) at both keypoints of the segment;
+- ``"smooth"``: consecutive smooth segments form one run through their keypoints with continuous
+  velocity and acceleration: a C2 cubic spline on the position (scipy ``CubicSpline``) and a cubic
+  spline on SO(3) (scipy ``RotationSpline``: rotation vectors relative to each keypoint are cubics,
+  angular rate and acceleration continuous). Each run has prescribed end velocities: zero where it
+  meets a trajectory end or a stopping segment, the current velocity where a replan starts it.
+
+Twists are [p_dot, omega] and accelerations [p_ddot, omega_dot], both in the world frame.
+Before the first and after the last keypoint the trajectory holds the end pose with zero rates.
+
+Replanning (:meth:`Trajectory.replan`) samples the current pose X_c and twist V_c at t_now and
+starts the new trajectory at (t_now, X_c). When V_c != 0 its first segment is a cubic Hermite blend
+(position: cubic with p_dot(t_now) = V_c[:3]; orientation: cumulative cubic Bezier on SO(3),
+Kim, Kim & Shin 1995, with omega(t_now) = V_c[3:]), or the first smooth run starts with V_c.
+So neither pose nor velocity jump at t_now.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+from scipy.interpolate import CubicSpline
+from scipy.spatial.transform import Rotation, RotationSpline
+
+from .se3 import MODES as _SE3_MODES
+from .se3 import Segment, check_pose
+from .timescaling import SCALINGS, get_scaling
+
+MODES = (*_SE3_MODES, "smooth")
+_ZERO_TWIST_TOL = 1e-12
+
+
+class _Piece(Protocol):
+    t0: float
+    t1: float
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+class _InterpPiece:
+    """One decoupled/screw segment with a time scaling s(t) on [t0, t1]."""
+
+    def __init__(self, t0: float, t1: float, X0: np.ndarray, X1: np.ndarray, mode: str, scaling: str) -> None:
+        self.t0, self.t1 = float(t0), float(t1)
+        self.segment = Segment(X0, X1, mode)
+        self.scaling = get_scaling(scaling)
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s, sd, sdd = self.scaling(self.t0, self.t1, t)
+        return self.segment.evaluate(s, sd, sdd)
+
+
+class _ClampedRotationSpline(RotationSpline):
+    """scipy's RotationSpline with prescribed body angular rates at the first and last keypoint.
+
+    scipy fixes the end rates to the chord rates log(R0^T R1)/dt; its solver takes the end rates from
+    the first and last rows of its initial guess, which this subclass replaces. The result is checked.
+    """
+
+    def __init__(self, times: np.ndarray, rotations: Rotation, rate_start: np.ndarray, rate_end: np.ndarray) -> None:
+        self._rate_start = np.asarray(rate_start, dtype=float)
+        self._rate_end = np.asarray(rate_end, dtype=float)
+        super().__init__(times, rotations)
+        got0, got1 = self(times[0], 1), self(times[-1], 1)
+        scale = 1.0 + np.abs(self._rate_start).max() + np.abs(self._rate_end).max()
+        if not (np.allclose(got0, self._rate_start, atol=1e-9 * scale)
+                and np.allclose(got1, self._rate_end, atol=1e-9 * scale)):
+            raise RuntimeError("scipy RotationSpline ignored the end-rate conditions (changed internals?)")
+
+    def _solve_for_angular_rates(self, dt, angular_rates, rotvecs):  # type: ignore[override]
+        angular_rates = np.array(angular_rates, dtype=float)
+        angular_rates[0] = self._rate_start
+        angular_rates[-1] = self._rate_end
+        return super()._solve_for_angular_rates(dt, angular_rates, rotvecs)
+
+
+class _SO3Hermite:
+    """Cubic Hermite on SO(3) between (R0, w0) at t0 and (R1, w1) at t1 (w: body angular rates).
+
+    Cumulative cubic Bezier form: with h = t1 - t0, tau = (t - t0)/h, control rotations
+    q0 = R0, q1 = R0 exp(w0 h/3), q2 = R1 exp(-w1 h/3), q3 = R1 and a1 = w0 h/3, a2 = log(q1^T q2), a3 = w1 h/3:
+    R(tau) = R0 exp(a1 b1) exp(a2 b2) exp(a3 b3), b1 = 1-(1-tau)^3, b2 = 3tau^2-2tau^3, b3 = tau^3.
+    With P1 = R0, P2 = R0 E1, P3 = R0 E1 E2 and u_k = P_k a_k b_k': omega = sum u_k and
+    omega_dot = sum_k (sum_{j<k} u_j) x u_k + P_k a_k b_k'' (world frame).
+    """
+
+    def __init__(self, t0: float, t1: float, R0: np.ndarray, R1: np.ndarray, w0: np.ndarray, w1: np.ndarray) -> None:
+        self.t0, self.t1 = float(t0), float(t1)
+        h = self.t1 - self.t0
+        self.R0 = R0
+        self.a1 = np.asarray(w0, dtype=float) * h / 3.0
+        self.a3 = np.asarray(w1, dtype=float) * h / 3.0
+        q1 = R0 @ pin.exp3(self.a1)
+        q2 = R1 @ pin.exp3(-self.a3)
+        self.a2 = np.asarray(pin.log3(q1.T @ q2), dtype=float)
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h = self.t1 - self.t0
+        tau = np.clip((np.asarray(t, dtype=float) - self.t0) / h, 0.0, 1.0)
+        om = 1.0 - tau
+        b = (1.0 - om ** 3, tau * tau * (3.0 - 2.0 * tau), tau ** 3)
+        bd = (3.0 * om * om / h, 6.0 * tau * om / h, 3.0 * tau * tau / h)
+        bdd = (-6.0 * om / h ** 2, (6.0 - 12.0 * tau) / h ** 2, 6.0 * tau / h ** 2)
+        n = len(tau)
+        P = np.broadcast_to(self.R0, (n, 3, 3)).copy()
+        omega = np.zeros((n, 3))
+        alpha = np.zeros((n, 3))
+        for a, bk, bdk, bddk in zip((self.a1, self.a2, self.a3), b, bd, bdd):
+            Pa = P @ a  # (n, 3)
+            u = Pa * bdk[:, None]
+            alpha += np.cross(omega, u) + Pa * bddk[:, None]
+            omega += u
+            E = np.empty((n, 3, 3))
+            for i in range(n):
+                E[i] = pin.exp3(a * bk[i])
+            P = P @ E
+        return P, omega, alpha
+
+
+class _SplinePiece:
+    """A smooth run through keypoints (times, poses) with prescribed world twists at both ends."""
+
+    def __init__(self, times: np.ndarray, poses: np.ndarray, v_start: np.ndarray, v_end: np.ndarray) -> None:
+        self.t0, self.t1 = float(times[0]), float(times[-1])
+        self.pos = CubicSpline(times, poses[:, :3, 3], bc_type=((1, v_start[:3]), (1, v_end[:3])))
+        R = poses[:, :3, :3]
+        w0 = R[0].T @ v_start[3:]  # body rates at the ends
+        w1 = R[-1].T @ v_end[3:]
+        if len(times) == 2:
+            self.rot: _SO3Hermite | None = _SO3Hermite(times[0], times[1], R[0], R[1], w0, w1)
+            self.spline = None
+        else:
+            self.rot = None
+            self.spline = _ClampedRotationSpline(times, Rotation.from_matrix(R), w0, w1)
+
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = np.clip(np.asarray(t, dtype=float), self.t0, self.t1)
+        n = len(t)
+        X = np.zeros((n, 4, 4))
+        X[:, 3, 3] = 1.0
+        X[:, :3, 3] = self.pos(t)
+        twist = np.empty((n, 6))
+        accel = np.empty((n, 6))
+        twist[:, :3] = self.pos(t, 1)
+        accel[:, :3] = self.pos(t, 2)
+        if self.rot is not None:
+            R, omega, alpha = self.rot.evaluate(t)
+        else:
+            R = self.spline(t).as_matrix()
+            omega = np.einsum("nij,nj->ni", R, self.spline(t, 1))  # scipy's rates are body rates
+            alpha = np.einsum("nij,nj->ni", R, self.spline(t, 2))  # d/dt(R w_b) = R w_b_dot
+        X[:, :3, :3] = R
+        twist[:, 3:] = omega
+        accel[:, 3:] = alpha
+        return X, twist, accel
+
+
+def _check_times(times: Sequence[float] | np.ndarray, what: str = "times") -> np.ndarray:
+    t = np.asarray(times, dtype=float)
+    if t.ndim != 1:
+        raise ValueError(f"{what} must be a 1-D sequence, got shape {t.shape}")
+    if len(t) < 2:
+        raise ValueError(f"a trajectory needs at least two keypoints, got {len(t)}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{what} contain NaN or infinity")
+    dt = np.diff(t)
+    if np.any(dt <= 0.0):
+        k = int(np.argmax(dt <= 0.0))
+        raise ValueError(f"{what} must be strictly increasing: t[{k}]={t[k]!r} >= t[{k + 1}]={t[k + 1]!r}")
+    return t
+
+
+def _check_poses(poses: Sequence[np.ndarray] | np.ndarray, n: int) -> np.ndarray:
+    P = np.asarray(poses, dtype=float)
+    if P.ndim != 3 or P.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be a sequence of 4x4 matrices, got shape {P.shape}")
+    if len(P) != n:
+        raise ValueError(f"got {n} times but {len(P)} poses")
+    for k in range(n):
+        check_pose(P[k], f"pose {k}")
+    return P.copy()
+
+
+def _per_segment(value: str | Sequence[str], n_seg: int, allowed: Sequence[str], what: str) -> list[str]:
+    values = [value] * n_seg if isinstance(value, str) else list(value)
+    if len(values) != n_seg:
+        raise ValueError(f"{what} list must have one entry per segment ({n_seg}), got {len(values)}")
+    for v in values:
+        if v not in allowed:
+            raise ValueError(f"unknown {what} {v!r}; expected one of {list(allowed)}")
+    return values
+
+
+class Trajectory:
+    """A piecewise SE(3) trajectory through keypoints; see the module docstring for the maths.
+
+    Attributes: ``times`` (n,), ``poses`` (n, 4, 4), ``modes`` and ``scalings`` (one per segment),
+    ``t0``, ``t_end`` and ``duration``. Build with :meth:`from_keypoints`, :meth:`hold` or :meth:`replan`.
+    """
+
+    def __init__(self, times: np.ndarray, poses: np.ndarray, modes: list[str], scalings: list[str],
+                 v_start: np.ndarray | None = None) -> None:
+        """Internal: use :meth:`from_keypoints`. Inputs must already be validated."""
+        self.times = times
+        self.poses = poses
+        self.modes = modes
+        self.scalings = scalings
+        self.v_start = np.zeros(6) if v_start is None else np.asarray(v_start, dtype=float)
+        self._pieces: list[_Piece] = []
+        n_seg = len(times) - 1
+        moving = bool(np.abs(self.v_start).max() > _ZERO_TWIST_TOL)
+        i = 0
+        while i < n_seg:
+            v0 = self.v_start if i == 0 else np.zeros(6)
+            if modes[i] == "smooth":
+                j = i
+                while j + 1 < n_seg and modes[j + 1] == "smooth":
+                    j += 1
+                self._pieces.append(_SplinePiece(times[i:j + 2], poses[i:j + 2], v0, np.zeros(6)))
+                i = j + 1
+            elif i == 0 and moving:
+                self._pieces.append(_SplinePiece(times[:2], poses[:2], v0, np.zeros(6)))
+                i += 1
+            else:
+                self._pieces.append(_InterpPiece(times[i], times[i + 1], poses[i], poses[i + 1], modes[i], scalings[i]))
+                i += 1
+        self._starts = np.array([p.t0 for p in self._pieces])
+
+    @classmethod
+    def from_keypoints(cls, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
+                       mode: str | Sequence[str] = "decoupled",
+                       scaling: str | Sequence[str] = "cubic") -> "Trajectory":
+        """A trajectory through (times[k], poses[k]).
+
+        ``mode`` ("decoupled", "screw", "smooth") and ``scaling`` ("cubic", "quintic"; used by decoupled
+        and screw segments) are one value for every segment or a list with one per segment.
+        Raises ValueError for fewer than two keypoints, non-increasing or NaN times, a pose that is not
+        a rigid transform, or an unknown mode/scaling.
+        """
+        t = _check_times(times)
+        P = _check_poses(poses, len(t))
+        modes = _per_segment(mode, len(t) - 1, MODES, "mode")
+        scalings = _per_segment(scaling, len(t) - 1, tuple(SCALINGS), "scaling")
+        return cls(t, P, modes, scalings)
+
+    @classmethod
+    def hold(cls, pose: np.ndarray, t0: float = 0.0, duration: float = 1.0) -> "Trajectory":
+        """A trajectory that stays at ``pose`` (zero twist) for all t."""
+        X = check_pose(pose)
+        return cls.from_keypoints([t0, t0 + duration], [X, X])
+
+    @property
+    def t0(self) -> float:
+        """Time of the first keypoint."""
+        return float(self.times[0])
+
+    @property
+    def t_end(self) -> float:
+        """Time of the last keypoint."""
+        return float(self.times[-1])
+
+    @property
+    def duration(self) -> float:
+        """t_end - t0."""
+        return float(self.times[-1] - self.times[0])
+
+    def sample(self, t: float | Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X, twist, accel) at t: shapes (4,4), (6,), (6,) for scalar t, (N,4,4), (N,6), (N,6) for N times.
+
+        Outside [t0, t_end] the end pose is held with zero twist and acceleration.
+        """
+        ta = np.asarray(t, dtype=float)
+        if ta.ndim > 1:
+            raise ValueError(f"sample times must be a scalar or 1-D, got shape {ta.shape}")
+        if not np.all(np.isfinite(ta)):
+            raise ValueError("sample times contain NaN or infinity")
+        scalar = ta.ndim == 0
+        ta = np.atleast_1d(ta)
+        n = len(ta)
+        X = np.empty((n, 4, 4))
+        V = np.zeros((n, 6))
+        A = np.zeros((n, 6))
+        tc = np.clip(ta, self.times[0], self.times[-1])
+        idx = np.clip(np.searchsorted(self._starts, tc, side="right") - 1, 0, len(self._pieces) - 1)
+        for k in np.unique(idx):
+            sel = np.nonzero(idx == k)[0]
+            X[sel], V[sel], A[sel] = self._pieces[k].evaluate(tc[sel])
+        before = ta <= self.times[0]
+        after = ta >= self.times[-1]
+        X[before] = self.poses[0]
+        X[after] = self.poses[-1]
+        outside = (ta < self.times[0]) | (ta > self.times[-1])
+        V[outside] = 0.0
+        A[outside] = 0.0
+        if scalar:
+            return X[0], V[0], A[0]
+        return X, V, A
+
+    def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
+               mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> "Trajectory":
+        """A new trajectory that starts at this one's sampled pose and twist at ``t_now``.
+
+        ``times`` (absolute, all > t_now, increasing) and ``poses`` are the new keypoints; the new
+        trajectory's keypoints are [(t_now, X(t_now))] + new ones, so there is one segment per new
+        keypoint and ``mode``/``scaling`` lists have len(times) entries. If the current twist is
+        non-zero the first segment blends from it (see the module docstring), so pose and velocity
+        are continuous at t_now.
+        """
+        if not np.isfinite(t_now):
+            raise ValueError(f"t_now must be finite, got {t_now!r}")
+        new_t = np.atleast_1d(np.asarray(times, dtype=float))
+        if new_t.ndim != 1 or len(new_t) < 1:
+            raise ValueError("replan needs at least one new keypoint")
+        P_new = np.asarray(poses, dtype=float)
+        if P_new.ndim == 2:
+            P_new = P_new[None]
+        X, V, _ = self.sample(float(t_now))
+        t = _check_times(np.concatenate([[float(t_now)], new_t]), "replan times (t_now followed by the new times)")
+        P = _check_poses(np.concatenate([X[None], P_new]) if P_new.ndim == 3 else P_new, len(t))
+        modes = _per_segment(mode, len(t) - 1, MODES, "mode")
+        scalings = _per_segment(scaling, len(t) - 1, tuple(SCALINGS), "scaling")
+        return Trajectory(t, P, modes, scalings, v_start=V)
+
+    def __repr__(self) -> str:
+        return (f"Trajectory({len(self.times)} keypoints, t0={self.t0:g}, duration={self.duration:g}, "
+                f"modes={sorted(set(self.modes))})")
