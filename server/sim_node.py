@@ -40,7 +40,8 @@ from server import bus
 
 log = logging.getLogger("quadmanip.sim")
 
-GRIPPER_OPEN_WIDTH = 0.114  # m between the fingers: 2 x the finger travel's upper end (0.057)
+_FINGER = models.figures.FINGER  # finger travel from the centre line (lower, upper)
+GRIPPER_OPEN_WIDTH = 2.0 * (_FINGER.upper - _FINGER.lower)  # m: the finger pads' opening, fully open
 GRIPPER_CLOSED_WIDTH = 0.0  # m: close until the fingers stop (on the object or at their lower end)
 FULLSTATE_PERIOD = 0.1  # s of sim time between two published full states
 DAMPING_KD = 2.0  # N m s/rad of the damping mode on every robot joint
@@ -66,6 +67,27 @@ def _homogeneous(pos: np.ndarray, R: np.ndarray) -> np.ndarray:
     return X
 
 
+def _level(X: np.ndarray) -> np.ndarray:
+    """The pose with roll and pitch removed: R = Rz(yaw), yaw = atan2(R[1,0], R[0,0]); position kept."""
+    yaw = math.atan2(X[1, 0], X[0, 0])
+    out = np.eye(4)
+    out[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    out[:3, 3] = X[:3, 3]
+    return out
+
+
+class HoldTrajectory:
+    """A constant pose: ``sample(t) = (X, 0, 0)`` for every t (what holding a pose means to the controller)."""
+
+    def __init__(self, X: np.ndarray) -> None:
+        self.X = np.array(X, dtype=float)
+        self.duration = 0.0
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X, zero twist, zero acceleration)."""
+        return self.X.copy(), np.zeros(6), np.zeros(6)
+
+
 class JointHoldController:
     """A joint-space PD hold, ``tau = kp (q_ref - q) - kd qdot`` on the 19 robot joints, with ``q_ref`` the
     posture at :meth:`reset`. It ignores Cartesian targets. For tests of the runtime and as a diagnostic
@@ -87,7 +109,7 @@ class JointHoldController:
         self.targets = (base, gripper, gripper_in_base)
 
     def set_gripper(self, width: float) -> None:
-        """Finger reference = width / 2 each."""
+        """Finger reference = lower end of the travel + width / 2 each."""
         self.width = width
 
     def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray) -> tuple[np.ndarray, Any]:
@@ -95,7 +117,7 @@ class JointHoldController:
         q = qpos[7:7 + models.NU]
         v = qvel[6:6 + models.NU]
         ref = self.q_ref.copy()
-        ref[-2:] = np.clip(self.width / 2.0, 0.021, 0.057)
+        ref[-2:] = np.clip(_FINGER.lower + self.width / 2.0, _FINGER.lower, _FINGER.upper)
         tau = self.kp * (ref - q) - self.kd * v
         return tau, _SimpleStatus()
 
@@ -205,6 +227,7 @@ class Simulation:
         self.tau = np.zeros(models.NU)
         self.base_traj: Any = None
         self.gripper_traj: Any = None
+        self.gripper_in_base = True
         self.plan: bus.Plan | None = None
         self.plan_id = 0
         self.plan_end = 0.0
@@ -214,7 +237,9 @@ class Simulation:
         self.estop_tick: int | None = None
         self.command_log: list[tuple[int, str, bytes]] = []
         self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
-        self.controller.set_targets(None, None, True)
+        self._hold_here()
+        self.plan_changed = True
+        self._set_controller_targets()
         self.controller.set_gripper(self.gripper_width)
 
     @property
@@ -254,12 +279,19 @@ class Simulation:
         """Measured 4x4 pose of the ``gripper`` site."""
         return _homogeneous(self.data.site_xpos[self._grip_site], self.data.site_xmat[self._grip_site])
 
-    def _reference(self, traj: Any, measured: np.ndarray) -> np.ndarray:
-        """The reference pose of ``traj`` now (no jump when replanning), else the measured pose."""
-        if traj is None:
-            return measured
+    def _reference(self, which: str) -> np.ndarray:
+        """The controller's reference pose of ``which`` (``base``/``gripper``, world frame) now, so that a
+        replan starts where the reference is (no jump); the measured pose if the controller cannot say."""
+        measured = self.base_matrix() if which == "base" else self.gripper_matrix()
+        fn = getattr(self.controller, f"{which}_target", None)
+        traj = self.base_traj if which == "base" else self.gripper_traj
         try:
-            X, _, _ = traj.sample(self.t)
+            if fn is not None:
+                X = fn(self.t)[0]
+            elif traj is not None and not (which == "gripper" and self.gripper_in_base):
+                X = traj.sample(self.t)[0]
+            else:
+                return measured
             X = np.asarray(X, dtype=float)
             if X.shape == (4, 4) and np.all(np.isfinite(X)):
                 return X
@@ -373,30 +405,34 @@ class Simulation:
                 self.event("info", "e-stop cleared", "holding the current pose")
 
     def _hold_here(self) -> None:
-        """Replace the plan by a hold of the current measured base and gripper poses."""
-        self.base_traj = self._hold_traj(self.base_matrix())
-        self.gripper_traj = None
+        """Replace the plan by a hold of the current measured base pose, the gripper fixed relative to it."""
+        Xb = _level(self.base_matrix())
+        self.base_traj = HoldTrajectory(Xb)
+        self.gripper_traj = HoldTrajectory(np.linalg.inv(Xb) @ self.gripper_matrix())
+        self.gripper_in_base = True
         self.plan = None
         self.plan_end = self.t
         self.plan_changed = True
         self.holding = False
 
-    def _hold_traj(self, X: np.ndarray) -> Any:
-        from planner import Trajectory
-
-        return Trajectory.from_keypoints([self.t, self.t + 1e-3], [X, X.copy()], mode="decoupled")
+    def _hold_relative(self) -> HoldTrajectory:
+        """The gripper's reference pose now, relative to the base's reference: held in the base frame."""
+        return HoldTrajectory(np.linalg.inv(self._reference("base")) @ self._reference("gripper"))
 
     def _set_controller_targets(self) -> None:
-        self.controller.set_targets(self.base_traj, self.gripper_traj, self.gripper_traj is None)
+        self.controller.set_targets(self.base_traj, self.gripper_traj, self.gripper_in_base)
 
-    def _build(self, old: Any, measured: np.ndarray, t0: float, kps: list[bus.Keypoint], cmd: bus.KeypointsCmd) -> Any:
-        """Trajectory from the current reference (``old`` sampled now, else ``measured``) through ``kps``.
+    def _build(self, which: str, t0: float, kps: list[bus.Keypoint], cmd: bus.KeypointsCmd) -> Any:
+        """Trajectory from the current reference pose of ``which`` through ``kps`` (world poses).
 
-        With a segment before ``t0`` (``start`` later than now) the pose is held until ``t0``.
+        With ``start`` later than now the pose is held until ``t0``. An active planner trajectory is replanned
+        (``Trajectory.replan``, which keeps the reference's velocity continuous); otherwise a new one starts
+        at rest from the reference pose.
         """
         from planner import Trajectory
 
-        X_now = self._reference(old, measured)
+        old = self.base_traj if which == "base" else (None if self.gripper_in_base else self.gripper_traj)
+        X_now = self._reference(which)
         times = [self.t]
         poses = [X_now]
         modes = []
@@ -413,29 +449,26 @@ class Simulation:
             scalings.append(k.scaling or cmd.scaling)
         mode: Any = modes[0] if len(set(modes)) == 1 else modes
         scaling: Any = scalings[0] if len(set(scalings)) == 1 else scalings
-        if old is not None and hasattr(old, "replan"):
-            try:
-                return old.replan(self.t, times[1:], poses[1:], mode=mode, scaling=scaling)
-            except TypeError:
-                pass
+        if old is not None and hasattr(old, "replan") and self.t < getattr(old, "t_end", self.plan_end):
+            return old.replan(self.t, times[1:], poses[1:], mode=mode, scaling=scaling)
         return Trajectory.from_keypoints(times, poses, mode=mode, scaling=scaling)
 
     def _apply_keypoints(self, cmd: bus.KeypointsCmd) -> None:
         t0 = self.t if cmd.start == "now" else max(float(cmd.start), self.t)
         try:
             if cmd.base:
-                base = self._build(self.base_traj, self.base_matrix(), t0, cmd.base, cmd)
+                base = self._build("base", t0, cmd.base, cmd)
             else:
-                base = self._hold_traj(self._reference(self.base_traj, self.base_matrix()))
-            gripper = None
+                base = HoldTrajectory(self._reference("base"))
             if cmd.gripper:
-                measured = self.gripper_matrix()
-                gripper = self._build(self.gripper_traj, measured, t0, cmd.gripper, cmd)
+                gripper, in_base = self._build("gripper", t0, cmd.gripper, cmd), False
+            else:
+                gripper, in_base = self._hold_relative(), True
         except bus.CommandError:
             raise
-        except (ValueError, ArithmeticError) as e:
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
             raise bus.CommandError(f"the planner refused the keypoints: {e}") from None
-        self.base_traj, self.gripper_traj = base, gripper
+        self.base_traj, self.gripper_traj, self.gripper_in_base = base, gripper, in_base
         self._set_controller_targets()
         self.holding = False
         ends = [t0 + cmd.base[-1].t if cmd.base else t0, t0 + cmd.gripper[-1].t if cmd.gripper else t0]
@@ -452,17 +485,15 @@ class Simulation:
         times = list(np.linspace(self.t, t_end, samples))
         base_path, grip_path = [], []
         for t in times:
-            if self.base_traj is not None:
-                X, _, _ = self.base_traj.sample(t)
-                base_path.append(bus.pose_from_matrix(X))
-            if self.gripper_traj is not None:
-                X, _, _ = self.gripper_traj.sample(t)
-                grip_path.append(bus.pose_from_matrix(X))
+            Xb = self.base_traj.sample(t)[0]
+            base_path.append(bus.pose_from_matrix(Xb))
+            Xg = self.gripper_traj.sample(t)[0]
+            grip_path.append(bus.pose_from_matrix(Xb @ Xg if self.gripper_in_base else Xg))
         shift = lambda ks: [bus.Keypoint(t=t0 + k.t, position=k.position, quaternion=k.quaternion,
                                          mode=k.mode, scaling=k.scaling) for k in ks]
         return bus.Plan(id=self.plan_id, t0=t0, duration=t_end - self.t, mode=cmd.mode, base=shift(cmd.base),
                         gripper=shift(cmd.gripper), times=[float(t) for t in times], base_path=base_path,
-                        gripper_path=grip_path, gripper_in_base=self.gripper_traj is None, source_id=cmd.id)
+                        gripper_path=grip_path, gripper_in_base=self.gripper_in_base, source_id=cmd.id)
 
     def plan_message(self) -> bus.Plan | None:
         """The active plan (keypoints at absolute sim times, sampled paths), or None."""
@@ -474,11 +505,9 @@ class Simulation:
         if not self.hold_on_operator_loss or self.mode != "track":
             self.event("warning", "operator lost", f"{who}; nothing executing" if self.mode != "track" else who)
             return False
-        base = self._hold_traj(self._reference(self.base_traj, self.base_matrix()))
-        grip = None
-        if self.gripper_traj is not None:
-            grip = self._hold_traj(self._reference(self.gripper_traj, self.gripper_matrix()))
-        self.base_traj, self.gripper_traj = base, grip
+        self.base_traj = HoldTrajectory(self._reference("base"))
+        self.gripper_traj = self._hold_relative()
+        self.gripper_in_base = True
         self._set_controller_targets()
         self.holding = True
         self.plan = None
@@ -520,7 +549,7 @@ class Simulation:
                 return
         else:
             self.failed_ticks = 0
-        if getattr(status, "solve_ms", 0.0) > 1000.0 * self.control_dt:
+        if float(getattr(status, "tick_ms", 0.0) or getattr(status, "solve_ms", 0.0)) > 1000.0 * self.control_dt:
             self.missed_deadlines += 1
         self.tau = tau
 
@@ -582,7 +611,7 @@ class Simulation:
             gripper=_pose(d.site_xpos[self._grip_site], d.site_xmat[self._grip_site]),
             door_angle=door_angle, handle_angle=handle_angle,
             q=d.qpos.tolist(), v=d.qvel.tolist(), mode=self.mode, estop=self.estop,
-            gripper_width=float(2.0 * d.qpos[7 + models.NU - 2:7 + models.NU].mean()),
+            gripper_width=float(2.0 * (d.qpos[7 + models.NU - 2:7 + models.NU].mean() - _FINGER.lower)),
             gripper_force=grip, foot_forces=feet,
             body_poses=np.hstack([d.xpos, d.xquat]).ravel().tolist(),
             base_error=float(getattr(st, "base_error", 0.0) or 0.0),
