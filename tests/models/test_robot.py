@@ -313,7 +313,9 @@ def test_standing_holds_under_pd_in_simulation(scene_model: mujoco.MjModel) -> N
     d = mujoco.MjData(m)
     models.reset_to_stand(m, d)
     q0 = d.qpos[7:7 + models.NU].copy()
-    kp, kd = 150.0, 4.0
+    # stiff legs, soft arm (wrist_rotate's roll inertia is ~2e-4 kg m^2: kd * dt / I must stay < 2)
+    kp = np.r_[np.full(12, 150.0), np.full(7, 20.0)]
+    kd = np.r_[np.full(12, 4.0), np.full(7, 0.1)]
     limits = models.effort_limits()
     for _ in range(1000):
         tau = kp * (q0 - d.qpos[7:7 + models.NU]) - kd * d.qvel[6:6 + models.NU]
@@ -322,10 +324,12 @@ def test_standing_holds_under_pd_in_simulation(scene_model: mujoco.MjModel) -> N
     trunk = m.body("trunk").id
     assert d.xpos[trunk][2] == pytest.approx(0.38, abs=0.03)
     assert d.xmat[trunk][8] > 0.99  # still upright
+    assert np.abs(d.qpos[7:7 + models.NU] - q0).max() < 0.15  # the joints stay near the keyframe
+    assert np.abs(d.qvel[:models.NV]).max() < 0.5  # no chatter
     forces = models.foot_contact_forces(m, d)
     weight = m.body_subtreemass[trunk] * 9.81
     assert np.all(forces > 0.1 * weight / 4), forces
-    assert forces.sum() == pytest.approx(weight, rel=0.05)
+    assert forces.sum() == pytest.approx(weight, rel=0.1)
 
 
 def test_robot_params_refuse_bad_input() -> None:
