@@ -66,41 +66,16 @@ CHUNK_SIZE = 256 * 1024  # bytes of uncompressed records per chunk
 FLUSH_INTERVAL = 0.5  # s of wall time: the longest a message waits before its chunk reaches the file
 FULLSTATE_PERIOD = 0.1  # s of sim time between two full states
 FORMAT = "quadmanip-mcap/1"
-STATE_SPEC = "mjSTATE_INTEGRATION"
+STATE_SPEC = bus.STATE_SPEC
 WORLD_FRAME = "world"
 
 # ----------------------------------------------------------------------------------------------------------------
-# Messages this module adds to the bus (to be moved into server/bus.py by its owner)
+# Playback messages (to be moved into server/bus.py by its owner)
 # ----------------------------------------------------------------------------------------------------------------
 
 
-class FullState(msgspec.Struct):
-    """``quadmanip/{r}/fullstate``: the full MuJoCo state ``mj_getState(model, data, state, spec)`` at sim time
-    ``t``, with ``spec`` = ``mjSTATE_INTEGRATION`` (time, qpos, qvel, act, warm start, ctrl, applied forces,
-    equality activations, mocap, user data, plugin state). ``mj_setState`` of these numbers, then the same
-    inputs, reproduces the simulation bit for bit. Floats are written in their shortest round-trip form."""
-
-    t: float
-    state: list[float]
-    spec: str = STATE_SPEC
-    reason: str = "periodic"  # "periodic" | "initial" | "reset" | "restore"
-
-
-class AppliedCmd(msgspec.Struct):
-    """``quadmanip/{r}/applied``: a command as the simulation applied it.
-
-    ``kind`` is the ``cmd/{kind}`` it came from (keypoints, gripper, sim, estop); ``cmd`` the JSON of the
-    typed command object passed to ``Simulation.apply`` (``bus.encode`` of it, after validation); ``t`` the
-    sim time at which it was applied (before the physics step that starts at ``t``); ``seq`` counts applied
-    commands from 0; ``accepted`` is False for a command the simulation refused (then ``detail`` says why).
-    """
-
-    t: float
-    kind: str
-    cmd: msgspec.Raw
-    seq: int = 0
-    accepted: bool = True
-    detail: str = ""
+FullState = bus.FullState  # ``quadmanip/{r}/fullstate`` (defined in server.bus)
+AppliedCmd = bus.AppliedCmd  # ``quadmanip/{r}/applied`` (defined in server.bus)
 
 
 class PlaybackCmd(msgspec.Struct, forbid_unknown_fields=True):
@@ -716,93 +691,167 @@ def install_sigterm_as_interrupt() -> None:
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def full_state_of(sim: Any, reason: str = "periodic") -> FullState:
-    """The :class:`FullState` of a ``Simulation`` (``sim.get_full_state()``, ``sim.t``)."""
-    return FullState(t=float(sim_time(sim)), state=[float(x) for x in sim.get_full_state()], reason=reason)
-
-
 def sim_time(sim: Any) -> float:
-    """A Simulation's sim time (``sim.t``, else ``sim.time``, else ``sim.data.time``)."""
-    for name in ("t", "time"):
-        v = getattr(sim, name, None)
-        if isinstance(v, (int, float)):
-            return float(v)
+    """A Simulation's sim time (``sim.t``, else ``sim.data.time``)."""
+    v = getattr(sim, "t", None)
+    if isinstance(v, (int, float)):
+        return float(v)
     return float(sim.data.time)
+
+
+def simulation_metadata(sim: Any) -> dict[str, Any]:
+    """What it takes to rebuild a ``server.sim_node.Simulation`` like ``sim`` (the ``simulation`` entry of the
+    ``quadmanip`` metadata record): door and robot parameters, rates, robot name, safety settings and the
+    controller's class."""
+    import dataclasses
+
+    def params(p: Any) -> dict[str, Any]:
+        return {f.name: getattr(p, f.name) for f in dataclasses.fields(p)} if dataclasses.is_dataclass(p) else {}
+
+    ctrl = type(getattr(sim, "controller", None))
+    return {
+        "door": params(getattr(sim, "door", None)),
+        "robot": params(getattr(sim, "robot", None)),
+        "robot_name": getattr(sim, "robot_name", bus.DEFAULT_ROBOT),
+        "physics_hz": float(getattr(sim, "physics_hz", 1000.0)),
+        "control_every": int(getattr(sim, "control_every", 2)),
+        "max_failed_ticks": int(getattr(sim, "max_failed_ticks", 3)),
+        "hold_on_operator_loss": bool(getattr(sim, "hold_on_operator_loss", True)),
+        "controller": f"{ctrl.__module__}:{ctrl.__qualname__}",
+        "state_size": int(len(sim.get_full_state())),
+    }
+
+
+def start_embedded(session: Any, robot: str, path: str | os.PathLike, sim: Any = None,
+                   metadata: dict[str, Any] | None = None) -> Recorder:
+    """A started :class:`Recorder` for a node's ``--record FILE`` (``run``, ``sim``, ``mission``). With the
+    node's ``sim``, the file carries the simulation's parameters, its model and its current full state
+    (as ``initial_state``), so that ``quadmanip play FILE --verify`` can rebuild and re-run it."""
+    meta = dict(metadata or {})
+    initial = model = None
+    if sim is not None:
+        meta.setdefault("simulation", simulation_metadata(sim))
+        model = sim.describe() if hasattr(sim, "describe") else None
+    return Recorder(session, robot, path, meta, initial_state=initial, model=model).start()
 
 
 class SimulationRecorder:
     """Record a ``Simulation`` directly, without a bus: wrap it, then drive the wrapper instead of the sim.
 
-    ``rec = SimulationRecorder(sim, "run.mcap", metadata={...}); rec.start()``, then ``rec.apply(cmd)`` and
-    ``rec.step()`` (every other attribute is the simulation's), ``rec.close()`` at the end. It writes the model
-    description, the initial full state, every applied command (``applied`` and its ``cmd/{kind}`` channel),
-    the state at ``state_hz`` of sim time, the full state every ``fullstate_period`` and after a reset, and
-    whatever :meth:`publish` is given (plans, events). The file is the same as a bus recording's.
+    ``rec = SimulationRecorder(sim, "run.mcap", metadata={"seeds": [...]}).start()``, then ``rec.apply(cmd)``
+    and ``rec.step(n)`` (every other attribute is the simulation's), ``rec.close()`` at the end. It writes what
+    a sim node publishes, in the order in which it happens: the model description, the initial full state,
+    every applied command (``applied``, with its sim time, and its ``cmd/{kind}``), the state at ``state_hz``
+    of sim time, the full state every ``fullstate_period`` and after a reset, the plan when it changes and
+    the events. The file is the same as a bus recording's.
     """
 
-    def __init__(self, sim: Any, path: str | os.PathLike, robot: str = bus.DEFAULT_ROBOT,
+    def __init__(self, sim: Any, path: str | os.PathLike, robot: str | None = None,
                  metadata: dict[str, Any] | None = None, *, state_hz: float = 100.0,
                  fullstate_period: float = FULLSTATE_PERIOD, **sink_options: Any) -> None:
         if not (state_hz > 0 and fullstate_period > 0):
             raise ValueError(f"state_hz ({state_hz}) and fullstate_period ({fullstate_period}) must be positive")
         self.sim = sim
-        self.robot = robot
-        self._state_dt = 1.0 / state_hz
-        self._fs_dt = fullstate_period
-        model = sim.model_description() if hasattr(sim, "model_description") else None
-        self.sink = McapSink(path, robot, metadata, model=model, **sink_options)
-        self._seq = 0
+        self.robot = robot or getattr(sim, "robot_name", bus.DEFAULT_ROBOT)
+        self._state_every = max(1, int(round(getattr(sim, "physics_hz", 1000.0) / state_hz)))
+        self._fs_every = max(1, int(round(getattr(sim, "physics_hz", 1000.0) * fullstate_period)))
+        meta = dict(metadata or {})
+        meta.setdefault("simulation", simulation_metadata(sim))
+        meta.setdefault("recorded_by", "SimulationRecorder")
+        model = sim.describe() if hasattr(sim, "describe") else None
+        fs = self._full_state("initial")
+        self.sink = McapSink(path, self.robot, meta, model=model, initial_state=fs, **sink_options)
+        self._initial = fs
+
+    def _full_state(self, reason: str) -> FullState:
+        return FullState(t=sim_time(self.sim), state=[float(x) for x in self.sim.get_full_state()], reason=reason)
 
     def start(self) -> "SimulationRecorder":
         """Open the file; write the initial full state and state."""
         self.sink.start()
-        fs = full_state_of(self.sim, "initial")
-        self.sink.put_message("fullstate", fs, sim_t=fs.t)
+        self.sink.put_message("fullstate", self._initial, sim_t=self._initial.t)
+        self._since_state = 0
+        self._since_fs = 0
         self._write_state()
-        self._next_state = sim_time(self.sim) + self._state_dt
-        self._next_fs = sim_time(self.sim) + self._fs_dt
+        self._drain()
         return self
 
     def _write_state(self) -> None:
         st = self.sim.state()
         self.sink.put_message("state", st, sim_t=float(st.t))
 
+    def _drain(self) -> None:
+        """Record the simulation's queued applied commands, events and a changed plan."""
+        sim = self.sim
+        if hasattr(sim, "pop_applied"):
+            for a in sim.pop_applied():
+                self.sink.put_message("applied", a, sim_t=a.t)
+        if hasattr(sim, "pop_events"):
+            for ev in sim.pop_events():
+                self.sink.put_message("events", ev, sim_t=ev.t)
+        if getattr(sim, "plan_changed", False):
+            sim.plan_changed = False
+            plan = getattr(sim, "plan", None)
+            if plan is not None:
+                self.sink.put_message("plan", plan, sim_t=sim_time(sim))
+
     def apply(self, cmd: Any) -> Any:
-        """``sim.apply(cmd)``, recorded with the sim time of application; a refusal (ValueError) is recorded as
-        not accepted and re-raised."""
+        """``sim.apply(cmd)`` at the current sim time, recorded (``cmd/{kind}`` and ``applied``); a refusal is
+        recorded as not accepted and re-raised. A reset is followed by a ``reset`` full state and state."""
         t = sim_time(self.sim)
         kind = bus.command_kind(cmd)
-        raw = bus.encode(cmd)
-        self.sink.put(key(self.robot, f"cmd/{kind}"), raw, sim_t=t)
-        seq, self._seq = self._seq, self._seq + 1
+        self.sink.put(key(self.robot, f"cmd/{kind}"), bus.encode(cmd), sim_t=t)
         try:
-            out = self.sim.apply(cmd)
-        except ValueError as e:
-            self.sink.put_message("applied", AppliedCmd(t, kind, msgspec.Raw(raw), seq, False, str(e)), sim_t=t)
-            raise
-        self.sink.put_message("applied", AppliedCmd(t, kind, msgspec.Raw(raw), seq), sim_t=t)
-        if kind == "sim" and getattr(cmd, "action", "") == "reset":
-            fs = full_state_of(self.sim, "reset")
-            self.sink.put_message("fullstate", fs, sim_t=fs.t)
-            self._next_state = fs.t
-            self._next_fs = fs.t + self._fs_dt
-        return out
+            return self.sim.apply(cmd)
+        finally:
+            self._drain()
+            if kind == "sim" and getattr(cmd, "action", "") == "reset":
+                fs = self._full_state("reset")
+                self.sink.put_message("fullstate", fs, sim_t=fs.t)
+                self._since_state = self._since_fs = 0
+                self._write_state()
 
-    def step(self, *args: Any, **kwargs: Any) -> Any:
-        """``sim.step()``, then the state and the full state when they are due."""
-        out = self.sim.step(*args, **kwargs)
-        t = sim_time(self.sim)
-        if t >= self._next_state - 1e-9:
-            self._write_state()
-            self._next_state += self._state_dt * max(1, math.floor((t - self._next_state) / self._state_dt + 1e-9) + 1)
-        if t >= self._next_fs - 1e-9:
-            fs = full_state_of(self.sim)
+    def submit(self, kind: str, payload: bytes | str) -> bool:
+        """``sim.submit(kind, payload)`` (raw bytes, as from the bus), recorded like :meth:`apply`."""
+        self.sink.put(key(self.robot, f"cmd/{kind}"), payload.encode() if isinstance(payload, str) else payload,
+                      sim_t=sim_time(self.sim))
+        reset = False
+        try:
+            reset = kind == "sim" and bus.parse_command("sim", payload).action == "reset"
+        except ValueError:
+            pass
+        ok = self.sim.submit(kind, payload)
+        self._drain()
+        if ok and reset:
+            fs = self._full_state("reset")
             self.sink.put_message("fullstate", fs, sim_t=fs.t)
-            self._next_fs += self._fs_dt * max(1, math.floor((t - self._next_fs) / self._fs_dt + 1e-9) + 1)
-        return out
+            self._since_state = self._since_fs = 0
+            self._write_state()
+        return ok
+
+    def step(self, n: int = 1) -> None:
+        """``n`` physics steps, one at a time, recording the state every ``1/state_hz`` and the full state
+        every ``fullstate_period`` of sim time (counted in physics steps, so exactly on the step)."""
+        for _ in range(n):
+            self.sim.step(1)
+            self._since_state += 1
+            self._since_fs += 1
+            if self._since_state >= self._state_every:
+                self._since_state = 0
+                self._write_state()
+            if self._since_fs >= self._fs_every:
+                self._since_fs = 0
+                fs = self._full_state("periodic")
+                self.sink.put_message("fullstate", fs, sim_t=fs.t)
+            self._drain()
+
+    def run_until(self, t: float) -> None:
+        """Step until the sim time reaches ``t``."""
+        while sim_time(self.sim) < t:
+            self.step(1)
 
     def publish(self, suffix: str, msg: Any) -> None:
-        """Record any other message (``plan``, ``events``) at the current sim time."""
+        """Record any other message (e.g. mission ``events``) at the current sim time."""
         self.sink.put_message(suffix, msg, sim_t=sim_time(self.sim))
 
     def close(self) -> None:
@@ -833,6 +882,7 @@ class RecordedMessage:
     sim_t: float
     data: bytes
     schema: str = ""
+    sequence: int = 0
 
 
 @dataclass
@@ -879,7 +929,8 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
                     if ch is None:
                         raise ValueError(f"message on unknown channel {rec.channel_id}")
                     sname = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
-                    out.messages.append(RecordedMessage(ch.topic, rec.log_time, rec.publish_time / 1e9, rec.data, sname))
+                    out.messages.append(RecordedMessage(ch.topic, rec.log_time, rec.publish_time / 1e9, rec.data, sname,
+                                                        rec.sequence))
                 elif isinstance(rec, Schema):
                     schemas[rec.id] = rec
                     out.schemas[rec.name] = (rec.encoding, rec.data)
