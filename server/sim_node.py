@@ -319,7 +319,8 @@ class Simulation:
     def refuse(self, kind: str, reason: str, cmd: Any = None) -> None:
         """Count a refusal, queue its error event (naming the problem) and its ``applied`` record."""
         self.refused += 1
-        self.event("error", f"refused {kind} command", reason)
+        cid = getattr(cmd, "id", "")
+        self.event("error", f"refused {kind} command", reason + (f" [id {cid}]" if cid else ""))
         self.log_applied(kind, cmd, accepted=False, detail=reason)
 
     def submit(self, kind: str, payload: bytes | str) -> bool:
@@ -478,7 +479,7 @@ class Simulation:
         self.plan_changed = True
         self.event("info", "plan accepted",
                    f"plan {self.plan_id}: {len(cmd.base)} base, {len(cmd.gripper)} gripper keypoints, "
-                   f"{cmd.mode}, {self.plan_end - self.t:.2f} s")
+                   f"{cmd.mode}, {self.plan_end - self.t:.2f} s" + (f" [id {cmd.id}]" if cmd.id else ""))
 
     def _plan_message(self, cmd: bus.KeypointsCmd, t0: float, samples: int = 60) -> bus.Plan:
         t_end = max(self.plan_end, self.t + 1e-3)

@@ -1,0 +1,652 @@
+"""Headless scripted missions: ``quadmanip mission NAME|FILE.toml``.
+
+A mission file (TOML) is a name, an optional description and overall ``timeout`` (sim seconds), and a list of
+``[[step]]`` tables, each with exactly one action key:
+
+```toml
+name = "squat"
+timeout = 20.0            # sim seconds for the whole mission
+
+[[step]]
+name = "lower the trunk"
+keypoints = { base = [ { t = 1.0, position = [0.0, 0.0, -0.04] } ], mode = "decoupled" }
+relative = true           # positions are offsets (world axes) from the current pose; a missing quaternion
+                          # keeps the current orientation
+wait = true               # wait until the plan has finished (default true)
+timeout = 5.0
+
+[[step]]
+gripper = "close"         # or "open", or { action = "width", width = 0.03 }
+
+[[step]]
+wait_until = "abs(base.position[2] - 0.34) < 0.01"
+timeout = 3.0             # sim seconds; the step fails when it runs out
+
+[[step]]
+expect = "not estop and controller.ok"    # checked once, now
+
+[[step]]
+wait = 0.5                # sim seconds
+
+[[step]]
+estop = "engage"          # or "clear";  sim = { action = "reset" } also works
+```
+
+``keypoints`` takes the fields of :class:`server.bus.KeypointsCmd` (``base``, ``gripper``, ``mode``, ``start``,
+``scaling``); conditions are :class:`server.client.Condition` expressions over :class:`server.bus.State`,
+with ``elapsed`` (sim seconds since the step started) and ``t0`` (sim time at the mission's start) as extra names.
+
+A mission runs against an embedded :class:`server.sim_node.Simulation` (the default: stepped directly, as fast
+as it can) or, with ``--connect``, as its own Zenoh node against a running sim (it holds the liveliness token
+``alive/mission/<id>``). It shows a progress bar on stderr, writes a JSON report with ``--report`` and exits 0
+only on success (1: a step failed; 2: the mission could not be loaded).
+
+Named missions live in :data:`MISSIONS` (``name -> callable(args) -> exit code``); other modules add to it with
+:func:`register` (the door mission registers ``door``). Files under the repository's ``missions/`` folder can be
+named without their path or ``.toml``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from server import bus
+from server.client import Condition
+
+MISSIONS: dict[str, Callable[[argparse.Namespace], int]] = {}
+PLUGIN_MODULES: tuple[str, ...] = ("server.door_mission", "server.missions_door")
+MISSION_DIR = Path(__file__).resolve().parent.parent / "missions"
+ACTIONS = ("keypoints", "gripper", "wait_until", "expect", "wait", "estop", "sim")
+STEP_KEYS = {"name", "timeout", "relative", "wait", "fatal"} | set(ACTIONS)
+
+
+def register(name: str) -> Callable[[Callable[[argparse.Namespace], int]], Callable[[argparse.Namespace], int]]:
+    """Decorator: ``@register("door") def run(args) -> int`` adds a named mission to :data:`MISSIONS`."""
+
+    def deco(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        MISSIONS[name] = fn
+        return fn
+
+    return deco
+
+
+def _load_plugins() -> None:
+    for mod in PLUGIN_MODULES:
+        try:
+            importlib.import_module(mod)
+        except ImportError:
+            pass
+
+
+class MissionError(Exception):
+    """A mission step failed (the message says which and why)."""
+
+
+# ==============================================================================================================
+# The mission file
+# ==============================================================================================================
+
+
+@dataclasses.dataclass
+class Step:
+    """One step: ``action`` in :data:`ACTIONS`, its ``value``, and the options of the step table."""
+
+    action: str
+    value: Any
+    name: str
+    timeout: float = 10.0
+    relative: bool = False
+    wait: bool = True
+    fatal: bool = True
+    condition: Condition | None = None
+
+
+@dataclasses.dataclass
+class Mission:
+    """A parsed mission file."""
+
+    name: str
+    steps: list[Step]
+    description: str = ""
+    timeout: float = 120.0
+    source: str = ""
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike) -> "Mission":
+        """Read and check a mission file; ``ValueError`` naming the problem."""
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{path}: not valid TOML: {e}") from None
+        m = cls.from_dict(data, default_name=Path(path).stem)
+        m.source = str(path)
+        return m
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], default_name: str = "mission") -> "Mission":
+        """Check a mission given as a dict (the TOML's content)."""
+        unknown = sorted(set(data) - {"name", "description", "timeout", "step", "robot"})
+        if unknown:
+            raise ValueError(f"unknown mission field(s): {', '.join(unknown)} (expected name, description, timeout, step)")
+        raw_steps = data.get("step", [])
+        if not isinstance(raw_steps, list) or not raw_steps:
+            raise ValueError("a mission needs at least one [[step]]")
+        timeout = _positive(data.get("timeout", 120.0), "timeout")
+        steps = [_parse_step(s, i) for i, s in enumerate(raw_steps)]
+        return cls(name=str(data.get("name", default_name)), steps=steps, description=str(data.get("description", "")),
+                   timeout=timeout)
+
+
+def _positive(x: Any, what: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x <= 0:
+        raise ValueError(f"{what} must be a positive number of seconds, got {x!r}")
+    return float(x)
+
+
+def _parse_step(s: Any, i: int) -> Step:
+    where = f"step {i + 1}"
+    if not isinstance(s, dict):
+        raise ValueError(f"{where}: a step must be a table")
+    unknown = sorted(set(s) - STEP_KEYS)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {', '.join(unknown)}; a step has one of {', '.join(ACTIONS)}")
+    actions = [a for a in ACTIONS if a in s and not (a == "wait" and isinstance(s[a], bool))]
+    if len(actions) != 1:
+        raise ValueError(f"{where}: needs exactly one action of {', '.join(ACTIONS)}, got {actions or 'none'}")
+    action = actions[0]
+    value = s[action]
+    name = str(s.get("name", f"{action} {value}" if action not in ("keypoints",) else "keypoints"))
+    step = Step(action=action, value=value, name=name, timeout=_positive(s.get("timeout", 10.0), f"{where}: timeout"),
+                relative=bool(s.get("relative", False)), fatal=bool(s.get("fatal", True)))
+    if action == "keypoints":
+        step.wait = bool(s.get("wait", True))
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: keypoints must be a table like the cmd/keypoints message")
+        bad = sorted(set(value) - {"base", "gripper", "mode", "start", "scaling"})
+        if bad:
+            raise ValueError(f"{where}: unknown keypoints field(s) {', '.join(bad)}")
+        for lst in ("base", "gripper"):
+            for j, k in enumerate(value.get(lst, [])):
+                if not isinstance(k, dict) or "t" not in k or "position" not in k:
+                    raise ValueError(f"{where}: {lst}[{j}] needs t and position")
+                if "quaternion" not in k and not step.relative:
+                    pass  # the current orientation is used
+    elif action in ("wait_until", "expect"):
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: {action} must be a condition string")
+        try:
+            step.condition = Condition(value)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+        step.name = str(s.get("name", f"{action} {value}"))
+    elif action == "wait":
+        step.value = _positive(value, f"{where}: wait")
+        step.timeout = step.value + 1.0
+    elif action == "gripper":
+        if isinstance(value, str):
+            value = {"action": value}
+        step.value = _typed(bus.GripperCmd, value, where)
+    elif action == "estop":
+        step.value = _typed(bus.EstopCmd, {"action": value} if isinstance(value, str) else value, where)
+    elif action == "sim":
+        step.value = _typed(bus.SimCmd, {"action": value} if isinstance(value, str) else value, where)
+    return step
+
+
+def _typed(typ: type, value: Any, where: str) -> Any:
+    try:
+        return bus.decode(bus.encode(value), typ)
+    except Exception as e:
+        raise ValueError(f"{where}: {e}") from None
+
+
+def find_mission(name: str) -> Mission:
+    """A mission file by path, or by name under ``missions/``; ``ValueError`` if none."""
+    cand = [Path(name)]
+    if not name.endswith(".toml"):
+        cand.append(MISSION_DIR / f"{name}.toml")
+    for p in cand:
+        if p.is_file():
+            return Mission.from_toml(p)
+    known = sorted(set(MISSIONS) | {p.stem for p in MISSION_DIR.glob("*.toml")})
+    raise ValueError(f"no mission {name!r}: not a file, not a named mission (known: {', '.join(known) or 'none'})")
+
+
+# ==============================================================================================================
+# Metrics
+# ==============================================================================================================
+
+
+class Metrics:
+    """Figures accumulated from the states of a run (DESIGN's mission metrics where a state tells them)."""
+
+    def __init__(self, door_plane_x: float = 1.0, arm_limits: np.ndarray | None = None) -> None:
+        self.door_plane_x = door_plane_x
+        if arm_limits is None:
+            import models
+
+            arm_limits = models.effort_limits()[12:17]
+        self.arm_limits = np.asarray(arm_limits, dtype=float)
+        self.n = 0
+        self.door_max = 0.0
+        self.handle_max = 0.0
+        self.base_x_max = -math.inf
+        self.min_height = math.inf
+        self.peak_grip = 0.0
+        self.peak_arm = 0.0
+        self.base_se = 0.0
+        self.grip_se = 0.0
+        self.solve_ms: list[float] = []
+        self.t_first: float | None = None
+        self.t_last = 0.0
+        self.missed = 0
+
+    def add(self, s: bus.State) -> None:
+        """Fold one state in."""
+        self.n += 1
+        if self.t_first is None:
+            self.t_first = s.t
+        self.t_last = s.t
+        self.door_max = max(self.door_max, s.door_angle)
+        self.handle_max = max(self.handle_max, s.handle_angle)
+        self.base_x_max = max(self.base_x_max, s.base.position[0])
+        self.min_height = min(self.min_height, s.base.position[2])
+        self.peak_grip = max(self.peak_grip, s.gripper_force)
+        if len(s.tau) >= 17:
+            self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(s.tau[12:17])) / self.arm_limits)))
+        self.base_se += s.base_error ** 2
+        self.grip_se += s.gripper_error ** 2
+        if s.controller.solve_ms > 0:
+            self.solve_ms.append(s.controller.solve_ms)
+        self.missed = s.missed_deadlines
+
+    def report(self, wall_s: float) -> dict[str, Any]:
+        """The metrics as a JSON-ready dict."""
+        dur = (self.t_last - self.t_first) if self.t_first is not None else 0.0
+        n = max(self.n, 1)
+        ms = np.asarray(self.solve_ms) if self.solve_ms else np.zeros(1)
+        return {
+            "door_max_angle_deg": math.degrees(self.door_max),
+            "handle_max_angle_deg": math.degrees(self.handle_max),
+            "base_past_door_m": (self.base_x_max - self.door_plane_x) if self.n else 0.0,
+            "fell": bool(self.min_height < 0.2),
+            "min_base_height_m": self.min_height if self.n else 0.0,
+            "peak_gripper_force_n": self.peak_grip,
+            "peak_arm_torque_ratio": self.peak_arm,
+            "gripper_rmse_m": math.sqrt(self.grip_se / n),
+            "base_rmse_m": math.sqrt(self.base_se / n),
+            "duration_s": dur,
+            "wall_s": wall_s,
+            "realtime_factor": dur / wall_s if wall_s > 0 else 0.0,
+            "hqp_ms_median": float(np.median(ms)),
+            "hqp_ms_p99": float(np.percentile(ms, 99)),
+            "missed_deadlines": self.missed,
+            "states": self.n,
+        }
+
+
+# ==============================================================================================================
+# Backends: an embedded Simulation, or a sim on the bus
+# ==============================================================================================================
+
+
+class EmbeddedBackend:
+    """Drives a :class:`server.sim_node.Simulation` (or a recorder wrapping one) directly, as fast as it can;
+    a state every ``1/state_hz`` s of sim time goes to the metrics."""
+
+    def __init__(self, sim: Any, state_hz: float = 100.0) -> None:
+        self.sim = sim
+        core = getattr(sim, "sim", sim)
+        self.core = core
+        self.every = max(1, int(round(core.physics_hz / state_hz)))
+        self.metrics: Metrics | None = None
+        self._state = core.state()
+        self.events: list[bus.Event] = []
+
+    def state(self) -> bus.State:
+        """The latest state."""
+        return self._state
+
+    def send(self, kind: str, cmd: Any) -> None:
+        """Validate like the bus does and apply; a refusal raises :class:`MissionError`."""
+        core = self.core
+        try:
+            typed = bus.parse_command(kind, bus.encode(cmd), base_position=np.asarray(self._state.base.position), now=core.t)
+        except bus.CommandError as e:
+            core.refuse(kind, str(e))
+            self._drain()
+            raise MissionError(f"{kind} command refused: {e}") from None
+        try:
+            self.sim.apply(typed)
+        except bus.CommandError as e:
+            self._drain()
+            raise MissionError(f"{kind} command refused: {e}") from None
+        self._drain()
+
+    def _drain(self) -> None:
+        self.events.extend(self.core.pop_events())
+
+    def advance(self, until: Callable[[bus.State], bool], sim_timeout: float) -> bus.State:
+        """Step until ``until(state)`` (checked every state period) or ``sim_timeout`` s; ``TimeoutError``."""
+        t_end = self.core.t + sim_timeout
+        while True:
+            if until(self._state):
+                return self._state
+            if self.core.t >= t_end - 1e-9:
+                raise TimeoutError(f"not met within {sim_timeout:g} s of sim time")
+            self.sim.step(self.every)
+            self._state = self.core.state()
+            if self.metrics is not None:
+                self.metrics.add(self._state)
+            self._drain()
+
+    def plan_end(self) -> float:
+        """Sim time at which the active plan ends."""
+        return float(self.core.plan_end)
+
+    def close(self) -> None:
+        """Finish a wrapped recorder, if any."""
+        if self.sim is not self.core and hasattr(self.sim, "close"):
+            self.sim.close()
+
+
+class BusBackend:
+    """Drives a sim on the bus through a :class:`server.client.Client` (role ``mission``)."""
+
+    def __init__(self, client: Any, wall_factor: float = 30.0) -> None:
+        self.client = client
+        self.metrics: Metrics | None = None
+        self.wall_factor = wall_factor
+        self._plan_end = 0.0
+        self._n_seen = 0
+        self._state = client.wait_state(timeout=20.0)
+
+    def state(self) -> bus.State:
+        st = self.client.state
+        return st if st is not None else self._state
+
+    def send(self, kind: str, cmd: Any) -> None:
+        """Publish; keypoints wait for the sim's ``plan accepted`` (or refusal) event naming the command's id."""
+        c = self.client
+        since = c.event_count
+        if isinstance(cmd, bus.KeypointsCmd):
+            if not cmd.id:
+                cmd.id = uuid.uuid4().hex[:12]
+            c.publish(cmd)
+            tag = f"[id {cmd.id}]"
+            try:
+                ev = c.wait_event(lambda e: tag in e.detail or (e.level == "error" and e.what.startswith("refused keypoints")),
+                                  timeout=10.0, since=since)
+            except TimeoutError:
+                raise MissionError("the sim did not answer the keypoints command within 10 s") from None
+            if ev.level == "error":
+                raise MissionError(f"keypoints command refused: {ev.detail}")
+            plan = c.plan
+            deadline = time.monotonic() + 5.0
+            while (plan is None or plan.source_id != cmd.id) and time.monotonic() < deadline:
+                time.sleep(0.005)
+                plan = c.plan
+            self._plan_end = plan.times[-1] if plan is not None and plan.times else 0.0
+            return
+        c.publish(cmd)
+        try:  # a refusal shows up as an error event right away
+            ev = c.wait_event(lambda e: e.level == "error" and e.what.startswith(f"refused {kind}"), timeout=0.3, since=since)
+            raise MissionError(f"{kind} command refused: {ev.detail}")
+        except TimeoutError:
+            pass
+
+    def advance(self, until: Callable[[bus.State], bool], sim_timeout: float) -> bus.State:
+        metrics = self.metrics
+
+        def check(st: bus.State) -> bool:
+            return until(st)
+
+        c = self.client
+        t_start = self.state().t
+        wall_deadline = time.monotonic() + max(10.0, self.wall_factor * sim_timeout)
+        last = -1
+        while True:
+            n = c.states_received
+            if n != last:
+                last = n
+                st = c.state
+                if st is not None:
+                    self._state = st
+                    if metrics is not None:
+                        metrics.add(st)
+                    if check(st):
+                        return st
+                    if st.t - t_start > sim_timeout:
+                        raise TimeoutError(f"not met within {sim_timeout:g} s of sim time")
+            if time.monotonic() > wall_deadline:
+                raise TimeoutError(f"not met within {wall_deadline:g} s of wall time (is the sim running?)")
+            time.sleep(0.002)
+
+    def plan_end(self) -> float:
+        return self._plan_end
+
+    def close(self) -> None:
+        pass
+
+
+# ==============================================================================================================
+# Running a mission
+# ==============================================================================================================
+
+
+class Progress:
+    """A progress bar on stderr (one line per step when stderr is not a terminal)."""
+
+    def __init__(self, total: int, enabled: bool = True, stream: Any = None) -> None:
+        self.total = total
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._last = 0.0
+
+    def update(self, i: int, name: str, t: float, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if self.tty:
+            if not force and now - self._last < 0.1:
+                return
+            self._last = now
+            width = 24
+            done = int(width * i / max(self.total, 1))
+            self.stream.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{self.total} t={t:7.2f}s {name[:50]:<50}")
+            self.stream.flush()
+        elif force:
+            self.stream.write(f"[{i}/{self.total}] t={t:.2f}s {name}\n")
+            self.stream.flush()
+
+    def done(self, ok: bool, msg: str) -> None:
+        if not self.enabled:
+            return
+        if self.tty:
+            self.stream.write("\n")
+        self.stream.write(f"{'mission succeeded' if ok else 'mission FAILED'}: {msg}\n")
+        self.stream.flush()
+
+
+def _keypoints_cmd(step: Step, state: bus.State) -> bus.KeypointsCmd:
+    v = step.value
+    cur = {"base": state.base, "gripper": state.gripper}
+    out: dict[str, Any] = {k: v[k] for k in ("mode", "start", "scaling") if k in v}
+    for lst in ("base", "gripper"):
+        kps = []
+        for k in v.get(lst, []):
+            k = dict(k)
+            if step.relative:
+                k["position"] = [a + b for a, b in zip(cur[lst].position, k["position"])]
+            k.setdefault("quaternion", list(cur[lst].quaternion))
+            kps.append(k)
+        out[lst] = kps
+    try:
+        return bus.decode(bus.encode(out), bus.KeypointsCmd)
+    except Exception as e:
+        raise MissionError(f"step {step.name!r}: bad keypoints: {e}") from None
+
+
+def run_mission(mission: Mission, backend: Any, progress: Progress | None = None,
+                metrics: Metrics | None = None) -> dict[str, Any]:
+    """Run every step against ``backend`` and return the report (``success``, ``steps``, ``failure``, metrics)."""
+    progress = progress or Progress(len(mission.steps), enabled=False)
+    metrics = metrics or Metrics()
+    backend.metrics = metrics
+    wall0 = time.perf_counter()
+    t0 = backend.state().t
+    results: list[dict[str, Any]] = []
+    failure: str | None = None
+    for i, step in enumerate(mission.steps):
+        st = backend.state()
+        ts = st.t
+        progress.update(i, step.name, ts, force=True)
+        res = {"name": step.name, "action": step.action, "t_start": ts, "ok": True, "detail": ""}
+        extra = lambda s, ts=ts: {"elapsed": s.t - ts, "t0": t0}
+        try:
+            left = mission.timeout - (ts - t0)
+            if left <= 0:
+                raise MissionError(f"the mission's timeout of {mission.timeout:g} s ran out")
+            timeout = min(step.timeout, left)
+
+            def until(cond: Callable[[bus.State], bool]) -> Callable[[bus.State], bool]:
+                def f(s: bus.State) -> bool:
+                    progress.update(i, step.name, s.t)
+                    return cond(s)
+                return f
+
+            if step.action == "keypoints":
+                cmd = _keypoints_cmd(step, st)
+                backend.send("keypoints", cmd)
+                if step.wait:
+                    end = backend.plan_end()
+                    backend.advance(until(lambda s: s.t >= end - 1e-9), max(timeout, end - ts + 0.5))
+            elif step.action in ("gripper", "estop", "sim"):
+                backend.send(step.action, step.value)
+            elif step.action == "wait":
+                backend.advance(until(lambda s: s.t - ts >= step.value - 1e-9), timeout)
+            elif step.action == "wait_until":
+                cond = step.condition
+                backend.advance(until(lambda s: cond(s, extra(s))), timeout)
+            elif step.action == "expect":
+                s = backend.state()
+                if not step.condition(s, extra(s)):
+                    raise MissionError(f"expected {step.value!r}, but it is false at t={s.t:.3f} s")
+        except (MissionError, TimeoutError, ValueError) as e:
+            res["ok"] = False
+            res["detail"] = str(e)
+            if step.fatal:
+                failure = f"step {i + 1} ({step.name}): {e}"
+        res["t_end"] = backend.state().t
+        results.append(res)
+        if failure:
+            break
+    wall = time.perf_counter() - wall0
+    report = {"mission": mission.name, "success": failure is None and all(r["ok"] or not s.fatal for r, s in
+                                                                            zip(results, mission.steps)),
+              "failure": failure, "steps": results}
+    report.update(metrics.report(wall))
+    progress.done(report["success"], failure or f"{len(results)} steps in {report['duration_s']:.2f} s sim, {wall:.2f} s wall")
+    return report
+
+
+# ==============================================================================================================
+# quadmanip mission
+# ==============================================================================================================
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``quadmanip mission`` (bus options come from :func:`server.bus.add_bus_arguments`)."""
+    p.add_argument("name", help="a named mission (e.g. door), a mission FILE.toml, or a file under missions/")
+    p.add_argument("--report", metavar="FILE.json", help="write the JSON report here")
+    p.add_argument("--record", metavar="FILE.mcap", help="record the run to MCAP")
+    p.add_argument("--door", metavar="FILE.toml", help="door parameters of the embedded sim (models.DoorParams fields)")
+    p.add_argument("--plot", metavar="FILE.png", help="(door mission) plot the planned and tracked trajectories")
+    p.add_argument("--snapshots", metavar="DIR", help="(door mission) PNG snapshots at each phase")
+    p.add_argument("--sweep", type=int, metavar="N", help="(door mission) run N random doors")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="(door mission) random seed of the sweep")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _run_embedded(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
+    import models
+    from server.sim_node import Simulation
+
+    door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else models.DoorParams()
+    sim: Any = Simulation(door=door, robot_name=args.robot)
+    if getattr(args, "record", None):
+        try:
+            from server.recorder import SimulationRecorder
+        except ImportError:
+            print("quadmanip mission: --record needs server.recorder, which is not available", file=sys.stderr)
+            raise SystemExit(2)
+        sim = SimulationRecorder(sim, args.record, robot=args.robot, metadata={"mission": mission.name}).start()
+    backend = EmbeddedBackend(sim)
+    try:
+        return run_mission(mission, backend, Progress(len(mission.steps), not args.no_progress),
+                           Metrics(door_plane_x=door.distance))
+    finally:
+        backend.close()
+
+
+def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
+    from server.client import Client
+
+    with Client(args.robot, connect=args.connect, listen=args.listen, config_file=getattr(args, "zenoh_config", None),
+                role="mission", name=f"{mission.name}-{uuid.uuid4().hex[:6]}") as c:
+        status = c.wait_for_sim(timeout=20.0)
+        rec = None
+        if getattr(args, "record", None):
+            from server.recorder import Recorder
+
+            rec = Recorder(c.session, args.robot, args.record, {"mission": mission.name}).start(handle_sigterm=False)
+        try:
+            model = c.model()
+            door_x = float(model.door.get("distance", 1.0))
+            backend = BusBackend(c)
+            return run_mission(mission, backend, Progress(len(mission.steps), not args.no_progress),
+                               Metrics(door_plane_x=door_x))
+        finally:
+            if rec is not None:
+                rec.close()
+        del status
+
+
+def main(args: argparse.Namespace) -> int:
+    """``quadmanip mission NAME|FILE.toml``: 0 on success, 1 on a failed step, 2 when it cannot start."""
+    _load_plugins()
+    if args.name in MISSIONS:
+        return int(MISSIONS[args.name](args))
+    if args.name == "door":
+        print("quadmanip mission door: the door mission is not available yet (the door-mission work registers it "
+              "in server.mission.MISSIONS)", file=sys.stderr)
+        return 2
+    for opt in ("plot", "snapshots", "sweep"):
+        if getattr(args, opt, None):
+            print(f"quadmanip mission: --{opt} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
+    try:
+        mission = find_mission(args.name)
+    except ValueError as e:
+        print(f"quadmanip mission: {e}", file=sys.stderr)
+        return 2
+    report = _run_bus(mission, args) if args.connect else _run_embedded(mission, args)
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.report, "w") as fh:
+            json.dump(report, fh, indent=2)
+    return 0 if report["success"] else 1
