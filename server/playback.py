@@ -351,38 +351,44 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
                         rec.sim_time(sim) - t_init, time.perf_counter() - t0, problems)
 
 
-def branch(path: str | os.PathLike | Recording, tau: float,
+def branch(path: str | os.PathLike | Recording, tau: float, exact: bool = True,
            simulation_factory: Callable[[Recording], Any] | None = None) -> Any:
     """A Simulation at timeline time ``tau`` of a recording (the sim time when no reset happened), ready to
-    continue live.
+    continue live (an operator's commands, a sim node).
 
-    It restores the last recorded full state at or before ``tau`` (the initial one if there is none), then
-    applies the recorded commands and steps exactly as the recorded session did until it reaches ``tau``.
-    The controller starts from what ``set_full_state`` leaves it (the sim node's contract: holding the
-    current pose) and then gets the recorded commands after the checkpoint. ``tau`` outside the recording is
-    refused with a ValueError."""
+    ``exact`` (default): restore the initial full state and re-simulate the recorded commands up to ``tau``,
+    exactly as :func:`verify` does; physics, plan and controller are then those of the recorded session at
+    ``tau`` (the cost is re-simulating ``tau`` seconds). ``exact=False``: restore the last recorded full state
+    at or before ``tau`` (every 0.1 s) and stop there: the physics state is the recorded one at that time,
+    the controller starts afresh holding the current pose (``Simulation.set_full_state``), no plan.
+    ``tau`` outside the recording is refused with a ValueError."""
     r = path if isinstance(path, Recording) else Recording.load(path)
     if r.initial is None:
         raise ValueError(f"{r.path}: no initial full state in the recording; cannot branch")
     if not math.isfinite(tau) or tau < r.initial.t or tau > max(r.t_end, r.initial.t):
         raise ValueError(f"branch time {tau} is outside the recording ({r.initial.t} .. {r.t_end} s)")
-    ck_state, ck_index = r.initial, _start_index(r)
-    for i, e in enumerate(r.entries):
-        if e.tau > tau:
-            break
-        if e.kind == "fullstate":
-            ck_state, ck_index = e.obj, i + 1
     sim = (simulation_factory or make_simulation)(r)
-    sim.set_full_state(np.asarray(ck_state.state, dtype=float))
-    offset = 0.0 if ck_index == 0 else r.entries[ck_index - 1].tau - r.entries[ck_index - 1].t
-    for e in r.entries[ck_index:]:
-        if e.tau > tau:
-            break
-        if e.kind in CLOCK_KINDS:
+    if not exact:
+        ck = r.initial
+        for e in r.entries:
+            if e.tau > tau:
+                break
+            if e.kind == "fullstate":
+                ck = e.obj
+        sim.set_full_state(np.asarray(ck.state, dtype=float))
+        return sim
+    sim.set_full_state(np.asarray(r.initial.state, dtype=float))
+    offset = 0.0
+    for seg in _segments(r.entries[_start_index(r):]):
+        for e in seg:
+            if e.tau > tau:
+                _step_to(sim, tau - offset)
+                return sim
             offset = e.tau - e.t
-        if e.kind == "applied" and e.obj.accepted:
-            _step_to(sim, e.t)
-            _apply(sim, e.obj)
+            if e.kind == "applied":
+                if not _is_reset(e):
+                    _step_to(sim, e.t)
+                _apply(sim, e.obj)
     _step_to(sim, tau - offset)
     return sim
 
@@ -700,13 +706,15 @@ def main(args: Any = None) -> int:
 
 
 def _run_live(session: Any, sim: Any, robot: str, args: Any) -> int:
-    """Continue live from a branched Simulation: a sim node on the same session (``SimNode.run_with``)."""
-    from server import sim_node
+    """Continue live from a branched Simulation: a sim node on the same session, until Ctrl-C/SIGTERM."""
+    import asyncio
 
-    print(f"taking over live at t = {rec.sim_time(sim):.3f} s", flush=True)
-    node = sim_node.SimNode.from_simulation(session, sim, robot=robot)
+    from server.sim_node import SimNode
+
+    print(f"taken over: live from t = {rec.sim_time(sim):.3f} s", flush=True)
+    node = SimNode(sim, session, robot)
     try:
-        node.run()
+        asyncio.run(node.run())
     except KeyboardInterrupt:
         pass
     return 0
