@@ -352,3 +352,74 @@ def test_arm_mount_parameter_moves_the_arm() -> None:
         mujoco.mj_kinematics(m, d)
         base = d.xpos[m.body("arm_base_link").id] - d.xpos[m.body("trunk").id]
         np.testing.assert_allclose(base, [x, 0.0, 0.056], atol=1e-12)
+
+
+def test_default_arm_mount_is_on_top_forward_of_centre(robot_model: mujoco.MjModel) -> None:
+    """The arm base sits on the trunk's top face (z = height/2), on the centre line, forward of the centre."""
+    mount = robot_model.body("arm_base_link").pos
+    assert mount[0] > 0.0 and mount[1] == 0.0
+    assert mount[2] == pytest.approx(0.112 / 2)
+    assert robot_model.body("arm_base_link").parentid == robot_model.body("trunk").id
+
+
+def test_leg_coms_are_mirrored(robot_model: mujoco.MjModel) -> None:
+    """Published COMs are for the front-left leg: hips mirror y for right legs and x for hind legs,
+    thighs mirror y for right legs, calves are not mirrored."""
+    m = robot_model
+    signs = {"FL": (1, 1), "FR": (1, -1), "RL": (-1, 1), "RR": (-1, -1)}
+    for leg, (sx, sy) in signs.items():
+        np.testing.assert_allclose(m.body(f"{leg}_hip").ipos, [sx * -0.022191, sy * 0.015144, -0.000015], atol=1e-15)
+        np.testing.assert_allclose(m.body(f"{leg}_thigh").ipos, [-0.005607, sy * -0.003877, -0.048199], atol=1e-15)
+        np.testing.assert_allclose(m.body(f"{leg}_calf").ipos, [0.002781, 0.000063, -0.142518], atol=1e-15)
+        np.testing.assert_allclose(m.body(f"{leg}_hip").pos, [sx * 0.2407, sy * 0.051, 0.0], atol=1e-15)
+        np.testing.assert_allclose(m.body(f"{leg}_thigh").pos, [0.0, sy * 0.083, 0.0], atol=1e-15)
+        np.testing.assert_allclose(m.body(f"{leg}_calf").pos, [0.0, 0.0, -0.25], atol=1e-15)
+        np.testing.assert_allclose(m.body(f"{leg}_foot_link").pos, [0.0, 0.0, -0.25], atol=1e-15)
+
+
+def test_arm_joint_damping_and_friction_are_the_source_values(robot_model: mujoco.MjModel) -> None:
+    for name in models.ARM_JOINTS:
+        dof = robot_model.jnt_dofadr[robot_model.joint(name).id]
+        assert robot_model.dof_damping[dof] == pytest.approx(0.1)
+        assert robot_model.dof_frictionloss[dof] == pytest.approx(0.1)
+
+
+def test_gripper_site_frame_and_finger_width(robot_model: mujoco.MjModel) -> None:
+    """Site ``gripper``: x axis points out of the gripper (away from the wrist), y axis is the fingers' closing
+    direction, the site lies between the pads; the pad gap is 2 (q - 0.021) (fingers touch at the lower limit)."""
+    m = robot_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(11)
+    site, ee = m.site("gripper").id, m.site("ee_arm").id
+    pads = [m.geom(f"{side}_finger_pad").id for side in ("left", "right")]
+    lf, rf = (m.jnt_qposadr[m.joint(j).id] for j in models.FINGER_JOINTS)
+    for width_q in (0.021, 0.03, 0.045, 0.057):
+        qpos, _ = random_state(m, rng)
+        qpos[lf] = qpos[rf] = width_q
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        frame = d.site_xmat[site].reshape(3, 3)
+        out = d.site_xpos[site] - d.site_xpos[ee]
+        assert out @ frame[:, 0] > 0.03 and np.linalg.norm(np.cross(out, frame[:, 0])) < 1e-12
+        # pad inner faces, measured along the site's y axis
+        ys = [(d.geom_xpos[p] - d.site_xpos[site]) @ frame[:, 1] for p in pads]
+        half = [m.geom_size[p][1] for p in pads]
+        left_inner, right_inner = ys[0] - half[0], ys[1] + half[1]
+        assert left_inner - right_inner == pytest.approx(2 * (width_q - 0.021), abs=1e-12)
+        assert left_inner == pytest.approx(-right_inner, abs=1e-12)  # symmetric about the site
+        for p in pads:  # the site is within the pads' length and height
+            local = d.geom_xmat[p].reshape(3, 3).T @ (d.site_xpos[site] - d.geom_xpos[p])
+            assert abs(local[0]) <= m.geom_size[p][0] and abs(local[2]) <= m.geom_size[p][2]
+
+
+def test_sim_step_advances_nstep_physics_steps() -> None:
+    m = models.build_scene()
+    d = mujoco.MjData(m)
+    models.reset_to_stand(m, d)
+    models.sim_step(m, d, nstep=7)
+    assert d.time == pytest.approx(7 * m.opt.timestep)
+    d2 = mujoco.MjData(m)
+    models.reset_to_stand(m, d2)
+    for _ in range(7):
+        mujoco.mj_step(m, d2)
+    np.testing.assert_array_equal(d.qpos, d2.qpos)  # latched door, handle up: the latch update changes nothing
