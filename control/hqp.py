@@ -1,0 +1,869 @@
+"""Strict-priority hierarchical QP, eq (4) of DESIGN.md ("The method", item 2).
+
+A hierarchy is a list of :class:`Level` objects, highest priority first. Level p has an equality part
+``A_p x = b_p`` (solved in the least-squares sense) and an inequality part ``C_p x <= d_p`` (relaxed by
+slacks ``w_p >= 0``); either may be absent.
+
+With ``x̄*`` the solution so far (``x̄* = 0`` before the first level) and ``Z`` an orthonormal basis of the
+null space of all higher equality parts (``Z = I`` before the first level), level p+1 solves eq (4)::
+
+    min_{X=[u; w]}  1/2 X^T Q X + p^T X,     x = x̄* + Z u,
+    Q = [Z^T A^T A Z + eps I, 0; 0, I],     p = [Z^T A^T (A x̄* - b); 0],
+    s.t.  C Z u - w <= d - C x̄*                 (this level's inequalities, relaxed by w)
+          C̄ Z u     <= d̄ - C̄ x̄* + w̄*          (all higher inequalities, kept as they were met)
+          w >= 0.
+
+``eps`` (``reg``, default 1e-9) is a tiny Tikhonov term on ``u`` only: it makes ``Q`` positive definite so the
+level has a unique solution, and among the optimal points of a rank-deficient level it selects the one with the
+smallest ``||u||`` (Z is orthonormal, so this is the smallest step ``||x - x̄*||``). Its effect on the level's
+cost is of order ``eps ||u||^2``.
+
+"Kept as they were met" is implemented as ``d̄ + w̄* = max(d̄, C̄ x̄*)`` row by row after every level (see
+API-NOTES): the previous solution stays exactly feasible, so ``u = 0`` is always a feasible point of the next
+level (a lower level can never be infeasible because of a higher one). After the level,
+``x̄* <- x̄* + Z u`` and ``Z <- Z kernel(A Z)``; the kernel comes from an SVD of ``A Z`` with the rank decided by
+``sigma_i > max(rank_rtol * sigma_max, rank_atol)``. The loop stops early when ``Z`` has no columns left.
+
+How each level's QP is solved (the result is the same optimum, only the cost differs):
+
+* no inequality at all (neither this level's nor a higher one): closed form,
+  ``u = (Z^T A^T A Z + eps I)^{-1} Z^T A^T (b - A x̄*)`` through the SVD of ``A Z``;
+* otherwise, with ``hot_start=True``, first the *active-set hot start*: the previous tick's active set at this
+  level (own rows with ``w > 0`` and active higher rows), then the empty set, turns the QP into an
+  equality-constrained least-squares problem solved in closed form; the candidate is accepted only when it
+  passes the KKT conditions of eq (4) (primal feasibility of every row, non-negative multipliers of the
+  active higher rows, ``w = max(0, C x - d) >= 0``), which for a convex QP certify the global optimum;
+* otherwise piqp's dense interior-point solver (one ``piqp.DenseSolver`` per level and problem shape, set up
+  once, then ``update`` + ``solve``); its active set is then "polished" by the same closed form and certificate
+  (kept only if the certificate holds), and remembered as the next tick's hot start.
+
+piqp (an interior-point method) cannot start from a given point, so the warm start across ticks is the reuse of
+its allocations plus the active-set hot start above.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+import piqp
+import qpsolvers
+from scipy.linalg import lapack as _lapack
+from scipy.optimize import nnls as _nnls
+
+_geqp3 = _lapack.dgeqp3
+_geqrf = _lapack.dgeqrf
+_orgqr = _lapack.dorgqr
+_ormqr = _lapack.dormqr
+_trtrs = _lapack.dtrtrs
+
+__all__ = [
+    "Level",
+    "LevelStatus",
+    "HQPStatus",
+    "HierarchicalQP",
+    "solve",
+    "naive_solve",
+]
+
+_INF = np.inf
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Input
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _as_matrix(M: object, what: str) -> np.ndarray:
+    """Convert ``M`` to a finite 2-D float64 array or raise ValueError naming ``what``."""
+    try:
+        arr = np.asarray(M, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not a numeric matrix: {exc}") from None
+    if arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, 0)
+    if arr.ndim != 2:
+        raise ValueError(f"{what} must be 2-D, got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what} contains NaN or inf")
+    return arr
+
+
+def _as_vector(v: object, rows: int, what: str) -> np.ndarray:
+    """Convert ``v`` to a finite 1-D float64 array of length ``rows`` (an (rows, 1) column is accepted)."""
+    try:
+        arr = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not a numeric vector: {exc}") from None
+    if arr.ndim == 2 and arr.shape[1] == 1:
+        arr = arr[:, 0]
+    elif arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise ValueError(f"{what} must be 1-D, got shape {arr.shape}")
+    if arr.shape[0] != rows:
+        raise ValueError(f"{what} has {arr.shape[0]} entries but its matrix has {rows} rows")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what} contains NaN or inf")
+    return arr
+
+
+@dataclass
+class Level:
+    """One priority level: equality part ``A x = b`` (least squares) and inequality part ``C x <= d``.
+
+    Either part may be absent (``None``); ``A`` and ``b`` (``C`` and ``d``) come together. Arrays are converted
+    to float64 and checked on construction: wrong shapes, NaN or inf raise ValueError naming the field.
+    """
+
+    A: np.ndarray | None = None
+    b: np.ndarray | None = None
+    C: np.ndarray | None = None
+    d: np.ndarray | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        label = f"level {self.name!r}" if self.name else "level"
+        if (self.A is None) != (self.b is None):
+            raise ValueError(f"{label}: A and b must be given together")
+        if (self.C is None) != (self.d is None):
+            raise ValueError(f"{label}: C and d must be given together")
+        n_seen: int | None = None
+        if self.A is not None:
+            self.A = _as_matrix(self.A, f"{label}: A")
+            self.b = _as_vector(self.b, self.A.shape[0], f"{label}: b")
+            n_seen = self.A.shape[1]
+        if self.C is not None:
+            self.C = _as_matrix(self.C, f"{label}: C")
+            self.d = _as_vector(self.d, self.C.shape[0], f"{label}: d")
+            if n_seen is not None and self.C.shape[1] != n_seen:
+                raise ValueError(f"{label}: A has {n_seen} columns but C has {self.C.shape[1]}")
+            n_seen = self.C.shape[1]
+
+    @property
+    def n(self) -> int | None:
+        """Number of variables the level's matrices act on (None when both parts are absent)."""
+        if self.A is not None:
+            return self.A.shape[1]
+        if self.C is not None:
+            return self.C.shape[1]
+        return None
+
+    @property
+    def m(self) -> int:
+        """Rows of the equality part."""
+        return 0 if self.A is None else self.A.shape[0]
+
+    @property
+    def k(self) -> int:
+        """Rows of the inequality part."""
+        return 0 if self.C is None else self.C.shape[0]
+
+
+def _check_levels(levels: Iterable[Level], n: int | None) -> tuple[list[Level], int]:
+    """Validate a hierarchy and return it as a list with its number of variables."""
+    if isinstance(levels, Level):
+        raise ValueError("levels must be a sequence of Level, got a single Level")
+    try:
+        levels = list(levels)
+    except TypeError:
+        raise ValueError("levels must be a sequence of Level") from None
+    if not levels:
+        raise ValueError("no levels given")
+    for i, lev in enumerate(levels):
+        if not isinstance(lev, Level):
+            raise ValueError(f"levels[{i}] is a {type(lev).__name__}, not a Level")
+    ns = {lev.n for lev in levels if lev.n is not None}
+    if n is not None:
+        if int(n) != n or n < 1:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        n = int(n)
+        ns.add(n)
+    if len(ns) > 1:
+        detail = ", ".join(f"{lev.name or i}: {lev.n}" for i, lev in enumerate(levels) if lev.n is not None)
+        raise ValueError(f"levels disagree on the number of variables ({detail}" + (f", n={n})" if n else ")"))
+    if not ns:
+        raise ValueError("cannot infer the number of variables: no level has A or C and n is not given")
+    n_var = ns.pop()
+    if n_var < 1:
+        raise ValueError("the levels have zero variables")
+    return levels, n_var
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Status
+# ----------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class LevelStatus:
+    """Outcome of one level, evaluated at the returned x.
+
+    ``residual = ||A x - b||^2``, ``slack = sum_i max(0, (C x - d)_i)``, ``relaxed`` when either exceeds the
+    tolerance. ``method`` says how the level's QP was solved: ``closed_form`` (no inequality involved),
+    ``hot_start`` (previous or empty active set, KKT-certified), ``piqp`` / ``piqp+polish``, ``fallback`` (piqp
+    failed: the level kept the previous levels' solution, u = 0) or ``skipped`` (no freedom left).
+    """
+
+    name: str
+    residual: float
+    slack: float
+    relaxed: bool
+    method: str
+    solver_status: str = ""
+    iterations: int = 0
+    freedom: int = 0
+
+    @property
+    def cost(self) -> float:
+        """``residual + slack``."""
+        return self.residual + self.slack
+
+
+@dataclass
+class HQPStatus:
+    """Outcome of a hierarchy solve. ``ok`` is False when piqp failed on some level (that level fell back)."""
+
+    ok: bool
+    levels: list[LevelStatus] = field(default_factory=list)
+    solve_ms: float = 0.0
+    piqp_calls: int = 0
+
+    @property
+    def level_costs(self) -> list[float]:
+        """Per level ``||A x - b||^2 + sum max(0, C x - d)``."""
+        return [lev.cost for lev in self.levels]
+
+    @property
+    def residuals(self) -> list[float]:
+        """Per level ``||A x - b||^2``."""
+        return [lev.residual for lev in self.levels]
+
+    @property
+    def slacks(self) -> list[float]:
+        """Per level ``sum max(0, C x - d)``."""
+        return [lev.slack for lev in self.levels]
+
+    @property
+    def relaxed(self) -> list[bool]:
+        """Per level: could it not be met (residual or slack above tolerance)?"""
+        return [lev.relaxed for lev in self.levels]
+
+    @property
+    def relaxed_names(self) -> list[str]:
+        """Names of the relaxed levels (``level<i>`` for unnamed ones)."""
+        return [lev.name or f"level{i}" for i, lev in enumerate(self.levels) if lev.relaxed]
+
+    @property
+    def message(self) -> str:
+        """A one-line summary."""
+        bad = [f"{lev.name or i}: {lev.solver_status}" for i, lev in enumerate(self.levels) if lev.method == "fallback"]
+        if bad:
+            return "piqp failed on " + ", ".join(bad)
+        if self.relaxed_names:
+            return "relaxed: " + ", ".join(self.relaxed_names)
+        return "all levels met"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Dense linear algebra (LAPACK through scipy: numpy's SVD/QR wrappers cost 30-90 us each at these sizes)
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class _RRQR:
+    """Rank-revealing QR with column pivoting of ``M^T``: ``M^T[:, perm] = Q R`` (LAPACK dgeqp3).
+
+    The rank is the number of ``|R_ii| > max(rtol |R_00|, atol)``; then ``Q[:, :rank]`` spans the row space of
+    ``M``, ``Q[:, rank:]`` (when ``full``) is an orthonormal basis of ``ker M``, and :meth:`lstsq` returns the
+    minimum-norm least-squares solution of ``M u = c`` (``u = Q_1 y``, ``R_1^T y = c[perm]`` in the
+    least-squares sense).
+    """
+
+    __slots__ = ("Q", "R", "perm", "rank", "m", "r")
+
+    def __init__(self, M: np.ndarray, rtol: float, atol: float, full: bool) -> None:
+        m, r = M.shape
+        self.m, self.r = m, r
+        qr, jpvt, tau, _, info = _geqp3(M.T)
+        kk = min(r, m)
+        diag = np.abs(qr.diagonal()[:kk])
+        if info != 0 or not np.isfinite(diag).all():
+            raise np.linalg.LinAlgError("dgeqp3 failed")
+        tol = max(rtol * diag[0], atol) if kk else atol
+        self.rank = int(np.count_nonzero(diag > tol))
+        self.perm = jpvt - 1
+        self.R = np.triu(qr[: self.rank])
+        if full and r > kk:
+            a = np.zeros((r, r), order="F")
+            a[:, :kk] = qr[:, :kk]
+            self.Q = _orgqr(a, tau)[0]
+        elif kk:
+            self.Q = _orgqr(qr[:, :kk], tau)[0]
+        else:
+            self.Q = np.eye(r) if full else np.zeros((r, 0))
+
+    def kernel(self) -> np.ndarray:
+        """Orthonormal basis of ker M (r x (r - rank)); only valid when built with ``full=True``."""
+        return self.Q[:, self.rank :]
+
+    def lstsq(self, c: np.ndarray) -> np.ndarray:
+        """Minimum-norm least-squares solution of ``M u = c``."""
+        rho = self.rank
+        if rho == 0:
+            return np.zeros(self.r)
+        cp = c[self.perm]
+        R1 = self.R  # rho x m, upper trapezoidal (rows of R_1)
+        if rho == self.m:
+            y = _trtrs(R1[:, :rho], cp, lower=0, trans=1)[0]
+        else:  # rho < m: least squares min ||R_1^T y - c||, by a QR of R_1^T (m x rho, full column rank)
+            qr2, tau2, _, _ = _geqrf(R1.T)
+            qc = _ormqr("L", "T", qr2, tau2, cp.reshape(-1, 1), max(1, 4 * self.m))[0]
+            y = _trtrs(qr2[:rho, :rho], qc[:rho, 0], lower=0, trans=0)[0]
+        return self.Q[:, :rho] @ y
+
+
+def _lstsq_min_norm(M: np.ndarray, c: np.ndarray, rtol: float, atol: float) -> np.ndarray:
+    """Minimum-norm least-squares solution of ``M u = c`` (an empty M gives u = 0)."""
+    if M.shape[0] == 0 or M.shape[1] == 0:
+        return np.zeros(M.shape[1])
+    return _RRQR(M, rtol, atol, False).lstsq(c)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Solver
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class _Profile:
+    """Accumulated wall time per section (only used when profiling is on)."""
+
+    SECTIONS = ("validate", "products", "nullspace", "hot_start", "piqp", "bookkeeping")
+
+    def __init__(self) -> None:
+        self.seconds = {s: 0.0 for s in self.SECTIONS}
+        self.total = 0.0
+        self.calls = 0
+
+    def fractions(self) -> dict[str, float]:
+        """Share of the total time spent in each section (``other``: the rest of the Python loop)."""
+        tot = self.total or 1.0
+        out = {s: v / tot for s, v in self.seconds.items()}
+        out["other"] = max(0.0, 1.0 - sum(out.values()))
+        return out
+
+
+class _PiqpSlot:
+    """A piqp DenseSolver with its preallocated problem arrays for one level shape (r, k, K).
+
+    Variables ``X = [u (r); w (k)]``; ``P = Q`` of eq (4), ``c = p``; ``G = [[C Z, -I], [C̄ Z, 0]]``,
+    ``h_u = [d - C x̄*; d̄ + w̄* - C̄ x̄*]``; bounds ``w >= 0``.
+    """
+
+    def __init__(self, r: int, k: int, K: int, settings: dict) -> None:
+        nx, ng = r + k, k + K
+        self.r, self.k, self.K = r, k, K
+        self.solver = piqp.DenseSolver()
+        for key, val in settings.items():
+            setattr(self.solver.settings, key, val)
+        self.P = np.zeros((nx, nx), order="F")
+        self.P[r:, r:] = np.eye(k)
+        self.c = np.zeros(nx)
+        self.G = np.zeros((ng, nx), order="F")
+        self.G[:k, r:] = -np.eye(k)
+        self.h_l = np.full(ng, -_INF)
+        self.h_u = np.zeros(ng)
+        self.x_l = np.full(nx, -_INF)
+        self.x_l[r:] = 0.0
+        self.x_u = np.full(nx, _INF)
+        self.ready = False
+
+    def solve(self) -> tuple[object, np.ndarray, np.ndarray]:
+        """Set up (first call) or update, then solve; returns (status, X, multipliers of the G rows)."""
+        s = self.solver
+        has_bounds = self.k > 0
+        if not self.ready:
+            s.setup(
+                self.P, self.c, None, None, self.G, self.h_l, self.h_u,
+                self.x_l if has_bounds else None, self.x_u if has_bounds else None,
+            )
+            self.ready = True
+        else:
+            s.update(P=self.P, c=self.c, G=self.G, h_u=self.h_u)
+        status = s.solve()
+        res = s.result
+        return status, np.array(res.x), np.array(res.z_u)
+
+
+class HierarchicalQP:
+    """Reusable strict-priority solver of eq (4) (see the module docstring for the maths).
+
+    Keep one instance per controller: it keeps a piqp DenseSolver per level and shape (set up once, then
+    updated), and the previous tick's solution and active rows for the active-set hot start.
+
+    Parameters
+    ----------
+    reg: the ``eps`` of ``Q = [Z^T A^T A Z + eps I, 0; 0, I]`` (Tikhonov term on u) in the piqp problems; the
+        closed forms compute its ``eps -> 0`` limit (minimum-norm least squares).
+    rank_rtol, rank_atol: pivots of the rank-revealing QR of ``(A Z)^T`` above
+        ``max(rank_rtol |R_00|, rank_atol)`` count towards the rank; the rest spans the kernel passed down.
+    relax_tol: a level is flagged relaxed when ``||A x - b||^2`` or ``sum max(0, C x - d)`` exceeds it.
+    hot_start: try the previous tick's active set (then the empty one) in closed form before calling piqp.
+    polish: after a piqp solve, re-solve with piqp's active set in closed form (kept if KKT-certified).
+    feas_tol, stat_tol: relative tolerances of the KKT certificate (primal feasibility, stationarity).
+    piqp_settings: overrides for ``piqp.DenseSolver().settings`` (e.g. ``{"eps_abs": 1e-8}``).
+    profile: accumulate time per section in ``self.profile`` (costs a few microseconds per solve).
+    """
+
+    def __init__(
+        self,
+        reg: float = 1e-9,
+        rank_rtol: float = 1e-9,
+        rank_atol: float = 1e-12,
+        relax_tol: float = 1e-6,
+        hot_start: bool = True,
+        polish: bool = True,
+        feas_tol: float = 1e-9,
+        stat_tol: float = 1e-9,
+        piqp_settings: dict | None = None,
+        profile: bool = False,
+    ) -> None:
+        if not (reg > 0 and np.isfinite(reg)):
+            raise ValueError(f"reg must be a positive finite number, got {reg!r}")
+        for nm, val in (("rank_rtol", rank_rtol), ("rank_atol", rank_atol), ("relax_tol", relax_tol),
+                        ("feas_tol", feas_tol), ("stat_tol", stat_tol)):
+            if not (val >= 0 and np.isfinite(val)):
+                raise ValueError(f"{nm} must be a non-negative finite number, got {val!r}")
+        self.reg = float(reg)
+        self.rank_rtol = float(rank_rtol)
+        self.rank_atol = float(rank_atol)
+        self.relax_tol = float(relax_tol)
+        self.hot_start = bool(hot_start)
+        self.polish = bool(polish)
+        self.feas_tol = float(feas_tol)
+        self.stat_tol = float(stat_tol)
+        self.piqp_settings = {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-9, "max_iter": 100}
+        if piqp_settings:
+            self.piqp_settings.update(piqp_settings)
+        self.profile: _Profile | None = _Profile() if profile else None
+        self._slots: list[dict[tuple[int, int, int], _PiqpSlot]] = []
+        self._key: tuple | None = None
+        self._eye: dict[int, np.ndarray] = {}
+        self._prev_x: np.ndarray | None = None  # last tick's x (same problem shape)
+        self._prev_g: np.ndarray | None = None  # last tick's C x - d, all inequality rows
+        self.last_x: np.ndarray | None = None
+
+    # -- public -----------------------------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget all remembered state (piqp instances, previous solution)."""
+        self._slots = []
+        self._key = None
+        self._prev_x = None
+        self._prev_g = None
+        self.last_x = None
+
+    def solve(self, levels: Sequence[Level], n: int | None = None) -> tuple[np.ndarray, HQPStatus]:
+        """Solve the hierarchy (first level = highest priority); returns ``(x, status)``.
+
+        Raises ValueError on bad input; never raises for infeasible levels (they are relaxed and flagged) and
+        never returns NaN.
+        """
+        prof = self.profile
+        t_start = time.perf_counter()
+        levels, n = _check_levels(levels, n)
+        key = (n,) + tuple((lev.m, lev.k) for lev in levels)
+        if key != self._key:
+            self._slots = [{} for _ in levels]
+            self._key = key
+            self._prev_x = None
+            self._prev_g = None
+        if prof is not None:
+            t_mark = time.perf_counter()
+            prof.seconds["validate"] += t_mark - t_start
+
+        # All inequality rows stacked in priority order; the block of level p is rows [off[p], off[p+1]).
+        off = [0]
+        for lev in levels:
+            off.append(off[-1] + lev.k)
+        K_tot = off[-1]
+        C_blocks = [lev.C for lev in levels if lev.k]
+        if K_tot:
+            C_all = C_blocks[0] if len(C_blocks) == 1 else np.vstack(C_blocks)
+            d_all = np.concatenate([lev.d for lev in levels if lev.k])
+        else:
+            C_all = np.zeros((0, n))
+            d_all = np.zeros(0)
+        d_eff = np.empty(K_tot)  # d̄ + w̄* = max(d̄, C̄ x̄*) for the rows of the levels already solved
+        last_p = max([p for p, lev in enumerate(levels) if lev.m or lev.k], default=-1)
+        prev_x = self._prev_x if self.hot_start else None
+        prev_g = self._prev_g
+        if prev_x is not None:
+            cls_tol = 1e-6 * (1.0 + np.abs(d_all))
+            prev_viol = prev_g > cls_tol
+            prev_near = prev_g >= -cls_tol
+
+        x = np.zeros(n)
+        Z = self._identity(n)
+        z_eye = True
+        statuses: list[LevelStatus] = []
+        ok = True
+        piqp_calls = 0
+        for p, lev in enumerate(levels):
+            r = Z.shape[1]
+            name = lev.name
+            if r == 0:
+                statuses.append(LevelStatus(name, 0.0, 0.0, False, "skipped", freedom=0))
+                continue
+            if prof is not None:
+                t0 = time.perf_counter()
+            K, k, m = off[p], lev.k, lev.m
+            # products: A Z, b - A x̄*, C Z and the right-hand sides of eq (4)
+            if m:
+                AZ = lev.A if z_eye else lev.A @ Z
+                r0 = lev.b - lev.A @ x
+            else:
+                AZ = r0 = None
+            if K + k:
+                Crows = C_all[: K + k]
+                CZ = Crows if z_eye else Crows @ Z
+                Cx = Crows @ x
+                h_hi = d_eff[:K] - Cx[:K]  # >= 0 exactly: d_eff = max(d, C x̄*) with the same C x̄*
+                h_own = lev.d - Cx[K:] if k else Cx[:0]
+            if prof is not None:
+                t1 = time.perf_counter()
+                prof.seconds["products"] += t1 - t0
+            # rank-revealing QR of (A Z)^T: rank, kernel and the minimum-norm least-squares solution
+            dec = _RRQR(AZ, self.rank_rtol, self.rank_atol, p < last_p) if m else None
+            if prof is not None:
+                t2 = time.perf_counter()
+                prof.seconds["nullspace"] += t2 - t1
+
+            method, sstat, iters = "closed_form", "", 0
+            if K + k == 0:
+                u = dec.lstsq(r0) if dec is not None else np.zeros(r)
+            else:
+                CZo, CZh = CZ[K:], CZ[:K]
+                u = None
+                if prev_x is not None:
+                    # hot start: the previous solution's active rows, centred on the previous solution
+                    dx = prev_x - x
+                    u_c = dx.copy() if z_eye else Z.T @ dx
+                    pv, pn = prev_viol[K : K + k], prev_near[K : K + k]
+                    viol = np.flatnonzero(pv)
+                    eq_o = np.flatnonzero(pn & ~pv)
+                    eq_h = np.flatnonzero(prev_near[:K])
+                    u = self._candidate(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u_c)
+                    if u is not None and self._certify(u, AZ, r0, CZo, h_own, CZh, h_hi):
+                        method = "hot_start"
+                    else:
+                        u = None
+                if u is None:
+                    # the unconstrained minimum-norm least-squares solution, if it is feasible
+                    u = dec.lstsq(r0) if dec is not None else np.zeros(r)
+                    if not self._certify(u, AZ, r0, CZo, h_own, CZh, h_hi):
+                        u = None
+                if prof is not None:
+                    t3 = time.perf_counter()
+                    prof.seconds["hot_start"] += t3 - t2
+                if u is None:
+                    X, method, sstat, iters, good = self._piqp_level(p, AZ, r0, r, CZo, h_own, CZh, h_hi)
+                    piqp_calls += 1
+                    ok = ok and good
+                    u = X[:r]
+                    if prof is not None:
+                        t4 = time.perf_counter()
+                        prof.seconds["piqp"] += t4 - t3
+                    if good and self.polish:
+                        up = self._polish(u, AZ, r0, dec, r, CZo, h_own, CZh, h_hi)
+                        if up is not None:
+                            u = up
+                            method = "piqp+polish"
+                        if prof is not None:
+                            prof.seconds["hot_start"] += time.perf_counter() - t4
+
+            if prof is not None:
+                t5 = time.perf_counter()
+            x = x + (u if z_eye else Z @ u)
+            if K + k:
+                Cx_new = Crows @ x
+                np.maximum(d_eff[:K], Cx_new[:K], out=d_eff[:K])
+                if k:
+                    np.maximum(lev.d, Cx_new[K:], out=d_eff[K : K + k])
+            if prof is not None:
+                t6 = time.perf_counter()
+                prof.seconds["bookkeeping"] += t6 - t5
+            if dec is not None and dec.rank and p < last_p:
+                Z = dec.kernel() if z_eye else Z @ dec.kernel()
+                z_eye = False
+            if prof is not None:
+                prof.seconds["nullspace"] += time.perf_counter() - t6
+            statuses.append(LevelStatus(name, 0.0, 0.0, False, method, sstat, iters, freedom=r))
+
+        if prof is not None:
+            t7 = time.perf_counter()
+        if not np.isfinite(x).all():  # cannot happen (every step is checked), but never hand out NaN
+            x = np.zeros(n) if self.last_x is None or self.last_x.shape != (n,) else self.last_x.copy()
+            ok = False
+        for lev, st in zip(levels, statuses):
+            if lev.m:
+                e = lev.A @ x - lev.b
+                st.residual = float(e @ e)
+            if lev.k:
+                st.slack = float(np.maximum(lev.C @ x - lev.d, 0.0).sum())
+            st.relaxed = st.residual > self.relax_tol or st.slack > self.relax_tol
+        self.last_x = x
+        self._prev_x = x
+        self._prev_g = C_all @ x - d_all
+        t_end = time.perf_counter()
+        if prof is not None:
+            prof.seconds["bookkeeping"] += t_end - t7
+            prof.total += t_end - t_start
+            prof.calls += 1
+        return x, HQPStatus(ok, statuses, (t_end - t_start) * 1e3, piqp_calls)
+
+    # -- internals -------------------------------------------------------------------------------------------
+
+    def _identity(self, n: int) -> np.ndarray:
+        eye = self._eye.get(n)
+        if eye is None:
+            eye = self._eye[n] = np.eye(n)
+        return eye
+
+    def _candidate(
+        self,
+        AZ: np.ndarray | None,
+        r0: np.ndarray | None,
+        dec: _RRQR | None,
+        r: int,
+        CZo: np.ndarray,
+        h_own: np.ndarray,
+        CZh: np.ndarray,
+        h_hi: np.ndarray,
+        viol: np.ndarray,
+        eq_o: np.ndarray,
+        eq_h: np.ndarray,
+        u_c: np.ndarray,
+    ) -> np.ndarray | None:
+        """Closed-form solution of eq (4) for a guessed active set, centred on ``u_c``; None if inconsistent.
+
+        Guess: own rows ``viol`` have ``w > 0`` (so ``w_j = C_j Z u - h_j`` joins the least-squares objective),
+        own rows ``eq_o`` and higher rows ``eq_h`` hold with equality (``E u = f``), the other rows are inactive.
+        Returns the least-squares optimum ``min ||L u - t||^2`` (``L = [A Z; C_viol Z]``, ``t = [b - A x̄*; h_viol]``)
+        over ``E u = f`` that is closest to ``u_c``: ``u = u_p + N y`` with ``u_p = u_c + E^+ (f - E u_c)``,
+        ``N`` an orthonormal basis of ``ker E`` and ``y`` the minimum-norm solution of ``L N y = t - L u_p``.
+        Whether it is the optimum is decided by :meth:`_certify`.
+        """
+        rt, at = self.rank_rtol, self.rank_atol
+        if viol.size:
+            Lv, tv = CZo[viol], h_own[viol]
+            if AZ is not None:
+                L, t = np.vstack((AZ, Lv)), np.concatenate((r0, tv))
+            else:
+                L, t = Lv, tv
+        else:
+            L, t = AZ, r0
+        if eq_h.size:  # rows that no longer depend on u (C̄ Z = 0) hold trivially: never hold them as equalities
+            eq_h = eq_h[np.abs(CZh[eq_h]).max(axis=1) > 1e-12 * (1.0 + np.abs(CZh).max())]
+        if eq_o.size or eq_h.size:
+            E = np.vstack((CZo[eq_o], CZh[eq_h]))
+            f = np.concatenate((h_own[eq_o], h_hi[eq_h]))
+            de = _RRQR(E, rt, at, True)
+            u_p = u_c + de.lstsq(f - E @ u_c)
+            if np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + np.abs(E).max() * np.abs(u_p).max()):
+                return None  # the guessed active rows are inconsistent
+            if L is None:
+                return u_p
+            N = de.kernel()
+            if N.shape[1] == 0:
+                return u_p
+            return u_p + N @ _lstsq_min_norm(L @ N, t - L @ u_p, rt, at)
+        if L is None:
+            return u_c
+        if not viol.size and dec is not None:
+            return u_c + dec.lstsq(r0 - AZ @ u_c)
+        return u_c + _lstsq_min_norm(L, t - L @ u_c, rt, at)
+
+    def _certify(
+        self,
+        u: np.ndarray,
+        AZ: np.ndarray | None,
+        r0: np.ndarray | None,
+        CZo: np.ndarray,
+        h_own: np.ndarray,
+        CZh: np.ndarray,
+        h_hi: np.ndarray,
+    ) -> bool:
+        """KKT certificate that ``u`` solves eq (4) (without the ``eps`` term), up to relative tolerances.
+
+        Eliminating the slacks, eq (4) is ``min F(u) = 1/2||A Z u - r||^2 + 1/2||max(0, C Z u - h)||^2`` subject
+        to ``C̄ Z u <= h̄``, with F convex and C^1. ``u`` is a global optimum iff it is feasible and some
+        ``nu >= 0`` on the active higher rows gives ``grad F(u) + (C̄ Z)_act^T nu = 0`` (found by NNLS).
+        """
+        if not np.isfinite(u).all():
+            return False
+        feas = self.feas_tol
+        unorm = float(np.abs(u).max()) if u.size else 0.0
+        grad = np.zeros(u.shape[0])
+        scale = 1.0
+        if AZ is not None:
+            e = AZ @ u - r0
+            grad += AZ.T @ e
+            a = float(np.abs(AZ).max()) if AZ.size else 0.0
+            scale += a * (a * u.size * unorm + float(np.abs(r0).max())) * AZ.shape[0]
+        if CZo.shape[0]:
+            w = np.maximum(CZo @ u - h_own, 0.0)
+            grad += CZo.T @ w
+            c = float(np.abs(CZo).max())
+            scale += c * (c * u.size * unorm + float(np.abs(h_own).max())) * CZo.shape[0]
+        tol_stat = self.stat_tol * scale
+        if CZh.shape[0]:
+            g = CZh @ u - h_hi
+            tol = feas * (1.0 + h_hi + np.abs(CZh).max(axis=1) * unorm * u.size)
+            if (g > tol).any():
+                return False
+            act = g >= -tol
+            if act.any():
+                Et = CZh[act].T
+                nu, _ = _nnls(Et, -grad)
+                grad = grad + Et @ nu
+        return bool(np.abs(grad).max() <= tol_stat) if grad.size else True
+
+    def _polish(
+        self,
+        u: np.ndarray,
+        AZ: np.ndarray | None,
+        r0: np.ndarray | None,
+        dec: _RRQR | None,
+        r: int,
+        CZo: np.ndarray,
+        h_own: np.ndarray,
+        CZh: np.ndarray,
+        h_hi: np.ndarray,
+    ) -> np.ndarray | None:
+        """Re-solve with piqp's active set in closed form, centred on piqp's ``u``; None unless certified."""
+        tol_o = 1e-6 * (1.0 + np.abs(h_own))
+        g_o = CZo @ u - h_own
+        viol = np.flatnonzero(g_o > tol_o)
+        eq_o = np.flatnonzero(np.abs(g_o) <= tol_o)
+        eq_h = np.flatnonzero(CZh @ u - h_hi >= -1e-6 * (1.0 + h_hi))
+        up = self._candidate(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u)
+        if up is not None and self._certify(up, AZ, r0, CZo, h_own, CZh, h_hi):
+            return up
+        return None
+
+    def _piqp_level(
+        self,
+        p: int,
+        AZ: np.ndarray | None,
+        r0: np.ndarray | None,
+        r: int,
+        CZo: np.ndarray,
+        h_own: np.ndarray,
+        CZh: np.ndarray,
+        h_hi: np.ndarray,
+    ) -> tuple[np.ndarray, str, str, int, bool]:
+        """Solve eq (4) with piqp's dense solver; returns ([u; w], method, status name, iterations, success).
+
+        On failure the level falls back to u = 0 (the previous levels' solution, always feasible).
+        """
+        k, K = CZo.shape[0], CZh.shape[0]
+        slots = self._slots[p]
+        slot = slots.get((r, k, K))
+        if slot is None:
+            slot = slots[(r, k, K)] = _PiqpSlot(r, k, K, self.piqp_settings)
+        P, c, G, h_u = slot.P, slot.c, slot.G, slot.h_u
+        if AZ is not None:
+            P[:r, :r] = AZ.T @ AZ
+            c[:r] = -(AZ.T @ r0)
+        else:
+            P[:r, :r] = 0.0
+            c[:r] = 0.0
+        P[:r, :r] += self.reg * self._identity(r)
+        G[:k, :r] = CZo
+        G[k:, :r] = CZh
+        h_u[:k] = h_own
+        h_u[k:] = h_hi
+        if K:
+            # higher rows that no longer depend on u (C̄ Z = 0) hold trivially (h_hi >= 0): drop them
+            dead = np.abs(CZh).max(axis=1) <= 1e-12 * (1.0 + np.abs(CZh).max())
+            if dead.any():
+                h_u[k:][dead] = _INF
+        status, X, _ = slot.solve()
+        iters = int(slot.solver.result.info.iter)
+        name = getattr(status, "name", str(status))
+        finite = bool(np.isfinite(X).all())
+        good = status == piqp.PIQP_SOLVED and finite
+        if not good and finite and status == piqp.PIQP_MAX_ITER_REACHED:
+            # accept an inaccurate answer if it keeps the higher levels' constraints (up to a small tolerance)
+            good = not K or (CZh @ X[:r] - h_hi).max() <= 1e-6 * (1.0 + float(np.abs(h_hi).max()))
+        if not good:
+            return np.zeros(r + k), "fallback", name, iters, False
+        return X, "piqp", name, iters, True
+
+
+def solve(levels: Sequence[Level], n: int | None = None) -> np.ndarray:
+    """Solve the strict-priority hierarchy of eq (4) once and return x (see :class:`HierarchicalQP`)."""
+    x, _ = HierarchicalQP().solve(levels, n)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Baseline
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _svd_kernel(M: np.ndarray, rtol: float = 1e-9) -> np.ndarray:
+    """Orthonormal basis of ker M by a full SVD (rank: sigma > rtol * sigma_max)."""
+    _, s, Vt = np.linalg.svd(M, full_matrices=True)
+    rank = int(np.count_nonzero(s > max(rtol * (s[0] if s.size else 0.0), 1e-12)))
+    return Vt[rank:].T.copy()
+
+
+def naive_solve(levels: Sequence[Level], n: int | None = None, reg: float = 1e-9) -> np.ndarray:
+    """Baseline of eq (4): one ``qpsolvers.solve_qp(..., solver="piqp")`` per level, SVD null space.
+
+    No warm start, no reuse of anything between levels or calls, no closed-form shortcut. Same maths as
+    :class:`HierarchicalQP` (including ``max(d̄, C̄ x̄*)`` for the higher inequalities); a failed level keeps u = 0.
+    """
+    levels, n = _check_levels(levels, n)
+    x = np.zeros(n)
+    Z = np.eye(n)
+    C_hi = np.zeros((0, n))
+    d_hi = np.zeros(0)
+    for lev in levels:
+        r = Z.shape[1]
+        if r == 0:
+            break
+        k = lev.k
+        P = np.zeros((r + k, r + k))
+        q = np.zeros(r + k)
+        if lev.m:
+            AZ = lev.A @ Z
+            P[:r, :r] = AZ.T @ AZ
+            q[:r] = AZ.T @ (lev.A @ x - lev.b)
+        P[:r, :r] += reg * np.eye(r)
+        P[r:, r:] = np.eye(k)
+        rows = []
+        rhs = []
+        if k:
+            rows.append(np.hstack((lev.C @ Z, -np.eye(k))))
+            rhs.append(lev.d - lev.C @ x)
+        if C_hi.shape[0]:
+            rows.append(np.hstack((C_hi @ Z, np.zeros((C_hi.shape[0], k)))))
+            rhs.append(d_hi - C_hi @ x)
+        G = np.vstack(rows) if rows else None
+        h = np.concatenate(rhs) if rhs else None
+        lb = np.concatenate((np.full(r, -_INF), np.zeros(k))) if k else None
+        X = qpsolvers.solve_qp(P, q, G, h, lb=lb, solver="piqp")
+        u = X[:r] if X is not None and np.isfinite(X).all() else np.zeros(r)
+        x = x + Z @ u
+        if k:
+            C_hi = np.vstack((C_hi, lev.C))
+            d_hi = np.concatenate((d_hi, lev.d))
+        if C_hi.shape[0]:
+            d_hi = np.maximum(d_hi, C_hi @ x)
+        if lev.m:
+            Z = Z @ _svd_kernel(lev.A @ Z)
+    return x
