@@ -895,6 +895,7 @@ class SimNode:
                 if self.paused:
                     n = min(n, self.pending_steps)
                     self.pending_steps -= n
+                missed0 = s.missed_deadlines
                 s.step(n)
                 if s.steps - last_state_step >= self._state_every:
                     last_state_step = s.steps
@@ -914,8 +915,8 @@ class SimNode:
                 if delay > 0:
                     await asyncio.sleep(delay)
                 else:
-                    if -delay > s.control_dt / self.speed:
-                        s.missed_deadlines += 1
+                    if -delay > s.control_dt / self.speed and s.missed_deadlines == missed0:
+                        s.missed_deadlines += 1  # late, and not already counted as a controller overrun
                     if -delay > 0.25:  # far behind (a stall): do not try to catch up
                         self._resync()
                     await asyncio.sleep(0)
@@ -938,42 +939,7 @@ def build_simulation(args: Any) -> Simulation:
 
 
 def main(args: Any) -> int:
-    """``quadmanip sim``: run the node until Ctrl-C."""
-    import signal
+    """``quadmanip sim`` (see :func:`server.cli.cmd_sim`)."""
+    from server.cli import cmd_sim
 
-    sim = build_simulation(args)
-    session = bus.session_from_args(args)
-    listen = getattr(args, "listen", None)
-    node = SimNode(sim, session, args.robot, fast=getattr(args, "fast", False), speed=getattr(args, "speed", 1.0))
-    recorder = None
-    if getattr(args, "record", None):
-        try:
-            from server import recorder as rec_mod
-
-            recorder = rec_mod.start_embedded(session, args.robot, args.record)  # type: ignore[attr-defined]
-        except (ImportError, AttributeError):
-            print("quadmanip sim: --record needs server.recorder (not available yet); not recording",
-                  flush=True)
-
-    async def runner() -> None:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
-                loop.add_signal_handler(sig, node.stop)
-            except (NotImplementedError, RuntimeError):
-                pass
-        await node.run(duration=getattr(args, "duration", None))
-
-    print(f"quadmanip sim: robot {args.robot}, listening on {', '.join(listen) if listen else 'a free port'}"
-          f"{', connecting to ' + ', '.join(args.connect) if getattr(args, 'connect', None) else ''}; "
-          f"{'fast' if node.fast else 'paced to wall time'}; Ctrl-C to stop", flush=True)
-    try:
-        asyncio.run(runner())
-    finally:
-        if recorder is not None:
-            try:
-                recorder.close()
-            except Exception:
-                pass
-        session.close()
-    return 0
+    return cmd_sim(args, with_ui=not getattr(args, "headless", True))
