@@ -1,0 +1,206 @@
+"""The door mission's key poses against the geometric constraints, with geometry written here independently.
+
+Checked for the default door and for widths 0.8 m and 1.0 m: reach from the shoulder, stance distance,
+grasp orientation, the gripper on the handle arc (turn) and on the hinge circle (push), the trunk footprint
+never intersecting the leaf (at the plan's door angle) or the wall, and the end pose clear of the door's sweep.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from models.door import DoorParams, door_geometry
+from planner.door import PHASES, DoorPlan, door_plan
+
+FOOT_L, FOOT_W = 0.65, 0.30
+SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
+DOORS = [DoorParams(), DoorParams(width=0.8), DoorParams(width=1.0)]
+IDS = ["default", "width0.8", "width1.0"]
+
+
+def yaw_of(X: np.ndarray) -> float:
+    return math.atan2(X[1, 0], X[0, 0])
+
+
+def trunk_polygon(X: np.ndarray) -> np.ndarray:
+    c, s = math.cos(yaw_of(X)), math.sin(yaw_of(X))
+    local = np.array([[FOOT_L / 2, FOOT_W / 2], [FOOT_L / 2, -FOOT_W / 2], [-FOOT_L / 2, -FOOT_W / 2],
+                      [-FOOT_L / 2, FOOT_W / 2]])
+    return local @ np.array([[c, -s], [s, c]]).T + X[:2, 3]
+
+
+def leaf_polygon(door: DoorParams, angle: float) -> np.ndarray:
+    """The leaf's footprint: x in [-t/2, t/2], y in [-width, 0] about the hinge, turned by ``angle`` about +z."""
+    t = door.thickness
+    local = np.array([[-t / 2, 0.0], [t / 2, 0.0], [t / 2, -door.width], [-t / 2, -door.width]])
+    c, s = math.cos(angle), math.sin(angle)
+    return local @ np.array([[c, -s], [s, c]]).T + np.array([door.distance, door.width / 2])
+
+
+def wall_polygons(door: DoorParams) -> list[np.ndarray]:
+    x0, x1 = door.distance - door.thickness, door.distance + door.thickness
+    out = []
+    for y0, y1 in ((door.width / 2, door.width / 2 + 1.2), (-door.width / 2 - 1.2, -door.width / 2)):
+        out.append(np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]]))
+    return out
+
+
+def separation(A: np.ndarray, B: np.ndarray) -> float:
+    """Separating-axis gap between two convex polygons (> 0: apart by at least that much; <= 0: overlapping)."""
+    best = -np.inf
+    for P in (A, B):
+        for i in range(len(P)):
+            e = P[(i + 1) % len(P)] - P[i]
+            n = np.array([-e[1], e[0]]) / np.linalg.norm(e)
+            pa, pb = A @ n, B @ n
+            best = max(best, pb.min() - pa.max(), pa.min() - pb.max())
+    return best
+
+
+def rect_point_distance(X: np.ndarray, p: np.ndarray) -> float:
+    c, s = math.cos(yaw_of(X)), math.sin(yaw_of(X))
+    d = np.array([[c, s], [-s, c]]) @ (p - X[:2, 3])
+    return float(np.hypot(max(abs(d[0]) - FOOT_L / 2, 0.0), max(abs(d[1]) - FOOT_W / 2, 0.0)))
+
+
+def test_separation_helper_detects_overlap() -> None:
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+    assert separation(square, square + [2.0, 0.0]) == pytest.approx(1.0)
+    assert separation(square, square + [0.5, 0.5]) < 0
+
+
+@pytest.fixture(scope="module", params=DOORS, ids=IDS)
+def planned(request) -> tuple[DoorParams, DoorPlan, np.ndarray, np.ndarray, np.ndarray]:
+    door = request.param
+    plan = door_plan(door)
+    base, grip = plan.trajectories()
+    t = np.linspace(0.0, plan.duration, 3001)
+    return door, plan, t, base.sample(t)[0], grip.sample(t)[0]
+
+
+def test_phases_in_order(planned) -> None:
+    _, plan, *_ = planned
+    assert [p.name for p in plan.phases] == list(PHASES)
+    for a, b in zip(plan.phases, plan.phases[1:]):
+        assert a.t_end == pytest.approx(b.t_start)
+        assert a.t_end > a.t_start
+    assert plan.phases[0].t_start == 0.0
+    assert plan.base.times[-1] == pytest.approx(plan.duration)
+    assert plan.gripper.times[-1] == pytest.approx(plan.duration)
+    assert [e for _, e in plan.gripper_events] == ["close", "open"]
+
+
+def test_base_level_at_standing_height(planned) -> None:
+    _, _, _, B, _ = planned
+    assert np.allclose(B[:, :3, 2], [0.0, 0.0, 1.0], atol=1e-9)
+    assert np.allclose(B[:, 2, 3], 0.38, atol=1e-9)
+
+
+def test_reach_from_shoulder(planned) -> None:
+    _, _, _, B, G = planned
+    shoulder = np.einsum("nij,j->ni", B[:, :3, :3], SHOULDER_IN_TRUNK) + B[:, :3, 3]
+    assert np.linalg.norm(G[:, :3, 3] - shoulder, axis=1).max() <= 0.65
+
+
+def test_stance_in_front_of_handle_and_grasp_orientation(planned) -> None:
+    door, plan, *_ = planned
+    geo = door_geometry(door)
+    grasp = plan.phase("grasp")
+    base, grip = plan.trajectories()
+    Xb, Xg = base.sample(grasp.t_end)[0], grip.sample(grasp.t_end)[0]
+    handle = geo.handle_point(0.0, 0.0, plan.grasp_along)
+    assert np.allclose(Xg[:3, 3], handle, atol=1e-9)
+    assert 0.45 <= np.linalg.norm(handle[:2] - Xb[:2, 3]) <= 0.55
+    assert np.allclose(Xg[:3, 0], [1.0, 0.0, 0.0], atol=1e-9)  # approach toward the door
+    assert abs(abs(Xg[2, 1]) - 1.0) < 1e-9  # fingers close vertically
+    # pre-grasp: same orientation, backed off along the approach
+    Xp = grip.sample(plan.phase("approach").t_end)[0]
+    assert np.allclose(Xp[:3, :3], Xg[:3, :3], atol=1e-9)
+    assert Xp[0, 3] < Xg[0, 3] - 0.05
+
+
+def test_gripper_on_handle_arc_and_hinge_circle(planned) -> None:
+    door, plan, t, _, G = planned
+    geo = door_geometry(door)
+    turn, push = plan.phase("turn_handle"), plan.phase("push_open")
+    pivot = geo.handle_pivot
+    # turn: on the circle of radius `along` about the handle axis (x = pivot x, in the plane x = pivot x)
+    m = (t >= turn.t_start) & (t <= turn.t_end)
+    p = G[m, :3, 3]
+    assert np.allclose(p[:, 0], pivot[0], atol=1e-9)
+    assert np.allclose(np.hypot(p[:, 1] - pivot[1], p[:, 2] - pivot[2]), plan.grasp_along, atol=1e-9)
+    # the lever turns down
+    assert G[m, 2, 3][-1] < pivot[2] - 0.5 * plan.grasp_along * math.sin(plan.handle_angle)
+    # push: on the circle about the hinge axis through the turned handle point, at constant height
+    m = (t >= push.t_start) & (t <= push.t_end)
+    p = G[m, :3, 3]
+    h = np.array([door.distance, door.width / 2])
+    start = geo.handle_point(0.0, plan.handle_angle, plan.grasp_along)
+    r0 = np.linalg.norm(start[:2] - h)
+    assert np.allclose(np.linalg.norm(p[:, :2] - h, axis=1), r0, atol=1e-9)
+    assert np.allclose(p[:, 2], start[2], atol=1e-9)
+    # and exactly where the door's own handle is at the plan's door angle
+    for k in np.linspace(0, m.sum() - 1, 7).astype(int):
+        tk = t[m][k]
+        want = geo.handle_point(float(plan.planned_door_angle(tk)), plan.handle_angle, plan.grasp_along)
+        assert np.allclose(p[k], want, atol=1e-9)
+    assert plan.planned_door_angle(push.t_end) == pytest.approx(math.radians(80.0))
+
+
+def test_handle_turn_clamped_between_unlatch_and_stop() -> None:
+    assert door_plan().handle_angle == pytest.approx(0.85)
+    stiff = DoorParams(handle_max=0.8, unlatch_angle=0.5)
+    assert door_plan(stiff).handle_angle == pytest.approx(0.75)
+    assert door_plan(handle_angle=0.1).handle_angle == pytest.approx(0.6 + 0.15)
+
+
+def test_trunk_never_hits_leaf_or_wall(planned) -> None:
+    door, plan, t, B, _ = planned
+    walls = wall_polygons(door)
+    worst = np.inf
+    for k in range(0, len(t), 3):
+        trunk = trunk_polygon(B[k])
+        angle = float(plan.planned_door_angle(t[k]))
+        worst = min(worst, separation(trunk, leaf_polygon(door, angle)))
+        for w in walls:
+            assert separation(trunk, w) > 0.05, f"trunk within 5 cm of the wall at t={t[k]:.2f}"
+    assert worst > 0.05, f"trunk within {worst:.3f} m of the leaf"
+
+
+def test_end_pose_clear_of_door_sweep(planned) -> None:
+    door, plan, _, B, _ = planned
+    end = B[-1]
+    hinge = np.array([door.distance, door.width / 2])
+    assert end[0, 3] >= door.distance + 0.9
+    assert rect_point_distance(end, hinge) > door.width + door.thickness / 2
+    # and the closing leaf, at every angle from open to closed, misses the trunk
+    for angle in np.linspace(0.0, plan.door_angle, 30):
+        assert separation(trunk_polygon(end), leaf_polygon(door, angle)) > 0.0
+
+
+def test_bad_parameters_raise() -> None:
+    with pytest.raises(ValueError, match="door_angle"):
+        door_plan(door_angle=0.0)
+    with pytest.raises(ValueError, match="door_angle"):
+        door_plan(door_angle=float("nan"))
+    with pytest.raises(ValueError, match="grasp_along"):
+        door_plan(grasp_along=0.5)
+    with pytest.raises(ValueError, match="start_pose"):
+        door_plan(start_pose=np.full((4, 4), np.nan))
+    with pytest.raises(ValueError, match="door must be"):
+        door_plan("wide")
+
+
+def test_accepts_geometry_and_start_pose() -> None:
+    geo = door_geometry(DoorParams())
+    a, b = door_plan(geo), door_plan(DoorParams())
+    assert np.allclose(a.gripper.poses, b.gripper.poses)
+    start = np.eye(4)
+    start[:3, 3] = [-0.5, 0.2, 0.38]
+    plan = door_plan(start_pose=start)
+    base, _ = plan.trajectories()
+    assert np.allclose(base.sample(0.0)[0], start)
+    assert np.allclose(plan.base.poses[1], b.base.poses[1])  # same stance
