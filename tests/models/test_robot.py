@@ -423,3 +423,12 @@ def test_sim_step_advances_nstep_physics_steps() -> None:
     for _ in range(7):
         mujoco.mj_step(m, d2)
     np.testing.assert_array_equal(d.qpos, d2.qpos)  # latched door, handle up: the latch update changes nothing
+
+
+def test_pinocchio_joint_limits_and_damping_match(pin_model: pin.Model, robot_model: mujoco.MjModel) -> None:
+    """Pinocchio reads the same ranges and joint damping (its effortLimit is not read from MJCF actuators:
+    controllers take torque limits from models.effort_limits())."""
+    lower, upper = models.position_limits()
+    np.testing.assert_allclose(pin_model.lowerPositionLimit[7:], lower, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pin_model.upperPositionLimit[7:], upper, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pin_model.damping[6:], robot_model.dof_damping[6:], rtol=0, atol=1e-12)
