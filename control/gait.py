@@ -89,7 +89,7 @@ def _pose(name: str, value: object) -> np.ndarray:
     R = X[:3, :3]
     if abs(X[3, 0]) > 1e-9 or abs(X[3, 1]) > 1e-9 or abs(X[3, 2]) > 1e-9 or abs(X[3, 3] - 1.0) > 1e-9:
         raise ValueError(f"{name} must be homogeneous: last row [0, 0, 0, 1], got {X[3]}")
-    if float(np.max(np.abs(R.T @ R - _I3))) > 1e-6 or np.linalg.det(R) < 0.0:
+    if float(np.max(np.abs(R.T @ R - _I3))) > 1e-6 or float(R[:, 0] @ _cross(R[:, 1], R[:, 2])) < 0.0:
         raise ValueError(f"{name} rotation part is not a rotation matrix")
     return X
 
@@ -378,14 +378,15 @@ def polygon_margin(point: np.ndarray, polygon: np.ndarray) -> float:
 
     min over edges (a, b) of cross(b - a, p - a)/|b - a| for the counter-clockwise hull: positive inside.
     """
-    hull = convex_hull_2d(polygon)
-    p = np.asarray(point, dtype=float)[:2]
+    hull = convex_hull_2d(polygon).tolist()
+    px, py = float(point[0]), float(point[1])
     if len(hull) < 3:
         return -math.inf
     best = math.inf
-    for a, b in zip(hull, np.roll(hull, -1, axis=0)):
-        e = b - a
-        best = min(best, float((e[0] * (p[1] - a[1]) - e[1] * (p[0] - a[0])) / math.hypot(e[0], e[1])))
+    for k, (ax, ay) in enumerate(hull):
+        bx, by = hull[(k + 1) % len(hull)]
+        ex, ey = bx - ax, by - ay
+        best = min(best, (ex * (py - ay) - ey * (px - ax)) / math.hypot(ex, ey))
     return best
 
 

@@ -1,0 +1,544 @@
+"""Tests of control/gait.py: schedules, swing trajectories, footholds, crawl stability, touchdown, gait choice.
+
+The walks here are kinematic: the base follows the planned trajectory plus the commanded base shift exactly, every
+foot follows its commanded position exactly, and a foot is measured in contact when it is on the ground.
+Independent oracles: scipy's Rotation and ConvexHull, np.cross, finite differences.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
+
+from control.gait import (
+    FOOT_RADIUS,
+    GAITS,
+    LEGS,
+    GaitCommand,
+    GaitParams,
+    GaitSchedule,
+    GaitScheduler,
+    constrain_foothold,
+    crawl_schedule,
+    raibert_foothold,
+    swing_trajectory,
+    trot_schedule,
+)
+
+FL, FR, RL, RR = range(4)
+NOMINAL = np.array([[0.2407, 0.134], [0.2407, -0.134], [-0.2407, 0.134], [-0.2407, -0.134]])
+H, G = 0.38, 9.81
+
+
+# ------------------------------------------------------------------------------------------ helpers
+def pose(x: float = 0.0, y: float = 0.0, yaw: float = 0.0, z: float = H) -> np.ndarray:
+    """Base pose at (x, y, z), rotated by yaw about world z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, z], [0.0, 0.0, 0.0, 1.0]])
+
+
+def constant_velocity(vx: float = 0.0, vy: float = 0.0, wz: float = 0.0, t_end: float = math.inf,
+                      start: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+    """base_at for a constant twist (world frame) from ``start`` (x, y, yaw) until t_end, then holding."""
+    def base_at(t: float):
+        tt = min(max(t, 0.0), t_end)
+        X = pose(start[0] + vx * tt, start[1] + vy * tt, start[2] + wz * tt)
+        moving = 0.0 <= t < t_end
+        return X, np.array([vx, vy, 0.0, 0.0, 0.0, wz]) * moving
+    return base_at
+
+
+def feet_under(X: np.ndarray) -> np.ndarray:
+    """Nominal feet under base pose X, on the ground."""
+    f = (X[:3, :3] @ np.c_[NOMINAL, np.zeros(4)].T).T + X[:3, 3]
+    f[:, 2] = FOOT_RADIUS
+    return f
+
+
+@dataclass
+class Tick:
+    t: float
+    cmd: GaitCommand
+    feet: np.ndarray  # feet after following the command
+    com: np.ndarray   # planned base xy + commanded shift
+
+
+def walk(sched: GaitScheduler, base_at, duration: float, dt: float = 0.002, twist_measured=None,
+         contact_tol: float = 1e-3) -> list[Tick]:
+    """Kinematic walk: base = plan + shift, feet follow their commands, contact = foot within contact_tol of
+    the ground."""
+    X0 = base_at(0.0)[0]
+    feet = feet_under(X0)
+    ticks: list[Tick] = []
+    shift = np.zeros(2)
+    for k in range(int(round(duration / dt)) + 1):
+        t = k * dt
+        X, tw = base_at(t)[:2]
+        Xm = X.copy()
+        Xm[:2, 3] += shift
+        contact = feet[:, 2] <= FOOT_RADIUS + contact_tol
+        cmd = sched.update(t, Xm, tw, feet, contact, base_twist_measured=twist_measured)
+        feet = cmd.foot_pos.copy()
+        shift = cmd.base_shift.copy()
+        ticks.append(Tick(t, cmd, feet, X[:2, 3] + shift))
+    return ticks
+
+
+def hull_margin(point: np.ndarray, pts: np.ndarray) -> float:
+    """Distance of point inside the convex hull of pts (scipy: facets a.x + b <= 0 inside, |a| = 1)."""
+    hull = ConvexHull(pts)
+    return float(np.min(-(hull.equations[:, :2] @ point + hull.equations[:, 2])))
+
+
+def runs(values: list[str]) -> list[str]:
+    """Consecutive distinct values."""
+    out: list[str] = []
+    for v in values:
+        if not out or out[-1] != v:
+            out.append(v)
+    return out
+
+
+# ------------------------------------------------------------------------------------- pure schedules
+def test_trot_schedule_diagonals_in_phase_and_two_feet_down() -> None:
+    s = trot_schedule()
+    assert (s.period, s.duty) == (0.5, 0.6)
+    ts = np.arange(0.0, 3.0, 0.001)
+    c = np.array([s.contact(t) for t in ts])
+    assert np.array_equal(c[:, FL], c[:, RR]) and np.array_equal(c[:, FR], c[:, RL])
+    assert c.sum(axis=1).min() == 2
+    swinging = ~c.all(axis=1)
+    assert np.all(c[swinging, FL] != c[swinging, FR])  # when a pair swings, the other pair stands
+    assert np.isclose(c[:, FL].mean(), 0.6, atol=0.005)
+
+
+def test_crawl_schedule_one_leg_at_a_time_in_order() -> None:
+    s = crawl_schedule()
+    assert s.period == 2.0 and np.isclose(s.swing_duration, 0.3) and np.isclose(s.duty, 0.85)
+    ts = np.arange(0.0, 4.0, 0.001)
+    c = np.array([s.contact(t) for t in ts])
+    n = c.sum(axis=1)
+    assert set(np.unique(n)) == {3, 4}
+    lifts = [LEGS[int(np.flatnonzero(~c[k])[0])] for k in range(1, len(ts)) if n[k] == 3 and n[k - 1] == 4]
+    assert lifts == ["RL", "FL", "RR", "FR"] * 2
+    # each slot of period/4 starts with a four-foot shift phase of 0.4 of the slot
+    assert np.all(n[(np.mod(ts, 0.5) < 0.19)] == 4)
+
+
+@pytest.mark.parametrize("kwargs, what", [
+    (dict(period=-0.5), "period"), (dict(period=0.0), "period"), (dict(period=math.nan), "period"),
+    (dict(duty=0.0), "duty"), (dict(duty=1.0), "duty"), (dict(duty=1.2), "duty"), (dict(duty=math.nan), "duty"),
+    (dict(offsets=(0.0, 0.5, 0.5)), "offsets"), (dict(offsets=(0.0, 0.5, 1.5, 0.0)), "offsets"),
+    (dict(offsets=(0.0, math.nan, 0.5, 0.0)), "offsets"),
+])
+def test_bad_schedule_raises(kwargs: dict, what: str) -> None:
+    args = dict(name="x", period=0.5, duty=0.6, offsets=(0.0, 0.5, 0.5, 0.0)) | kwargs
+    with pytest.raises(ValueError, match=what):
+        GaitSchedule(**args)
+
+
+def test_bad_factories_and_params_raise() -> None:
+    with pytest.raises(ValueError, match="period"):
+        trot_schedule(period=-1.0)
+    with pytest.raises(ValueError, match="duty"):
+        trot_schedule(duty=0.4)
+    with pytest.raises(ValueError, match="swing_fraction"):
+        crawl_schedule(swing_fraction=1.0)
+    with pytest.raises(ValueError, match="order"):
+        crawl_schedule(order=("FL", "FL", "RR", "FR"))
+    with pytest.raises(ValueError, match="reach_radius"):
+        GaitParams(reach_radius=-0.1)
+    with pytest.raises(ValueError, match="trot_clearance"):
+        GaitParams(trot_clearance=math.nan)
+    with pytest.raises(ValueError, match="crawl"):
+        GaitParams(crawl=trot_schedule())
+
+
+# ------------------------------------------------------------------------------------ swing trajectory
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), st.floats(0.0, 0.15), st.floats(0.1, 1.0))
+def test_swing_trajectory_ends_clearance_and_derivatives(xs: list[float], clearance: float, T: float) -> None:
+    p0, pf = np.array(xs[:3]), np.array(xs[3:])
+    pa, va, aa = swing_trajectory(p0, pf, clearance, T, 0.0)
+    pb, vb, ab = swing_trajectory(p0, pf, clearance, T, 1.0)
+    np.testing.assert_allclose(pa, p0, atol=1e-12)
+    np.testing.assert_allclose(pb, pf, atol=1e-12)
+    for x in (va, vb, aa, ab):
+        np.testing.assert_allclose(x, 0.0, atol=1e-12)
+    pm = swing_trajectory(p0, pf, clearance, T, 0.5)[0]
+    np.testing.assert_allclose(pm, [(p0[0] + pf[0]) / 2, (p0[1] + pf[1]) / 2, (p0[2] + pf[2]) / 2 + clearance],
+                               atol=1e-12)
+    h = 1e-6
+    for s in np.linspace(0.05, 0.95, 10):
+        t = s * T
+        p_plus, v_plus, _ = swing_trajectory(p0, pf, clearance, T, (t + h) / T)
+        p_minus, v_minus, _ = swing_trajectory(p0, pf, clearance, T, (t - h) / T)
+        _, v, a = swing_trajectory(p0, pf, clearance, T, s)
+        np.testing.assert_allclose((p_plus - p_minus) / (2 * h), v, atol=1e-5 * (1 + np.abs(v).max()))
+        np.testing.assert_allclose((v_plus - v_minus) / (2 * h), a, atol=1e-4 * (1 + np.abs(a).max()))
+
+
+def test_swing_peak_is_clearance_at_mid_swing_on_flat_ground() -> None:
+    p0, pf = np.array([0.0, 0.0, FOOT_RADIUS]), np.array([0.2, 0.05, FOOT_RADIUS])
+    zs = [swing_trajectory(p0, pf, 0.08, 0.2, s)[0][2] for s in np.linspace(0.0, 1.0, 1001)]
+    assert int(np.argmax(zs)) == 500
+    assert np.isclose(max(zs), FOOT_RADIUS + 0.08, atol=1e-12)
+    assert min(zs) >= FOOT_RADIUS - 1e-12
+    with pytest.raises(ValueError, match="duration"):
+        swing_trajectory(p0, pf, 0.08, -0.2, 0.5)
+
+
+def test_scheduler_swing_velocity_matches_finite_difference_of_position() -> None:
+    sched = GaitScheduler(base_at=constant_velocity(0.3))
+    ticks = walk(sched, constant_velocity(0.3), 1.5, dt=0.001, contact_tol=1e-6)
+    assert {tk.cmd.gait for tk in ticks} == {"trot"}
+    checked = 0
+    for a, b, c in zip(ticks, ticks[1:], ticks[2:]):
+        for i in range(4):
+            if not (a.cmd.contact[i] or b.cmd.contact[i] or c.cmd.contact[i]) and b.cmd.swing_phase[i] > 0.5:
+                # footholds are frozen from mid-swing on: the trajectory is one fixed polynomial there
+                fd = (c.cmd.foot_pos[i] - a.cmd.foot_pos[i]) / (c.t - a.t)
+                np.testing.assert_allclose(fd, b.cmd.foot_vel[i], atol=2e-3)
+                checked += 1
+    assert checked > 300
+    # each swing starts at the lift-off point and ends at its foothold
+    for a, b in zip(ticks, ticks[1:]):
+        for i in range(4):
+            if b.cmd.liftoff[i]:
+                assert np.linalg.norm(b.cmd.foot_pos[i] - a.feet[i]) < 1e-3
+            if b.cmd.touchdown[i]:
+                np.testing.assert_allclose(b.cmd.foot_pos[i], a.cmd.foothold[i], atol=1e-4)
+                assert a.cmd.swing_phase[i] > 0.95
+                np.testing.assert_allclose(a.cmd.foot_vel[i], 0.0, atol=0.05)
+
+
+# ------------------------------------------------------------------------------------------ footholds
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.lists(st.floats(-0.5, 0.5), min_size=6, max_size=6),
+       st.lists(st.floats(-0.3, 0.3), min_size=2, max_size=2), st.integers(0, 3), st.floats(0.1, 1.0))
+def test_raibert_formula_against_independent_calculation(yaw: float, tw: list[float], dv: list[float],
+                                                         leg: int, t_stance: float) -> None:
+    R = Rotation.from_euler("zyx", [yaw, 0.05, -0.03]).as_matrix()
+    X = np.eye(4)
+    X[:3, :3], X[:3, 3] = R, [0.3, -0.2, 0.37]
+    twist = np.array(tw)
+    v_des = np.array([0.1, 0.0, 0.0])
+    v_meas = v_des + np.array([dv[0], dv[1], 0.0])
+    hip = X[:3, 3] + R @ np.array([*NOMINAL[leg], 0.0])
+    v_hip = twist[:3] + np.cross(twist[3:], hip - X[:3, 3])
+    expected = hip[:2] + 0.5 * t_stance * v_hip[:2] + 0.7 * np.array(dv) * math.sqrt(0.38 / 9.81)
+    got = raibert_foothold(X, twist, NOMINAL[leg], t_stance, v_meas, v_des, height=0.38, capture_gain=0.7)
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+
+
+def test_scheduler_foothold_is_raibert_at_touchdown_time() -> None:
+    """Forced trot, base at 0.2 m/s forward and 0.2 rad/s turning, measured velocity off by 0.1 m/s sideways."""
+    base_at = constant_velocity(0.2, 0.0, 0.2)
+    sched = GaitScheduler(base_at=base_at)
+    sched.force_gait = "trot"
+    tw_meas = np.array([0.2, 0.1, 0.0, 0.0, 0.0, 0.2])
+    ticks = walk(sched, base_at, 0.06, dt=0.002, twist_measured=tw_meas)
+    cmd = ticks[-1].cmd
+    assert list(cmd.contact) == [True, False, False, True]  # FR+RL swing first: window [0.05, 0.25] s
+    t_td, T_st = 0.25, 0.3
+    X, tw = base_at(t_td)
+    for i in (FR, RL):
+        r = X[:3, :3] @ np.array([*NOMINAL[i], 0.0])
+        v_hip = tw[:3] + np.cross(tw[3:], r)
+        expected = (X[:3, 3] + r)[:2] + v_hip[:2] * T_st / 2 + np.array([0.0, 0.1]) * math.sqrt(H / G)
+        np.testing.assert_allclose(cmd.foothold[i, :2], expected, atol=1e-9)
+        assert np.isclose(cmd.foothold[i, 2], FOOT_RADIUS)
+
+
+def test_foothold_clipped_to_reach_when_raibert_asks_too_much() -> None:
+    """A large capture correction (measured 1.5 m/s ahead of desired) would put the foot far outside reach."""
+    base_at = constant_velocity(0.0)
+    sched = GaitScheduler(base_at=base_at)
+    sched.force_gait = "trot"
+    ticks = walk(sched, base_at, 0.06, twist_measured=np.array([1.5, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    cmd = ticks[-1].cmd
+    for i in (FR, RL):
+        d = cmd.foothold[i, :2] - NOMINAL[i]
+        assert np.isclose(np.linalg.norm(d), 0.18, atol=1e-9)  # on the edge of the reach disc
+        assert d[0] > 0.179  # pushed straight ahead, as far as the leg reaches
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-0.6, 0.6), min_size=2, max_size=2),
+       st.lists(st.tuples(st.floats(0.1, 0.4), st.floats(-math.pi, math.pi)), min_size=1, max_size=3))
+def test_constrain_foothold_within_reach_and_away_from_other_feet(p: list[float], polar: list) -> None:
+    center = np.array([0.24, 0.13])
+    others = np.array([center + r * np.array([math.cos(a), math.sin(a)]) for r, a in polar])  # centre admissible
+    q, moved = constrain_foothold(np.array(p), center, 0.18, others, 0.1)
+    assert np.linalg.norm(q - center) <= 0.18 + 1e-9
+    assert np.min(np.linalg.norm(others - q, axis=1)) >= 0.1 - 1e-9
+    ok_before = (np.linalg.norm(np.array(p) - center) <= 0.18
+                 and np.min(np.linalg.norm(others - np.array(p), axis=1)) >= 0.1)
+    if ok_before:
+        assert not moved and np.allclose(q, p)
+
+
+def test_foothold_never_under_another_foot() -> None:
+    """A stance foot parked right where Raibert would put the swing foot: the foothold moves 0.1 m away."""
+    base_at = constant_velocity(0.0)
+    sched = GaitScheduler(base_at=base_at)
+    sched.force_gait = "trot"
+    feet = feet_under(pose())
+    feet[FL, :2] = NOMINAL[FR] + [0.0, 0.03]  # FL (stance in the first trot half) stands near FR's nominal spot
+    cmd = None
+    for k in range(40):
+        cmd = sched.update(k * 0.002, pose(), np.zeros(6), feet, feet[:, 2] <= FOOT_RADIUS + 1e-3)
+        feet = cmd.foot_pos.copy()
+    assert cmd is not None and not cmd.contact[FR]
+    assert np.linalg.norm(cmd.foothold[FR, :2] - feet[FL, :2]) >= 0.1 - 1e-9
+    assert np.linalg.norm(cmd.foothold[FR, :2] - NOMINAL[FR]) <= 0.18 + 1e-9
+
+
+# ------------------------------------------------------------------------------- walks: schedules, crawl
+def _check_footholds_at_touchdown(ticks: list[Tick], base_at) -> int:
+    """Every touchdown: within reach of the nominal foot under the planned base, 0.1 m from the others."""
+    n = 0
+    for a, b in zip(ticks, ticks[1:]):
+        for i in np.flatnonzero(b.cmd.touchdown):
+            X = base_at(b.t)[0]
+            nom = (X[:3, :3] @ np.array([*NOMINAL[i], 0.0]))[:2] + X[:2, 3]
+            assert np.linalg.norm(b.feet[i, :2] - nom) <= 0.18 + 2e-3
+            others = [j for j in range(4) if j != i]
+            assert np.min(np.linalg.norm(b.feet[others, :2] - b.feet[i, :2], axis=1)) >= 0.1 - 1e-3
+            n += 1
+    return n
+
+
+def test_trot_walk_contacts() -> None:
+    base_at = constant_velocity(0.3)
+    ticks = walk(GaitScheduler(base_at=base_at), base_at, 3.0)
+    c = np.array([tk.cmd.contact for tk in ticks])
+    assert {tk.cmd.gait for tk in ticks} == {"trot"}
+    assert np.array_equal(c[:, FL], c[:, RR]) and np.array_equal(c[:, FR], c[:, RL])
+    assert c.sum(axis=1).min() == 2
+    assert _check_footholds_at_touchdown(ticks, base_at) >= 20
+    # the feet kept up with the base: 0.9 m travelled
+    assert np.all(np.abs(ticks[-1].feet[:, 0] - NOMINAL[:, 0] - 0.9) < 0.12)
+
+
+def test_stand_keeps_four_feet_down() -> None:
+    base_at = constant_velocity(0.0)
+    ticks = walk(GaitScheduler(base_at=base_at), base_at, 1.0)
+    assert all(tk.cmd.gait == "stand" and tk.cmd.contact.all() for tk in ticks)
+    assert all(np.allclose(tk.cmd.foot_vel, 0.0) and np.allclose(tk.cmd.base_shift, 0.0) for tk in ticks)
+
+
+@pytest.mark.parametrize("vx, vy, wz", [(0.1, 0.0, 0.0), (0.14, 0.0, 0.0), (0.0, 0.1, 0.0), (0.0, 0.0, 0.3),
+                                        (0.08, -0.04, 0.15)])
+def test_crawl_com_inside_support_triangle_with_margin(vx: float, vy: float, wz: float) -> None:
+    base_at = constant_velocity(vx, vy, wz)
+    params = GaitParams()
+    sched = GaitScheduler(params, base_at=base_at)
+    ticks = walk(sched, base_at, 6.0)
+    assert {tk.cmd.gait for tk in ticks} == {"crawl"}
+    n_swing = 0
+    for tk in ticks:
+        stance = tk.cmd.contact
+        assert stance.sum() in (3, 4)
+        m = hull_margin(tk.com, tk.feet[stance, :2])
+        assert m >= params.crawl_margin - 1e-6, (tk.t, m)
+        assert np.isclose(tk.cmd.stability_margin, m, atol=1e-9)
+        np.testing.assert_allclose(tk.cmd.com_target, tk.com, atol=1e-12)
+        n_swing += stance.sum() == 3
+    assert n_swing > 0.5 * len(ticks)
+    assert _check_footholds_at_touchdown(ticks, base_at) >= 10
+    # the feet really walked: every foot is near its nominal spot under the planned base at the end
+    X = base_at(ticks[-1].t)[0]
+    assert np.max(np.linalg.norm(ticks[-1].feet[:, :2] - feet_under(X)[:, :2], axis=1)) < 0.15
+    # shift continuity: the base reference never jumps
+    steps = [np.linalg.norm(b.com - a.com) for a, b in zip(ticks, ticks[1:])]
+    assert max(steps) < 0.003
+
+
+def test_crawl_shift_rates_match_finite_differences() -> None:
+    base_at = constant_velocity(0.1, 0.02)
+    ticks = walk(GaitScheduler(base_at=base_at), base_at, 3.0, dt=0.001)
+    for a, b, c in zip(ticks, ticks[1:], ticks[2:]):
+        fd = (c.cmd.base_shift - a.cmd.base_shift) / (c.t - a.t)
+        np.testing.assert_allclose(fd, b.cmd.base_shift_vel, atol=2e-3)
+    assert max(np.linalg.norm(tk.cmd.base_shift) for tk in ticks) > 0.02  # the crawl does shift the base
+
+
+# ------------------------------------------------------------------------------------------ touchdown
+def test_touchdown_early_detection_and_timing_fallback() -> None:
+    sched = GaitScheduler(base_at=constant_velocity(0.0))
+    sched.force_gait = "trot"
+    feet = feet_under(pose())
+    dt = 0.002
+    seen_early = seen_late = False
+    for k in range(0, 200):
+        t = k * dt
+        contact = np.ones(4, dtype=bool)
+        # FR swings in [0.05, 0.25] s: contact reported at 50 % (too early to trust) and from 65 % on;
+        # RL never reports contact during its swing.
+        if 0.05 < t < 0.25:
+            contact[FR] = (abs(t - 0.15) < 0.003) or t >= 0.18
+        if 0.05 < t < 0.27:
+            contact[RL] = False
+        cmd = sched.update(t, pose(), np.zeros(6), feet, contact)
+        feet = cmd.foot_pos.copy()
+        if 0.06 <= t <= 0.17:
+            assert not cmd.contact[FR], t  # 50 % contact ignored
+        if 0.181 <= t < 0.25:
+            assert cmd.contact[FR] and cmd.early_touchdown[FR], t  # early touchdown, and no re-lift
+            assert not cmd.contact[RL], t
+        if np.isclose(t, 0.18, atol=1e-9):
+            assert cmd.touchdown[FR] and cmd.contact[FR] and not cmd.late_touchdown[FR]
+            seen_early = True
+        if 0.25 <= t < 0.3:  # scheduled end passed without contact: stance by the timing fallback, flagged
+            assert cmd.contact[RL] and cmd.late_touchdown[RL] and not cmd.early_touchdown[RL], t
+            seen_late = True
+    assert seen_early and seen_late
+
+
+# --------------------------------------------------------------------------------------- gait choice
+def _first_gait(base_at, *, force: str | None = None, precise: bool = False, twist=None) -> str:
+    sched = GaitScheduler(base_at=base_at)
+    sched.force_gait = force
+    sched.precise = precise
+    tw = base_at(0.0)[1] if twist is None else twist
+    return sched.update(0.0, pose(), tw, feet_under(pose()), np.ones(4, dtype=bool)).gait
+
+
+@pytest.mark.parametrize("base_at, expected", [
+    (constant_velocity(0.0), "stand"),
+    (constant_velocity(0.0, start=(0.05, 0.0, 0.0)), "stand"),          # 5 cm away: the legs reach
+    (constant_velocity(0.0, start=(0.0, 0.0, math.radians(6))), "stand"),
+    (constant_velocity(0.0, start=(0.1, 0.0, 0.0)), "crawl"),           # 10 cm away: needs steps, no speed
+    (constant_velocity(0.0, start=(0.0, 0.0, math.radians(12))), "crawl"),
+    (constant_velocity(0.03, t_end=1.0), "stand"),                      # 3 cm in the next second
+    (constant_velocity(0.1), "crawl"),
+    (constant_velocity(0.14), "crawl"),
+    (constant_velocity(0.2), "trot"),
+    (constant_velocity(0.3), "trot"),
+    (constant_velocity(0.0, 0.3), "trot"),
+    (constant_velocity(0.0, 0.0, 0.3), "crawl"),                        # 0.3 rad/s * 0.275 m = 0.08 m/s
+    (constant_velocity(0.0, 0.0, 1.0), "trot"),
+])
+def test_automatic_gait_choice(base_at, expected: str) -> None:
+    assert _first_gait(base_at) == expected
+
+
+def test_operator_override_and_precise() -> None:
+    assert _first_gait(constant_velocity(0.0), force="trot") == "trot"
+    assert _first_gait(constant_velocity(0.3), force="stand") == "stand"
+    assert _first_gait(constant_velocity(0.3), force="crawl") == "crawl"
+    assert _first_gait(constant_velocity(0.3), precise=True) == "crawl"
+    sched = GaitScheduler()
+    with pytest.raises(ValueError, match="force_gait"):
+        sched.force_gait = "gallop"
+    assert set(GAITS) == {"stand", "crawl", "trot"}
+
+
+def test_gait_choice_without_base_trajectory_extrapolates_the_desired_twist() -> None:
+    sched = GaitScheduler()
+    cmd = sched.update(0.0, pose(), np.array([0.3, 0, 0, 0, 0, 0]), feet_under(pose()), np.ones(4, bool))
+    assert cmd.gait == "trot"
+    sched = GaitScheduler()
+    assert sched.update(0.0, pose(), np.zeros(6), feet_under(pose()), np.ones(4, bool)).gait == "stand"
+
+
+def test_forced_trot_steps_in_place_and_forced_stand_stops() -> None:
+    base_at = constant_velocity(0.0)
+    sched = GaitScheduler(base_at=base_at)
+    sched.force_gait = "trot"
+    ticks = walk(sched, base_at, 1.0)
+    assert any(not tk.cmd.contact.all() for tk in ticks)
+    sched.force_gait = "stand"
+    feet = ticks[-1].feet
+    t = ticks[-1].t
+    for k in range(1, 400):
+        cmd = sched.update(t + k * 0.002, pose(), np.zeros(6), feet, feet[:, 2] <= FOOT_RADIUS + 1e-3)
+        feet = cmd.foot_pos.copy()
+    assert cmd.gait == "stand" and cmd.contact.all()
+
+
+# ------------------------------------------------------------------------------------- back to stand
+@pytest.mark.parametrize("speed", [0.1, 0.3])
+def test_returns_to_square_stand_at_goal(speed: float) -> None:
+    t_end = 0.6 / speed
+    base_at = constant_velocity(speed, t_end=t_end)
+    ticks = walk(GaitScheduler(base_at=base_at), base_at, t_end + 5.0)
+    gaits = runs([tk.cmd.gait for tk in ticks])
+    assert gaits == ["crawl" if speed < 0.15 else "trot", "stand"], gaits
+    first_stand = next(k for k, tk in enumerate(ticks) if tk.cmd.gait == "stand")
+    assert ticks[first_stand - 1].cmd.stopping  # it announced the stop and finished the swings first
+    assert all(tk.cmd.contact.all() for tk in ticks[first_stand:])
+    assert ticks[first_stand].t < t_end + 3.0
+    final = ticks[-1]
+    assert final.cmd.contact.all()
+    np.testing.assert_allclose(final.cmd.base_shift, 0.0, atol=1e-12)
+    X = base_at(final.t)[0]
+    assert np.max(np.linalg.norm(final.feet[:, :2] - feet_under(X)[:, :2], axis=1)) <= 0.03  # squared up
+
+
+def test_return_to_stand_without_square_up_only_finishes_current_swings() -> None:
+    base_at = constant_velocity(0.3, t_end=2.0)
+    ticks = walk(GaitScheduler(GaitParams(square_up=False), base_at=base_at), base_at, 4.0)
+    assert runs([tk.cmd.gait for tk in ticks]) == ["trot", "stand"]
+    k_stop = next(k for k, tk in enumerate(ticks) if tk.cmd.stopping or tk.cmd.gait == "stand")
+    assert ticks[k_stop].t < 2.3
+    assert not any(tk.cmd.liftoff.any() for tk in ticks[k_stop:])
+    # without squaring up the feet stay where the last steps put them, not square under the goal
+    X = base_at(4.0)[0]
+    assert np.max(np.linalg.norm(ticks[-1].feet[:, :2] - feet_under(X)[:, :2], axis=1)) > 0.01
+
+
+def test_design_keypoints_walk_ends_in_stand_at_goal() -> None:
+    """DESIGN's bus example: base 1 m ahead in 5 s, then a quarter turn by 9 s (planner trajectory)."""
+    from planner import Trajectory
+
+    poses = [pose(), pose(1.0, 0.0, 0.0), pose(1.0, 0.0, math.pi / 2)]
+    traj = Trajectory.from_keypoints([0.0, 5.0, 9.0], poses)
+    ticks = walk(GaitScheduler(base_at=traj.sample), traj.sample, 13.0)
+    gaits = runs([tk.cmd.gait for tk in ticks])
+    assert gaits[0] in ("crawl", "trot") and gaits[-1] == "stand" and "trot" in gaits
+    final = ticks[-1]
+    assert final.cmd.contact.all()
+    assert np.max(np.linalg.norm(final.feet[:, :2] - feet_under(poses[-1])[:, :2], axis=1)) <= 0.03
+    assert min(tk.cmd.contact.sum() for tk in ticks) >= 2
+
+
+# ----------------------------------------------------------------------------------------- bad input
+def test_bad_update_input_raises() -> None:
+    ok = dict(t=0.0, base_pose=pose(), base_twist_desired=np.zeros(6), foot_positions=feet_under(pose()),
+              contact_measured=np.ones(4, dtype=bool))
+    bad_pose = pose()
+    bad_pose[0, 3] = math.nan
+    skew = pose()
+    skew[0, 1] = 0.5
+    feet_nan = feet_under(pose())
+    feet_nan[2, 1] = math.nan
+    cases = [(dict(t=math.nan), "t"), (dict(base_pose=bad_pose), "base_pose"), (dict(base_pose=skew), "rotation"),
+             (dict(base_pose=np.eye(3)), "base_pose"),
+             (dict(base_twist_desired=np.array([0, 0, 0, math.inf, 0, 0])), "base_twist_desired"),
+             (dict(foot_positions=feet_nan), "foot_positions"), (dict(foot_positions=np.zeros((3, 3))), "shape"),
+             (dict(contact_measured=[True, True, True]), "contact_measured")]
+    for change, what in cases:
+        with pytest.raises(ValueError, match=what):
+            GaitScheduler().update(**(ok | change))
+    sched = GaitScheduler()
+    sched.update(**ok)
+    with pytest.raises(ValueError, match="backwards"):
+        sched.update(**(ok | dict(t=-0.1)))
+    with pytest.raises(ValueError, match="base_twist_measured"):
+        sched.update(**ok, base_twist_measured=np.full(6, math.nan))
+
+    def nan_base(t: float):
+        return pose(math.nan), np.zeros(6)
+    with pytest.raises(ValueError, match="base_at"):
+        GaitScheduler(base_at=nan_base).update(**ok)
+    with pytest.raises(ValueError, match="base_at"):
+        GaitScheduler(base_at=42)  # type: ignore[arg-type]
