@@ -508,7 +508,7 @@ class Player:
 
         t = min(max(t, self.rec.t_start), self.rec.t_end)
         self.t = t
-        self._i = bisect.bisect_right(self._times, t)
+        self._i = bisect.bisect_right(self._times, t + 1e-9)  # a state at 0.1000000000000001 is 'at 0.1'
         last_plan = last_state = None
         for j in range(self._i - 1, -1, -1):
             _, k, m = self._timeline[j]

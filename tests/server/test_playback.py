@@ -1,0 +1,315 @@
+"""Playback on the bus, bit-exact re-simulation (--verify), tamper detection, branching."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+
+import msgspec
+import numpy as np
+import pytest
+from mcap.records import Message
+from mcap.writer import CompressionType, Writer
+
+from server import bus
+from server import playback as P
+from server import recorder as R
+from server.sim_node import Simulation, SimNode
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _reach_cmd(sim: Simulation, dx: float, dz: float, dt: float) -> bus.KeypointsCmd:
+    """Move the gripper by (dx, 0, dz) in the world in ``dt`` seconds, keeping its orientation."""
+    X = sim.gripper_matrix()
+    pose = bus.pose_from_matrix(X)
+    p = [X[0, 3] + dx, X[1, 3], X[2, 3] + dz]
+    return bus.KeypointsCmd(gripper=[bus.Keypoint(t=dt, position=p, quaternion=pose.quaternion)])
+
+
+@pytest.fixture(scope="module")
+def session_file(tmp_path_factory):
+    """A recorded in-process session: stand, a gripper keypoint command, an e-stop, a refused command."""
+    path = str(tmp_path_factory.mktemp("rec") / "session.mcap")
+    sim = Simulation()
+    g0 = sim.gripper_matrix()[:3, 3].copy()
+    rec = R.SimulationRecorder(sim, path, metadata={"seeds": {"test": 0}}).start()
+    rec.step(40)
+    rec.apply(_reach_cmd(sim, 0.06, 0.06, 0.2))
+    rec.step(200)
+    rec.apply(bus.EstopCmd(action="engage", source="test"))
+    with pytest.raises(ValueError, match="e-stop"):
+        rec.apply(bus.GripperCmd(action="close"))
+    rec.step(60)
+    rec.close()
+    g1 = sim.gripper_matrix()[:3, 3].copy()
+    return {"path": path, "moved": float(np.linalg.norm(g1 - g0)), "final_mode": sim.mode}
+
+
+def test_verify_passes_bit_exact_with_keypoints_and_estop(session_file):
+    assert session_file["final_mode"] == "estop"
+    assert session_file["moved"] > 0.02  # the plan moved the gripper: the commands mattered
+    rep = P.verify(session_file["path"])
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.fullstate_max_divergence == 0.0
+    assert rep.states_compared == 31 and rep.fullstates_compared == 3  # 0.3 s at 100 Hz; 0.1, 0.2, 0.3 s
+    assert rep.commands_applied == 2  # the refused gripper command is not re-applied
+    r = P.Recording.load(session_file["path"])
+    assert [a.obj.kind for a in r.of("applied")] == ["keypoints", "estop", "gripper"]
+    assert [a.obj.accepted for a in r.of("applied")] == [True, True, False]
+    assert r.of("state")[-1].obj.mode == "estop"
+
+
+def test_verify_cli_exit_codes(session_file, tmp_path):
+    code = "import sys; from server.playback import main; sys.exit(main(sys.argv[1:]))"
+    ok = subprocess.run([sys.executable, "-c", code, session_file["path"], "--verify"], cwd=ROOT,
+                        capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    report = json.loads(ok.stdout.strip().splitlines()[-1])
+    assert report["ok"] and report["max_divergence"] == 0.0
+    bad = _tampered(session_file["path"], tmp_path / "bad.mcap", _bump_state_q)
+    no = subprocess.run([sys.executable, "-c", code, bad, "--verify"], cwd=ROOT, capture_output=True, text=True,
+                        timeout=300)
+    assert no.returncode == 1 and json.loads(no.stdout.strip().splitlines()[-1])["ok"] is False
+
+
+# -- tampering ----------------------------------------------------------------------------------------------
+
+
+def _tampered(src: str, dst, edit) -> str:
+    """Copy a recording record by record; ``edit(topic, index_on_topic, data) -> bytes | None`` may change a
+    message's JSON or drop it (None)."""
+    res = R.read_recording(src, keep_records=True)
+    seen: dict[str, int] = {}
+    topics = {}
+    with open(dst, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start()
+        sids, cids = {}, {}
+        from mcap.records import Channel, Metadata, Schema
+
+        for rec in res._raw:
+            if isinstance(rec, Schema) and rec.id not in sids:
+                sids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel) and rec.id not in cids:
+                cids[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sids[rec.schema_id])
+                topics[rec.id] = rec.topic
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, Message):
+                topic = topics[rec.channel_id]
+                k = seen.get(topic, 0)
+                seen[topic] = k + 1
+                data = edit(topic, k, rec.data)
+                if data is not None:
+                    w.add_message(cids[rec.channel_id], rec.log_time, data, rec.publish_time, rec.sequence)
+        w.finish()
+    return str(dst)
+
+
+def _bump_state_q(topic, k, data):
+    """State number 20: q[9] (a leg joint) one ulp larger."""
+    if topic.endswith("/state") and k == 20:
+        d = msgspec.json.decode(data)
+        d["q"][9] = float(np.nextafter(d["q"][9], np.inf))
+        return msgspec.json.encode(d)
+    return data
+
+
+def _move_keypoint(topic, k, data):
+    """The applied keypoints command asks for a gripper 1 mm higher."""
+    if topic.endswith("/applied"):
+        d = msgspec.json.decode(data)
+        if d["kind"] == "keypoints":
+            d["cmd"]["gripper"][0]["position"][2] += 0.001
+            return msgspec.json.encode(d)
+    return data
+
+
+def _drop_state(topic, k, data):
+    return None if topic.endswith("/state") and k == 12 else data
+
+
+def _later_estop(topic, k, data):
+    """The e-stop applied 10 ms later than it was."""
+    if topic.endswith("/applied"):
+        d = msgspec.json.decode(data)
+        if d["kind"] == "estop":
+            d["t"] = d["t"] + 0.01
+            return msgspec.json.encode(d)
+    return data
+
+
+def test_untouched_copy_still_verifies(session_file, tmp_path):
+    """The tampering helper itself changes nothing when told to change nothing."""
+    same = _tampered(session_file["path"], tmp_path / "same.mcap", lambda topic, k, data: data)
+    assert P.verify(same).ok
+
+
+@pytest.mark.parametrize("edit, expect", [
+    (_bump_state_q, "q[9]"),
+    (_move_keypoint, None),
+    (_drop_state, "missing"),
+    (_later_estop, None),
+])
+def test_verify_fails_when_tampered(session_file, tmp_path, edit, expect):
+    bad = _tampered(session_file["path"], tmp_path / "bad.mcap", edit)
+    rep = P.verify(bad)
+    assert not rep.ok
+    if expect == "q[9]":
+        assert rep.worst_field == "q[9]" and rep.worst_t == pytest.approx(0.2) and 0 < rep.max_divergence < 1e-12
+    elif expect == "missing":
+        assert any("missing" in p for p in rep.problems)
+    else:
+        assert rep.max_divergence > 0.0
+
+
+def test_verify_refuses_a_recording_without_initial_state(tmp_path):
+    path = tmp_path / "bare.mcap"
+    with R.McapSink(path) as sink:
+        sink.put_message("events", bus.Event(t=0.0, level="info", what="x"))
+    with pytest.raises(ValueError, match="initial full state"):
+        P.verify(str(path))
+
+
+# -- a session recorded from the bus ------------------------------------------------------------------------
+
+
+@pytest.mark.e2e
+def test_bus_recording_of_a_sim_node_verifies(tmp_path):
+    """A sim node (fast) with --record, driven by a second peer: keypoints, a refused command, e-stop."""
+    path = str(tmp_path / "bus.mcap")
+    ep = bus.free_endpoint()
+    sim = Simulation()
+    cmd = _reach_cmd(sim, 0.05, 0.05, 0.2)
+    with bus.open_session(listen=[ep]) as s1, bus.open_session(connect=[ep]) as s2:
+        recorder = R.start_embedded(s1, "aliengo", path, sim=sim)
+        node = SimNode(sim, s1, "aliengo", fast=True)
+
+        def operator() -> None:
+            while sim.t < 0.05:
+                time.sleep(0.002)
+            s2.put(bus.key_cmd_keypoints(), bus.encode(cmd))
+            while sim.t < 0.25:
+                time.sleep(0.002)
+            s2.put(bus.key_cmd_gripper(), b'{"action": "squeeze"}')
+            s2.put(bus.key_cmd_estop(), bus.encode(bus.EstopCmd(action="engage")))
+
+        th = threading.Thread(target=operator)
+        th.start()
+        asyncio.run(node.run(duration=0.4))
+        th.join()
+        time.sleep(0.3)
+        recorder.close()
+    r = P.Recording.load(path)
+    assert r.complete
+    kinds = [(a.obj.kind, a.obj.accepted) for a in r.of("applied")]
+    assert ("keypoints", True) in kinds and ("estop", True) in kinds and ("gripper", False) in kinds
+    rep = P.verify(r)
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.states_compared >= 35 and rep.commands_applied == 2
+
+
+# -- branching -----------------------------------------------------------------------------------------------
+
+
+def test_branch_reproduces_the_state_at_any_time_and_continues_live(session_file):
+    r = P.Recording.load(session_file["path"])
+    states = r.of("state")
+    for e in (states[3], states[13], states[22], states[27]):  # before, during the plan, after the e-stop
+        sim = P.branch(r, e.tau)
+        assert sim.t == e.t
+        now = sim.state()
+        assert now.q == e.obj.q and now.v == e.obj.v and now.mode == e.obj.mode
+    # continue live from the middle of the plan with a different command: the future changes
+    e = states[13]
+    sim = P.branch(r, e.tau)
+    sim.apply(_reach_cmd(sim, -0.05, 0.0, 0.2))
+    sim.step(100)
+    recorded_later = states[23].obj
+    assert sim.t == recorded_later.t and sim.mode == "track"
+    assert np.linalg.norm(np.subtract(sim.state().gripper.position, recorded_later.gripper.position)) > 0.02
+
+
+def test_branch_from_checkpoint_restores_the_recorded_full_state(session_file):
+    r = P.Recording.load(session_file["path"])
+    ck = [e for e in r.of("fullstate") if e.obj.reason == "periodic"][1]
+    sim = P.branch(r, ck.tau + 0.005, exact=False)
+    assert sim.t == ck.t
+    assert sim.get_full_state().tolist() == ck.obj.state
+    with pytest.raises(ValueError, match="outside"):
+        P.branch(r, r.t_end + 1.0)
+    with pytest.raises(ValueError, match="outside"):
+        P.branch(r, float("nan"))
+
+
+# -- playback on the bus -------------------------------------------------------------------------------------
+
+
+@pytest.mark.e2e
+def test_playback_is_received_by_a_separate_client(session_file):
+    r = P.Recording.load(session_file["path"])
+    n_states = len(r.of("state"))
+    ep = bus.free_endpoint()
+    code = ("import sys; from server.playback import main; "
+            f"sys.exit(main([{session_file['path']!r}, '--listen', {ep!r}, '--speed', '0.5', '--paused']))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    got: list[tuple[float, dict]] = []
+    status: list[dict] = []
+    events: list[dict] = []
+    try:
+        assert "playing" in proc.stdout.readline()
+        with bus.open_session(connect=[ep]) as s:
+            s.declare_subscriber(bus.key_state(), lambda smp: got.append((time.monotonic(), msgspec.json.decode(smp.payload.to_bytes()))))
+            s.declare_subscriber(R.key("aliengo", "playback"), lambda smp: status.append(msgspec.json.decode(smp.payload.to_bytes())))
+            s.declare_subscriber(bus.key_events(), lambda smp: events.append(msgspec.json.decode(smp.payload.to_bytes())))
+            deadline = time.monotonic() + 10
+            while not status and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert status and status[-1]["paused"] and status[-1]["source"] == "playback"
+            assert status[-1]["t_start"] == 0.0 and status[-1]["t_end"] == pytest.approx(0.3)
+            model = bus.query_one(s, bus.key_q_model(), bus.ModelDescription)
+            assert "door_leaf" in model.bodies
+            got.clear()
+            s.put(R.key("aliengo", "cmd/playback"), b'{"action": "seek", "t": 0.1}')
+            s.put(R.key("aliengo", "cmd/playback"), b'{"action": "warp"}')
+            time.sleep(0.5)
+            assert got and got[-1][1]["t"] == pytest.approx(0.1)  # seek shows that moment at once
+            assert any(e["level"] == "error" and "warp" in e["detail"] for e in events)
+            got.clear()
+            s.put(bus.key_cmd_sim(), b'{"action": "reset"}')  # the UI's reset button: back to the start
+            s.put(R.key("aliengo", "cmd/playback"), b'{"action": "resume"}')
+            deadline = time.monotonic() + 10
+            while not (status and status[-1].get("finished")) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert status[-1]["finished"]
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    played = [(w, m) for w, m in got if w >= got[0][0]]
+    ts = [m["t"] for _, m in played]
+    assert ts == sorted(ts) and ts[-1] == pytest.approx(0.3)
+    assert all(m["source"] == "playback" for _, m in played)
+    assert len(played) >= n_states - 1  # from the start again (the seek's state may come first)
+    # the original timing at half speed: 0.3 s of sim took about 0.6 s of wall time
+    first = next(w for w, m in played if m["t"] < 0.015)
+    wall = played[-1][0] - first
+    assert 0.45 < wall < 1.2
+    assert [m["q"] for _, m in played[-5:]] == [e.obj.q for e in r.of("state")[-5:]]
+
+
+def test_player_refuses_bad_speed(session_file):
+    r = P.Recording.load(session_file["path"])
+    with pytest.raises(ValueError, match="speed"):
+        P.Player(None, r, speed=0.0)
+    assert P.mark_playback(b'{"t":1.0}') == b'{"source":"playback","t":1.0}'
+    assert msgspec.json.decode(P.mark_playback(b'{"t":1.0,"source":"live"}')) == {"t": 1.0, "source": "playback"}

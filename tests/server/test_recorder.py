@@ -1,0 +1,219 @@
+"""MCAP recording: round trip through the official mcap reader, Foxglove channels, crash safety, recovery."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgspec
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from server import bus
+from server import recorder as R
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _state(i: int, bodies: int = 3) -> bus.State:
+    """A synthetic state number ``i`` with distinct body poses (unit quaternions about z)."""
+    rng = np.random.default_rng(i)
+    poses = []
+    for _ in range(bodies):
+        a = rng.uniform(-np.pi, np.pi)
+        poses += list(rng.normal(size=3)) + [float(np.cos(a / 2)), 0.0, 0.0, float(np.sin(a / 2))]
+    return bus.State(t=i * 0.01, base=bus.Pose(poses[0:3], poses[3:7]), gripper=bus.Pose([0.5, 0.0, 0.6], [1, 0, 0, 0]),
+                     door_angle=0.0, handle_angle=0.0, q=list(rng.normal(size=26)), v=list(rng.normal(size=25)),
+                     mode="stand", body_poses=poses)
+
+
+MODEL = bus.ModelDescription(
+    robot="aliengo", bodies=["trunk", "door_leaf", "door_handle"],
+    geoms=[bus.Geom("trunk", "trunk", "box", [0.3, 0.075, 0.056], [0, 0, 0], [1, 0, 0, 0], [0.8, 0.5, 0.1, 1]),
+           bus.Geom("door_leaf", "leaf", "box", [0.02, 0.45, 1.0], [0, -0.45, 1.0], [1, 0, 0, 0], [0.6, 0.4, 0.2, 1]),
+           bus.Geom("door_handle", "lever", "capsule", [0.011, 0.06], [0, 0.06, 0], [0.7071067811865476, 0.7071067811865476, 0, 0],
+                    [0.7, 0.7, 0.7, 1])],
+    joints=[], actuators=[], nq=28, nv=27, nu=19)
+
+
+def test_round_trip_counts_schemas_and_foxglove_channels(tmp_path):
+    """Record states, plans, events and commands; read back with the mcap library's own reader."""
+    path = tmp_path / "rt.mcap"
+    n = 250
+    states = [_state(i) for i in range(n)]
+    with R.McapSink(path, "aliengo", {"seeds": [1, 2], "door": {"width": 0.9}}, model=MODEL,
+                    initial_state=bus.FullState(t=0.0, state=[0.1, 1e-300, -2.5])) as sink:
+        for i, st in enumerate(states):
+            sink.put_message("state", st)
+            if i % 50 == 0:
+                sink.put_message("events", bus.Event(t=st.t, level="info", what=f"e{i}"))
+        sink.put_message("cmd/gripper", bus.GripperCmd(action="close"))
+        sink.put_message("plan", bus.Plan(id=1, t0=0.5, duration=1.0, mode="decoupled"))
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        by_topic = {ch.topic: ch for ch in summary.channels.values()}
+        counts = {by_topic_name: summary.statistics.channel_message_counts[ch.id] for by_topic_name, ch in by_topic.items()}
+        assert counts["quadmanip/aliengo/state"] == n
+        assert counts["quadmanip/aliengo/tf"] == n
+        assert counts["quadmanip/aliengo/events"] == 5
+        assert counts["quadmanip/aliengo/cmd/gripper"] == 1
+        assert counts["quadmanip/aliengo/plan"] == 1
+        assert counts["quadmanip/aliengo/q/model"] == 1
+        assert counts["quadmanip/aliengo/scene"] >= 1
+        schemas = summary.schemas
+        for topic, typ in (("state", bus.State), ("events", bus.Event), ("cmd/gripper", bus.GripperCmd), ("plan", bus.Plan)):
+            ch = by_topic[f"quadmanip/aliengo/{topic}"]
+            sc = schemas[ch.schema_id]
+            assert ch.message_encoding == "json"
+            assert sc.encoding == "jsonschema" and sc.name == typ.__name__
+            assert json.loads(sc.data) == bus.schema(typ)
+        assert schemas[by_topic["quadmanip/aliengo/tf"].schema_id].name == "foxglove.FrameTransforms"
+        assert schemas[by_topic["quadmanip/aliengo/scene"].schema_id].name == "foxglove.SceneUpdate"
+        assert all(c.compression == "zstd" for c in summary.chunk_indexes)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert json.loads(meta["quadmanip"]["seeds"]) == [1, 2]
+        assert json.loads(meta["quadmanip"]["software"])["quadmanip"]
+        assert json.loads(meta["initial_state"]["state"]) == [0.1, 1e-300, -2.5]
+        got_states, got_tf = [], []
+        for schema, channel, message in reader.iter_messages(topics=["quadmanip/aliengo/state", "quadmanip/aliengo/tf"]):
+            (got_states if channel.topic.endswith("/state") else got_tf).append(message)
+    # every number comes back bit for bit, in order, with log time = wall time and publish time = sim time
+    for st, m in zip(states, got_states):
+        back = bus.decode(m.data, bus.State)
+        assert back.q == st.q and back.v == st.v and back.t == st.t
+        assert m.publish_time == round(st.t * 1e9)
+        assert abs(m.log_time - time.time_ns()) < 60e9
+    # tf: world -> body with Foxglove's quaternion order (x, y, z, w), from the state's body poses
+    tf = msgspec.json.decode(got_tf[7].data)
+    bp = states[7].body_poses
+    door = next(x for x in tf["transforms"] if x["child_frame_id"] == "door_leaf")
+    assert door["parent_frame_id"] == "world"
+    assert [door["translation"][k] for k in "xyz"] == bp[7:10]
+    assert [door["rotation"][k] for k in "wxyz"] == bp[10:14]
+    grip = next(x for x in tf["transforms"] if x["child_frame_id"] == "gripper")
+    assert [grip["translation"][k] for k in "xyz"] == [0.5, 0.0, 0.6]
+    assert tf["transforms"][0]["timestamp"] == {"sec": 0, "nsec": 70_000_000}
+
+
+def test_scene_update_geometry():
+    """MuJoCo half sizes become Foxglove full sizes; a capsule is a cylinder plus two end spheres."""
+    sc = R.scene_update(MODEL)
+    ents = {e.frame_id: e for e in sc.entities}
+    assert set(ents) == {"trunk", "door_leaf", "door_handle"}
+    assert all(e.frame_locked for e in sc.entities)
+    cube = ents["trunk"].cubes[0]
+    assert (cube.size.x, cube.size.y, cube.size.z) == (0.6, 0.15, 0.112)
+    lever = ents["door_handle"]
+    assert len(lever.cylinders) == 1 and len(lever.spheres) == 2
+    assert lever.cylinders[0].size.z == pytest.approx(0.12)
+    # the capsule's axis (local z) is turned 90 deg about x onto -y: its ends lie at y = 0.06 -+ 0.06, z = 0
+    ends = sorted(round(s.pose.position.y, 9) for s in lever.spheres)
+    assert ends == pytest.approx([0.0, 0.12])
+    assert all(abs(s.pose.position.z) < 1e-12 for s in lever.spheres)
+
+
+def test_sink_refuses_bad_settings(tmp_path):
+    with pytest.raises(ValueError, match="chunk_size"):
+        R.McapSink(tmp_path / "x.mcap", chunk_size=0)
+    with pytest.raises(ValueError, match="robot name"):
+        R.McapSink(tmp_path / "x.mcap", robot="a/b")
+    with pytest.raises(ValueError, match="differ"):
+        R.recover(tmp_path / "x.mcap", tmp_path / "x.mcap")
+
+
+def _publisher_and_recorder(tmp_path, out: str):
+    """A bus peer listening on a free port and a ``quadmanip record`` subprocess connected to it."""
+    ep = bus.free_endpoint()
+    session = bus.open_session(listen=[ep])
+    code = ("import sys; from server.recorder import main; "
+            f"sys.exit(main(['--connect', {ep!r}, '--output', {out!r}]))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    line = proc.stdout.readline()
+    assert "recording" in line, line
+    return session, proc
+
+
+def _publish_until(session, pub, proc_alive, seconds: float, start: int = 0) -> tuple[int, list[float]]:
+    """Publish states at about 200 Hz for ``seconds``; returns the next index and the wall time of each."""
+    times = []
+    i = start
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        pub.put(bus.encode(_state(i)))
+        times.append(time.monotonic())
+        i += 1
+        time.sleep(0.005)
+    return i, times
+
+
+@pytest.mark.e2e
+def test_recorder_killed_with_sigkill_is_readable_up_to_its_last_chunk(tmp_path):
+    out = str(tmp_path / "killed.mcap")
+    session, proc = _publisher_and_recorder(tmp_path, out)
+    try:
+        pub = session.declare_publisher(bus.key_state())
+        # wait until the recorder receives (its file grows past the header and first chunk)
+        i, times = _publish_until(session, pub, proc, 0.5)
+        deadline = time.monotonic() + 10
+        while os.path.getsize(out) < 2000 and time.monotonic() < deadline:
+            i, more = _publish_until(session, pub, proc, 0.1, i)
+            times += more
+        i, more = _publish_until(session, pub, proc, 2.0, i)
+        times += more
+        kill_at = time.monotonic()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        session.close()
+    res = R.read_recording(out)
+    assert not res.complete and res.stopped_by  # no footer: the writer never finished
+    idx = [round(bus.decode(m.data, bus.State).t / 0.01) for m in res.topic("state")]
+    assert idx, "nothing could be read back"
+    assert idx == list(range(idx[0], idx[0] + len(idx)))  # a gap-free run of messages
+    # everything published more than 1.5 s before the kill (3 flush intervals) is in the file
+    published_before = max(k for k, t in enumerate(times) if t < kill_at - 1.5)
+    assert idx[-1] >= published_before
+    # the Foxglove tf channel made it too, one per state
+    assert len(res.topic("tf")) == len(idx)
+    # recover() makes a finished, indexed file with the same messages
+    fixed = str(tmp_path / "fixed.mcap")
+    rep = R.recover(out, fixed)
+    assert rep.per_topic["quadmanip/aliengo/state"] == len(idx) and not rep.complete
+    with open(fixed, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        n = {ch.topic: summary.statistics.channel_message_counts[cid] for cid, ch in summary.channels.items()}
+        assert n["quadmanip/aliengo/state"] == len(idx)
+        assert "quadmanip" in {m.name for m in reader.iter_metadata()}
+    again = R.read_recording(fixed)
+    assert again.complete and [m.data for m in again.topic("state")] == [m.data for m in res.topic("state")]
+
+
+@pytest.mark.e2e
+def test_recorder_stopped_with_sigterm_leaves_a_finished_file(tmp_path):
+    out = str(tmp_path / "term.mcap")
+    session, proc = _publisher_and_recorder(tmp_path, out)
+    try:
+        pub = session.declare_publisher(bus.key_state())
+        i, _ = _publish_until(session, pub, proc, 1.5)
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=20)
+    finally:
+        session.close()
+    assert proc.returncode == 0, rest
+    report = json.loads(rest.strip().splitlines()[-1])
+    res = R.read_recording(out)
+    assert res.complete and res.stopped_by == ""
+    with open(out, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    states = [ch for ch in summary.channels.values() if ch.topic == "quadmanip/aliengo/state"][0]
+    n = summary.statistics.channel_message_counts[states.id]
+    assert n == report["per_topic"]["quadmanip/aliengo/state"] == len(res.topic("state"))
+    assert 0.5 * i < n <= i
