@@ -447,7 +447,7 @@ class HierarchicalQP:
         if piqp_settings:
             self.piqp_settings.update(piqp_settings)
         self.profile: _Profile | None = _Profile() if profile else None
-        self._slots: list[dict[tuple[int, int, int], _PiqpSlot]] = []
+        self._slots: list[dict[tuple, _PiqpSlot]] = []
         self._key: tuple | None = None
         self._eye: dict[int, np.ndarray] = {}
         self._prev_x: np.ndarray | None = None  # last tick's x (same problem shape)
@@ -554,11 +554,9 @@ class HierarchicalQP:
                     viol = np.flatnonzero(pv)
                     eq_o = np.flatnonzero(pn & ~pv)
                     eq_h = np.flatnonzero(prev_near[:K])
-                    u = self._candidate(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u_c)
-                    if u is not None and self._certify(u, AZ, r0, CZo, h_own, CZh, h_hi):
+                    u = self._refine(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u_c, 2)
+                    if u is not None:
                         method = "hot_start"
-                    else:
-                        u = None
                 if u is None:
                     # the unconstrained minimum-norm least-squares solution, if it is feasible
                     u = dec.lstsq(r0) if dec is not None else np.zeros(r)
@@ -568,7 +566,9 @@ class HierarchicalQP:
                     t3 = time.perf_counter()
                     prof.seconds["hot_start"] += t3 - t2
                 if u is None:
-                    X, method, sstat, iters, good = self._piqp_level(p, AZ, r0, r, CZo, h_own, CZh, h_hi)
+                    X, z_u, method, sstat, iters, good = self._piqp_level(
+                        p, AZ, r0, r, CZo, h_own, CZh, h_hi, d_eff[:K]
+                    )
                     piqp_calls += 1
                     ok = ok and good
                     u = X[:r]
@@ -576,7 +576,7 @@ class HierarchicalQP:
                         t4 = time.perf_counter()
                         prof.seconds["piqp"] += t4 - t3
                     if good and self.polish:
-                        up = self._polish(u, AZ, r0, dec, r, CZo, h_own, CZh, h_hi)
+                        up = self._polish(u, z_u, AZ, r0, dec, r, CZo, h_own, CZh, h_hi)
                         if up is not None:
                             u = up
                             method = "piqp+polish"
@@ -669,7 +669,7 @@ class HierarchicalQP:
         if eq_o.size or eq_h.size:
             E = np.vstack((CZo[eq_o], CZh[eq_h]))
             f = np.concatenate((h_own[eq_o], h_hi[eq_h]))
-            de = _RRQR(E, rt, at, True)
+            de = _RRQR(E, max(rt, 1e-8), at, True)
             u_p = u_c + de.lstsq(f - E @ u_c)
             if np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + np.abs(E).max() * np.abs(u_p).max()):
                 return None  # the guessed active rows are inconsistent
@@ -733,6 +733,7 @@ class HierarchicalQP:
     def _polish(
         self,
         u: np.ndarray,
+        z_u: np.ndarray,
         AZ: np.ndarray | None,
         r0: np.ndarray | None,
         dec: _RRQR | None,
@@ -742,15 +743,63 @@ class HierarchicalQP:
         CZh: np.ndarray,
         h_hi: np.ndarray,
     ) -> np.ndarray | None:
-        """Re-solve with piqp's active set in closed form, centred on piqp's ``u``; None unless certified."""
-        tol_o = 1e-6 * (1.0 + np.abs(h_own))
+        """Re-solve with piqp's active set in closed form, centred on piqp's ``u``; None unless certified.
+
+        Own rows with a positive multiplier are the violated ones (their multiplier equals w > 0); higher rows
+        with a positive multiplier, or met with equality, are held as equalities. Rows the candidate still
+        violates are added to the equalities, at most twice.
+        """
+        k = CZo.shape[0]
+        z_thr = 1e-6 * max(1.0, float(z_u.max()) if z_u.size else 0.0)
         g_o = CZo @ u - h_own
-        viol = np.flatnonzero(g_o > tol_o)
-        eq_o = np.flatnonzero(np.abs(g_o) <= tol_o)
-        eq_h = np.flatnonzero(CZh @ u - h_hi >= -1e-6 * (1.0 + h_hi))
-        up = self._candidate(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u)
-        if up is not None and self._certify(up, AZ, r0, CZo, h_own, CZh, h_hi):
-            return up
+        viol = np.flatnonzero(z_u[:k] > z_thr)
+        eq_o = np.flatnonzero((np.abs(g_o) <= 1e-9 * (1.0 + np.abs(h_own))) & (z_u[:k] <= z_thr))
+        g_h = CZh @ u - h_hi
+        eq_h = np.flatnonzero((z_u[k:] > z_thr) | (g_h >= -1e-9 * (1.0 + h_hi)))
+        return self._refine(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u, 3)
+
+    def _refine(
+        self,
+        AZ: np.ndarray | None,
+        r0: np.ndarray | None,
+        dec: _RRQR | None,
+        r: int,
+        CZo: np.ndarray,
+        h_own: np.ndarray,
+        CZh: np.ndarray,
+        h_hi: np.ndarray,
+        viol: np.ndarray,
+        eq_o: np.ndarray,
+        eq_h: np.ndarray,
+        u_c: np.ndarray,
+        tries: int,
+    ) -> np.ndarray | None:
+        """Candidate + certificate; if the candidate violates rows, hold them as equalities too and retry."""
+        for _ in range(tries):
+            u = self._candidate(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u_c)
+            if u is None:
+                return None
+            if self._certify(u, AZ, r0, CZo, h_own, CZh, h_hi):
+                return u
+            unorm = float(np.abs(u).max()) if u.size else 0.0
+            added = False
+            if CZh.shape[0]:
+                g = CZh @ u - h_hi
+                bad = g > self.feas_tol * (1.0 + h_hi + np.abs(CZh).max(axis=1) * unorm * r)
+                bad[eq_h] = False
+                if bad.any():
+                    eq_h = np.union1d(eq_h, np.flatnonzero(bad))
+                    added = True
+            if CZo.shape[0]:
+                g = CZo @ u - h_own
+                bad = g > self.feas_tol * (1.0 + np.abs(h_own) + np.abs(CZo).max(axis=1) * unorm * r)
+                bad[viol] = False
+                bad[eq_o] = False
+                if bad.any():
+                    eq_o = np.union1d(eq_o, np.flatnonzero(bad))
+                    added = True
+            if not added:
+                return None
         return None
 
     def _piqp_level(
@@ -763,10 +812,14 @@ class HierarchicalQP:
         h_own: np.ndarray,
         CZh: np.ndarray,
         h_hi: np.ndarray,
-    ) -> tuple[np.ndarray, str, str, int, bool]:
-        """Solve eq (4) with piqp's dense solver; returns ([u; w], method, status name, iterations, success).
+        d_hi: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, str, str, int, bool]:
+        """Solve eq (4) with piqp's dense solver; returns ([u; w], z, method, status, iterations, success).
 
-        On failure the level falls back to u = 0 (the previous levels' solution, always feasible).
+        The higher rows get a margin of ``1e-7 (1 + |d̄ + w̄*|)``: rows kept exactly at their achieved value
+        leave the feasible set without interior, where an interior-point method stalls (API-NOTES); the
+        polish, or the ``max(d̄, C̄ x)`` bookkeeping, absorbs what piqp uses of it. On failure the level falls back
+        to u = 0 (the previous levels' solution, always feasible).
         """
         k, K = CZo.shape[0], CZh.shape[0]
         slots = self._slots[p]
@@ -784,23 +837,42 @@ class HierarchicalQP:
         G[:k, :r] = CZo
         G[k:, :r] = CZh
         h_u[:k] = h_own
-        h_u[k:] = h_hi
+        h_u[k:] = h_hi + 1e-7 * (1.0 + np.abs(d_hi))
         if K:
             # higher rows that no longer depend on u (C̄ Z = 0) hold trivially (h_hi >= 0): drop them
+            # (a zero row with a bound of 1 keeps piqp's problem shape; an infinite bound makes piqp print)
             dead = np.abs(CZh).max(axis=1) <= 1e-12 * (1.0 + np.abs(CZh).max())
             if dead.any():
-                h_u[k:][dead] = _INF
-        status, X, _ = slot.solve()
+                rows = k + np.flatnonzero(dead)
+                G[rows, :r] = 0.0
+                h_u[rows] = 1.0
+        status, X, z_u = slot.solve()
         iters = int(slot.solver.result.info.iter)
         name = getattr(status, "name", str(status))
-        finite = bool(np.isfinite(X).all())
-        good = status == piqp.PIQP_SOLVED and finite
-        if not good and finite and status == piqp.PIQP_MAX_ITER_REACHED:
-            # accept an inaccurate answer if it keeps the higher levels' constraints (up to a small tolerance)
-            good = not K or (CZh @ X[:r] - h_hi).max() <= 1e-6 * (1.0 + float(np.abs(h_hi).max()))
+        good = status == piqp.PIQP_SOLVED and bool(np.isfinite(X).all())
         if not good:
-            return np.zeros(r + k), "fallback", name, iters, False
-        return X, "piqp", name, iters, True
+            # u = 0 is always feasible, so "infeasible" (or a stall) is numerical: piqp's Ruiz scaling leaves
+            # the cost unscaled by default, and a large gradient against tight rows trips its infeasibility test.
+            # Retry once with the cost scaled too.
+            rob = slots.get((r, k, K, "scaled"))
+            if rob is None:
+                rob = slots[(r, k, K, "scaled")] = _PiqpSlot(
+                    r, k, K, {**self.piqp_settings, "preconditioner_scale_cost": True}
+                )
+            np.copyto(rob.P, P)
+            np.copyto(rob.c, c)
+            np.copyto(rob.G, G)
+            np.copyto(rob.h_u, h_u)
+            status, X, z_u = rob.solve()
+            iters += int(rob.solver.result.info.iter)
+            name = f"{name}, retry: {getattr(status, 'name', str(status))}"
+            good = status == piqp.PIQP_SOLVED and bool(np.isfinite(X).all())
+        if not good and status == piqp.PIQP_MAX_ITER_REACHED and np.isfinite(X).all():
+            # accept an inaccurate answer if it keeps the higher levels' constraints (up to a small tolerance)
+            good = not K or (CZh @ X[:r] - h_hi).max() <= 1e-6 * (1.0 + float(np.abs(d_hi).max()))
+        if not good:
+            return np.zeros(r + k), z_u, "fallback", name, iters, False
+        return X, z_u, "piqp", name, iters, True
 
 
 def solve(levels: Sequence[Level], n: int | None = None) -> np.ndarray:
