@@ -878,6 +878,7 @@ class SimNode:
         self._pub_full.put(bus.encode(s.full_state_message("initial")))
         self._next_full = s.t + FULLSTATE_PERIOD
         last_state_step = -10**9
+        last_paused_pub = 0.0
         self.sim.event("info", "sim started", f"robot {self.robot}, {'fast' if self.fast else f'{self.speed:g}x'}")
         try:
             while not self._stopping:
@@ -885,10 +886,12 @@ class SimNode:
                     break
                 if self.paused and self.pending_steps <= 0:
                     self._publish()
-                    if s.steps - last_state_step != 0:
+                    now = time.perf_counter()
+                    if s.steps != last_state_step or now - last_paused_pub > 0.1:
                         last_state_step = s.steps
-                        self.publish_state()
-                    await asyncio.sleep(0.02)
+                        last_paused_pub = now
+                        self.publish_state()  # at 10 Hz while paused, so that watchers see it
+                    await asyncio.sleep(0.01)
                     self._resync()
                     continue
                 n = s.control_every

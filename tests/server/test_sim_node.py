@@ -1,0 +1,496 @@
+"""server.sim_node: the deterministic Simulation core, and the SimNode on a real Zenoh bus (loopback)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import threading
+import time
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import models
+from server import bus
+from server.client import Client
+from server.sim_node import DAMPING_KD, HoldTrajectory, JointHoldController, Simulation, SimNode
+
+K = lambda t=1.0, pos=(0.0, 0.0, 0.38), q=(1.0, 0.0, 0.0, 0.0): {"t": t, "position": list(pos), "quaternion": list(q)}
+
+
+def kp_bytes(**kw) -> bytes:
+    return json.dumps(kw).encode()
+
+
+@pytest.fixture
+def sim() -> Simulation:
+    return Simulation(controller=JointHoldController())
+
+
+def damping_of(s: Simulation) -> np.ndarray:
+    kd = np.full(models.NU, DAMPING_KD)
+    kd[-2:] = 20.0
+    return -kd * s.data.qvel[6:6 + models.NU]
+
+
+# ================================================================================================ Simulation core
+
+
+def test_standing_state_message_matches_the_physics(sim):
+    sim.step(500)
+    s = sim.state()
+    assert s.t == pytest.approx(0.5)
+    assert s.mode == "stand" and not s.estop
+    # the floor carries the robot's weight through the four feet
+    mass = sim.model.body_subtreemass[sim.model.body("trunk").id]
+    g = -sim.model.opt.gravity[2]
+    assert sum(s.foot_forces) == pytest.approx(mass * g, rel=0.05)
+    assert all(f > 0.1 * mass * g / 4 for f in s.foot_forces)
+    # poses: trunk body and gripper site, body poses flat in model body order
+    assert len(s.body_poses) == 7 * sim.model.nbody
+    trunk = sim.model.body("trunk").id
+    assert s.body_poses[7 * trunk:7 * trunk + 3] == pytest.approx(s.base.position)
+    assert np.allclose(s.gripper.position, sim.data.site_xpos[sim.model.site("gripper").id])
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.array(s.base.quaternion))
+    assert np.allclose(R, sim.data.xmat[trunk], atol=1e-9)
+    assert s.door_angle == pytest.approx(0.0, abs=1e-4) and len(s.q) == sim.model.nq and len(s.v) == sim.model.nv
+    assert json.loads(bus.encode(s))["mode"] == "stand"
+
+
+def test_model_description_lists_bodies_geoms_and_door(sim):
+    m = sim.describe()
+    assert m.bodies[1] == "trunk" and len(m.bodies) == sim.model.nbody
+    assert len(m.geoms) == sim.model.ngeom
+    assert {g.type for g in m.geoms} >= {"plane", "box", "sphere"}
+    assert m.joints[0] == "root" and "door_hinge" in m.joints and m.nu == models.NU
+    assert m.door["width"] == models.DoorParams().width
+    assert m.control_hz == 500.0 and m.physics_hz == 1000.0
+    bus.decode(bus.encode(m), bus.ModelDescription)
+
+
+def test_controller_runs_every_second_physics_step(sim):
+    calls = []
+    orig = sim.controller.compute
+    sim.controller.compute = lambda t, q, v: (calls.append(round(t * 1000)), orig(t, q, v))[1]
+    sim.step(10)
+    assert calls == [0, 2, 4, 6, 8]
+    assert sim.control_ticks == 5 and sim.steps == 10
+
+
+# ---- refusals: a hypothesis corpus of malformed commands -------------------------------------------------------
+
+
+def _not_json(b: bytes) -> bool:
+    try:
+        json.loads(b)
+    except Exception:
+        return True
+    return False
+
+
+finite = st.floats(-5, 5, allow_nan=False)
+quat_ok = st.just([1.0, 0.0, 0.0, 0.0])
+malformed = st.one_of(
+    st.tuples(st.sampled_from(sorted(bus.COMMAND_TYPES)), st.binary(max_size=80).filter(_not_json)),
+    # zero (or numerically zero) quaternions
+    st.builds(lambda s: ("keypoints", kp_bytes(base=[K(q=(0.0 * s, s, s, s))])), st.floats(0, 1e-12)),
+    # negative times
+    st.builds(lambda t: ("keypoints", kp_bytes(gripper=[K(t=t, pos=(0.3, 0, 0.4))])), st.floats(-1e6, -1e-9)),
+    # non-increasing times
+    st.builds(lambda a, d: ("keypoints", kp_bytes(base=[K(t=a), K(t=a - d)])), st.floats(0.1, 10), st.floats(0, 0.09)),
+    # base height out of the workspace
+    st.builds(lambda z: ("keypoints", kp_bytes(base=[K(pos=(0, 0, z))])),
+              st.floats(-10, 0.199) | st.floats(0.601, 50)),
+    # beyond 100 m
+    st.builds(lambda x: ("keypoints", kp_bytes(base=[K(pos=(x, 0, 0.4))])), st.floats(100.001, 1e6) | st.floats(-1e6, -100.001)),
+    # gripper out of reach of the base
+    st.builds(lambda d, a: ("keypoints", kp_bytes(gripper=[K(pos=(d * math.cos(a), d * math.sin(a), 0.38))])),
+              st.floats(0.95, 50), st.floats(0, 2 * math.pi)),
+    # wrong types in each field
+    st.builds(lambda f, v: ("keypoints", kp_bytes(base=[{**K(), f: v}])),
+              st.sampled_from(["t", "position", "quaternion"]),
+              st.sampled_from(["x", None, True, {"a": 1}, [[1, 2, 3]], [1, 2]])),
+    st.builds(lambda v: ("keypoints", kp_bytes(base=[{**K(), "mode": v}])), st.sampled_from(["x", 1, True, [], "Screw"])),
+    # numbers out of float range (inf after decoding)
+    st.builds(lambda f: ("keypoints", (b'{"base": [{"t": %s, "position": [0, 0, 0.4], "quaternion": [1, 0, 0, 0]}]}' % f)),
+              st.sampled_from([b"1e999", b"-1e999", b"NaN", b"Infinity"])),
+    st.builds(lambda w: ("gripper", json.dumps({"action": "width", "width": w}).encode()),
+              st.floats(-100, -1e-6) | st.floats(0.2001, 100)),
+    st.builds(lambda n: ("sim", json.dumps({"action": "step", "n": n}).encode()), st.integers(-100, 0)),
+    st.builds(lambda v: ("sim", json.dumps({"action": "speed", "speed": v}).encode()),
+              st.floats(-10, 0.009) | st.floats(100.1, 1e9)),
+    st.builds(lambda a: ("estop", json.dumps({"action": a}).encode()), st.text(max_size=6).filter(
+        lambda a: a not in ("engage", "clear"))),
+)
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(cmd=malformed)
+def test_malformed_commands_are_refused_with_error_events_and_time_advances(sim, cmd):
+    kind, payload = cmd
+    t0, n0 = sim.t, sim.refused
+    sim.pop_events()
+    assert sim.submit(kind, payload) is False
+    evs = sim.pop_events()
+    assert len(evs) == 1 and evs[0].level == "error" and evs[0].what == f"refused {kind} command" and evs[0].detail
+    assert sim.refused == n0 + 1
+    applied = sim.pop_applied()
+    assert applied[-1].accepted is False and applied[-1].detail
+    sim.step(2)
+    assert sim.t == pytest.approx(t0 + 0.002)
+    assert sim.mode == "stand" and np.all(np.isfinite(sim.data.qpos))
+
+
+def test_too_many_keypoints_and_too_many_bytes_are_refused(sim):
+    assert not sim.submit("keypoints", kp_bytes(base=[K(t=1.0 + i) for i in range(1001)]))
+    assert "more than the limit of 1000" in sim.pop_events()[0].detail
+    assert not sim.submit("keypoints", b"[" + b"1," * 600_000 + b"1]")
+    assert "larger than the limit" in sim.pop_events()[0].detail
+
+
+def test_valid_commands_are_accepted_and_logged(sim):
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0.0, 0.0, 0.36))], id="abc"))
+    ev = sim.pop_events()
+    assert ev[0].what == "plan accepted" and "[id abc]" in ev[0].detail
+    assert sim.mode == "track" and sim.plan is not None and sim.plan.source_id == "abc"
+    assert sim.plan.base[0].t == pytest.approx(0.5)  # absolute sim time
+    assert len(sim.plan.base_path) == len(sim.plan.times) == len(sim.plan.gripper_path)
+    assert sim.plan.base_path[-1].position == pytest.approx([0.0, 0.0, 0.36])
+    assert sim.submit("gripper", b'{"action": "close"}')
+    a = sim.pop_applied()
+    assert [x.kind for x in a] == ["keypoints", "gripper"] and all(x.accepted for x in a)
+    sim.step(600)
+    assert sim.mode == "stand"
+
+
+# ---- e-stop -----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("offset", [0, 1])
+def test_estop_damps_within_one_control_tick_and_blocks_motion(sim, offset):
+    sim.step(100 + offset)  # the command may arrive at any physics step, not only at a control tick
+    tick_at_command = sim.control_ticks
+    assert sim.submit("estop", b'{"action": "engage", "source": "test"}')
+    assert sim.mode == "estop"
+    # the very next physics step already runs on damping torques, tau = -kd qdot
+    expected = damping_of(sim)
+    sim.step(1)
+    assert np.allclose(sim.data.ctrl, expected)
+    assert sim.estop_tick - tick_at_command <= 1
+    for _ in range(10):
+        expected = damping_of(sim)
+        sim.step(1)
+        assert np.allclose(sim.data.ctrl, expected)
+    assert not sim.submit("keypoints", kp_bytes(base=[K()]))
+    assert "e-stop engaged" in sim.pop_events()[-1].detail
+    assert not sim.submit("gripper", b'{"action": "open"}')
+    assert sim.submit("estop", b'{"action": "clear"}')
+    assert sim.mode == "stand"
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0, 0, 0.37))]))
+
+
+# ---- controller failure ---------------------------------------------------------------------------------------
+
+
+class _Failing(JointHoldController):
+    def __init__(self, how: str) -> None:
+        super().__init__()
+        self.how = how
+        self.armed = False
+
+    def compute(self, t, qpos, qvel):
+        tau, status = super().compute(t, qpos, qvel)
+        if self.armed:
+            if self.how == "raise":
+                raise RuntimeError("QP infeasible")
+            if self.how == "nan":
+                tau = tau * np.nan
+            if self.how == "not ok":
+                status.ok = False
+                status.message = "max iterations"
+        return tau, status
+
+
+@pytest.mark.parametrize("how,text", [("raise", "QP infeasible"), ("nan", "non-finite"), ("not ok", "not ok")])
+def test_controller_failure_gives_damping_and_an_error_event_never_an_exception(how, text):
+    sim = Simulation(controller=_Failing(how))
+    sim.step(50)
+    sim.controller.armed = True
+    sim.step(20)  # no exception comes out
+    assert sim.mode == "damping"
+    errs = [e for e in sim.pop_events() if e.level == "error"]
+    assert len(errs) == 1 and "damping" in errs[0].what and text in errs[0].detail
+    expected = damping_of(sim)
+    sim.step(1)
+    assert np.allclose(sim.data.ctrl, expected)
+    assert not sim.submit("keypoints", kp_bytes(base=[K()]))
+    sim.controller.armed = False
+    assert sim.submit("estop", b'{"action": "clear"}')
+    sim.step(10)
+    assert sim.mode == "stand"
+
+
+def test_one_failed_tick_is_tolerated():
+    sim = Simulation(controller=_Failing("not ok"))
+    sim.controller.armed = True
+    sim.step(2 * (sim.max_failed_ticks - 1))
+    assert sim.mode == "stand"
+    sim.step(2)
+    assert sim.mode == "damping"
+
+
+# ---- replanning and holds (real planner) ---------------------------------------------------------------------------
+
+
+def test_replan_mid_motion_has_no_jump_in_pose_or_velocity(sim):
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.1, 0.0, 0.38))]))
+    sim.step(400)
+    old = sim.base_traj
+    X0, V0, _ = old.sample(sim.t)
+    assert np.linalg.norm(V0[:3]) > 0.05  # moving
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.0, 0.05, 0.36))], mode="smooth"))
+    X1, V1, _ = sim.base_traj.sample(sim.t)
+    assert np.allclose(X1, X0, atol=1e-12) and np.allclose(V1, V0, atol=1e-9)
+    X2, V2, _ = sim.base_traj.sample(sim.t + 1e-4)
+    assert np.linalg.norm(X2[:3, 3] - X1[:3, 3]) < 1e-4
+
+
+def test_empty_gripper_list_holds_the_gripper_relative_to_the_base(sim):
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.1, 0.0, 0.38))]))
+    assert sim.gripper_in_base and isinstance(sim.gripper_traj, HoldTrajectory)
+    Xb0 = sim.base_traj.sample(sim.t)[0]
+    Xrel = sim.gripper_traj.sample(0.0)[0]
+    assert np.allclose(Xb0 @ Xrel, sim.gripper_matrix(), atol=1e-9)
+    gp = sim.plan.gripper_path
+    assert gp[-1].position[0] - gp[0].position[0] == pytest.approx(0.1, abs=1e-9)  # carried by the base
+
+
+def test_gripper_keypoints_are_world_poses(sim):
+    g = sim.gripper_matrix()
+    target = (g[:3, 3] + [0.05, 0.0, 0.02]).tolist()
+    assert sim.submit("keypoints", kp_bytes(gripper=[{"t": 0.5, "position": target, "quaternion": [1, 0, 0, 0]}]))
+    assert not sim.gripper_in_base
+    X = sim.gripper_traj.sample(sim.t + 0.5)[0]
+    assert np.allclose(X[:3, 3], target) and np.allclose(X[:3, :3], np.eye(3))
+    assert isinstance(sim.base_traj, HoldTrajectory)  # the base holds its world pose
+
+
+def test_start_later_holds_until_start(sim):
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0.0, 0.0, 0.34))], start=0.3))
+    z0 = sim.base_traj.sample(0.0)[0][2, 3]
+    assert sim.base_traj.sample(0.25)[0][2, 3] == pytest.approx(z0)
+    assert sim.base_traj.sample(0.8)[0][2, 3] == pytest.approx(0.34)
+    assert sim.plan_end == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize("hold", [True, False])
+def test_operator_loss_during_execution_holds_the_reference_pose(hold):
+    sim = Simulation(controller=JointHoldController(), hold_on_operator_loss=hold)
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=2.0, pos=(0.2, 0.0, 0.38))]))
+    sim.step(500)
+    ref = sim.base_traj.sample(sim.t)[0]
+    sim.operator_lost("ui-1")
+    if not hold:
+        assert sim.mode == "track"
+        return
+    assert sim.mode == "hold"
+    sim.step(300)
+    for t in (sim.t, sim.t + 5.0):
+        assert np.allclose(sim.base_traj.sample(t)[0], ref, atol=1e-12)
+    assert any("holding" in e.what for e in sim.pop_events())
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0.0, 0.0, 0.38))]))
+    assert sim.mode == "track"
+
+
+def test_operator_loss_when_idle_only_warns(sim):
+    sim.operator_lost("ui-1")
+    assert sim.mode == "stand"
+    assert sim.pop_events()[-1].level == "warning"
+
+
+# ---- determinism -------------------------------------------------------------------------------------------------
+
+
+def _scripted(sim: Simulation) -> np.ndarray:
+    sim.step(20)
+    sim.submit("keypoints", kp_bytes(base=[K(t=0.1, pos=(0.0, 0.0, 0.37))]))
+    sim.step(40)
+    sim.submit("gripper", b'{"action": "close"}')
+    sim.step(40)
+    return sim.get_full_state()
+
+
+def test_same_commands_at_the_same_steps_are_bit_identical_with_the_real_controller():
+    a = _scripted(Simulation())
+    b = _scripted(Simulation())
+    assert np.array_equal(a, b)
+
+
+def test_full_state_branching_is_bit_exact(sim):
+    sim.submit("keypoints", kp_bytes(base=[K(t=0.3, pos=(0.0, 0.0, 0.36))]))
+    sim.step(100)
+    saved = sim.get_full_state()
+    sim.step(200)
+    a = sim.get_full_state()
+    sim.set_full_state(saved, reset_controller=False)
+    assert sim.steps == 100
+    sim.step(200)
+    assert np.array_equal(sim.get_full_state(), a)
+    with pytest.raises(ValueError, match="numbers"):
+        sim.set_full_state(saved[:-1])
+
+
+def test_full_state_includes_the_latch():
+    sim = Simulation(controller=JointHoldController())
+    s0 = sim.get_full_state()
+    sim.data.eq_active[sim.model.equality("door_latch").id] = 0
+    sim.set_full_state(s0)
+    assert models.latch_engaged(sim.model, sim.data)
+
+
+# ---- the real whole-body controller --------------------------------------------------------------------------------
+
+
+def test_base_keypoints_are_tracked_by_the_whole_body_controller():
+    sim = Simulation()
+    p = sim.state().base.position
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.3, pos=(p[0], p[1], p[2] - 0.03))]))
+    sim.step(400)
+    s = sim.state()
+    assert s.mode == "stand" and s.controller.ok
+    assert s.base.position[2] == pytest.approx(p[2] - 0.03, abs=0.005)
+    assert s.controller.solve_ms > 0 and len(s.controller.level_costs) >= 3
+
+
+# ================================================================================================ SimNode on the bus
+
+
+@contextlib.contextmanager
+def running_node(robot: str = "aliengo", fast: bool = False, connect: list[str] | None = None, **kw):
+    ep = bus.free_endpoint()
+    session = bus.open_session(listen=[ep], connect=connect)
+    sim = Simulation(controller=kw.pop("controller", None) or JointHoldController(), robot_name=robot,
+                     hold_on_operator_loss=kw.pop("hold", True))
+    node = SimNode(sim, session, robot, fast=fast, **kw)
+    th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
+    th.start()
+    try:
+        yield node, ep
+    finally:
+        node.stop()
+        th.join(10)
+        session.close()
+    assert not th.is_alive()
+
+
+def test_node_answers_queries_and_publishes_state_at_100_hz():
+    with running_node(fast=True) as (node, ep), Client(connect=[ep], role=None) as c:
+        status = c.wait_for_sim()
+        assert status.robot == "aliengo" and status.control_hz == 500.0 and status.state_hz == 100.0
+        model = c.model()
+        assert model.bodies == node.sim.describe().bodies
+        ts = []
+        c.wait_state()
+        deadline = time.monotonic() + 3.0
+        while len(ts) < 60 and time.monotonic() < deadline:
+            ts.append(c.wait_state().t)
+        steps = np.round(np.diff(ts) / 0.01, 6)
+        assert len(ts) >= 60 and np.all(steps == np.round(steps)) and np.median(steps) == 1.0
+
+
+BUS_CORPUS = [
+    ("keypoints", b"not json"), ("keypoints", b"\xff\xfe"), ("keypoints", b"[1, 2]"),
+    ("keypoints", kp_bytes(base="x")), ("keypoints", kp_bytes(bse=[])), ("keypoints", kp_bytes(mode="spline")),
+    ("keypoints", b'{"base": [{"t": 1e999, "position": [0, 0, 0.4], "quaternion": [1, 0, 0, 0]}]}'),
+    ("keypoints", kp_bytes(base=[K(q=(0, 0, 0, 0))])), ("keypoints", kp_bytes(base=[K(t=-1.0)])),
+    ("keypoints", kp_bytes(base=[K(t=2.0), K(t=1.0)])), ("keypoints", kp_bytes(base=[K(pos=(0, 0, 0.9))])),
+    ("keypoints", kp_bytes(base=[K(pos=(150.0, 0, 0.4))])), ("keypoints", kp_bytes(gripper=[K(pos=(1.5, 0, 0.4))])),
+    ("keypoints", kp_bytes(base=[K(t=i + 1.0) for i in range(1001)])),
+    ("gripper", b'{"action": "width"}'), ("gripper", b'{"action": "squeeze"}'),
+    ("sim", b'{"action": "step", "n": 0}'), ("sim", b'{"action": "fly"}'), ("estop", b'{"action": "maybe"}'),
+    ("estop", b""),
+]
+
+
+def test_malformed_commands_over_the_bus_are_refused_and_the_sim_keeps_stepping():
+    corpus = BUS_CORPUS
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as c:
+        c.wait_for_sim()
+        t0 = c.wait_state().t
+        since = c.event_count
+        for kind, payload in corpus:
+            c.publish_raw(kind, payload)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            errs = [e for e in c.events("error") if e.what.startswith("refused")]
+            if len(errs) >= len(corpus):
+                break
+            time.sleep(0.05)
+        assert len(errs) == len(corpus) and all(e.detail for e in errs)
+        assert c.status().refused_commands == len(corpus)
+        assert c.wait_state().t > t0 and c.state.mode == "stand"
+        del since
+
+
+def test_estop_over_the_bus_and_sim_commands():
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as c:
+        c.wait_for_sim()
+        c.estop()
+        s = c.wait_until("mode == 'estop'", timeout=5)
+        assert s.estop
+        since = c.event_count
+        c.send_keypoints(base=[(0.5, [0.0, 0.0, 0.37], [1, 0, 0, 0])])
+        ev = c.wait_event(lambda e: e.level == "error", since=since)
+        assert "e-stop" in ev.detail
+        c.estop(clear=True)
+        c.wait_until("mode == 'stand'", timeout=5)
+        # pause, step exactly 10 physics steps, resume
+        c.sim("pause")
+        c.wait_until("paused", timeout=5)
+        time.sleep(0.1)
+        t_paused = c.status().t
+        c.sim("step", n=10)
+        deadline = time.monotonic() + 5
+        while c.status().t < t_paused + 0.0099 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert c.status().t == pytest.approx(t_paused + 0.010, abs=1e-9)
+        c.sim("resume")
+        c.wait_until(lambda s: s.t > t_paused + 0.1, timeout=5)
+
+
+def test_operator_liveliness_loss_during_execution_holds():
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as watcher:
+        watcher.wait_for_sim()
+        op = Client(connect=[ep], role="operator", name="ui-test")
+        deadline = time.monotonic() + 5
+        while "ui-test" not in watcher.status().operators and time.monotonic() < deadline:
+            time.sleep(0.05)
+        op.send_keypoints(base=[(3.0, [0.2, 0.0, 0.38], [1, 0, 0, 0])])
+        watcher.wait_until("mode == 'track'", timeout=5)
+        op.close()  # its liveliness token goes away
+        s = watcher.wait_until("mode == 'hold'", timeout=5)
+        assert s.t < node.sim.plan_end + 3.0
+        ev = watcher.wait_event(lambda e: "operator lost" in e.what, since=0)
+        assert "ui-test" in ev.detail
+
+
+def test_two_sims_with_different_robot_names_do_not_cross_talk():
+    with running_node(robot="alpha") as (na, ep_a), running_node(robot="beta", connect=[ep_a]) as (nb, ep_b):
+        with Client("alpha", connect=[ep_a], role=None) as ca, Client("beta", connect=[ep_a], role=None) as cb:
+            ca.wait_for_sim()
+            cb.wait_for_sim()
+            ca.estop()
+            ca.publish_raw("keypoints", b"garbage")
+            ca.wait_until("mode == 'estop'", timeout=5)
+            time.sleep(0.3)
+            assert cb.status().mode == "stand" and cb.status().refused_commands == 0
+            assert ca.status().refused_commands == 1
+            assert cb.wait_state().mode == "stand"
+            assert all(e.source == "sim" for e in cb.events()) and not cb.events("error")
+            assert nb.sim.mode == "stand" and na.sim.mode == "estop"
