@@ -336,6 +336,7 @@ class EmbeddedBackend:
             self._drain()
             raise MissionError(f"{kind} command refused: {e}") from None
         self._drain()
+        self._state = core.state()
 
     def _drain(self) -> None:
         self.events.extend(self.core.pop_events())

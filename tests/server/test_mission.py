@@ -1,0 +1,200 @@
+"""server.mission and server.client: the condition language, mission files, embedded missions, the CLI entry."""
+
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from server import bus, mission
+from server.client import Condition
+from server.sim_node import JointHoldController, Simulation
+
+POSE = bus.Pose(position=[0.1, -0.2, 0.38], quaternion=[1.0, 0.0, 0.0, 0.0])
+STATE = bus.State(t=2.5, base=POSE, gripper=bus.Pose(position=[0.5, 0.0, 0.6], quaternion=[1.0, 0.0, 0.0, 0.0]),
+                  door_angle=1.3, handle_angle=0.7, q=[0.0, 1.0, 2.0], v=[0.0], mode="track",
+                  foot_forces=[50.0, 60.0, 70.0, 80.0])
+
+# ------------------------------------------------------------------------------------------------ conditions
+
+
+@pytest.mark.parametrize("text,value", [
+    ("door_angle > 1.2", True),
+    ("door_angle > 1.2 and handle_angle < 0.5", False),
+    ("door_angle > 1.4 or handle_angle >= 0.7", True),
+    ("not door_angle > 1.2", False),
+    ("base.position[2]", 0.38),
+    ("base.position[-1] == base.position[2]", True),
+    ("abs(base.position[1]) < 0.25", True),
+    ("deg(door_angle)", math.degrees(1.3)),
+    ("norm(gripper.position) ", math.hypot(0.5, 0.6)),
+    ("min(foot_forces[0], foot_forces[3]) + max(1, 2) * 3 - -1", 50.0 + 6 + 1),
+    ("(1 + 2) * 3 / 4", 2.25),
+    ("mode == 'track' and t >= 2.5", True),
+    ('mode != "stand"', True),
+    ("q[2] / 0 > 1e9", True),
+    ("1.5e-3 < 2E-3", True),
+    ("estop == false", True),
+])
+def test_conditions_evaluate_like_the_formula(text, value):
+    got = Condition(text).evaluate(STATE)
+    assert got == pytest.approx(value) if isinstance(value, float) else got == value
+
+
+@pytest.mark.parametrize("text,message", [
+    ("", "non-empty"),
+    ("door_angle >", "ends too early"),
+    ("door_angle > 1.2 )", "unexpected"),
+    ("__import__('os')", "unknown function"),
+    ("door_angle ; 1", "cannot read"),
+    ("open('x')", "unknown function"),
+    ("base.", "field name"),
+    ("q[x]", "integer index"),
+    ("x" * 600, "longer than"),
+    ("lambda: 1", "cannot read"),
+])
+def test_bad_conditions_are_refused_at_parse_time(text, message):
+    with pytest.raises(ValueError, match=message):
+        Condition(text)
+
+
+@pytest.mark.parametrize("text,message", [
+    ("doorangle > 1", "unknown field 'doorangle'"),
+    ("base.__class__", "no field"),
+    ("q[10] > 0", "out of range"),
+    ("mode + 1", "cannot apply"),
+])
+def test_bad_fields_are_refused_when_evaluated(text, message):
+    with pytest.raises(ValueError, match=message):
+        Condition(text).evaluate(STATE)
+
+
+def test_extra_names_shadow_state_fields():
+    assert Condition("elapsed > 1 and t0 == 0").evaluate(STATE, {"elapsed": 2.0, "t0": 0.0})
+
+
+@settings(max_examples=200, deadline=None)
+@given(a=st.floats(-1e6, 1e6), b=st.floats(-1e6, 1e6), c=st.floats(-1e6, 1e6))
+def test_arithmetic_matches_python(a, b, c):
+    text = f"{a!r} + {b!r} * {c!r} - ({a!r} - {c!r})"
+    assert Condition(text).evaluate(STATE) == pytest.approx(a + b * c - (a - c), rel=1e-9, abs=1e-6)
+    assert Condition(f"{a!r} < {b!r} or {c!r} >= {a!r}").evaluate(STATE) == (a < b or c >= a)
+
+
+# ------------------------------------------------------------------------------------------------ mission files
+
+
+def write(tmp_path, text: str):
+    p = tmp_path / "m.toml"
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+@pytest.mark.parametrize("body,message", [
+    ("name = 'x'", "at least one"),
+    ("[[step]]\nwait = 1\nexpect = 't > 0'", "exactly one action"),
+    ("[[step]]\nfly = 1", "unknown key"),
+    ("[[step]]\nwait_until = 'door_angle >'", "ends too early"),
+    ("[[step]]\nwait = -1", "positive"),
+    ("[[step]]\ngripper = 'squeeze'", "step 1"),
+    ("[[step]]\nkeypoints = { base = [ { t = 1 } ] }", "needs t and position"),
+    ("[[step]]\nkeypoints = { bases = [] }", "unknown keypoints field"),
+    ("speed = 3\n[[step]]\nwait = 1", "unknown mission field"),
+    ("[[step]\nwait = 1", "not valid TOML"),
+])
+def test_bad_mission_files_are_refused_with_a_named_problem(tmp_path, body, message):
+    with pytest.raises(ValueError, match=message):
+        mission.Mission.from_toml(write(tmp_path, body))
+
+
+def test_example_missions_parse():
+    names = sorted(p.stem for p in mission.MISSION_DIR.glob("*.toml"))
+    assert {"squat", "reach", "look_around"} <= set(names)
+    for n in names:
+        m = mission.find_mission(n)
+        assert m.steps and m.timeout > 0
+    with pytest.raises(ValueError, match="no mission"):
+        mission.find_mission("no_such_mission")
+
+
+def test_registry_takes_named_missions(monkeypatch):
+    monkeypatch.setitem(mission.MISSIONS, "hello", lambda args: 7)
+    import argparse
+
+    assert mission.main(argparse.Namespace(name="hello")) == 7
+
+
+# ------------------------------------------------------------------------------------------------ embedded runs
+
+
+def test_embedded_mission_steps_conditions_and_expectations(tmp_path):
+    m = mission.Mission.from_toml(write(tmp_path, """
+        name = "t"
+        timeout = 5.0
+        [[step]]
+        keypoints = { base = [ { t = 0.3, position = [0.0, 0.0, -0.02] } ] }
+        relative = true
+        [[step]]
+        wait = 0.25
+        [[step]]
+        wait_until = "elapsed > 0.1 and t > 0.6"
+        timeout = 1.0
+        [[step]]
+        expect = "mode == 'stand' and not estop"
+        [[step]]
+        gripper = "close"
+        [[step]]
+        estop = "engage"
+        [[step]]
+        expect = "estop"
+    """))
+    backend = mission.EmbeddedBackend(Simulation(controller=JointHoldController()))
+    rep = mission.run_mission(m, backend)
+    assert rep["success"], rep["failure"]
+    assert [s["ok"] for s in rep["steps"]] == [True] * 7
+    assert rep["steps"][0]["t_end"] == pytest.approx(0.3, abs=1e-6)  # waited for the plan to end
+    assert rep["steps"][1]["t_end"] - rep["steps"][1]["t_start"] == pytest.approx(0.25, abs=0.011)
+    assert rep["steps"][2]["t_end"] >= 0.6
+    assert rep["states"] > 50 and rep["duration_s"] > 0.6 and not rep["fell"]
+    json.dumps(rep)
+
+
+def test_embedded_mission_fails_on_timeouts_refusals_and_false_expectations(tmp_path):
+    for body, message in [
+        ("[[step]]\nwait_until = 'door_angle > 1.0'\ntimeout = 0.2", "not met within 0.2 s"),
+        ("[[step]]\nexpect = 'base.position[2] > 1.0'", "expected"),
+        ("[[step]]\nkeypoints = { base = [ { t = 1.0, position = [0.0, 0.0, 0.9] } ] }", "out of the workspace"),
+        ("[[step]]\nestop = 'engage'\n[[step]]\ngripper = 'open'", "e-stop engaged"),
+        ("timeout = 0.3\n[[step]]\nwait = 0.5\n[[step]]\nwait = 0.1", "within 0.3 s"),
+    ]:
+        m = mission.Mission.from_toml(write(tmp_path, body))
+        rep = mission.run_mission(m, mission.EmbeddedBackend(Simulation(controller=JointHoldController())))
+        assert not rep["success"] and message in rep["failure"], (body, rep["failure"])
+
+
+def test_cli_mission_with_the_real_controller_writes_a_report(tmp_path, capsys):
+    """``quadmanip mission FILE --report`` against an embedded sim with the whole-body controller."""
+    from server import cli
+
+    p = write(tmp_path, """
+        name = "dip"
+        [[step]]
+        keypoints = { base = [ { t = 0.3, position = [0.0, 0.0, -0.03] } ] }
+        relative = true
+        [[step]]
+        wait = 0.1
+        [[step]]
+        expect = "abs(base.position[2] - 0.35) < 0.005 and controller.ok"
+    """)
+    report = tmp_path / "out" / "r.json"
+    assert cli.main(["mission", str(p), "--report", str(report), "--no-progress"]) == 0
+    r = json.loads(report.read_text())
+    assert r["success"] and r["mission"] == "dip" and r["hqp_ms_median"] > 0
+    assert r["min_base_height_m"] == pytest.approx(0.35, abs=0.006)
+    bad = write(tmp_path, "[[step]]\nexpect = 'base.position[2] > 1'")
+    assert cli.main(["mission", str(bad), "--no-progress"]) == 1
+    assert cli.main(["mission", "no_such", "--no-progress"]) == 2
