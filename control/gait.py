@@ -740,7 +740,9 @@ class GaitScheduler:
             self._ret = (t, shift)
 
     def _feet_square(self, t: float) -> bool:
-        X, _, _ = self._base(t)
+        """True when every foot (stance: hold point, swing: foothold) is within square_tol of its nominal
+        point under the planned base at the end of the look-ahead (where the base is going to stop)."""
+        X, _, _ = self._base(t + self.params.lookahead)
         nom = (X[:3, :3] @ np.c_[self.params.nominal_xy, np.zeros(4)].T).T[:, :2] + X[:2, 3]
         return bool(np.all(np.linalg.norm(self._support_feet()[:, :2] - nom, axis=1) <= self.params.square_tol))
 
