@@ -67,6 +67,8 @@ def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--door", metavar="FILE.toml", help="door parameters (field names of models.DoorParams)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to MCAP")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds of sim time")
+    p.add_argument("--controller", choices=["wbc", "joint-hold"], default="wbc",
+                   help="wbc: the whole-body controller (default); joint-hold: a joint PD hold, for diagnostics")
     p.add_argument("--no-hold", action="store_true",
                    help="keep executing when an operator's liveliness is lost (default: hold the pose)")
 

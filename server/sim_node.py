@@ -934,11 +934,12 @@ class SimNode:
 
 
 def build_simulation(args: Any) -> Simulation:
-    """A :class:`Simulation` from CLI arguments (``--door FILE.toml``, ``--robot NAME``,
-    ``--no-hold-on-operator-loss``)."""
+    """A :class:`Simulation` from CLI arguments (``--door FILE.toml``, ``--robot NAME``, ``--no-hold``,
+    ``--controller wbc|joint-hold``)."""
     door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else None
+    controller = JointHoldController() if getattr(args, "controller", "wbc") == "joint-hold" else None
     return Simulation(door=door, robot_name=getattr(args, "robot", None) or bus.DEFAULT_ROBOT,
-                      hold_on_operator_loss=not getattr(args, "no_hold", False))
+                      hold_on_operator_loss=not getattr(args, "no_hold", False), controller=controller)
 
 
 def main(args: Any) -> int:
