@@ -221,8 +221,8 @@ def crawl_schedule(period: float = 2.0, swing_fraction: float = 0.6,
     offsets = [0.0] * 4
     for k, name in enumerate(order):
         offsets[LEGS.index(name)] = (3 - k) / 4.0
-    return GaitSchedule("crawl", period, 1.0 - sf / 4.0, tuple(offsets), shift_fraction=1.0 - sf,  # type: ignore[arg-type]
-                        order=tuple(order))
+    off4 = (offsets[0], offsets[1], offsets[2], offsets[3])
+    return GaitSchedule("crawl", period, 1.0 - sf / 4.0, off4, shift_fraction=1.0 - sf, order=tuple(order))
 
 
 # ------------------------------------------------------------------------------------- swing trajectories
