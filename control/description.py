@@ -17,6 +17,7 @@ import models
 from models import figures as F
 
 WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+FRICTION_SMOOTHING = 0.05  # rad/s
 
 
 @dataclass(frozen=True)
@@ -106,7 +107,9 @@ class Workspace:
         pin.computeAllTerms(model, data, q, v)
         M = data.M
         self.M = np.triu(M) + np.triu(M, 1).T
-        self.h = data.nle.copy()
+        # h(q, v) = C(q, v) v + g(q) + D v + F tanh(v / v_f): the joint damping and dry friction the model
+        # declares are part of the known dynamics (v_f smooths the friction's sign through zero velocity)
+        self.h = data.nle + model.damping * v + model.friction * np.tanh(v / FRICTION_SMOOTHING)
         pin.forwardKinematics(model, data, q, v, np.zeros(model.nv))
         pin.updateFramePlacements(model, data)
         n = self.robot.ncontact

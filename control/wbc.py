@@ -11,12 +11,15 @@ Each control tick:
 
 Default priorities (physics first, then the motion tasks, then the preferences):
   0. floating-base dynamics, stance contact, friction cone, torque limits, joint limits;
-  1. base height, roll, pitch and yaw; the gripper's full pose; swing feet; fingers;
-  2. base x and y;
+  1. base height, roll, pitch and yaw; the gripper's position; swing feet; fingers;
+  2. base x and y, and the gripper's orientation (weighted against each other);
   3. posture and force regularisation.
-When the base and the gripper conflict (a 5-DoF arm cannot reach every 6-D pose alone), the base's horizontal
-position yields: it moves under the gripper. The base's height and orientation keep their priority because
-balance and the legs' reach depend on them.
+When the base and the gripper conflict (a 5-DoF arm cannot reach every 6-D pose alone), the gripper's position
+never yields: it may use every joint, the base's included. What yields is shared at level 2 between the
+gripper's orientation and the base's horizontal position. The base's x and y carry the larger weight because
+the support polygon is narrow (feet 0.27 m apart sideways): letting the base wander under the gripper tips the
+robot over, while a few degrees of gripper orientation cost little. Base height and orientation keep level 1
+because balance and the legs' reach depend on them.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose,
 DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
     ("floating_base", "contact", "friction_cone", "torque_limits", "joint_limits"),
     ("base", "gripper", "swing_feet", "fingers"),
-    ("base_xy",),
+    ("base_xy", "gripper_orientation"),
     ("posture", "force_regularization"),
 )
 
@@ -50,13 +53,16 @@ class WbcConfig:
     mu: float = models.figures.CONTROLLER_FRICTION
     base_kp: tuple[float, float] = (150.0, 150.0)
     base_kd: tuple[float, float] = (25.0, 25.0)
-    gripper_kp: tuple[float, float] = (250.0, 150.0)
-    gripper_kd: tuple[float, float] = (32.0, 25.0)
+    gripper_kp: tuple[float, float] = (900.0, 300.0)
+    gripper_kd: tuple[float, float] = (60.0, 35.0)
+    gripper_ki: float = 4000.0  # integral gain of the gripper position (unknown constant loads, e.g. a door)
     posture_kp: float = 20.0
     posture_kd: float = 6.0
     finger_kp: float = 400.0
     finger_kd: float = 40.0
     torque_margin: float = 0.95
+    base_xy_weight: float = 10.0
+    gripper_orientation_weight: float = 0.01
     arm_posture: tuple[float, ...] = models.robot.READY_ARM
 
 
@@ -107,8 +113,13 @@ class WholeBodyController:
             "torque_limits": TorqueLimits(margin=c.torque_margin),
             "joint_limits": JointLimits(),
             "base": FramePose(r.base_frame, name="base", kp=c.base_kp, kd=c.base_kd, directions=(2, 3, 4, 5)),
-            "base_xy": FramePose(r.base_frame, name="base_xy", kp=c.base_kp, kd=c.base_kd, directions=(0, 1)),
-            "gripper": FramePose(r.gripper_frame, name="gripper", kp=c.gripper_kp, kd=c.gripper_kd),
+            "base_xy": FramePose(r.base_frame, name="base_xy", kp=c.base_kp, kd=c.base_kd, directions=(0, 1),
+                                 weight=c.base_xy_weight),
+            "gripper": FramePose(r.gripper_frame, name="gripper", kp=c.gripper_kp, kd=c.gripper_kd,
+                                 ki=(c.gripper_ki, 0.0), directions=(0, 1, 2)),
+            "gripper_orientation": FramePose(r.gripper_frame, name="gripper_orientation", kp=c.gripper_kp,
+                                             kd=c.gripper_kd, directions=(3, 4, 5),
+                                             weight=c.gripper_orientation_weight),
             "swing_feet": SwingFoot(),
             "fingers": Posture(r.finger_dofs, stand[[d + 1 for d in r.finger_dofs]], name="fingers",
                                kp=c.finger_kp, kd=c.finger_kd),
@@ -227,6 +238,7 @@ class WholeBodyController:
         self.tasks["base_xy"].set_target(Xb, tb, ab)
         Xg, tg, ag = self.gripper_target(t)
         grip.set_target(Xg, tg, ag)
+        self.tasks["gripper_orientation"].set_target(Xg, tg, ag)
         levels = self.levels()
         x, qp_status = self.solver.solve(levels)
         status.solve_ms = qp_status.solve_ms

@@ -40,6 +40,7 @@ class RobotParams:
     arm_mount: tuple[float, float, float] = (0.15, 0.0, F.TRUNK_SIZE[2] / 2)  # arm base from trunk centre
     foot_friction: float = F.FOOT_FRICTION
     finger_open: float = 0.045
+    arm_friction: float = F.ARM_FRICTION  # dry friction (N m) of the arm joints, published 0.1
 
     def __post_init__(self) -> None:
         if len(self.arm_mount) != 3 or not all(math.isfinite(v) for v in self.arm_mount):
@@ -157,7 +158,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
         j = body.add_joint(name=link.joint, axis=list(link.axis),
                            range=[link.joint_figure.lower, link.joint_figure.upper])
         j.damping = [F.ARM_DAMPING, 0.0, 0.0]
-        j.frictionloss = F.ARM_FRICTION
+        j.frictionloss = params.arm_friction
         _geom(body, G.mjGEOM_CAPSULE, [radius], fromto=fromto, rgba=ARM_RGBA)
         parent_body = body
     gripper_link = parent_body

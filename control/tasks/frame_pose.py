@@ -1,11 +1,13 @@
 """Frame pose task: a frame tracks a planned pose with PD feedback plus the planner's feed-forward.
 
 Desired acceleration (world-aligned, [linear; angular]):
-  a* = a_ff + K_p e + K_d (twist_ff - twist),
+  a* = a_ff + K_p e + K_d (twist_ff - twist) + K_i integral(e) dt,
   e  = [p_d - p ; R log3(R^T R_d)],
 the SE(3) error log6(X^-1 X_d) with its translation taken as the world position difference (log6's own linear
 part mixes the rotation error into the translation, which would make masked rows such as the base's x and y
 depend on its orientation error). Rows: J vdot = a* - Jdot v, restricted to the selected directions.
+The integral term (off by default) removes the steady error of an unknown constant load; its contribution is
+clamped to ``integral_limit`` (anti-windup).
 """
 
 from __future__ import annotations
@@ -38,10 +40,14 @@ class FramePose(Task):
     kd: tuple[float, float] = (20.0, 20.0)
     directions: tuple[int, ...] = ALL_DIRECTIONS
     weight: float = 1.0
+    ki: tuple[float, float] = (0.0, 0.0)
+    integral_limit: float = 30.0  # m/s^2 (rad/s^2) of the integral term at most
     target: np.ndarray = field(default_factory=lambda: np.eye(4))
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))
     accel: np.ndarray = field(default_factory=lambda: np.zeros(6))
     last_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    integral: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    last_time: float | None = None
 
     def __post_init__(self) -> None:
         if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions):
@@ -63,7 +69,21 @@ class FramePose(Task):
         self.last_error = e
         kp = np.repeat(self.kp, 3)
         kd = np.repeat(self.kd, 3)
-        return self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
+        ki = np.repeat(self.ki, 3)
+        a = self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
+        if np.any(ki > 0):
+            dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
+            self.integral += e * dt
+            term = np.clip(ki * self.integral, -self.integral_limit, self.integral_limit)
+            self.integral = np.where(ki > 0, term / np.where(ki > 0, ki, 1.0), 0.0)
+            a = a + term
+        self.last_time = ws.t
+        return a
+
+    def reset_integral(self) -> None:
+        """Forget the accumulated error (on a new target or a reset)."""
+        self.integral[:] = 0.0
+        self.last_time = None
 
     def compute(self, ws: Workspace) -> TaskRows:
         sel = list(self.directions)

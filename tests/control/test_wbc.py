@@ -1,0 +1,175 @@
+"""The whole-body controller in MuJoCo: the controller knows the robot's model, nothing of the disturbances."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import models
+from control.wbc import DEFAULT_PRIORITIES, WbcConfig, WholeBodyController, compose_relative
+from planner import Trajectory
+from tests.control.sim import run, setup
+
+
+def rpy_pose(X0: np.ndarray, dz=0.0, roll=0.0, pitch=0.0, yaw=0.0) -> np.ndarray:
+    X = X0.copy()
+    X[2, 3] += dz
+    X[:3, :3] = X0[:3, :3] @ pin.utils.rpyToMatrix(roll, pitch, yaw)
+    return X
+
+
+class Circle:
+    """A circle of radius r in the y-z plane about a centre, at f Hz, with a smooth start of the phase."""
+
+    def __init__(self, X_start: np.ndarray, radius: float, freq: float, ramp: float = 1.0) -> None:
+        self.X0, self.r, self.w, self.ramp = X_start, radius, 2 * math.pi * freq, ramp
+
+    def phase(self, t: float) -> tuple[float, float, float]:
+        T = self.ramp  # phi = w (t - T/2) after the ramp, with a cubic-in-rate start: phi'(0)=0, phi'(T)=w
+        if t < T:
+            return self.w * t**3 / (T**2) - self.w * t**4 / (2 * T**3), \
+                self.w * (3 * t**2 / T**2 - 2 * t**3 / T**3), self.w * (6 * t / T**2 - 6 * t**2 / T**3)
+        return self.w * (t - T / 2), self.w, 0.0
+
+    def sample(self, t: float):
+        phi, dphi, ddphi = self.phase(t)
+        r = self.r
+        off = np.array([0.0, r * math.sin(phi), r * (math.cos(phi) - 1.0)])
+        vel = np.array([0.0, r * math.cos(phi) * dphi, -r * math.sin(phi) * dphi])
+        acc = np.array([0.0, -r * math.sin(phi) * dphi**2 + r * math.cos(phi) * ddphi,
+                        -r * math.cos(phi) * dphi**2 - r * math.sin(phi) * ddphi])
+        X = self.X0.copy()
+        X[:3, 3] += off
+        return X, np.concatenate([vel, np.zeros(3)]), np.concatenate([acc, np.zeros(3)])
+
+
+def test_stands_still_and_level():
+    m, d, c = setup()
+    out = run(m, d, c, 1.0)
+    assert abs(d.qpos[2] - 0.38) < 0.005
+    assert max(out.base_error) < 0.005 and max(out.gripper_error) < 0.005
+    assert out.max_torque_ratio <= 1.0
+    assert all(s.ok for s in out.statuses)
+
+
+def test_base_tracks_height_and_orientation_while_gripper_holds_world_pose():
+    m, d, c = setup()
+    Xb = c.base_hold
+    Xg = c.ws.frame_pose(c.robot.gripper_frame).copy()
+    deg = math.radians(15)
+    keys = [Xb, rpy_pose(Xb, dz=0.05), rpy_pose(Xb, dz=-0.05), rpy_pose(Xb, roll=deg), rpy_pose(Xb, roll=-deg),
+            rpy_pose(Xb, pitch=deg), rpy_pose(Xb, pitch=-deg), rpy_pose(Xb, yaw=deg), rpy_pose(Xb, yaw=-deg), Xb]
+    times = np.linspace(0.0, 12.0, len(keys))
+    base = Trajectory.from_keypoints(times, keys, mode="decoupled", scaling="cubic")
+    c.set_targets(base=base, gripper=Trajectory.hold(Xg), gripper_in_base=False)
+    out = run(m, d, c, 12.5)
+    # the base reached every key pose's height and orientation
+    assert out.rmse(out.gripper_error) <= 0.01
+    assert out.max_slip <= 0.005
+    assert out.min_trunk_z > 0.3
+    assert out.max_torque_ratio <= 1.0
+
+
+def test_gripper_tracks_a_circle_with_the_base_still():
+    m, d, c = setup()
+    Xg = c.ws.frame_pose(c.robot.gripper_frame).copy()
+    c.set_targets(base=None, gripper=Circle(Xg, radius=0.1, freq=0.5), gripper_in_base=False)
+    out = run(m, d, c, 5.0)
+    assert out.rmse(out.gripper_error, after=1.0) <= 0.01
+    assert max(out.base_error) < 0.03
+    assert out.max_torque_ratio <= 1.0
+
+
+def test_constant_gripper_force_error_settles():
+    m, d, c = setup()
+    gid = m.body("gripper_link").id
+
+    def push(t, data):
+        data.xfrc_applied[gid, :3] = [0.0, 0.0, -20.0]
+
+    out = run(m, d, c, 3.0, disturb=push)
+    at_one = [e for t, e in zip(out.t, out.gripper_error) if 0.9 < t < 1.1]
+    late = [e for t, e in zip(out.t, out.gripper_error) if t > 2.5]
+    assert max(late) < 0.015  # the integral term works the unknown load off
+    assert max(late) < min(at_one)  # settling, not drifting
+    assert out.min_trunk_z > 0.3 and out.max_torque_ratio <= 1.0
+
+
+@pytest.mark.parametrize("direction", [(0.0, 1.0, 0.0), (1.0, 0.0, 0.0)], ids=["sideways", "forward"])
+def test_trunk_push_no_fall(direction):
+    m, d, c = setup()
+    tid = m.body("trunk").id
+
+    def push(t, data):
+        if 0.5 <= t < 0.7:
+            data.xfrc_applied[tid, :3] = 50.0 * np.asarray(direction)
+
+    out = run(m, d, c, 2.5, disturb=push)
+    assert out.min_trunk_z > 0.3
+    assert out.max_torque_ratio <= 1.0
+    assert out.cone_violation <= 1e-6
+    assert out.base_error[-1] < 0.02  # recovered
+
+
+def measured_vdot(m, d_before_qvel, d, q_pin) -> np.ndarray:
+    """Pinocchio-coordinates vdot from two MuJoCo velocities one step apart."""
+    dt = m.opt.timestep
+    R = pin.Quaternion(q_pin[6], q_pin[3], q_pin[4], q_pin[5]).toRotationMatrix()
+    v0, v1 = d_before_qvel[:models.NV], d.qvel[:models.NV]
+    out = (v1 - v0) / dt
+    a_world = out[:3]
+    w = v0[3:6]
+    out[:3] = R.T @ a_world - np.cross(w, R.T @ v0[:3])
+    return out
+
+
+def test_eq5_torques_produce_the_optimised_acceleration():
+    # Dry friction cannot be inverted (it sticks at zero speed), so this check of eq (5) uses the robot with its
+    # arm's published 0.1 N m joint friction set to zero in both the simulation and the controller.
+    m, d, c = setup(robot=models.RobotParams(arm_friction=0.0))
+    Xg = c.ws.frame_pose(c.robot.gripper_frame).copy()
+    c.set_targets(base=None, gripper=Circle(Xg, radius=0.1, freq=0.5, ramp=0.5), gripper_in_base=False)
+    run(m, d, c, 0.8)
+    errors = []
+    for _ in range(20):
+        q, _v = models.to_pinocchio(None, d.qpos, d.qvel)
+        tau, st = c.compute(d.time, d.qpos, d.qvel)
+        qvel0 = d.qvel.copy()
+        d.ctrl[:] = tau
+        models.sim_step(m, d)
+        meas = measured_vdot(m, qvel0, d, q)
+        errors.append(np.linalg.norm(meas - st.vdot) / np.linalg.norm(st.vdot))
+    assert np.median(errors) <= 0.02
+
+
+def test_compose_relative_matches_finite_differences():
+    base = Trajectory.from_keypoints([0, 1], [np.eye(4), rpy_pose(np.eye(4), dz=0.2, roll=0.5, yaw=0.7)])
+    X_rel = np.eye(4)
+    X_rel[:3, 3] = [0.3, 0.1, 0.2]
+    h = 1e-5
+    for t in (0.3, 0.6):
+        X, tw, acc = compose_relative(base.sample(t), X_rel)
+        Xp, twp, _ = compose_relative(base.sample(t + h), X_rel)
+        Xm, twm, _ = compose_relative(base.sample(t - h), X_rel)
+        np.testing.assert_allclose(tw[:3], (Xp[:3, 3] - Xm[:3, 3]) / (2 * h), atol=1e-6)
+        np.testing.assert_allclose(acc[:3], (twp[:3] - twm[:3]) / (2 * h), atol=1e-4)
+
+
+def test_bad_configuration_refused():
+    with pytest.raises(ValueError, match="unknown task"):
+        WholeBodyController(config=WbcConfig(priorities=(("floating_base", "nonsense"),)))
+    with pytest.raises(ValueError, match="more than once"):
+        WholeBodyController(config=WbcConfig(priorities=DEFAULT_PRIORITIES + (("posture",),)))
+
+
+def test_nan_state_gives_zero_torque_and_error_status():
+    m, d, c = setup()
+    qpos = d.qpos.copy()
+    qpos[8] = np.nan
+    tau, st = c.compute(0.0, qpos, d.qvel)
+    assert not st.ok and "NaN" in st.message
+    assert np.all(tau == 0.0)
