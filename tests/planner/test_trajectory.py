@@ -1,0 +1,208 @@
+"""Keypoint trajectories: exact keypoints, holding, rates vs finite differences, smooth mode, replanning, refusals."""
+
+from __future__ import annotations
+
+import modern_robotics as mr
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from planner import Trajectory
+
+from .helpers import angular_velocity_fd, assert_rotations, keypoint_sets, pose_from
+
+SETTINGS = settings(max_examples=50, deadline=None)
+modes = st.sampled_from(["decoupled", "screw", "smooth"])
+scalings = st.sampled_from(["cubic", "quintic"])
+
+
+def fd_check(traj: Trajectory, t: np.ndarray, h: float = 1e-6) -> None:
+    """Analytic twist and acceleration equal central differences of the sampled poses and twists."""
+    X, V, A = traj.sample(t)
+    Xp, Vp, _ = traj.sample(t + h)
+    Xm, Vm, _ = traj.sample(t - h)
+    scale = 1.0 + np.abs(V).max() + np.abs(A).max()
+    assert np.allclose(V[:, :3], (Xp[:, :3, 3] - Xm[:, :3, 3]) / (2 * h), atol=2e-6 * scale)
+    assert np.allclose(V[:, 3:], angular_velocity_fd(Xm, Xp, X, h), atol=2e-6 * scale)
+    assert np.allclose(A, (Vp - Vm) / (2 * h), atol=2e-5 * scale)
+
+
+def away_from_knots(times: np.ndarray, n: int = 60, gap: float = 1e-3) -> np.ndarray:
+    t = np.linspace(times[0] - 0.5, times[-1] + 0.5, n)
+    d = np.min(np.abs(t[:, None] - times[None, :]), axis=1)
+    return t[d > gap]
+
+
+@SETTINGS
+@given(kp=keypoint_sets(), mode=modes, scaling=scalings)
+def test_keypoints_exact_rotations_valid_and_holding(kp, mode, scaling) -> None:
+    times, poses = kp
+    traj = Trajectory.from_keypoints(times, poses, mode=mode, scaling=scaling)
+    X, V, _ = traj.sample(times)
+    assert np.allclose(X, poses, atol=1e-9)
+    assert traj.duration == pytest.approx(times[-1] - times[0]) and traj.t0 == times[0]
+    t = np.linspace(times[0] - 1.0, times[-1] + 1.0, 97)
+    Xs, Vs, As = traj.sample(t)
+    assert_rotations(Xs)
+    before, after = t < times[0], t > times[-1]
+    assert np.array_equal(Xs[before], np.broadcast_to(poses[0], Xs[before].shape))
+    assert np.array_equal(Xs[after], np.broadcast_to(poses[-1], Xs[after].shape))
+    assert not Vs[before | after].any() and not As[before | after].any()
+    assert np.allclose(V[[0, -1]], 0.0, atol=1e-9)  # starts and ends at rest
+    if mode != "smooth":
+        assert np.allclose(V, 0.0, atol=1e-9)  # eq (1) stops at every keypoint
+
+
+@SETTINGS
+@given(kp=keypoint_sets(), mode=modes, scaling=scalings)
+def test_rates_equal_finite_differences(kp, mode, scaling) -> None:
+    times, poses = kp
+    traj = Trajectory.from_keypoints(times, poses, mode=mode, scaling=scaling)
+    fd_check(traj, away_from_knots(times))
+
+
+@SETTINGS
+@given(kp=keypoint_sets(min_n=3), data=st.data())
+def test_per_segment_modes_rates_and_keypoints(kp, data) -> None:
+    times, poses = kp
+    n = len(times) - 1
+    ms = data.draw(st.lists(modes, min_size=n, max_size=n))
+    ss = data.draw(st.lists(scalings, min_size=n, max_size=n))
+    traj = Trajectory.from_keypoints(times, poses, mode=ms, scaling=ss)
+    assert np.allclose(traj.sample(times)[0], poses, atol=1e-9)
+    fd_check(traj, away_from_knots(times))
+    # velocity is continuous everywhere, including where smooth runs meet stopping segments
+    eps = 1e-7
+    for tk in times[1:-1]:
+        assert np.allclose(traj.sample(tk - eps)[1], traj.sample(tk + eps)[1], atol=1e-4)
+
+
+@SETTINGS
+@given(kp=keypoint_sets(min_n=3))
+def test_smooth_mode_velocity_and_acceleration_continuous_at_keypoints(kp) -> None:
+    times, poses = kp
+    traj = Trajectory.from_keypoints(times, poses, mode="smooth")
+    eps = 1e-7
+    for tk in times[1:-1]:
+        _, Vl, Al = traj.sample(tk - eps)
+        _, Vr, Ar = traj.sample(tk + eps)
+        scale = 1.0 + np.abs(Al).max()
+        assert np.allclose(Vl, Vr, atol=1e-5 * scale)
+        assert np.allclose(Al, Ar, atol=1e-4 * scale)  # C2
+
+
+def test_decoupled_stops_at_keypoints_but_smooth_does_not() -> None:
+    times = [0.0, 1.0, 2.0]
+    poses = [pose_from(np.zeros(3), np.array([x, 0.0, 0.0])) for x in (0.0, 1.0, 2.0)]
+    V_dec = Trajectory.from_keypoints(times, poses).sample(1.0)[1]
+    V_smooth = Trajectory.from_keypoints(times, poses, mode="smooth").sample(1.0)[1]
+    assert np.allclose(V_dec, 0.0)
+    # a C2 cubic spline through 0, 1, 2 with zero end slopes: symmetric, v(1) = 1.5 (solve 4 v = 6 with v0 = v2 = 0)
+    assert V_smooth[0] == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("mode, oracle", [("screw", mr.ScrewTrajectory), ("decoupled", mr.CartesianTrajectory)])
+@pytest.mark.parametrize("scaling, method", [("cubic", 3), ("quintic", 5)])
+def test_one_segment_matches_modern_robotics(mode, oracle, scaling, method) -> None:
+    X0 = pose_from(np.array([0.3, -0.2, 0.9]), np.array([0.1, 0.2, 0.3]))
+    X1 = pose_from(np.array([-1.0, 0.4, 0.2]), np.array([1.0, -0.5, 0.8]))
+    Tf, N = 3.0, 11
+    traj = Trajectory.from_keypoints([2.0, 2.0 + Tf], [X0, X1], mode=mode, scaling=scaling)
+    ours = traj.sample(2.0 + np.linspace(0.0, Tf, N))[0]
+    assert np.allclose(ours, np.array(oracle(X0, X1, Tf, N, method)), atol=1e-9)
+
+
+@SETTINGS
+@given(kp=keypoint_sets(), new=keypoint_sets(min_n=2, max_n=4), frac=st.floats(0.0, 1.0),
+       mode=modes, mode2=modes, scaling=scalings)
+def test_replanning_continuous_in_pose_and_velocity(kp, new, frac, mode, mode2, scaling) -> None:
+    times, poses = kp
+    traj = Trajectory.from_keypoints(times, poses, mode=mode)
+    t_now = times[0] - 0.2 + frac * (times[-1] - times[0] + 0.4)
+    new_times = t_now + 0.1 + (new[0] - new[0][0])
+    new_modes = [mode2] * len(new_times)
+    re = traj.replan(t_now, new_times, new[1], mode=new_modes, scaling=scaling)
+    X0, V0, _ = traj.sample(t_now)
+    X1, V1, _ = re.sample(t_now)
+    assert np.allclose(X1, X0, atol=1e-12)
+    assert np.allclose(V1, V0, atol=1e-9)
+    # just after t_now too: no jump in the pose or the velocity
+    eps = 1e-6
+    Xa, Va, Aa = re.sample(t_now + eps)
+    a_max = max(np.abs(re.sample(t_now)[2]).max(), np.abs(Aa).max())
+    assert np.allclose(Va, V0, atol=2 * eps * a_max + 1e-9)
+    assert np.allclose(Xa[:3, 3], X0[:3, 3], atol=eps * (np.abs(V0).max() + eps * a_max) + 1e-12)
+    assert np.allclose(re.sample(new_times)[0], new[1], atol=1e-9)
+    fd_check(re, away_from_knots(re.times))
+
+
+def test_replan_from_rest_is_the_requested_interpolation() -> None:
+    X0 = pose_from(np.array([0.0, 0.0, 0.5]), np.array([0.0, 0.0, 0.4]))
+    X1 = pose_from(np.array([0.2, 0.0, 0.0]), np.array([1.0, 0.5, 0.4]))
+    held = Trajectory.hold(X0, 0.0)
+    re = held.replan(2.0, [4.0], [X1], mode="screw", scaling="quintic")
+    direct = Trajectory.from_keypoints([2.0, 4.0], [X0, X1], mode="screw", scaling="quintic")
+    t = np.linspace(1.5, 4.5, 31)
+    for a, b in zip(re.sample(t), direct.sample(t)):
+        assert np.allclose(a, b, atol=1e-12)
+
+
+def test_replan_mid_motion_blends_instead_of_stopping() -> None:
+    X0 = pose_from(np.zeros(3), np.zeros(3))
+    X1 = pose_from(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    traj = Trajectory.from_keypoints([0.0, 2.0], [X0, X1])
+    V_now = traj.sample(1.0)[1]
+    assert np.abs(V_now).max() > 0.1
+    re = traj.replan(1.0, [3.0], [X0])  # turn back
+    assert np.allclose(re.sample(1.0)[1], V_now, atol=1e-12)
+    assert np.allclose(re.sample(3.0)[0], X0, atol=1e-12)
+    assert np.allclose(re.sample(3.0)[1], 0.0, atol=1e-12)
+
+
+def test_vectorised_sample_equals_scalar_samples() -> None:
+    rng = np.random.default_rng(3)
+    poses = [pose_from(rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)) for _ in range(5)]
+    traj = Trajectory.from_keypoints([0, 1, 2, 3.5, 4], poses, mode=["smooth", "smooth", "screw", "decoupled"])
+    t = np.linspace(-0.5, 4.5, 41)
+    X, V, A = traj.sample(t)
+    assert X.shape == (41, 4, 4) and V.shape == (41, 6) and A.shape == (41, 6)
+    for k in range(0, 41, 5):
+        Xk, Vk, Ak = traj.sample(float(t[k]))
+        assert Xk.shape == (4, 4) and Vk.shape == (6,)
+        assert np.allclose(Xk, X[k]) and np.allclose(Vk, V[k]) and np.allclose(Ak, A[k])
+
+
+def test_bad_input_raises() -> None:
+    X = np.eye(4)
+    bad_R = np.eye(4)
+    bad_R[:3, :3] *= 1.1
+    nan = np.eye(4)
+    nan[1, 1] = np.nan
+    with pytest.raises(ValueError, match="at least two keypoints"):
+        Trajectory.from_keypoints([0.0], [X])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Trajectory.from_keypoints([0.0, 1.0, 1.0], [X, X, X])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Trajectory.from_keypoints([0.0, 2.0, 1.0], [X, X, X])
+    with pytest.raises(ValueError, match="NaN"):
+        Trajectory.from_keypoints([0.0, np.nan], [X, X])
+    with pytest.raises(ValueError, match="pose 1 rotation is not orthonormal"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, bad_R])
+    with pytest.raises(ValueError, match="pose 1 contains NaN"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, nan])
+    with pytest.raises(ValueError, match="unknown mode 'spline'"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, X], mode="spline")
+    with pytest.raises(ValueError, match="unknown scaling 'linear'"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, X], scaling="linear")
+    with pytest.raises(ValueError, match="one entry per segment"):
+        Trajectory.from_keypoints([0.0, 1.0, 2.0], [X, X, X], mode=["screw"])
+    with pytest.raises(ValueError, match="2 times but 3 poses"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, X, X])
+    traj = Trajectory.from_keypoints([0.0, 1.0], [X, X])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        traj.replan(0.5, [0.4], [X])
+    with pytest.raises(ValueError, match="at least one new keypoint"):
+        traj.replan(0.5, [], np.zeros((0, 4, 4)))
+    with pytest.raises(ValueError, match="NaN"):
+        traj.sample(np.nan)
