@@ -198,6 +198,7 @@ class VerifyReport:
     sim_seconds: float
     wall_s: float
     problems: list[str]
+    notes: list[str] = field(default_factory=list)
 
     def to_json(self) -> str:
         return json.dumps(self.__dict__, default=float)
@@ -347,8 +348,13 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
     if n_states == 0:
         problems.append("no recorded state to compare with")
     ok = not problems and worst <= tolerance
+    notes = []
+    recorded = r.metadata.get("software", {}).get("source_digest") if isinstance(r.metadata.get("software"), dict) else None
+    if recorded and recorded != rec.source_digest():
+        notes.append(f"recorded with other simulation sources (digest {recorded}, now {rec.source_digest()}): "
+                     "a divergence may come from the code, not from the recording")
     return VerifyReport(ok, tolerance, worst, worst_t, worst_field, n_states, n_fs, fs_worst, n_cmd,
-                        rec.sim_time(sim) - t_init, time.perf_counter() - t0, problems)
+                        rec.sim_time(sim) - t_init, time.perf_counter() - t0, problems, notes)
 
 
 def branch(path: str | os.PathLike | Recording, tau: float, exact: bool = True,

@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
 import msgspec
+import numpy as np
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -249,27 +250,50 @@ def fg_time(t: float) -> FgTime:
     return FgTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
 
 
-def frame_transforms(state: bus.State, bodies: list[str] | None) -> FgFrameTransforms:
-    """``foxglove.FrameTransforms`` of a state: ``world -> body`` for every body whose pose the state carries
-    (``State.body_poses``, 7 numbers per body ``x y z qw qx qy qz`` in the order of ``bodies``), plus
-    ``world -> trunk`` from ``State.base`` when ``bodies`` is unknown and ``world -> gripper`` from
-    ``State.gripper``. Quaternions are reordered from [w, x, y, z] to Foxglove's (x, y, z, w)."""
+TF_DECIMALS = 6  # tf positions and quaternions are rounded to 1e-6 (a micrometre): they are for viewing only
+
+
+def frame_transforms_json(state: bus.State, bodies: list[str] | None) -> bytes:
+    """JSON of the ``foxglove.FrameTransforms`` of a state (see :class:`FgFrameTransforms`): ``world -> body``
+    for every body whose pose the state carries (``State.body_poses``, 7 numbers per body ``x y z qw qx qy qz``
+    in the order of ``bodies``; ``world -> trunk`` from ``State.base`` when ``bodies`` is unknown) and
+    ``world -> gripper`` from ``State.gripper``. Quaternions go from [w, x, y, z] to Foxglove's (x, y, z, w);
+    numbers are rounded to :data:`TF_DECIMALS` decimals (the exact values are in the state). Built as text
+    because it runs for every state on the writer thread."""
     stamp = fg_time(state.t)
-    out: list[FgFrameTransform] = []
-
-    def add(child: str, p: list[float], q: list[float]) -> None:
-        out.append(FgFrameTransform(stamp, WORLD_FRAME, child, FgVector3(p[0], p[1], p[2]),
-                                    FgQuaternion(q[1], q[2], q[3], q[0])))
-
+    ts = f'{{"sec":{stamp.sec},"nsec":{stamp.nsec}}}'
     bp = state.body_poses
     if bodies and len(bp) == 7 * len(bodies):
-        for i, name in enumerate(bodies):
-            k = 7 * i
-            add(name, bp[k:k + 3], bp[k + 3:k + 7])
+        names = list(bodies)
+        rows = np.round(np.asarray(bp, dtype=float).reshape(-1, 7), TF_DECIMALS).tolist()
     else:
-        add("trunk", state.base.position, state.base.quaternion)
-    add("gripper", state.gripper.position, state.gripper.quaternion)
-    return FgFrameTransforms(out)
+        names = ["trunk"]
+        rows = [np.round(state.base.position + state.base.quaternion, TF_DECIMALS).tolist()]
+    names.append("gripper")
+    rows.append(np.round(state.gripper.position + state.gripper.quaternion, TF_DECIMALS).tolist())
+    parts = []
+    for name, (x, y, z, qw, qx, qy, qz) in zip(names, rows):
+        if name == WORLD_FRAME:
+            continue
+        parts.append(f'{{"timestamp":{ts},"parent_frame_id":"{WORLD_FRAME}","child_frame_id":{_json_str(name)},'
+                     f'"translation":{{"x":{x!r},"y":{y!r},"z":{z!r}}},'
+                     f'"rotation":{{"x":{qx!r},"y":{qy!r},"z":{qz!r},"w":{qw!r}}}}}')
+    return ('{"transforms":[' + ",".join(parts) + "]}").encode()
+
+
+_JSON_STR: dict[str, str] = {}
+
+
+def _json_str(name: str) -> str:
+    out = _JSON_STR.get(name)
+    if out is None:
+        out = _JSON_STR[name] = json.dumps(name)
+    return out
+
+
+def frame_transforms(state: bus.State, bodies: list[str] | None) -> FgFrameTransforms:
+    """:func:`frame_transforms_json` decoded into :class:`FgFrameTransforms`."""
+    return msgspec.json.decode(frame_transforms_json(state, bodies), type=FgFrameTransforms)
 
 
 def scene_update(model: bus.ModelDescription, t: float = 0.0) -> FgSceneUpdate:
@@ -352,9 +376,33 @@ def _package_version() -> str:
         return "0+unknown"
 
 
+SIMULATION_SOURCES = ("models", "planner", "control", "server/sim_node.py", "server/bus.py")
+
+
+def source_digest() -> str:
+    """SHA-256 (first 16 hex digits) of the Python sources that decide a simulation's numbers (models,
+    planner, control, the sim node, the bus schemas): two recordings with the same digest ran the same code."""
+    import hashlib
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    h = hashlib.sha256()
+    for rel in SIMULATION_SOURCES:
+        p = os.path.join(root, rel)
+        files = [p] if p.endswith(".py") else sorted(
+            os.path.join(d, f) for d, _, fs in os.walk(p) for f in fs if f.endswith(".py"))
+        for f in files:
+            try:
+                with open(f, "rb") as fh:
+                    h.update(os.path.relpath(f, root).encode() + b"\0" + fh.read() + b"\0")
+            except OSError:
+                pass
+    return h.hexdigest()[:16]
+
+
 def software_versions() -> dict[str, str]:
-    """Versions of quadmanip and of the libraries that decide the simulation's numbers."""
-    out = {"quadmanip": _package_version(), "python": sys.version.split()[0]}
+    """Versions of quadmanip and of the libraries that decide the simulation's numbers, and the
+    :func:`source_digest` of the simulation's own code."""
+    out = {"quadmanip": _package_version(), "python": sys.version.split()[0], "source_digest": source_digest()}
     for dist in ("mujoco", "pin", "piqp", "numpy", "msgspec", "mcap", "eclipse-zenoh"):
         try:
             out[dist] = importlib.metadata.version(dist)
@@ -369,6 +417,15 @@ def software_versions() -> dict[str, str]:
 
 _STOP = object()
 _FLUSH = object()
+_SCHEMAS: dict[type, tuple[str, bytes]] = {}
+
+
+def _schema_of(typ: type) -> tuple[str, bytes]:
+    """(name, JSON Schema bytes) of a message Struct, computed once."""
+    out = _SCHEMAS.get(typ)
+    if out is None:
+        out = _SCHEMAS[typ] = (typ.__name__, json.dumps(bus.schema(typ)).encode())
+    return out
 
 
 @dataclass
@@ -552,9 +609,8 @@ class McapSink:
         typ = self._types.get(suffix)
         decoded: Any = None
         if typ is not None:
-            name = typ.__name__
-            sdata = json.dumps(bus.schema(typ)).encode()
-            if suffix in ("state", "fullstate", "q/model", "applied", "events"):
+            name, sdata = _schema_of(typ)
+            if suffix in ("state", "q/model", "applied", "events") or (suffix == "fullstate" and not self._initial_written):
                 decoded = bus.decode(item.data, typ)
         else:  # an unknown key under quadmanip/{r}/**: recorded with a permissive schema
             name, sdata = "quadmanip.Any", b'{"title": "quadmanip.Any"}'
@@ -568,10 +624,10 @@ class McapSink:
         self._add(item.topic, cid, item.data, item.log_ns, sim_t)
         if suffix == "state":
             if self._n_state % self._tf_every == 0:
-                tf = frame_transforms(decoded, self._model.bodies if self._model else None)
+                tf = frame_transforms_json(decoded, self._model.bodies if self._model else None)
                 topic = key(split[0], "tf")
                 tcid = self._channel(topic, "foxglove.FrameTransforms", _FG_TF_SCHEMA)
-                self._add(topic, tcid, msgspec.json.encode(tf), item.log_ns, sim_t)
+                self._add(topic, tcid, tf, item.log_ns, sim_t)
             self._n_state += 1
             if self._model is not None and item.log_ns - self._last_scene_ns > 2_000_000_000:
                 self._write_scene(split[0], item.log_ns, sim_t)
@@ -634,7 +690,8 @@ class Recorder:
 
         self._sub = self.session.declare_subscriber(key(self.robot, "**"), callback)
         if self._query_model:
-            threading.Thread(target=self._ask, name="recorder-query", daemon=True).start()
+            self._asker = threading.Thread(target=self._ask, name="recorder-query", daemon=True)
+            self._asker.start()
         atexit.register(self.close)
         if handle_sigterm:
             install_sigterm_as_interrupt()
@@ -645,7 +702,7 @@ class Recorder:
             deadline = time.monotonic() + 10.0
             while not self._closed and time.monotonic() < deadline:
                 try:
-                    msg = bus.query_one(self.session, key(self.robot, suffix), typ, timeout=1.0)
+                    msg = bus.query_one(self.session, key(self.robot, suffix), typ, timeout=0.5)
                 except TimeoutError:
                     continue
                 except Exception:  # session closed or a bad reply
@@ -658,6 +715,9 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
+        asker = getattr(self, "_asker", None)
+        if asker is not None and asker is not threading.current_thread():
+            asker.join(timeout=5.0)  # it may be inside session.get(): the session must outlive it
         if self._sub is not None:
             try:
                 self._sub.undeclare()

@@ -94,8 +94,10 @@ def test_round_trip_counts_schemas_and_foxglove_channels(tmp_path):
     bp = states[7].body_poses
     door = next(x for x in tf["transforms"] if x["child_frame_id"] == "door_leaf")
     assert door["parent_frame_id"] == "world"
-    assert [door["translation"][k] for k in "xyz"] == bp[7:10]
-    assert [door["rotation"][k] for k in "wxyz"] == bp[10:14]
+    # rounded to a micrometre (TF_DECIMALS): tf is for viewing, the exact numbers are in the state
+    assert [door["translation"][k] for k in "xyz"] == pytest.approx(bp[7:10], abs=0.6e-6, rel=0)
+    assert [door["rotation"][k] for k in "wxyz"] == pytest.approx(bp[10:14], abs=0.6e-6, rel=0)
+    assert [door["translation"][k] for k in "xyz"] != bp[7:10]
     grip = next(x for x in tf["transforms"] if x["child_frame_id"] == "gripper")
     assert [grip["translation"][k] for k in "xyz"] == [0.5, 0.0, 0.6]
     assert tf["transforms"][0]["timestamp"] == {"sec": 0, "nsec": 70_000_000}
