@@ -377,7 +377,8 @@ class AppliedCmd(msgspec.Struct):
 
     ``kind`` is the ``cmd/{kind}`` it came from; ``cmd`` the JSON of the validated typed command (``null`` for
     bytes that did not decode); ``t`` the sim time of application (before the physics step that starts at
-    ``t``); ``seq`` counts commands from 0; ``accepted`` False for a refusal, with ``detail`` saying why.
+    ``t``); ``seq`` counts commands from 0; ``accepted`` False for a refusal, with ``detail`` saying why;
+    ``wall_time`` Unix seconds when it was applied.
     """
 
     t: float
@@ -386,6 +387,7 @@ class AppliedCmd(msgspec.Struct):
     seq: int = 0
     accepted: bool = True
     detail: str = ""
+    wall_time: float = 0.0
 
 
 MESSAGE_TYPES: dict[str, type] = {

@@ -305,7 +305,7 @@ class Simulation:
         """Remember an applied (or refused) command as an :class:`server.bus.AppliedCmd` (see :meth:`pop_applied`)."""
         raw = msgspec.Raw(bus.encode(cmd)) if cmd is not None else msgspec.Raw(b"null")
         self._applied.append(bus.AppliedCmd(t=self.t, kind=kind, cmd=raw, seq=self.applied_seq, accepted=accepted,
-                                            detail=detail))
+                                            detail=detail, wall_time=time.time()))
         self.applied_seq += 1
         if accepted:
             self.command_log.append((self.steps, kind, bytes(raw)))
