@@ -25,6 +25,30 @@ MODES = ("decoupled", "screw")
 ROTATION_TOL = 1e-6
 
 
+def check_poses(X: np.ndarray, name: str = "pose") -> np.ndarray:
+    """Return a stack X (N, 4, 4) as floats after checking every matrix is a rigid transform (vectorised).
+
+    Raises ValueError naming the first bad pose (``{name} k``) and the problem: NaN/inf, bottom row not
+    [0 0 0 1], R not orthonormal (|R^T R - I| > 1e-6) or det R != 1.
+    """
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 3 or X.shape[1:] != (4, 4):
+        raise ValueError(f"{name}s must be a stack of 4x4 homogeneous matrices, got shape {X.shape}")
+    finite = np.isfinite(X).all(axis=(1, 2))
+    bottom = (np.abs(X[:, 3] - [0.0, 0.0, 0.0, 1.0]) <= ROTATION_TOL).all(axis=1)
+    R = X[:, :3, :3]
+    ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    bad = ~finite | ~bottom | ~(ortho <= ROTATION_TOL)
+    if bad.any():
+        k = int(np.argmax(bad))
+        check_pose(X[k], f"{name} {k}")  # raises with the reason
+    det = np.linalg.det(R)
+    if (det < 0.0).any():
+        k = int(np.argmax(det < 0.0))
+        raise ValueError(f"{name} {k} rotation has det -1 (a reflection, not a rotation)")
+    return X
+
+
 def check_pose(X: np.ndarray, name: str = "pose") -> np.ndarray:
     """Return X as a float (4, 4) array after checking it is a rigid transform.
 
@@ -34,13 +58,13 @@ def check_pose(X: np.ndarray, name: str = "pose") -> np.ndarray:
     X = np.asarray(X, dtype=float)
     if X.shape != (4, 4):
         raise ValueError(f"{name} must be a 4x4 homogeneous matrix, got shape {X.shape}")
-    if not np.all(np.isfinite(X)):
+    if not np.isfinite(X).all():
         raise ValueError(f"{name} contains NaN or infinity")
-    if not np.allclose(X[3], [0.0, 0.0, 0.0, 1.0], atol=ROTATION_TOL, rtol=0.0):
+    if np.abs(X[3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOL:
         raise ValueError(f"{name} bottom row must be [0, 0, 0, 1], got {X[3].tolist()}")
     R = X[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > ROTATION_TOL:
+    if not err <= ROTATION_TOL:
         raise ValueError(f"{name} rotation is not orthonormal (max |R^T R - I| = {err:.3g})")
     if np.linalg.det(R) < 0.0:
         raise ValueError(f"{name} rotation has det -1 (a reflection, not a rotation)")
@@ -86,16 +110,23 @@ class Segment:
     (formulas in the module docstring).
     """
 
-    def __init__(self, X0: np.ndarray, X1: np.ndarray, mode: str = "decoupled") -> None:
-        self.X0 = check_pose(X0, "X0").copy()
-        self.X1 = check_pose(X1, "X1").copy()
-        self.mode = check_mode(mode)
+    def __init__(self, X0: np.ndarray, X1: np.ndarray, mode: str = "decoupled", checked: bool = False) -> None:
+        """``checked=True`` skips validating X0, X1 and mode (the caller already did)."""
+        if checked:
+            self.X0, self.X1, self.mode = X0, X1, mode
+        else:
+            self.X0 = check_pose(X0, "X0").copy()
+            self.X1 = check_pose(X1, "X1").copy()
+            self.mode = check_mode(mode)
         R0 = self.X0[:3, :3]
         if mode == "decoupled":
             self.w = np.asarray(pin.log3(R0.T @ self.X1[:3, :3]), dtype=float)
             self.dp = self.X1[:3, 3] - self.X0[:3, 3]
         else:
-            rel = pin.SE3(self.X0).actInv(pin.SE3(self.X1))  # X0^-1 X1
+            R0T = R0.T
+            rel = np.eye(4)  # X0^-1 X1
+            rel[:3, :3] = R0T @ self.X1[:3, :3]
+            rel[:3, 3] = R0T @ (self.X1[:3, 3] - self.X0[:3, 3])
             V = pin.log6(rel)
             self.v = np.asarray(V.linear, dtype=float).copy()
             self.w = np.asarray(V.angular, dtype=float).copy()

@@ -31,7 +31,7 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from .se3 import MODES as _SE3_MODES
-from .se3 import Segment, check_pose
+from .se3 import Segment, check_pose, check_poses
 from .timescaling import SCALINGS, get_scaling
 
 MODES = (*_SE3_MODES, "smooth")
@@ -50,7 +50,7 @@ class _InterpPiece:
 
     def __init__(self, t0: float, t1: float, X0: np.ndarray, X1: np.ndarray, mode: str, scaling: str) -> None:
         self.t0, self.t1 = float(t0), float(t1)
-        self.segment = Segment(X0, X1, mode)
+        self.segment = Segment(X0, X1, mode, checked=True)
         self.scaling = get_scaling(scaling)
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -184,9 +184,7 @@ def _check_poses(poses: Sequence[np.ndarray] | np.ndarray, n: int) -> np.ndarray
         raise ValueError(f"poses must be a sequence of 4x4 matrices, got shape {P.shape}")
     if len(P) != n:
         raise ValueError(f"got {n} times but {len(P)} poses")
-    for k in range(n):
-        check_pose(P[k], f"pose {k}")
-    return P.copy()
+    return check_poses(P).copy()
 
 
 def _per_segment(value: str | Sequence[str], n_seg: int, allowed: Sequence[str], what: str) -> list[str]:
