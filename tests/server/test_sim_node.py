@@ -494,3 +494,25 @@ def test_two_sims_with_different_robot_names_do_not_cross_talk():
             assert cb.wait_state().mode == "stand"
             assert all(e.source == "sim" for e in cb.events()) and not cb.events("error")
             assert nb.sim.mode == "stand" and na.sim.mode == "estop"
+
+
+@pytest.fixture(scope="module")
+def bus_node():
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as c:
+        c.wait_for_sim()
+        yield node, c
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=list(HealthCheck))
+@given(cmd=malformed)
+def test_hypothesis_corpus_over_the_real_bus_is_refused_with_error_events(bus_node, cmd):
+    node, c = bus_node
+    kind, payload = cmd
+    n0 = node.sim.refused
+    t0 = c.wait_state().t
+    since = c.event_count
+    c.publish_raw(kind, payload)
+    ev = c.wait_event(lambda e: e.level == "error", since=since, timeout=5)
+    assert ev.what == f"refused {kind} command" and ev.detail
+    assert node.sim.refused == n0 + 1
+    assert c.wait_state().t > t0 and node.sim.mode == "stand"
