@@ -2,8 +2,11 @@
 
 Prints one JSON object. Figures:
 - ``bus_overhead_pct``: a sim node (``--fast``, 500 Hz control, 100 Hz state) running with a recorder on its
-  session (``--record``) against the same node without, median over alternating runs: (wall_with / wall_without
-  - 1) x 100. Goal <= 2 %.
+  session (``--record``) against the same node without, median over alternating runs of
+  (cpu_with / cpu_without - 1) x 100, where cpu is the process's CPU time (all threads: the writer thread's
+  encoding and compression included). With one GIL, that extra CPU is what the control loop can lose; CPU
+  time, unlike wall time, does not depend on what else the machine runs. Goal <= 2 %. ``*_wall_pct`` are the
+  same ratios of wall time (noisy on a loaded machine).
 - ``inprocess_overhead_pct``: the same for a Simulation driven directly, recorded with
   :class:`server.recorder.SimulationRecorder` (which also builds the 100 Hz state messages, work a sim node
   does anyway to publish them).
@@ -40,36 +43,35 @@ def _reach(sim: Simulation) -> bus.KeypointsCmd:
                                      bus.Keypoint(t=1.0, position=[X[0, 3], X[1, 3], X[2, 3]], quaternion=q)])
 
 
-def run_inprocess(seconds: float, path: str | None) -> tuple[float, int]:
-    """Wall seconds to simulate ``seconds`` (recorded to ``path`` if given) and the file size."""
+def run_inprocess(seconds: float, path: str | None) -> tuple[float, float, int]:
+    """(CPU s, wall s) to simulate ``seconds`` (recorded to ``path`` if given, file closed) and the file size."""
     sim = Simulation()
     target = sim if path is None else R.SimulationRecorder(sim, path).start()
     n = int(round(seconds * sim.physics_hz))
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     target.apply(_reach(sim))
     for _ in range(n // 2):
         target.step(2)
-    wall = time.perf_counter() - t0
     if path is not None:
         target.close()
-        return wall, os.path.getsize(path)
-    return wall, 0
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    return cpu, wall, os.path.getsize(path) if path else 0
 
 
-def run_bus(seconds: float, path: str | None) -> tuple[float, int, dict]:
-    """Wall seconds of a fast sim node simulating ``seconds`` (with an embedded recorder if ``path``)."""
+def run_bus(seconds: float, path: str | None) -> tuple[float, float, int, dict]:
+    """(CPU s, wall s) of a fast sim node simulating ``seconds`` (with an embedded recorder if ``path``,
+    closed), the file size and the message counts."""
     sim = Simulation()
     with bus.open_session() as session:
         rec = R.start_embedded(session, sim.robot_name, path, sim=sim) if path else None
         node = SimNode(sim, session, sim.robot_name, fast=True)
         sim.apply(_reach(sim))
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         asyncio.run(node.run(duration=seconds))
-        wall = time.perf_counter() - t0
         if rec is not None:
             rec.close()
-            return wall, os.path.getsize(path), dict(rec.sink.counts)
-    return wall, 0, {}
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    return cpu, wall, os.path.getsize(path) if path else 0, dict(rec.sink.counts) if rec else {}
 
 
 def writer_throughput(n: int = 5000) -> float:
@@ -98,26 +100,30 @@ def main() -> None:
     a = ap.parse_args()
     out: dict = {"sim_seconds_per_run": a.sim_seconds, "pairs": a.pairs, "state_hz": 100, "control_hz": 500}
     with tempfile.TemporaryDirectory() as d:
-        ratios, size, sizes_raw = [], 0, 0
+        ratios, walls, size, sizes_raw = [], [], 0, 0
         for k in range(a.pairs):
-            w0, _ = run_inprocess(a.sim_seconds, None)
+            c0, w0, _ = run_inprocess(a.sim_seconds, None)
             path = os.path.join(d, f"in{k}.mcap")
-            w1, size = run_inprocess(a.sim_seconds, path)
-            ratios.append(w1 / w0 - 1.0)
+            c1, w1, size = run_inprocess(a.sim_seconds, path)
+            ratios.append(c1 / c0 - 1.0)
+            walls.append(w1 / w0 - 1.0)
         sizes_raw = uncompressed_bytes(path)
         out["inprocess_overhead_pct"] = round(100 * statistics.median(ratios), 2)
         out["inprocess_overhead_runs_pct"] = [round(100 * r, 2) for r in ratios]
-        out["inprocess_wall_per_sim_s"] = round(w0 / a.sim_seconds, 3)
-        ratios = []
+        out["inprocess_wall_pct"] = round(100 * statistics.median(walls), 2)
+        out["cpu_per_sim_s"] = round(c0 / a.sim_seconds, 3)
+        ratios, walls = [], []
         counts: dict = {}
         bus_size = 0
         for k in range(a.pairs):
-            w0, _, _ = run_bus(a.sim_seconds, None)
+            c0, w0, _, _ = run_bus(a.sim_seconds, None)
             path = os.path.join(d, f"bus{k}.mcap")
-            w1, bus_size, counts = run_bus(a.sim_seconds, path)
-            ratios.append(w1 / w0 - 1.0)
+            c1, w1, bus_size, counts = run_bus(a.sim_seconds, path)
+            ratios.append(c1 / c0 - 1.0)
+            walls.append(w1 / w0 - 1.0)
         out["bus_overhead_pct"] = round(100 * statistics.median(ratios), 2)
         out["bus_overhead_runs_pct"] = [round(100 * r, 2) for r in ratios]
+        out["bus_wall_pct"] = round(100 * statistics.median(walls), 2)
         out["bus_messages_per_run"] = counts
         per_min = 60.0 / a.sim_seconds / 1e6
         out["mb_per_min"] = round(size * per_min, 2)

@@ -11,7 +11,7 @@ File layout (what :class:`McapSink` writes; ``{r}`` is the robot name):
   re-simulable (``quadmanip play FILE --verify``) and branchable;
 - ``quadmanip/{r}/tf`` (schema ``foxglove.FrameTransforms``): one transform ``world -> body`` per body of the
   model (trunk, leg links, arm links, fingers, door leaf, handle) and ``world -> gripper`` (the gripper site),
-  derived from each :class:`server.bus.State`; ``quadmanip/{r}/scene`` (schema ``foxglove.SceneUpdate``): the
+  derived from every second :class:`server.bus.State` (50 Hz); ``quadmanip/{r}/scene`` (schema ``foxglove.SceneUpdate``): the
   geometry of every body from :class:`server.bus.ModelDescription`, locked to the body frames, so that
   Foxglove's (or Lichtblick's) 3D panel shows the robot and the door moving;
 - metadata records: ``quadmanip`` (format, software versions, robot, model and door parameters, seeds, the
@@ -443,12 +443,13 @@ class McapSink:
     ``metadata`` becomes the ``quadmanip`` metadata record (values that are not strings are JSON-encoded);
     ``initial_state`` (a :class:`FullState`), if given, the ``initial_state`` record; otherwise the first
     ``fullstate`` message of the recording is written as ``initial_state`` when it arrives.
-    ``tf_every``: write ``tf`` for every n-th state (1 = all).
+    ``tf_every``: write ``tf`` for every n-th state (default 2: 50 Hz with 100 Hz states; a third of the
+    file's size otherwise).
     """
 
     def __init__(self, path: str | os.PathLike, robot: str = bus.DEFAULT_ROBOT, metadata: dict[str, Any] | None = None,
                  *, initial_state: FullState | None = None, model: bus.ModelDescription | None = None,
-                 chunk_size: int = CHUNK_SIZE, flush_interval: float = FLUSH_INTERVAL, tf_every: int = 1) -> None:
+                 chunk_size: int = CHUNK_SIZE, flush_interval: float = FLUSH_INTERVAL, tf_every: int = 2) -> None:
         bus._check_robot(robot)
         if chunk_size <= 0 or not math.isfinite(flush_interval) or flush_interval <= 0:
             raise ValueError(f"chunk_size ({chunk_size}) and flush_interval ({flush_interval}) must be positive")

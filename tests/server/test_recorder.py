@@ -60,7 +60,7 @@ def test_round_trip_counts_schemas_and_foxglove_channels(tmp_path):
         by_topic = {ch.topic: ch for ch in summary.channels.values()}
         counts = {by_topic_name: summary.statistics.channel_message_counts[ch.id] for by_topic_name, ch in by_topic.items()}
         assert counts["quadmanip/aliengo/state"] == n
-        assert counts["quadmanip/aliengo/tf"] == n
+        assert counts["quadmanip/aliengo/tf"] == n // 2  # every second state: 50 Hz
         assert counts["quadmanip/aliengo/events"] == 5
         assert counts["quadmanip/aliengo/cmd/gripper"] == 1
         assert counts["quadmanip/aliengo/plan"] == 1
@@ -90,8 +90,8 @@ def test_round_trip_counts_schemas_and_foxglove_channels(tmp_path):
         assert m.publish_time == round(st.t * 1e9)
         assert abs(m.log_time - time.time_ns()) < 60e9
     # tf: world -> body with Foxglove's quaternion order (x, y, z, w), from the state's body poses
-    tf = msgspec.json.decode(got_tf[7].data)
-    bp = states[7].body_poses
+    tf = msgspec.json.decode(got_tf[7].data)  # from state 14
+    bp = states[14].body_poses
     door = next(x for x in tf["transforms"] if x["child_frame_id"] == "door_leaf")
     assert door["parent_frame_id"] == "world"
     # rounded to a micrometre (TF_DECIMALS): tf is for viewing, the exact numbers are in the state
@@ -100,7 +100,7 @@ def test_round_trip_counts_schemas_and_foxglove_channels(tmp_path):
     assert [door["translation"][k] for k in "xyz"] != bp[7:10]
     grip = next(x for x in tf["transforms"] if x["child_frame_id"] == "gripper")
     assert [grip["translation"][k] for k in "xyz"] == [0.5, 0.0, 0.6]
-    assert tf["transforms"][0]["timestamp"] == {"sec": 0, "nsec": 70_000_000}
+    assert tf["transforms"][0]["timestamp"] == {"sec": 0, "nsec": 140_000_000}
 
 
 def test_scene_update_geometry():
@@ -182,8 +182,8 @@ def test_recorder_killed_with_sigkill_is_readable_up_to_its_last_chunk(tmp_path)
     # everything published more than 1.5 s before the kill (3 flush intervals) is in the file
     published_before = max(k for k, t in enumerate(times) if t < kill_at - 1.5)
     assert idx[-1] >= published_before
-    # the Foxglove tf channel made it too, one per state
-    assert len(res.topic("tf")) == len(idx)
+    # the Foxglove tf channel made it too, one per second state
+    assert len(res.topic("tf")) == (len(idx) + 1) // 2
     # recover() makes a finished, indexed file with the same messages
     fixed = str(tmp_path / "fixed.mcap")
     rep = R.recover(out, fixed)
