@@ -44,6 +44,7 @@ _FINGER = models.figures.FINGER  # finger travel from the centre line (lower, up
 GRIPPER_OPEN_WIDTH = 2.0 * (_FINGER.upper - _FINGER.lower)  # m: the finger pads' opening, fully open
 GRIPPER_CLOSED_WIDTH = 0.0  # m: close until the fingers stop (on the object or at their lower end)
 FULLSTATE_PERIOD = 0.1  # s of sim time between two published full states
+FOOT_CONTACT_N = 1.0  # N: a foot with more normal force than this touches the ground
 DAMPING_KD = 2.0  # N m s/rad of the damping mode on every robot joint
 
 
@@ -167,6 +168,12 @@ class Simulation:
 
             controller = WholeBodyController(self.robot)
         self.controller = controller
+        try:
+            import inspect
+
+            self._pass_contact = "foot_contact" in inspect.signature(controller.compute).parameters
+        except (TypeError, ValueError):
+            self._pass_contact = False
         self.max_failed_ticks = int(max_failed_ticks)
         self.hold_on_operator_loss = hold_on_operator_loss
         self._state_size = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -534,7 +541,11 @@ class Simulation:
         if self.estop or self.damping:
             return
         try:
-            tau, status = self.controller.compute(self.t, self.data.qpos, self.data.qvel)
+            if self._pass_contact:  # measured touch per foot (normal force above FOOT_CONTACT_N) for touchdown
+                kw = {"foot_contact": np.asarray(self._contact_forces()[0]) > FOOT_CONTACT_N}
+                tau, status = self.controller.compute(self.t, self.data.qpos, self.data.qvel, **kw)
+            else:
+                tau, status = self.controller.compute(self.t, self.data.qpos, self.data.qvel)
             tau = np.asarray(tau, dtype=float).reshape(-1)
         except Exception as e:
             self._enter_damping(f"controller raised {type(e).__name__}: {e}")
