@@ -22,6 +22,7 @@ So neither pose nor velocity jump at t_now.
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from typing import Protocol
 
@@ -29,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
+from scipy.spatial.transform._rotation_spline import _compute_angular_acceleration, _compute_angular_rate
 
 from .se3 import MODES as _SE3_MODES
 from .se3 import Segment, check_pose, check_poses
@@ -36,6 +38,8 @@ from .timescaling import SCALINGS, get_scaling
 
 MODES = (*_SE3_MODES, "smooth")
 _ZERO_TWIST_TOL = 1e-12
+_FEW = 16  # up to this many samples, smooth-mode rotation rates are evaluated with Pinocchio per sample
+_HLOG3_MIN_ANGLE = 1e-2  # pin.Hlog3 is NaN at 0 and inaccurate below ~1e-3 rad; agrees with scipy to 1e-14 above
 
 
 class _Piece(Protocol):
@@ -62,24 +66,37 @@ class _ClampedRotationSpline(RotationSpline):
     """scipy's RotationSpline with prescribed body angular rates at the first and last keypoint.
 
     scipy fixes the end rates to the chord rates log(R0^T R1)/dt; its solver takes the end rates from
-    the first and last rows of its initial guess, which this subclass replaces. The result is checked.
+    the first and last rows of its initial guess, which this subclass replaces. The first spline built in a
+    process is checked against the requested rates (a guard against changed scipy internals).
     """
+
+    _verified = False
 
     def __init__(self, times: np.ndarray, rotations: Rotation, rate_start: np.ndarray, rate_end: np.ndarray) -> None:
         self._rate_start = np.asarray(rate_start, dtype=float)
         self._rate_end = np.asarray(rate_end, dtype=float)
         super().__init__(times, rotations)
-        got0, got1 = self(times[0], 1), self(times[-1], 1)
-        scale = 1.0 + np.abs(self._rate_start).max() + np.abs(self._rate_end).max()
-        if not (np.allclose(got0, self._rate_start, atol=1e-9 * scale)
-                and np.allclose(got1, self._rate_end, atol=1e-9 * scale)):
-            raise RuntimeError("scipy RotationSpline ignored the end-rate conditions (changed internals?)")
+        if not _ClampedRotationSpline._verified:
+            got0, got1 = self(times[0], 1), self(times[-1], 1)
+            scale = 1.0 + np.abs(self._rate_start).max() + np.abs(self._rate_end).max()
+            if not (np.allclose(got0, self._rate_start, atol=1e-9 * scale)
+                    and np.allclose(got1, self._rate_end, atol=1e-9 * scale)):
+                raise RuntimeError("scipy RotationSpline ignored the end-rate conditions (changed internals?)")
+            _ClampedRotationSpline._verified = True
 
     def _solve_for_angular_rates(self, dt, angular_rates, rotvecs):  # type: ignore[override]
         angular_rates = np.array(angular_rates, dtype=float)
         angular_rates[0] = self._rate_start
         angular_rates[-1] = self._rate_end
         return super()._solve_for_angular_rates(dt, angular_rates, rotvecs)
+
+
+def _ppoly_eval(c: np.ndarray, x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Value, first and second derivative of a cubic scipy PPoly (c: (4, m, d), breakpoints x) at t; and the piece."""
+    i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, len(x) - 2)
+    d = (t - x[i])[:, None]
+    c3, c2, c1, c0 = c[0, i], c[1, i], c[2, i], c[3, i]
+    return ((c3 * d + c2) * d + c1) * d + c0, (3.0 * c3 * d + 2.0 * c2) * d + c1, 6.0 * c3 * d + 2.0 * c2, i
 
 
 class _SO3Hermite:
@@ -126,37 +143,61 @@ class _SO3Hermite:
 
 
 class _SplinePiece:
-    """A smooth run through keypoints (times, poses) with prescribed world twists at both ends."""
+    """A smooth run through keypoints (times, poses) with prescribed world twists at both ends.
+
+    Position: scipy CubicSpline (C2, clamped to the end velocities). Orientation: for three or more keypoints
+    scipy's RotationSpline, R(t) = R_i exp(r_i(t)) with cubic rotation vectors r_i, evaluated here from its
+    polynomial coefficients (R via pin.exp3; body rate and acceleration by Pinocchio's Jexp3/Hlog3 for a few
+    samples, by scipy's own vectorised formulas for many); for two
+    keypoints the cumulative cubic Hermite :class:`_SO3Hermite`.
+    """
 
     def __init__(self, times: np.ndarray, poses: np.ndarray, v_start: np.ndarray, v_end: np.ndarray) -> None:
         self.t0, self.t1 = float(times[0]), float(times[-1])
-        self.pos = CubicSpline(times, poses[:, :3, 3], bc_type=((1, v_start[:3]), (1, v_end[:3])))
+        pos = CubicSpline(times, poses[:, :3, 3], bc_type=((1, v_start[:3]), (1, v_end[:3])))
+        self._pc, self._px = pos.c, pos.x
         R = poses[:, :3, :3]
         w0 = R[0].T @ v_start[3:]  # body rates at the ends
         w1 = R[-1].T @ v_end[3:]
+        self.rot: _SO3Hermite | None = None
         if len(times) == 2:
-            self.rot: _SO3Hermite | None = _SO3Hermite(times[0], times[1], R[0], R[1], w0, w1)
-            self.spline = None
+            self.rot = _SO3Hermite(times[0], times[1], R[0], R[1], w0, w1)
         else:
-            self.rot = None
-            self.spline = _ClampedRotationSpline(times, Rotation.from_matrix(R), w0, w1)
+            spline = _ClampedRotationSpline(times, Rotation.from_matrix(R), w0, w1)
+            self._rc, self._rx = spline.interpolator.c, spline.interpolator.x
+            self._R = spline.rotations.as_matrix()
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = np.clip(np.asarray(t, dtype=float), self.t0, self.t1)
         n = len(t)
         X = np.zeros((n, 4, 4))
         X[:, 3, 3] = 1.0
-        X[:, :3, 3] = self.pos(t)
         twist = np.empty((n, 6))
         accel = np.empty((n, 6))
-        twist[:, :3] = self.pos(t, 1)
-        accel[:, :3] = self.pos(t, 2)
+        X[:, :3, 3], twist[:, :3], accel[:, :3], _ = _ppoly_eval(self._pc, self._px, t)
         if self.rot is not None:
             R, omega, alpha = self.rot.evaluate(t)
         else:
-            R = self.spline(t).as_matrix()
-            omega = np.einsum("nij,nj->ni", R, self.spline(t, 1))  # scipy's rates are body rates
-            alpha = np.einsum("nij,nj->ni", R, self.spline(t, 2))  # d/dt(R w_b) = R w_b_dot
+            r, rd, rdd, i = _ppoly_eval(self._rc, self._rx, t)
+            E = np.empty((n, 3, 3))
+            if n <= _FEW and np.linalg.norm(r, axis=1).min() > _HLOG3_MIN_ANGLE:
+                # body rate w_b = Jexp3(r) r_dot; with d/dt Jlog3(exp r) = Hlog3(exp r, w_b) and Jlog3 = Jexp3^-1:
+                # w_b_dot = Jexp3(r) (r_ddot - Hlog3(exp r, w_b) w_b). (Hlog3 loses accuracy near r = 0.)
+                w_b = np.empty((n, 3))
+                a_b = np.empty((n, 3))
+                for k in range(n):
+                    E[k] = pin.exp3(r[k])
+                    J = pin.Jexp3(r[k])
+                    w_b[k] = J @ rd[k]
+                    a_b[k] = J @ (rdd[k] - pin.Hlog3(E[k], w_b[k]) @ w_b[k])
+            else:  # scipy's own vectorised formulas for the same quantities
+                for k in range(n):
+                    E[k] = pin.exp3(r[k])
+                w_b = _compute_angular_rate(r, rd)
+                a_b = _compute_angular_acceleration(r, rd, rdd)
+            R = self._R[i] @ E
+            omega = np.einsum("nij,nj->ni", R, w_b)  # body -> world
+            alpha = np.einsum("nij,nj->ni", R, a_b)  # d/dt(R w_b) = R w_b_dot
         X[:, :3, :3] = R
         twist[:, 3:] = omega
         accel[:, 3:] = alpha
@@ -231,6 +272,7 @@ class Trajectory:
                 self._pieces.append(_InterpPiece(times[i], times[i + 1], poses[i], poses[i + 1], modes[i], scalings[i]))
                 i += 1
         self._starts = np.array([p.t0 for p in self._pieces])
+        self._start_list = self._starts.tolist()
 
     @classmethod
     def from_keypoints(cls, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
@@ -281,6 +323,16 @@ class Trajectory:
         if not np.all(np.isfinite(ta)):
             raise ValueError("sample times contain NaN or infinity")
         scalar = ta.ndim == 0
+        if scalar:  # fast path for control loops
+            tf = float(ta)
+            tc = min(max(tf, self.t0), self.t_end)
+            k = min(max(bisect.bisect_right(self._start_list, tc) - 1, 0), len(self._pieces) - 1)
+            Xs, Vs, As = self._pieces[k].evaluate(np.array([tc]))
+            if tf <= self.t0 or tf >= self.t_end:
+                Xs = (self.poses[0] if tf <= self.t0 else self.poses[-1]).copy()[None]
+                if tf < self.t0 or tf > self.t_end:
+                    return Xs[0], np.zeros(6), np.zeros(6)
+            return Xs[0], Vs[0], As[0]
         ta = np.atleast_1d(ta)
         n = len(ta)
         X = np.empty((n, 4, 4))
@@ -298,8 +350,6 @@ class Trajectory:
         outside = (ta < self.times[0]) | (ta > self.times[-1])
         V[outside] = 0.0
         A[outside] = 0.0
-        if scalar:
-            return X[0], V[0], A[0]
         return X, V, A
 
     def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,

@@ -206,3 +206,26 @@ def test_bad_input_raises() -> None:
         traj.replan(0.5, [], np.zeros((0, 4, 4)))
     with pytest.raises(ValueError, match="NaN"):
         traj.sample(np.nan)
+
+
+@SETTINGS
+@given(kp=keypoint_sets(min_n=3), frac=st.floats(0.01, 0.99))
+def test_scalar_sample_rates_equal_finite_differences(kp, frac) -> None:
+    """Scalar samples (the control loop's path) have exact rates too, near keypoints and away from them."""
+    times, poses = kp
+    traj = Trajectory.from_keypoints(times, poses, mode="smooth")
+    t = times[0] + frac * (times[-1] - times[0])
+    h = 1e-6
+    X, V, A = traj.sample(t)
+    Xp, Vp, _ = traj.sample(t + h)
+    Xm, Vm, _ = traj.sample(t - h)
+    scale = 1.0 + np.abs(V).max() + np.abs(A).max()
+    assert np.allclose(V[:3], (Xp[:3, 3] - Xm[:3, 3]) / (2 * h), atol=2e-6 * scale)
+    assert np.allclose(V[3:], angular_velocity_fd(Xm, Xp, X, h), atol=2e-6 * scale)
+    if np.min(np.abs(times - t)) > 2 * h:
+        assert np.allclose(A, (Vp - Vm) / (2 * h), atol=2e-5 * scale)
+    Xv, Vv, Av = traj.sample(np.array([t, t + 1e-4, times[1], times[1] + 1e-5]))
+    for k, tk in enumerate([t, t + 1e-4, times[1], times[1] + 1e-5]):
+        Xs, Vs, As = traj.sample(float(tk))
+        assert np.allclose(Xs, Xv[k], atol=1e-12) and np.allclose(Vs, Vv[k], atol=1e-10)
+        assert np.allclose(As, Av[k], atol=1e-8 * scale)
