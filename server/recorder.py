@@ -253,7 +253,7 @@ def fg_time(t: float) -> FgTime:
 TF_DECIMALS = 6  # tf positions and quaternions are rounded to 1e-6 (a micrometre): they are for viewing only
 
 
-def frame_transforms_json(state: bus.State, bodies: list[str] | None) -> bytes:
+def frame_transforms_json(state: Any, bodies: list[str] | None) -> bytes:
     """JSON of the ``foxglove.FrameTransforms`` of a state (see :class:`FgFrameTransforms`): ``world -> body``
     for every body whose pose the state carries (``State.body_poses``, 7 numbers per body ``x y z qw qx qy qz``
     in the order of ``bodies``; ``world -> trunk`` from ``State.base`` when ``bodies`` is unknown) and
@@ -415,6 +415,16 @@ def software_versions() -> dict[str, str]:
 # The writer
 # ----------------------------------------------------------------------------------------------------------------
 
+class _StateView(msgspec.Struct):
+    """The fields of :class:`server.bus.State` the writer needs (msgspec skips the others unparsed)."""
+
+    t: float
+    base: bus.Pose
+    gripper: bus.Pose
+    body_poses: list[float] = []
+
+
+_STATE_VIEW = msgspec.json.Decoder(_StateView)
 _STOP = object()
 _FLUSH = object()
 _SCHEMAS: dict[type, tuple[str, bytes]] = {}
@@ -471,6 +481,7 @@ class McapSink:
         self.counts: dict[str, int] = {}
         self.error: BaseException | None = None
         self._started = False
+        self.writer_cpu_s = 0.0  # CPU time the writer thread used (set when closed)
 
     # -- public API (any thread) --------------------------------------------------------------------------------
 
@@ -537,6 +548,7 @@ class McapSink:
     # -- writer thread ------------------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        cpu0 = time.thread_time()
         next_flush = time.monotonic() + self._flush_interval
         dirty = False
         try:
@@ -577,6 +589,7 @@ class McapSink:
                 self._writer.finish()
             finally:
                 self._file.close()
+                self.writer_cpu_s = time.thread_time() - cpu0
 
     def _note_error(self, e: BaseException) -> None:
         if self.error is None:
@@ -611,7 +624,9 @@ class McapSink:
         decoded: Any = None
         if typ is not None:
             name, sdata = _schema_of(typ)
-            if suffix in ("state", "q/model", "applied", "events") or (suffix == "fullstate" and not self._initial_written):
+            if suffix == "state":
+                decoded = _STATE_VIEW.decode(item.data)  # only what tf needs: faster than the whole State
+            elif suffix in ("q/model", "applied", "events") or (suffix == "fullstate" and not self._initial_written):
                 decoded = bus.decode(item.data, typ)
         else:  # an unknown key under quadmanip/{r}/**: recorded with a permissive schema
             name, sdata = "quadmanip.Any", b'{"title": "quadmanip.Any"}'
