@@ -838,33 +838,63 @@ class SimulationRecorder:
         fs = self._full_state("initial")
         self.sink = McapSink(path, self.robot, meta, model=model, initial_state=fs, **sink_options)
         self._initial = fs
+        self._hooked = False
 
     def _full_state(self, reason: str) -> FullState:
         return FullState(t=sim_time(self.sim), state=[float(x) for x in self.sim.get_full_state()], reason=reason)
 
     def start(self) -> "SimulationRecorder":
-        """Open the file; write the initial full state and state."""
+        """Open the file; write the initial full state and state; hook the simulation's ``event`` and
+        ``log_applied`` so that events and applied commands are recorded as they happen, without taking them
+        from whoever else reads them (``pop_events``)."""
         self.sink.start()
         self.sink.put_message("fullstate", self._initial, sim_t=self._initial.t)
         self._since_state = 0
         self._since_fs = 0
+        self._hook()
         self._write_state()
         self._drain()
         return self
+
+    def _hook(self) -> None:
+        sim, sink = self.sim, self.sink
+        if self._hooked or not (hasattr(sim, "event") and hasattr(sim, "log_applied")):
+            return
+        self._hooked = True
+        orig_event, orig_log = sim.event, sim.log_applied
+
+        def event(*a: Any, **kw: Any) -> Any:
+            ev = orig_event(*a, **kw)
+            sink.put_message("events", ev, sim_t=ev.t)
+            return ev
+
+        def log_applied(*a: Any, **kw: Any) -> Any:
+            out = orig_log(*a, **kw)  # appends exactly one AppliedCmd to the simulation's queue
+            queued = getattr(sim, "_applied", None)
+            if queued:
+                sink.put_message("applied", queued[-1], sim_t=queued[-1].t)
+            return out
+
+        sim.event = event  # instance attributes shadow the methods; removed again by close()
+        sim.log_applied = log_applied
 
     def _write_state(self) -> None:
         st = self.sim.state()
         self.sink.put_message("state", st, sim_t=float(st.t))
 
     def _drain(self) -> None:
-        """Record the simulation's queued applied commands, events and a changed plan."""
+        """Record a changed plan (and, for a simulation that could not be hooked, its queued applied commands
+        and events)."""
         sim = self.sim
-        if hasattr(sim, "pop_applied"):
-            for a in sim.pop_applied():
-                self.sink.put_message("applied", a, sim_t=a.t)
-        if hasattr(sim, "pop_events"):
-            for ev in sim.pop_events():
-                self.sink.put_message("events", ev, sim_t=ev.t)
+        if not self._hooked:
+            if hasattr(sim, "pop_applied"):
+                for a in sim.pop_applied():
+                    self.sink.put_message("applied", a, sim_t=a.t)
+            if hasattr(sim, "pop_events"):
+                for ev in sim.pop_events():
+                    self.sink.put_message("events", ev, sim_t=ev.t)
+        elif hasattr(sim, "pop_applied"):
+            sim.pop_applied()  # recorded by the hook; keep the simulation's queue short
         if getattr(sim, "plan_changed", False):
             sim.plan_changed = False
             plan = getattr(sim, "plan", None)
@@ -931,7 +961,11 @@ class SimulationRecorder:
         self.sink.put_message(suffix, msg, sim_t=sim_time(self.sim))
 
     def close(self) -> None:
-        """Finish the file."""
+        """Finish the file and unhook the simulation."""
+        if self._hooked:
+            for name in ("event", "log_applied"):
+                self.sim.__dict__.pop(name, None)
+            self._hooked = False
         self.sink.close()
 
     def __getattr__(self, name: str) -> Any:
