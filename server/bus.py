@@ -16,6 +16,7 @@ channels carry. Key expressions are functions of the robot name ``r`` (default `
 ``quadmanip/{r}/fullstate``         publisher    :class:`FullState`, every 0.1 s of sim time
 ``quadmanip/{r}/q/status``          queryable    :class:`Status`
 ``quadmanip/{r}/q/model``           queryable    :class:`ModelDescription`
+``quadmanip/{r}/q/plan``            queryable    :class:`Plan` (the active one; empty when none)
 ``quadmanip/{r}/alive/**``          liveliness   ``alive/sim``, ``alive/operator/<id>``, ``alive/mission/<id>``
 ==================================  ===========  ==========================================
 
@@ -115,6 +116,11 @@ def key_applied(r: str = DEFAULT_ROBOT) -> str:
 def key_q_status(r: str = DEFAULT_ROBOT) -> str:
     """``quadmanip/{r}/q/status``: queryable answering :class:`Status`."""
     return f"{PREFIX}/{_check_robot(r)}/q/status"
+
+
+def key_q_plan(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/q/plan``: queryable answering the active :class:`Plan` (for late joiners)."""
+    return f"{PREFIX}/{_check_robot(r)}/q/plan"
 
 
 def key_q_model(r: str = DEFAULT_ROBOT) -> str:

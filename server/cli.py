@@ -101,7 +101,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     _sim_args(s)
     _ui_args(s, _try_import("server.ui_node") if need("sim") else None)
 
-    s = sub.add_parser("ui", help="the browser UI node", description="The browser UI; it only talks to the bus.")
+    s = sub.add_parser("ui", help="the browser UI node", description="The browser UI; it only talks to the bus "
+                       f"(default: connects to {DEFAULT_SIM_ENDPOINT}).")
     _bus_args(s)
     _ui_args(s, _try_import("server.ui_node") if need("ui") else None)
 
@@ -113,7 +114,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     mission_mod.add_arguments(s)
 
-    s = sub.add_parser("record", help="record the bus to MCAP", description="Record quadmanip/{robot}/** to MCAP.")
+    s = sub.add_parser("record", help="record the bus to MCAP", description="Record quadmanip/{robot}/** to MCAP "
+                       f"(default: connects to {DEFAULT_SIM_ENDPOINT}).")
     _bus_args(s)
     rec = _try_import("server.recorder") if need("record") else None
     if rec is not None and hasattr(rec, "add_arguments"):
@@ -122,8 +124,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         s.add_argument("--output", "-o", required=only is not None, metavar="FILE.mcap", help="the MCAP file to write")
 
     s = sub.add_parser("play", help="play back (or --verify) a recording", description="Play a recording on the "
-                       "bus, or re-simulate it with --verify.")
-    _bus_args(s)
+                       f"bus (listening on {DEFAULT_SIM_ENDPOINT} by default, like a sim), or re-simulate it with --verify.")
+    _bus_args(s, DEFAULT_SIM_ENDPOINT)
     pb = _try_import("server.playback") if need("play") else None
     if pb is not None and hasattr(pb, "add_arguments"):
         pb.add_arguments(s)
@@ -225,7 +227,14 @@ def cmd_sim(args: argparse.Namespace, with_ui: bool) -> int:
     return 0
 
 
+def _default_connect(args: argparse.Namespace) -> None:
+    """Nodes that watch a sim connect to the sim's default endpoint when no endpoint or config is given."""
+    if not args.listen and not args.connect and not getattr(args, "zenoh_config", None):
+        args.connect = [DEFAULT_SIM_ENDPOINT]
+
+
 def cmd_ui(args: argparse.Namespace) -> int:
+    _default_connect(args)
     mod = _try_import("server.ui_node")
     if mod is None or not hasattr(mod, "main"):
         return _not_available("the browser UI (quadmanip ui)", "server.ui_node")
@@ -233,6 +242,7 @@ def cmd_ui(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    _default_connect(args)
     mod = _try_import("server.recorder")
     if mod is None or not hasattr(mod, "main"):
         return _not_available("recording (quadmanip record)", "server.recorder")
@@ -240,6 +250,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
+    if not getattr(args, "verify", False):
+        _default_listen(args)  # the player stands in for a sim: UIs connect to it as they would to a sim
     mod = _try_import("server.playback")
     if mod is None or not hasattr(mod, "main"):
         return _not_available("playback (quadmanip play)", "server.playback")

@@ -352,7 +352,12 @@ class Client:
         self._events_n = 0
         self._new = threading.Event()
         self._handles: list[Any] = []
-        self._pubs = {k: self.session.declare_publisher(bus.key_cmd(self.robot, k)) for k in bus.COMMAND_TYPES}
+        import zenoh
+
+        # commands are never dropped on congestion: the put waits instead
+        self._pubs = {k: self.session.declare_publisher(bus.key_cmd(self.robot, k),
+                                                        congestion_control=zenoh.CongestionControl.BLOCK)
+                      for k in bus.COMMAND_TYPES}
         self._handles += list(self._pubs.values())
         self._handles.append(self.session.declare_subscriber(bus.key_state(self.robot), self._on_state))
         self._handles.append(self.session.declare_subscriber(bus.key_plan(self.robot), self._on_plan))

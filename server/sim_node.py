@@ -222,6 +222,7 @@ class Simulation:
         """Standing keyframe, door closed and latched, no plan, gripper open; e-stop is kept as it was."""
         estop = getattr(self, "estop", False)
         models.reset_to_stand(self.model, self.data)
+        self._bad_qacc = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         self.steps = 0
         self.control_ticks = 0
         self.estop = estop
@@ -575,8 +576,11 @@ class Simulation:
             self.data.ctrl[:] = self.tau
             models.sim_step(self.model, self.data)
             self.steps += 1
-            if not np.isfinite(self.data.qacc).all():  # physics blew up: reset it rather than crash
-                self.event("error", "physics diverged", "non-finite accelerations; resetting the world")
+            bad = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+            if bad != self._bad_qacc or not np.isfinite(self.data.qacc).all():
+                # physics blew up (MuJoCo resets the data by itself on a bad qacc): restart from the stand
+                self._bad_qacc = bad
+                self.event("error", "physics diverged", "non-finite accelerations; the world was reset to the stand")
                 self.reset()
 
     def run_until(self, t: float) -> None:
@@ -793,6 +797,8 @@ class SimNode:
             key = str(query.key_expr)
             if key.endswith("/q/model"):
                 payload = bus.encode(self.sim.describe())
+            elif key.endswith("/q/plan"):
+                payload = bus.encode(self.plan_message())
             else:
                 payload = bus.encode(self.status())
             query.reply(query.key_expr, payload)
@@ -829,8 +835,14 @@ class SimNode:
                 log.info("%s: %s", ev.what, ev.detail)
         if s.plan_changed:
             s.plan_changed = False
-            if s.plan is not None:
-                self._pub_plan.put(bus.encode(s.plan))
+            self._pub_plan.put(bus.encode(self.plan_message()))
+
+    def plan_message(self) -> bus.Plan:
+        """The active plan, or an empty one (no keypoints, ``duration`` 0, mode ``"hold"``) when there is none."""
+        s = self.sim
+        if s.plan is not None:
+            return s.plan
+        return bus.Plan(id=s.plan_id, t0=s.t, duration=0.0, mode="hold")
 
     def publish_state(self) -> bus.State:
         """Publish the state now (also called at ``state_hz`` by the loop)."""
@@ -854,17 +866,22 @@ class SimNode:
 
     def declare(self, loop: asyncio.AbstractEventLoop) -> None:
         """Declare publishers, subscribers, queryables and the liveliness token."""
+        import zenoh
+
         r, z = self.robot, self.session
-        self._pub_state = z.declare_publisher(bus.key_state(r))
-        self._pub_plan = z.declare_publisher(bus.key_plan(r))
-        self._pub_events = z.declare_publisher(bus.key_events(r))
-        self._pub_applied = z.declare_publisher(bus.key_applied(r))
-        self._pub_full = z.declare_publisher(bus.key_fullstate(r))
+        block = zenoh.CongestionControl.BLOCK  # never lose an event, a plan or a re-simulation record
+        self._pub_state = z.declare_publisher(bus.key_state(r), congestion_control=zenoh.CongestionControl.DROP,
+                                              express=True)  # 100 Hz: the latest one matters; no batching delay
+        self._pub_plan = z.declare_publisher(bus.key_plan(r), congestion_control=block)
+        self._pub_events = z.declare_publisher(bus.key_events(r), congestion_control=block)
+        self._pub_applied = z.declare_publisher(bus.key_applied(r), congestion_control=block)
+        self._pub_full = z.declare_publisher(bus.key_fullstate(r), congestion_control=block)
         self._handles += [
             self._pub_state, self._pub_plan, self._pub_events, self._pub_applied, self._pub_full,
             z.declare_subscriber(bus.key_cmd_all(r), bus.to_loop(loop, self._on_command)),
             z.declare_queryable(bus.key_q_status(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_model(r), bus.query_to_loop(loop, self._on_query)),
+            z.declare_queryable(bus.key_q_plan(r), bus.query_to_loop(loop, self._on_query)),
             z.liveliness().declare_subscriber(bus.key_alive_operator(r), bus.liveliness_to_loop(loop, self._on_liveliness),
                                               history=True),
             z.liveliness().declare_token(bus.key_alive_sim(r)),
@@ -910,11 +927,17 @@ class SimNode:
                     n = min(n, self.pending_steps)
                     self.pending_steps -= n
                 missed0 = s.missed_deadlines
-                s.step(n)
-                if s.steps - last_state_step >= self._state_every:
-                    last_state_step = s.steps
-                    self.publish_state()
-                self._publish()
+                try:
+                    s.step(n)
+                    if s.steps - last_state_step >= self._state_every:
+                        last_state_step = s.steps
+                        self.publish_state()
+                    self._publish()
+                except Exception as e:  # never out of the loop: report, damp, keep stepping
+                    log.exception("sim loop")
+                    s._enter_damping(f"sim loop raised {type(e).__name__}: {e}")
+                    s.event("error", "sim loop error", f"{type(e).__name__}: {e}")
+                    await asyncio.sleep(0.01)  # a persistent fault must not spin the CPU
                 now = time.perf_counter()
                 self._rtf_window.append((now, s.t))
                 if len(self._rtf_window) > 1:

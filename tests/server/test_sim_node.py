@@ -516,3 +516,40 @@ def test_hypothesis_corpus_over_the_real_bus_is_refused_with_error_events(bus_no
     assert ev.what == f"refused {kind} command" and ev.detail
     assert node.sim.refused == n0 + 1
     assert c.wait_state().t > t0 and node.sim.mode == "stand"
+
+
+def test_late_joiners_can_ask_for_the_plan_and_a_cleared_plan_is_published():
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as c:
+        c.wait_for_sim()
+        empty = bus.query_one(c.session, bus.key_q_plan(), bus.Plan)
+        assert empty.base == [] and empty.duration == 0.0
+        c.send_keypoints(base=[(0.5, [0.0, 0.0, 0.37], [1, 0, 0, 0])], id="late")
+        c.wait_until("mode == 'track'", timeout=5)
+        p = bus.query_one(c.session, bus.key_q_plan(), bus.Plan)
+        assert p.source_id == "late" and len(p.base) == 1 and p.base_path
+        assert c.plan is not None and c.plan.source_id == "late"
+        c.estop()
+        c.estop(clear=True)  # clearing replaces the plan by a hold: an empty plan is published
+        deadline = time.monotonic() + 5
+        while (c.plan is None or c.plan.base) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert c.plan.base == [] and c.plan.duration == 0.0
+
+
+def test_a_fault_inside_the_loop_never_escapes_it():
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as c:
+        c.wait_for_sim()
+        orig = node.sim.state
+        calls = {"n": 0}
+
+        def flaky(*a, **k):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise RuntimeError("state broke")
+            return orig(*a, **k)
+
+        node.sim.state = flaky
+        ev = c.wait_event(lambda e: e.what == "sim loop error", since=0, timeout=5)
+        assert "state broke" in ev.detail
+        t = c.wait_state().t
+        assert c.wait_until(lambda s: s.t > t + 0.05, timeout=5).mode == "damping"
