@@ -553,3 +553,25 @@ def test_a_fault_inside_the_loop_never_escapes_it():
         assert "state broke" in ev.detail
         t = c.wait_state().t
         assert c.wait_until(lambda s: s.t > t + 0.05, timeout=5).mode == "damping"
+
+
+def test_the_client_docstring_example_runs_against_a_sim(capsys):
+    import re
+
+    import server.client as client_mod
+
+    doc = client_mod.__doc__
+    lines = []
+    for line in doc.split("::", 1)[1].splitlines()[1:]:
+        if line.strip() and not line.startswith("    "):
+            break
+        lines.append(line[4:])
+    code = "\n".join(lines)
+    assert "send_keypoints" in code and "wait_until" in code and "estop" in code
+    with running_node(speed=4.0) as (node, ep):
+        exec(compile(code.replace("tcp/127.0.0.1:7447", ep), "client-example", "exec"), {})
+    out = capsys.readouterr().out
+    t = float(out.split()[0])
+    assert t > 2.5
+    assert node.sim.mode == "stand" and node.sim.plan_id == 1
+    assert re.search(r"\[.*\]", out)
