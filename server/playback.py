@@ -420,12 +420,13 @@ class Player:
     wall_cursor)`` and publishes every message whose sim time has been reached. Commands arrive on
     ``cmd/playback`` (and ``cmd/sim``); Zenoh callbacks only enqueue them (and the queries) for the player
     thread, which does all publishing and replying. ``on_takeover(sim)``, if given, receives the branched
-    Simulation when an operator takes over.
+    Simulation when an operator takes over. At the end the player waits (``finished`` in its status) for a
+    seek, a resume (from the start) or a takeover; with ``once`` it stops there, with ``loop`` it starts again.
     """
 
     def __init__(self, session: Any, recording: Recording, robot: str | None = None, speed: float = 1.0,
                  loop: bool = False, on_takeover: Callable[[Any], None] | None = None,
-                 simulation_factory: Callable[[Recording], Any] | None = None) -> None:
+                 simulation_factory: Callable[[Recording], Any] | None = None, once: bool = False) -> None:
         if not (math.isfinite(speed) and bus.SPEED_RANGE[0] <= speed <= bus.SPEED_RANGE[1]):
             raise ValueError(f"speed {speed} is out of range {bus.SPEED_RANGE}")
         self.session = session
@@ -433,6 +434,7 @@ class Player:
         self.robot = bus._check_robot(robot or recording.robot)
         self.speed = float(speed)
         self.loop = loop
+        self.once = once
         self.paused = False
         self.finished = False
         self.source = "playback"
@@ -589,7 +591,8 @@ class Player:
             self.paused = True
             if self.rec.initial is None:
                 raise ValueError("this recording has no full MuJoCo state: it cannot be taken over")
-            sim = branch(self.rec, min(max(t, self.rec.initial.t), self.rec.t_end), self.simulation_factory)
+            sim = branch(self.rec, min(max(t, self.rec.initial.t), self.rec.t_end),
+                         simulation_factory=self.simulation_factory)
             self.taken_over = sim
             self.source = "live"
             self._publish_status()
@@ -622,7 +625,8 @@ class Player:
                     else:
                         self.finished = True
                         self._publish_status()
-                        return
+                        if self.once:
+                            return
             if now >= next_status:
                 self._publish_status()
                 next_status = now + 0.1
@@ -658,12 +662,14 @@ def add_arguments(parser: Any) -> None:
                         help="largest accepted |q, v| divergence for --verify (default 0: bit-exact)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--paused", action="store_true", help="start paused at the first state")
+    parser.add_argument("--once", action="store_true",
+                        help="exit at the end (default: wait there for a seek, resume or takeover until Ctrl-C)")
 
 
 def main(args: Any = None) -> int:
     """``quadmanip play FILE [--speed S] [--verify]``. With ``--verify``: print a JSON report, exit 0 when the
-    re-simulation matches within the tolerance, 1 otherwise. Without: play on the bus until the end (or
-    Ctrl-C); on ``takeover`` a live sim node continues from that state."""
+    re-simulation matches within the tolerance, 1 otherwise. Without: play on the bus until Ctrl-C/SIGTERM
+    (``--once``: until the end); on ``takeover`` a live sim node continues from that state."""
     if args is None or isinstance(args, list):
         import argparse
 
@@ -693,7 +699,7 @@ def main(args: Any = None) -> int:
     takeover: list[Any] = []
     with bus.session_from_args(args) as session:
         player = Player(session, recording, robot=robot, speed=args.speed, loop=args.loop,
-                        on_takeover=takeover.append)
+                        on_takeover=takeover.append, once=bool(getattr(args, "once", False)))
         player.paused = bool(getattr(args, "paused", False))
         player.start()
         print(f"playing {args.file} ({recording.t_start:.2f} .. {recording.t_end:.2f} s sim) on "

@@ -258,7 +258,7 @@ def test_playback_is_received_by_a_separate_client(session_file):
     n_states = len(r.of("state"))
     ep = bus.free_endpoint()
     code = ("import sys; from server.playback import main; "
-            f"sys.exit(main([{session_file['path']!r}, '--listen', {ep!r}, '--speed', '0.5', '--paused']))")
+            f"sys.exit(main([{session_file['path']!r}, '--listen', {ep!r}, '--speed', '0.5', '--paused', '--once']))")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     got: list[tuple[float, dict]] = []
@@ -313,3 +313,28 @@ def test_player_refuses_bad_speed(session_file):
         P.Player(None, r, speed=0.0)
     assert P.mark_playback(b'{"t":1.0}') == b'{"source":"playback","t":1.0}'
     assert msgspec.json.decode(P.mark_playback(b'{"t":1.0,"source":"live"}')) == {"t": 1.0, "source": "playback"}
+
+
+@pytest.mark.e2e
+def test_takeover_from_a_playback_continues_live_from_that_moment(session_file):
+    """cmd/playback takeover at t: the player stops, hands over a Simulation at exactly that recorded state."""
+    r = P.Recording.load(session_file["path"])
+    target = r.of("state")[15]
+    handed: list = []
+    ep = bus.free_endpoint()
+    with bus.open_session(listen=[ep]) as s1, bus.open_session(connect=[ep]) as s2:
+        status: list[dict] = []
+        s2.declare_subscriber(R.key("aliengo", "playback"), lambda smp: status.append(msgspec.json.decode(smp.payload.to_bytes())))
+        player = P.Player(s1, r, on_takeover=handed.append).start()
+        time.sleep(0.3)
+        s2.put(R.key("aliengo", "cmd/playback"), msgspec.json.encode({"action": "takeover", "t": target.tau}))
+        assert player.wait(30)
+        player.close()
+        time.sleep(0.2)
+    assert len(handed) == 1
+    sim = handed[0]
+    assert sim.t == target.t and sim.state().q == target.obj.q and sim.mode == "track"
+    assert status and status[-1]["source"] == "live"
+    sim.apply(bus.EstopCmd(action="engage"))  # the operator goes on from there
+    sim.step(10)
+    assert sim.mode == "estop"
