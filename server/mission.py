@@ -42,7 +42,8 @@ as it can) or, with ``--connect``, as its own Zenoh node against a running sim (
 only on success (1: a step failed; 2: the mission could not be loaded).
 
 Named missions live in :data:`MISSIONS` (``name -> callable(args) -> exit code``); other modules add to it with
-:func:`register` (the door mission registers ``door``). Files under the repository's ``missions/`` folder can be
+:func:`register` (the door mission registers ``door``); ``quadmanip mission`` imports :data:`PLUGIN_MODULES` and
+every ``server/*mission*.py`` first. Files under the repository's ``missions/`` folder can be
 named without their path or ``.toml``.
 """
 
@@ -67,7 +68,7 @@ from server import bus
 from server.client import Condition
 
 MISSIONS: dict[str, Callable[[argparse.Namespace], int]] = {}
-PLUGIN_MODULES: tuple[str, ...] = ("server.door_mission", "server.missions_door")
+PLUGIN_MODULES: tuple[str, ...] = ("server.door_mission", "server.mission_door")
 MISSION_DIR = Path(__file__).resolve().parent.parent / "missions"
 ACTIONS = ("keypoints", "gripper", "wait_until", "expect", "wait", "estop", "sim")
 STEP_KEYS = {"name", "timeout", "relative", "wait", "fatal"} | set(ACTIONS)
@@ -84,7 +85,12 @@ def register(name: str) -> Callable[[Callable[[argparse.Namespace], int]], Calla
 
 
 def _load_plugins() -> None:
-    for mod in PLUGIN_MODULES:
+    """Import the modules that register named missions: :data:`PLUGIN_MODULES` and every other
+    ``server/*mission*.py`` (e.g. ``server/door_mission.py`` registering ``door``)."""
+    names = list(PLUGIN_MODULES)
+    names += [f"server.{p.stem}" for p in sorted(Path(__file__).resolve().parent.glob("*mission*.py"))
+              if p.stem != "mission"]
+    for mod in dict.fromkeys(names):
         try:
             importlib.import_module(mod)
         except ImportError:
