@@ -219,7 +219,8 @@ class Simulation:
         return self.control_every * self.dt
 
     def reset(self) -> None:
-        """Standing keyframe, door closed and latched, no plan, gripper open; e-stop is kept as it was."""
+        """Standing keyframe, door closed and latched, no plan, gripper open, sim time 0. The e-stop is kept as
+        it was; a controller failure's damping is cleared; refusal, deadline and plan counters continue."""
         estop = getattr(self, "estop", False)
         models.reset_to_stand(self.model, self.data)
         self._bad_qacc = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
@@ -228,8 +229,9 @@ class Simulation:
         self.estop = estop
         self.damping = False
         self.failed_ticks = 0
-        self.missed_deadlines = 0
-        self.refused = 0
+        # counters that outlive a reset: missed deadlines, refusals, plan ids
+        self.missed_deadlines = getattr(self, "missed_deadlines", 0)
+        self.refused = getattr(self, "refused", 0)
         self.last_error = ""
         self.last_status: Any = _SimpleStatus()
         self.tau = np.zeros(models.NU)
@@ -237,7 +239,7 @@ class Simulation:
         self.gripper_traj: Any = None
         self.gripper_in_base = True
         self.plan: bus.Plan | None = None
-        self.plan_id = 0
+        self.plan_id = getattr(self, "plan_id", 0)
         self.plan_end = 0.0
         self.plan_changed = True
         self.holding = False
