@@ -360,12 +360,10 @@ class KeypointEditor:
 
     # --- preview ---
     def preview(self, start: dict[str, np.ndarray], dt: float = PREVIEW_DT) -> Preview:
-        """Plan every body locally from its ``start`` pose (the implicit keypoint at t = 0).
-
-        Consecutive segments that share (mode, scaling) form one run planned by one
-        ``Trajectory.from_keypoints`` call, each run starting where the previous one ended; the run is sampled
-        every ``dt`` seconds and at its end. A body without keypoints has no preview (the gripper then holds its
-        pose relative to the base, drawn by the caller).
+        """Plan every body locally from its ``start`` pose (the implicit keypoint at t = 0), exactly as the
+        sim will: ``Trajectory.from_keypoints([0, t1, ...], [start, X1, ...], mode=[per segment],
+        scaling=[per segment])``, sampled every ``dt`` seconds and at the end. A body without keypoints has no
+        preview (the gripper then holds its pose relative to the base; :meth:`UiNode.replan` draws that).
         """
         from planner import Trajectory
 
@@ -375,38 +373,28 @@ class KeypointEditor:
             ks = snap[b]
             if not ks or b not in start:
                 continue
-            t_acc = 0.0
-            pose0 = start[b]
-            times: list[float] = []
-            poses: list[np.ndarray] = []
-            i = 0
-            while i < len(ks):
-                j = i
-                while j + 1 < len(ks) and (ks[j + 1].mode, ks[j + 1].scaling) == (ks[i].mode, ks[i].scaling):
-                    j += 1
-                run = ks[i:j + 1]
-                rt = [0.0] + [float(x) for x in np.cumsum([k.duration for k in run])]
-                rp = [pose0] + [k.pose for k in run]
-                traj = Trajectory.from_keypoints(rt, rp, mode=run[0].mode, scaling=run[0].scaling)
-                ts = np.arange(0.0, rt[-1], dt)
-                ts = np.append(ts, rt[-1])
-                for t in ts:
-                    X, _, _ = traj.sample(float(t))
-                    times.append(t_acc + float(t))
-                    poses.append(np.asarray(X, dtype=float))
-                t_acc += rt[-1]
-                pose0 = run[-1].pose
-                i = j + 1
-            out.times[b] = np.asarray(times)
-            out.poses[b] = poses
-            out.duration = max(out.duration, t_acc)
+            times = [0.0] + [float(x) for x in np.cumsum([k.duration for k in ks])]
+            traj = Trajectory.from_keypoints(times, [start[b]] + [k.pose for k in ks],
+                                             mode=[k.mode for k in ks], scaling=[k.scaling for k in ks])
+            ts = np.append(np.arange(0.0, times[-1], dt), times[-1])
+            X, _, _ = traj.sample(ts)
+            out.times[b] = ts
+            out.poses[b] = [np.asarray(x) for x in X]
+            out.duration = max(out.duration, times[-1])
         return out
 
-    def load_door_preset(self, door: Any = None) -> None:
-        """Replace the lists by the door mission's key poses (``planner.door.door_plan``)."""
+    def load_door_preset(self, door: Any = None, start: dict[str, np.ndarray] | None = None) -> None:
+        """Replace the lists by the door mission's key poses (``planner.door.door_plan``), planned from the
+        robot's current base and gripper poses when ``start`` has them (else from the default start)."""
         from planner import door as door_planner
 
-        plan = door_planner.door_plan(door) if door is not None else door_planner.door_plan()
+        kw: dict[str, Any] = {}
+        if start and "base" in start and "gripper" in start:
+            kw = {"start_pose": start["base"], "gripper_start": start["gripper"]}
+        try:
+            plan = door_planner.door_plan(door, **kw)
+        except ValueError:
+            plan = door_planner.door_plan(door)
         self.load_command(_door_plan_to_command(plan))
 
 
@@ -420,42 +408,18 @@ def _check_segment(duration: float, mode: str, scaling: str) -> None:
 
 
 def _door_plan_to_command(plan: Any) -> bus.KeypointsCmd:
-    """Whatever ``planner.door.door_plan`` returns -> a :class:`bus.KeypointsCmd`.
-
-    Accepted: a KeypointsCmd; a mapping or object with ``base``/``gripper`` lists of (t, 4x4) pairs,
-    of objects with ``t``/``pose`` (or ``time``/``X``), or with ``base_times``/``base_poses`` and the same
-    for the gripper.
-    """
-    if isinstance(plan, bus.KeypointsCmd):
-        return plan
-
-    def get(name: str) -> Any:
-        if isinstance(plan, dict):
-            return plan.get(name)
-        return getattr(plan, name, None)
-
+    """A ``planner.door.DoorPlan`` -> :class:`bus.KeypointsCmd` (keypoints at t <= 0 dropped: the current pose
+    is the implicit first keypoint; each keypoint carries the mode and scaling of the segment ending at it)."""
     out: dict[str, list[bus.Keypoint]] = {}
     for b in BODIES:
-        items: list[tuple[float, np.ndarray]] = []
-        ts, ps = get(f"{b}_times"), get(f"{b}_poses")
-        if ts is not None and ps is not None:
-            items = [(float(t), np.asarray(X)) for t, X in zip(ts, ps)]
-        else:
-            for it in get(b) or []:
-                if isinstance(it, bus.Keypoint):
-                    items.append((it.t, bus.matrix_from_pose(it.position, it.quaternion)))
-                elif isinstance(it, (tuple, list)):
-                    items.append((float(it[0]), np.asarray(it[1])))
-                else:
-                    t = getattr(it, "t", getattr(it, "time", None))
-                    X = getattr(it, "pose", getattr(it, "X", None))
-                    items.append((float(t), np.asarray(X)))
+        path = getattr(plan, b)
         kps = []
-        for t, X in items:
-            if t <= 0:  # the current pose is the implicit keypoint at t = 0
+        for i, (t, X) in enumerate(zip(path.times, path.poses)):
+            if i == 0 or t <= 0:
                 continue
-            p = bus.pose_from_matrix(X)
-            kps.append(bus.Keypoint(t=t, position=p.position, quaternion=p.quaternion))
+            p = bus.pose_from_matrix(np.asarray(X))
+            kps.append(bus.Keypoint(t=float(t), position=p.position, quaternion=p.quaternion,
+                                    mode=path.modes[i - 1], scaling=path.scalings[i - 1]))
         out[b] = kps
     return bus.KeypointsCmd(base=out["base"], gripper=out["gripper"])
 
@@ -618,7 +582,9 @@ class UiNode:
         self._thread: threading.Thread | None = None
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
-        self._timeline_dragging = False
+        self._playback: Any = None
+        self._playback_stamp = 0.0
+        self._timeline_set = float("nan")
         self.timings: collections.deque[float] = collections.deque(maxlen=1000)  # ms per preview redraw
 
     # ---------------------------------------------------------------------------------------------- lifecycle
@@ -639,6 +605,8 @@ class UiNode:
         self._subs.append(self.session.declare_subscriber(bus.key_state(r), self._on_state_sample))
         self._subs.append(self.session.declare_subscriber(bus.key_plan(r), self._on_plan_sample))
         self._subs.append(self.session.declare_subscriber(bus.key_events(r), self._on_event_sample))
+        self._subs.append(self.session.declare_subscriber(f"{bus.PREFIX}/{r}/playback", self._on_playback_sample))
+        self._pub_playback = self.session.declare_publisher(f"{bus.PREFIX}/{r}/cmd/playback")
 
         self.static = StaticFileServer(STATIC_DIR, self.host, self.help_port)
         self.help_port = self.static.start()
@@ -671,7 +639,9 @@ class UiNode:
             except Exception:  # noqa: BLE001
                 pass
         self._subs.clear()
-        for p in self._pubs.values():
+        for p in list(self._pubs.values()) + [getattr(self, "_pub_playback", None)]:
+            if p is None:
+                continue
             try:
                 p.undeclare()
             except Exception:  # noqa: BLE001
@@ -725,6 +695,15 @@ class UiNode:
         try:
             self._plan = bus.decode(sample.payload.to_bytes(), bus.Plan)
             self._plan_seq += 1
+        except (msgspec.ValidationError, msgspec.DecodeError):
+            pass
+
+    def _on_playback_sample(self, sample: Any) -> None:
+        from server import recorder
+
+        try:
+            self._playback = bus.decode(sample.payload.to_bytes(), recorder.PlaybackStatus)
+            self._playback_stamp = time.monotonic()
         except (msgspec.ValidationError, msgspec.DecodeError):
             pass
 
@@ -1282,7 +1261,7 @@ class UiNode:
 
                 fields = {f for f in models.DoorParams.__dataclass_fields__}
                 door = models.DoorParams(**{k: v for k, v in self.model.door.items() if k in fields})
-            self._after_edit(self.editor.load_door_preset, door)
+            self._after_edit(self.editor.load_door_preset, door, self._current_start())
         except Exception as e:  # noqa: BLE001 - reported to the operator
             op.client.add_notification("Door preset failed", f"{type(e).__name__}: {e}", color="red",
                                        auto_close_seconds=8.0)
@@ -1294,10 +1273,13 @@ class UiNode:
             op.client.add_notification("Not loaded", str(e), color="red", auto_close_seconds=8.0)
 
     def _on_timeline(self, event: Any) -> None:
-        if "seek" in typing.get_args(typing.get_type_hints(bus.SimCmd)["action"]):
-            fields = bus.SimCmd.__struct_fields__
-            kw = {"t": float(event.target.value)} if "t" in fields else {"speed": float(event.target.value)}
-            self.publish(bus.SimCmd(action="seek", **kw))
+        """An operator moved the timeline slider: seek the playback (``cmd/playback`` seek)."""
+        from server import recorder
+
+        v = float(event.target.value)
+        if event.client_id is None or abs(v - self._timeline_set) < 1e-9:
+            return  # our own update echoing back
+        self._pub_playback.put(bus.encode(recorder.PlaybackCmd(action="seek", t=v)))
 
     # --- panel refresh ---
     def _refresh_operators(self, pose_only: bool = False) -> None:
@@ -1382,10 +1364,10 @@ class UiNode:
                                                     timeout=0.5)
                     except TimeoutError:
                         self.status = None
-                    self._update_timeline()
                 if t0 >= next_readout:
                     next_readout = t0 + 1.0 / READOUT_HZ
                     self._update_readouts()
+                    self._update_timeline()
                     self._update_plots()
                     if self._events_seq != seen_events:
                         seen_events = self._events_seq
@@ -1422,7 +1404,8 @@ class UiNode:
             c = st.controller
             ctrl = "ok" if c.ok else f"FAILED: {c.message}"
             relaxed = f", relaxed: {', '.join(c.relaxed)}" if c.relaxed else ""
-            source = getattr(stat, "source", "live") if stat is not None else "live"
+            pb = self._playback
+            source = pb.source if pb is not None and time.monotonic() - self._playback_stamp < 2.0 else "live"
             text = (f"**mode:** {st.mode}{' (paused)' if st.paused else ''}{' · **E-STOP**' if st.estop else ''}  \n"
                     f"**t:** {st.t:.2f} s · **RTF:** {st.rtf:.2f} · **source:** {source}  \n"
                     f"**controller:** {ctrl} ({c.solve_ms:.2f} ms{relaxed})  \n"
@@ -1449,17 +1432,23 @@ class UiNode:
             self._plots[key].data = tuple([a[:, 0]] + [a[:, i] for i in idx])
 
     def _update_timeline(self) -> None:
-        stat = self.status
-        playback = stat is not None and getattr(stat, "source", "live") == "playback"
+        """Show the timeline while a playback publishes its status (``quadmanip/{r}/playback``), at its time."""
+        pb = self._playback
+        playback = pb is not None and pb.source == "playback" and time.monotonic() - self._playback_stamp < 2.0
         if self._timeline.visible != playback:
             self._timeline.visible = playback
-        if playback:
-            dur = float(getattr(stat, "duration", 0.0) or 0.0)
-            if dur > 0 and self._timeline.max != dur:
-                self._timeline.max = dur
-            st = self._state
-            if st is not None and abs(self._timeline.value - st.t) > 0.05:
-                self._timeline.value = min(max(st.t, 0.0), self._timeline.max)
+        if not playback:
+            return
+        lo, hi = float(pb.t_start), max(float(pb.t_end), float(pb.t_start) + 0.01)
+        with self.server.atomic():
+            if self._timeline.min != lo:
+                self._timeline.min = lo
+            if self._timeline.max != hi:
+                self._timeline.max = hi
+            v = round(min(max(float(pb.t), lo), hi), 2)
+            if abs(self._timeline.value - v) >= 0.01:
+                self._timeline_set = v
+                self._timeline.value = v
 
 
 # --------------------------------------------------------------------------------------------------------------
