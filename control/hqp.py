@@ -21,8 +21,8 @@ cost is of order ``eps ||u||^2``.
 "Kept as they were met" is implemented as ``d̄ + w̄* = max(d̄, C̄ x̄*)`` row by row after every level (see
 API-NOTES): the previous solution stays exactly feasible, so ``u = 0`` is always a feasible point of the next
 level (a lower level can never be infeasible because of a higher one). After the level,
-``x̄* <- x̄* + Z u`` and ``Z <- Z kernel(A Z)``; the kernel comes from an SVD of ``A Z`` with the rank decided by
-``sigma_i > max(rank_rtol * sigma_max, rank_atol)``. The loop stops early when ``Z`` has no columns left.
+``x̄* <- x̄* + Z u`` and ``Z <- Z kernel(A Z)``; the kernel comes from a rank-revealing QR (column pivoting, LAPACK dgeqp3) of
+``(A Z)^T`` with the rank decided by ``|R_ii| > max(rank_rtol |R_00|, rank_atol, 1e-12 sqrt(n) max|A|)``. The loop stops early when ``Z`` has no columns left.
 
 How each level's QP is solved (the result is the same optimum, only the cost differs):
 
@@ -203,8 +203,10 @@ class LevelStatus:
 
     ``residual = ||A x - b||^2``, ``slack = sum_i max(0, (C x - d)_i)``, ``relaxed`` when either exceeds the
     tolerance. ``method`` says how the level's QP was solved: ``closed_form`` (no inequality involved),
-    ``hot_start`` (previous or empty active set, KKT-certified), ``piqp`` / ``piqp+polish``, ``fallback`` (piqp
-    failed: the level kept the previous levels' solution, u = 0) or ``skipped`` (no freedom left).
+    ``hot_start`` (previous tick's active set, KKT-certified), ``piqp`` / ``piqp+polish`` (piqp, then the
+    KKT-certified closed form on its active set), ``piqp_inaccurate`` (piqp hit its iteration limit; its answer
+    kept the higher levels' rows), ``fallback`` (piqp failed: the level kept the previous levels' solution,
+    u = 0) or ``skipped`` (no freedom left).
     """
 
     name: str
@@ -224,7 +226,11 @@ class LevelStatus:
 
 @dataclass
 class HQPStatus:
-    """Outcome of a hierarchy solve. ``ok`` is False when piqp failed on some level (that level fell back)."""
+    """Outcome of a hierarchy solve.
+
+    ``ok`` is False when piqp failed or stopped inaccurate on some level (see ``levels[i].method``).
+    ``solve_ms`` is the wall time of the whole call; ``piqp_calls`` the number of levels that needed piqp.
+    """
 
     ok: bool
     levels: list[LevelStatus] = field(default_factory=list)
@@ -259,7 +265,8 @@ class HQPStatus:
     @property
     def message(self) -> str:
         """A one-line summary."""
-        bad = [f"{lev.name or i}: {lev.solver_status}" for i, lev in enumerate(self.levels) if lev.method == "fallback"]
+        bad = [f"{lev.name or i} ({lev.method}: {lev.solver_status})" for i, lev in enumerate(self.levels)
+               if lev.method in ("fallback", "piqp_inaccurate")]
         if bad:
             return "piqp failed on " + ", ".join(bad)
         if self.relaxed_names:
@@ -275,7 +282,9 @@ class HQPStatus:
 class _RRQR:
     """Rank-revealing QR with column pivoting of ``M^T``: ``M^T[:, perm] = Q R`` (LAPACK dgeqp3).
 
-    The rank is the number of ``|R_ii| > max(rtol |R_00|, atol)``; then ``Q[:, :rank]`` spans the row space of
+    The rank is the number of ``|R_ii| > max(rtol |R_00|, atol, 1e-12 scale)`` (``scale`` bounds the norm of
+    the matrix ``M`` was computed from, so that a product that is rounding noise, e.g. ``A Z`` with the rows of A
+    in the span of higher tasks, has rank 0 whatever ``R_00``); then ``Q[:, :rank]`` spans the row space of
     ``M``, ``Q[:, rank:]`` (when ``full``) is an orthonormal basis of ``ker M``, and :meth:`lstsq` returns the
     minimum-norm least-squares solution of ``M u = c`` (``u = Q_1 y``, ``R_1^T y = c[perm]`` in the
     least-squares sense).
@@ -283,7 +292,7 @@ class _RRQR:
 
     __slots__ = ("Q", "R", "perm", "rank", "m", "r")
 
-    def __init__(self, M: np.ndarray, rtol: float, atol: float, full: bool) -> None:
+    def __init__(self, M: np.ndarray, rtol: float, atol: float, full: bool, scale: float = 0.0) -> None:
         m, r = M.shape
         self.m, self.r = m, r
         qr, jpvt, tau, _, info = _geqp3(M.T)
@@ -291,7 +300,7 @@ class _RRQR:
         diag = np.abs(qr.diagonal()[:kk])
         if info != 0 or not np.isfinite(diag).all():
             raise np.linalg.LinAlgError("dgeqp3 failed")
-        tol = max(rtol * diag[0], atol) if kk else atol
+        tol = max(rtol * diag[0] if kk else 0.0, atol, 1e-12 * scale)
         self.rank = int(np.count_nonzero(diag > tol))
         self.perm = jpvt - 1
         self.R = np.triu(qr[: self.rank])
@@ -324,11 +333,11 @@ class _RRQR:
         return self.Q[:, :rho] @ y
 
 
-def _lstsq_min_norm(M: np.ndarray, c: np.ndarray, rtol: float, atol: float) -> np.ndarray:
+def _lstsq_min_norm(M: np.ndarray, c: np.ndarray, rtol: float, atol: float, scale: float) -> np.ndarray:
     """Minimum-norm least-squares solution of ``M u = c`` (an empty M gives u = 0)."""
     if M.shape[0] == 0 or M.shape[1] == 0:
         return np.zeros(M.shape[1])
-    return _RRQR(M, rtol, atol, False).lstsq(c)
+    return _RRQR(M, rtol, atol, False, scale).lstsq(c)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -407,7 +416,8 @@ class HierarchicalQP:
     reg: the ``eps`` of ``Q = [Z^T A^T A Z + eps I, 0; 0, I]`` (Tikhonov term on u) in the piqp problems; the
         closed forms compute its ``eps -> 0`` limit (minimum-norm least squares).
     rank_rtol, rank_atol: pivots of the rank-revealing QR of ``(A Z)^T`` above
-        ``max(rank_rtol |R_00|, rank_atol)`` count towards the rank; the rest spans the kernel passed down.
+        ``max(rank_rtol |R_00|, rank_atol, 1e-12 sqrt(n) max|A|)`` count towards the rank; the rest spans the
+        kernel passed down.
     relax_tol: a level is flagged relaxed when ``||A x - b||^2`` or ``sum max(0, C x - d)`` exceeds it.
     hot_start: try the previous tick's active set (then the empty one) in closed form before calling piqp.
     polish: after a piqp solve, re-solve with piqp's active set in closed form (kept if KKT-certified).
@@ -443,7 +453,11 @@ class HierarchicalQP:
         self.polish = bool(polish)
         self.feas_tol = float(feas_tol)
         self.stat_tol = float(stat_tol)
-        self.piqp_settings = {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-9, "max_iter": 100}
+        # Every QP of eq (4) is feasible (u = 0, w = max(0, -h)) and bounded (eps > 0, Q_ww = I): piqp's
+        # infeasibility tests (default thresholds 1e-4) can only misfire, on the near-flat directions of a
+        # rank-deficient level, so they are set out of reach.
+        self.piqp_settings = {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-9, "max_iter": 100,
+                              "eps_primal_inf": 1e-14, "eps_dual_inf": 1e-14}
         if piqp_settings:
             self.piqp_settings.update(piqp_settings)
         self.profile: _Profile | None = _Profile() if profile else None
@@ -535,7 +549,10 @@ class HierarchicalQP:
                 t1 = time.perf_counter()
                 prof.seconds["products"] += t1 - t0
             # rank-revealing QR of (A Z)^T: rank, kernel and the minimum-norm least-squares solution
-            dec = _RRQR(AZ, self.rank_rtol, self.rank_atol, p < last_p) if m else None
+            if m:
+                dec = _RRQR(AZ, self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
+            else:
+                dec = None
             if prof is not None:
                 t2 = time.perf_counter()
                 prof.seconds["nullspace"] += t2 - t1
@@ -570,17 +587,18 @@ class HierarchicalQP:
                         p, AZ, r0, r, CZo, h_own, CZh, h_hi, d_eff[:K]
                     )
                     piqp_calls += 1
-                    ok = ok and good
                     u = X[:r]
                     if prof is not None:
                         t4 = time.perf_counter()
                         prof.seconds["piqp"] += t4 - t3
-                    if good and self.polish:
+                    if method != "fallback" and self.polish:
                         up = self._polish(u, z_u, AZ, r0, dec, r, CZo, h_own, CZh, h_hi)
-                        if up is not None:
+                        if up is not None:  # certified optimal, whatever piqp's accuracy was
                             u = up
                             method = "piqp+polish"
-                        if prof is not None:
+                            good = True
+                    ok = ok and good
+                    if prof is not None:
                             prof.seconds["hot_start"] += time.perf_counter() - t4
 
             if prof is not None:
@@ -669,7 +687,7 @@ class HierarchicalQP:
         if eq_o.size or eq_h.size:
             E = np.vstack((CZo[eq_o], CZh[eq_h]))
             f = np.concatenate((h_own[eq_o], h_hi[eq_h]))
-            de = _RRQR(E, max(rt, 1e-8), at, True)
+            de = _RRQR(E, max(rt, 1e-8), at, True, float(np.abs(E).max()) * r**0.5)
             u_p = u_c + de.lstsq(f - E @ u_c)
             if np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + np.abs(E).max() * np.abs(u_p).max()):
                 return None  # the guessed active rows are inconsistent
@@ -678,12 +696,12 @@ class HierarchicalQP:
             N = de.kernel()
             if N.shape[1] == 0:
                 return u_p
-            return u_p + N @ _lstsq_min_norm(L @ N, t - L @ u_p, rt, at)
+            return u_p + N @ _lstsq_min_norm(L @ N, t - L @ u_p, rt, at, float(np.abs(L).max()) * r**0.5)
         if L is None:
             return u_c
         if not viol.size and dec is not None:
             return u_c + dec.lstsq(r0 - AZ @ u_c)
-        return u_c + _lstsq_min_norm(L, t - L @ u_c, rt, at)
+        return u_c + _lstsq_min_norm(L, t - L @ u_c, rt, at, float(np.abs(L).max()) * r**0.5)
 
     def _certify(
         self,
@@ -867,12 +885,13 @@ class HierarchicalQP:
             iters += int(rob.solver.result.info.iter)
             name = f"{name}, retry: {getattr(status, 'name', str(status))}"
             good = status == piqp.PIQP_SOLVED and bool(np.isfinite(X).all())
-        if not good and status == piqp.PIQP_MAX_ITER_REACHED and np.isfinite(X).all():
-            # accept an inaccurate answer if it keeps the higher levels' constraints (up to a small tolerance)
-            good = not K or (CZh @ X[:r] - h_hi).max() <= 1e-6 * (1.0 + float(np.abs(d_hi).max()))
-        if not good:
-            return np.zeros(r + k), z_u, "fallback", name, iters, False
-        return X, z_u, "piqp", name, iters, True
+        if good:
+            return X, z_u, "piqp", name, iters, True
+        if status == piqp.PIQP_MAX_ITER_REACHED and np.isfinite(X).all():
+            # keep an inaccurate answer if it keeps the higher levels' constraints (up to a small tolerance)
+            if not K or (CZh @ X[:r] - h_hi).max() <= 1e-6 * (1.0 + float(np.abs(d_hi).max())):
+                return X, z_u, "piqp_inaccurate", name, iters, False
+        return np.zeros(r + k), z_u, "fallback", name, iters, False
 
 
 def solve(levels: Sequence[Level], n: int | None = None) -> np.ndarray:
