@@ -648,6 +648,89 @@ class Player:
 
 
 # ----------------------------------------------------------------------------------------------------------------
+# .viser export
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _cylinder_mesh(radius: float, half: float, n: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of a closed cylinder of ``radius`` along z from -half to +half (n sides)."""
+    a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+    v = np.vstack([np.hstack([ring, np.full((n, 1), -half)]), np.hstack([ring, np.full((n, 1), half)]),
+                   [[0.0, 0.0, -half], [0.0, 0.0, half]]])
+    f = []
+    for i in range(n):
+        j = (i + 1) % n
+        f += [[i, j, n + j], [i, n + j, n + i], [2 * n, j, i], [2 * n + 1, n + i, n + j]]
+    return v, np.asarray(f, dtype=np.uint32)
+
+
+def export_viser(path: str | os.PathLike | Recording, out: str | os.PathLike, fps: float = 30.0) -> int:
+    """Write a ``.viser`` 3D replay of a recording (viser's scene serializer): one frame per body posed from
+    the recorded ``State.body_poses`` at ``fps``, carrying the body's geoms (boxes, spheres, cylinders and
+    capsules; planes as a thin box). Opens in viser's static viewer without Python. Returns the frame count."""
+    import viser
+
+    r = path if isinstance(path, Recording) else Recording.load(path)
+    if r.model is None:
+        raise ValueError(f"{r.path}: no q/model message: the scene's geometry is unknown")
+    if not (math.isfinite(fps) and 1.0 <= fps <= 240.0):
+        raise ValueError(f"fps must be within 1..240, got {fps}")
+    server = viser.ViserServer(host="127.0.0.1", port=bus.free_port(), verbose=False)
+    try:
+        ser = server.get_scene_serializer()
+        frames: dict[str, Any] = {}
+        for name in r.model.bodies:
+            if name != "world":
+                frames[name] = server.scene.add_frame(f"/{name}", show_axes=False)
+        for k, g in enumerate(r.model.geoms):
+            parent = "" if g.body == "world" else f"/{g.body}"
+            node = f"{parent}/g{k}_{g.name or g.type}"
+            color = tuple(int(255 * c) for c in (list(g.rgba) + [1, 1, 1])[:3])
+            s = list(g.size) + [0.0, 0.0, 0.0]
+            pose = dict(position=tuple(g.pos[:3]), wxyz=tuple(g.quat) if len(g.quat) == 4 else (1.0, 0, 0, 0))
+            if g.type == "box":
+                server.scene.add_box(node, color=color, dimensions=(2 * s[0], 2 * s[1], 2 * s[2]), **pose)
+            elif g.type in ("sphere", "ellipsoid"):
+                server.scene.add_icosphere(node, radius=s[0], color=color, **pose)
+            elif g.type in ("cylinder", "capsule"):
+                v, f = _cylinder_mesh(s[0], s[1])
+                server.scene.add_mesh_simple(node, vertices=v, faces=f, color=color, **pose)
+                if g.type == "capsule":
+                    X = bus.matrix_from_pose(list(g.pos), list(pose["wxyz"]))
+                    for sign, tag in ((1.0, "top"), (-1.0, "bottom")):
+                        end = X[:3, 3] + sign * s[1] * X[:3, 2]
+                        server.scene.add_icosphere(f"{node}_{tag}", radius=s[0], color=color, position=tuple(end))
+            elif g.type == "plane":
+                hx, hy = (s[0] or 10.0), (s[1] or 10.0)
+                server.scene.add_box(node, color=color, dimensions=(2 * hx, 2 * hy, 0.002), **pose)
+        states = r.of("state")
+        n = 0
+        if states:
+            dt = 1.0 / fps
+            next_tau = states[0].tau
+            for e in states:
+                if e.tau + 1e-9 < next_tau:
+                    continue
+                bp = e.obj.body_poses
+                with server.atomic():
+                    for i, name in enumerate(r.model.bodies):
+                        h = frames.get(name)
+                        if h is not None and len(bp) >= 7 * (i + 1):
+                            h.position = tuple(bp[7 * i:7 * i + 3])
+                            h.wxyz = tuple(bp[7 * i + 3:7 * i + 7])
+                ser.insert_sleep(dt)
+                next_tau += dt
+                n += 1
+        data = ser.serialize()
+        with open(out, "wb") as fh:
+            fh.write(data)
+        return n
+    finally:
+        server.stop()
+
+
+# ----------------------------------------------------------------------------------------------------------------
 # CLI: quadmanip play
 # ----------------------------------------------------------------------------------------------------------------
 
@@ -662,6 +745,8 @@ def add_arguments(parser: Any) -> None:
                         help="largest accepted |q, v| divergence for --verify (default 0: bit-exact)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--paused", action="store_true", help="start paused at the first state")
+    parser.add_argument("--export-viser", metavar="OUT.viser", default=None,
+                        help="write a .viser 3D replay of the recording (viser's static viewer) and exit")
     parser.add_argument("--once", action="store_true",
                         help="exit at the end (default: wait there for a seek, resume or takeover until Ctrl-C)")
 
@@ -681,6 +766,10 @@ def main(args: Any = None) -> int:
         print(f"quadmanip play: no such file: {args.file}", file=sys.stderr)
         return 2
     recording = Recording.load(args.file)
+    if getattr(args, "export_viser", None):
+        n = export_viser(recording, args.export_viser)
+        print(json.dumps({"output": args.export_viser, "frames": n}), flush=True)
+        return 0
     if args.verify:
         if not (math.isfinite(args.tolerance) and args.tolerance >= 0):
             print(f"quadmanip play: --tolerance must be >= 0, got {args.tolerance}", file=sys.stderr)

@@ -338,3 +338,19 @@ def test_takeover_from_a_playback_continues_live_from_that_moment(session_file):
     sim.apply(bus.EstopCmd(action="engage"))  # the operator goes on from there
     sim.step(10)
     assert sim.mode == "estop"
+
+
+def test_export_viser_replay(session_file, tmp_path):
+    import struct
+
+    import zstandard
+
+    out = tmp_path / "replay.viser"
+    n = P.export_viser(session_file["path"], out, fps=20)
+    assert n == 7  # 0.3 s of states at 20 frames per second: t = 0, 0.05, ..., 0.3
+    data = out.read_bytes()
+    size = struct.unpack("<Q", data[:8])[0]  # viser's format: payload length, then a zstd frame
+    payload = zstandard.ZstdDecompressor().decompress(data[8:], max_output_size=size)
+    assert len(payload) == size and b"door_leaf" in payload
+    with pytest.raises(ValueError, match="fps"):
+        P.export_viser(session_file["path"], tmp_path / "x.viser", fps=0)
