@@ -50,6 +50,7 @@ ARM_REACH = 0.75  # shoulder to gripper at full stretch
 REACH_LIMIT = 0.65  # keep gripper targets this close to the shoulder
 FOOTPRINT = (0.65, 0.30)  # trunk + legs, length x width, centred on the trunk centre
 
+DOOR_ANGLE_RANGE = (math.radians(55.0), math.radians(105.0))  # target openings the key poses are checked for
 PHASES = ("approach", "grasp", "turn_handle", "push_open", "rotate_base", "release", "walk_through")
 
 
@@ -225,12 +226,13 @@ def _yaw_of(v: np.ndarray) -> float:
 def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: float = math.radians(80.0),
               handle_angle: float = 0.85, grasp_along: float = 0.085, start_pose: np.ndarray | None = None,
               gripper_start: np.ndarray | None = None, stance_distance: float = 0.5, push_reach: float = 0.45,
-              pregrasp: float = 0.10, retract: float = 0.12, lane_margin: float = 0.12,
+              pregrasp: float = 0.10, retract: float = 0.12, lane_margin: float | None = None,
               push_lag: float = 0.15, lane_shift: float = 3.0,
               durations: PhaseDurations | None = None, push_keypoints: int = 8) -> DoorPlan:
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
 
-    - ``door_angle``: target opening (rad), in (0, min(hinge_max, pi/2 + 45 deg)).
+    - ``door_angle``: target opening (rad), within [55, 105] deg (the range the key poses are checked for) and
+      below the door's ``hinge_max``.
     - ``handle_angle``: handle turn (rad), clamped to [unlatch + 0.15, handle_max - 0.05] (the upper bound wins
       when they cross). With a DoorGeometry the default door's unlatch/stop angles are used.
     - ``grasp_along``: grasp point along the lever from its pivot (m), within the lever.
@@ -239,7 +241,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     - ``stance_distance``: horizontal distance trunk centre -> grasp point at the stance;
       ``push_reach``: horizontal distance arm mount -> handle, behind it along the approach, at the end of the push;
       ``push_lag``: extra distance the trunk stays back mid-push (added as push_lag * sin(pi * phi / door_angle));
-      ``lane_margin``: clearance between the footprint and the free-edge jamb in the lane through the doorway;
+      ``lane_margin``: clearance between the footprint and the free-edge jamb in the lane through the doorway
+      (default 40 % of the slack (width - footprint width) / 2, at most 0.12 m);
       ``lane_shift``: the trunk reaches the lane when phi = door_angle / lane_shift.
     Raises ValueError for parameters outside these ranges.
     """
@@ -251,14 +254,18 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     else:
         raise ValueError(f"door must be DoorParams, DoorGeometry or None, got {type(door).__name__}")
     hinge_max = params.hinge_max if not isinstance(door, DoorGeometry) else math.pi
-    if not (math.isfinite(door_angle) and 0.0 < door_angle <= min(hinge_max, math.radians(135.0))):
-        raise ValueError(f"door_angle must be in (0, {min(hinge_max, math.radians(135.0)):.3f}] rad, got {door_angle!r}")
+    lo_angle, hi_angle = DOOR_ANGLE_RANGE
+    if not (math.isfinite(door_angle) and lo_angle <= door_angle <= min(hi_angle, hinge_max)):
+        raise ValueError(f"door_angle must be within [{math.degrees(lo_angle):.0f}, "
+                         f"{math.degrees(min(hi_angle, hinge_max)):.0f}] deg, got {door_angle!r} rad")
     if not math.isfinite(handle_angle):
         raise ValueError(f"handle_angle must be finite, got {handle_angle!r}")
     lo, hi = params.unlatch_angle + 0.15, params.handle_max - 0.05
     handle_angle = min(max(handle_angle, lo), hi)
     if not (math.isfinite(grasp_along) and 0.0 < grasp_along <= geo.handle_length):
         raise ValueError(f"grasp_along must be in (0, {geo.handle_length}] m, got {grasp_along!r}")
+    if lane_margin is None:  # 40 % of the slack between a centred footprint and a jamb, at most 0.12 m
+        lane_margin = min(0.12, 0.4 * (geo.width - FOOTPRINT[1]) / 2)
     for name, value in (("stance_distance", stance_distance), ("push_reach", push_reach), ("pregrasp", pregrasp),
                         ("retract", retract), ("lane_margin", lane_margin)):
         if not (math.isfinite(value) and value > 0):
@@ -316,6 +323,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     b_modes = ["decoupled", "decoupled"]
     rz_axis = geo.hinge_axis
     stance_side = float(stance_xy @ side)
+    plane = float(geo.hinge_point @ approach)  # the door plane, along the approach
     B_k = B_stance
     for k in range(1, push_keypoints + 1):
         tk = T_turned + k * t_push / push_keypoints
@@ -327,6 +335,10 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
         mount = geo.handle_point(phi, handle_angle, grasp_along)[:2] - rho * a_k[:2]
         xy = mount - mount_x * approach[:2]
         lateral = stance_side + (lane_offset - stance_side) * min(1.0, lane_shift * frac)
+        # once the whole trunk is past the wall, drift back to the mount line (arm aligned, in reach)
+        past = (float(xy @ approach[:2]) - FOOTPRINT[0] / 2) - (plane + geo.thickness + 0.05)
+        blend = min(max(past / 0.3, 0.0), 1.0)
+        lateral += blend * (float(xy @ side) - lateral)
         xy = xy + (lateral - float(xy @ side)) * side
         B_k = base_pose(xy[0], xy[1], yaw0)
         b_times.append(tk)
@@ -341,7 +353,6 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
 
     # ---- walk through: along the heading until past the door and clear of the door's sweep -----------------
     heading = _rz(yaw_r)[:, 0]
-    plane = float(geo.hinge_point @ approach)
     beyond = max(0.9, geo.width) + 0.1
     clear = geo.width + geo.thickness / 2 + 0.10
     step = 0.0

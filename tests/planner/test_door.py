@@ -17,8 +17,10 @@ from planner.door import PHASES, DoorPlan, door_plan
 
 FOOT_L, FOOT_W = 0.65, 0.30
 SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
-DOORS = [DoorParams(), DoorParams(width=0.8), DoorParams(width=1.0)]
-IDS = ["default", "width0.8", "width1.0"]
+DEG = math.pi / 180
+CASES = [(DoorParams(), 80 * DEG), (DoorParams(width=0.8), 80 * DEG), (DoorParams(width=1.0), 80 * DEG),
+         (DoorParams(), 55 * DEG), (DoorParams(), 105 * DEG)]
+IDS = ["default", "width0.8", "width1.0", "open55", "open105"]
 
 
 def yaw_of(X: np.ndarray) -> float:
@@ -72,10 +74,10 @@ def test_separation_helper_detects_overlap() -> None:
     assert separation(square, square + [0.5, 0.5]) < 0
 
 
-@pytest.fixture(scope="module", params=DOORS, ids=IDS)
+@pytest.fixture(scope="module", params=CASES, ids=IDS)
 def planned(request) -> tuple[DoorParams, DoorPlan, np.ndarray, np.ndarray, np.ndarray]:
-    door = request.param
-    plan = door_plan(door)
+    door, angle = request.param
+    plan = door_plan(door, door_angle=angle)
     base, grip = plan.trajectories()
     t = np.linspace(0.0, plan.duration, 3001)
     return door, plan, t, base.sample(t)[0], grip.sample(t)[0]
@@ -147,7 +149,7 @@ def test_gripper_on_handle_arc_and_hinge_circle(planned) -> None:
         tk = t[m][k]
         want = geo.handle_point(float(plan.planned_door_angle(tk)), plan.handle_angle, plan.grasp_along)
         assert np.allclose(p[k], want, atol=1e-9)
-    assert plan.planned_door_angle(push.t_end) == pytest.approx(math.radians(80.0))
+    assert plan.planned_door_angle(push.t_end) == pytest.approx(plan.door_angle)
 
 
 def test_handle_turn_clamped_between_unlatch_and_stop() -> None:
@@ -184,6 +186,10 @@ def test_end_pose_clear_of_door_sweep(planned) -> None:
 def test_bad_parameters_raise() -> None:
     with pytest.raises(ValueError, match="door_angle"):
         door_plan(door_angle=0.0)
+    with pytest.raises(ValueError, match="door_angle"):
+        door_plan(door_angle=math.radians(120))
+    with pytest.raises(ValueError, match="door_angle"):
+        door_plan(DoorParams(hinge_max=1.2), door_angle=math.radians(80))
     with pytest.raises(ValueError, match="door_angle"):
         door_plan(door_angle=float("nan"))
     with pytest.raises(ValueError, match="grasp_along"):
