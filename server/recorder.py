@@ -25,14 +25,15 @@ File layout (what :class:`McapSink` writes; ``{r}`` is the robot name):
 
 Recovering a recording after a crash (this text is for the README):
 
-    A recording stopped with Ctrl-C or SIGTERM is a finished MCAP file. A recorder that was killed (SIGKILL,
-    power loss of the process) leaves a file without its summary and footer; every chunk written before the
-    kill (the writer closes a chunk at least every 0.5 s) can still be read. ``quadmanip play`` and
-    ``--verify`` read such a file directly. To turn it into a finished, indexed MCAP file that any MCAP tool
-    opens, run
+    A recording stopped with Ctrl-C or SIGTERM is a finished MCAP file. A recorder process that was killed
+    (SIGKILL, a crash) leaves a file without its summary and footer; every chunk written before the kill can
+    still be read, and the writer closes and flushes a chunk at least every 0.5 s. ``quadmanip play`` and
+    ``quadmanip play --verify`` read such a file directly. To turn it into a finished, indexed MCAP file that
+    any MCAP tool (Foxglove, Lichtblick, ``mcap info``) opens, run
         python -c "from server.recorder import recover; print(recover('crashed.mcap', 'fixed.mcap'))"
-    (or ``mcap recover crashed.mcap -o fixed.mcap`` with the MCAP CLI). Only the chunk being written when the
-    process died is lost: at most the last 0.5 s.
+    (or ``mcap recover crashed.mcap -o fixed.mcap`` with the MCAP CLI). Only what was not yet in a flushed
+    chunk is lost: at most the last 0.5 s. (The file is not fsync'ed: a machine that loses power may lose
+    what the operating system had not yet written.)
 
 Zenoh callbacks never block: :class:`Recorder`'s subscriber callback copies the key and the payload into a
 ``queue.SimpleQueue`` and returns; a writer thread does the encoding, the compression and the file I/O.
@@ -43,7 +44,6 @@ from __future__ import annotations
 import atexit
 import datetime
 import importlib.metadata
-import io
 import json
 import math
 import os
@@ -53,11 +53,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import msgspec
 import numpy as np
-from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
+from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -1012,14 +1012,6 @@ class ReadResult:
         """The messages whose key expression ends with ``/{suffix}``, in file order."""
         end = "/" + suffix
         return [m for m in self.messages if m.topic.endswith(end)]
-
-
-def iter_records(path: str | os.PathLike, validate_crcs: bool = True) -> Iterator[Any]:
-    """MCAP records of a file in order, chunks opened, stopping quietly where the file is cut or damaged
-    (the generator's ``stopped_by`` attribute is not available; use :func:`read_recording` for that)."""
-    with open(path, "rb") as fh:
-        reader = StreamReader(fh, validate_crcs=validate_crcs)
-        yield from reader.records
 
 
 def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadResult:
