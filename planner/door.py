@@ -12,11 +12,13 @@ Phases (paper, section V), base and gripper planned together:
    a pure rotation about a fixed line is a constant screw, so the interpolated origin stays on the arc).
 4. ``push_open``: the gripper follows the handle's circle about the hinge axis to ``door_angle`` (again one
    screw segment), while the base walks in through the doorway on a lane near the free-edge jamb
-   (smooth spline through keypoints that keep the arm mount behind the handle, ``push_reach`` back along
-   the approach, moving into the lane during the first half of the push).
+   (smooth spline through keypoints that keep the arm mount behind the handle, about ``push_reach`` back along
+   the approach; the trunk moves into the lane by door_angle / ``lane_shift`` and, once wholly past the wall,
+   drifts back to that mount line so the arm stays in reach).
 5. ``rotate_base``: holding the door, the trunk turns in place to yaw ``door_angle - 90 deg`` (clamped to
    [-45 deg, 0]), so its side is parallel to the open leaf and its heading points out of the door's sweep.
-6. ``release``: the gripper opens and backs off along the approach.
+6. ``release``: the gripper turns the handle back up (screw about the open leaf's handle axis), so the lever
+   does not spring against the fingers, then opens and backs off along the approach.
 7. ``walk_through``: the trunk walks along its heading until it is more than max(0.9, width) beyond the door
    plane and its footprint is clear of the circle of radius ``width`` about the hinge (the door closes
    behind it); the gripper returns to its folded pose on the trunk.
@@ -87,6 +89,7 @@ class PhaseDurations:
     turn_handle: float = 1.5
     push_open: float = 6.0  # for 80 deg; scaled with the door angle (at least 3 s)
     rotate_base: float = 2.0
+    return_handle: float = 1.0
     open: float = 0.5
     retract: float = 1.0
     walk_through: float = 3.0
@@ -109,6 +112,7 @@ class DoorPlan:
     door_angle: float  # target door angle (rad)
     handle_angle: float  # handle turn (rad), after clamping
     grasp_along: float  # grasp point along the lever (m)
+    handle_return: tuple[float, float] = (0.0, 0.0)  # [t0, t1] of turning the handle back up, within release
     gripper_events: list[tuple[float, str]] = field(default_factory=list)  # (t, "close" | "open")
 
     @property
@@ -138,10 +142,12 @@ class DoorPlan:
         return self.door_angle * s
 
     def planned_handle_angle(self, t: float | np.ndarray) -> np.ndarray | float:
-        """Handle angle the plan assumes: handle_angle * s(t) in ``turn_handle``, held, 0 from ``release`` on."""
-        turn, rel = self.phase("turn_handle"), self.phase("release")
-        s, _, _ = cubic(turn.t_start, turn.t_end, t)
-        out = np.where(np.asarray(t) >= rel.t_start, 0.0, self.handle_angle * np.asarray(s))
+        """Handle angle the plan assumes: turned by handle_angle * s(t) in ``turn_handle``, held through the push,
+        turned back by the gripper at the start of ``release`` (before it opens)."""
+        turn = self.phase("turn_handle")
+        s_turn, _, _ = cubic(turn.t_start, turn.t_end, t)
+        s_back, _, _ = cubic(self.handle_return[0], self.handle_return[1], t)
+        out = self.handle_angle * (np.asarray(s_turn) - np.asarray(s_back))
         return float(out) if out.ndim == 0 else out
 
 
@@ -304,18 +310,21 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     t_push = max(3.0, dur.push_open * door_angle / math.radians(80.0))
     t.append(t[-1] + t_push)
     t.append(t[-1] + dur.rotate_base)
+    t.append(t[-1] + dur.return_handle)
     t.append(t[-1] + dur.open)
     t.append(t[-1] + dur.retract)
-    T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_opened, T_retracted = t[1:]
+    T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_returned, T_opened, T_retracted = t[1:]
 
     # ---- gripper keypoints ------------------------------------------------------------------------------
     X_turned = gripper_on_handle(geo, 0.0, handle_angle, grasp_along)
     X_open = gripper_on_handle(geo, door_angle, handle_angle, grasp_along)
-    X_back = X_open.copy()
-    X_back[:3, 3] -= retract * X_open[:3, 0]
-    g_times = [0.0, T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_opened, T_retracted]
-    g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_open, X_back]
-    g_modes = ["decoupled", "decoupled", "decoupled", "screw", "screw", "decoupled", "decoupled", "decoupled"]
+    X_up = gripper_on_handle(geo, door_angle, 0.0, grasp_along)  # handle returned before letting go
+    X_back = X_up.copy()
+    X_back[:3, 3] -= retract * X_up[:3, 0]
+    g_times = [0.0, T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_returned, T_opened, T_retracted]
+    g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_up, X_up, X_back]
+    g_modes = ["decoupled", "decoupled", "decoupled", "screw", "screw", "decoupled", "screw", "decoupled",
+               "decoupled"]
 
     # ---- base keypoints ---------------------------------------------------------------------------------
     b_times = [0.0, T_app, T_turned]
@@ -379,4 +388,5 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     gripper = KeypointPath(np.array(g_times), np.array(g_poses), g_modes, ["cubic"] * len(g_modes))
     return DoorPlan(phases=phases, base=base, gripper=gripper, geometry=geo, door_angle=float(door_angle),
                     handle_angle=float(handle_angle), grasp_along=float(grasp_along),
-                    gripper_events=[(T_in, "close"), (T_rotated, "open")])
+                    handle_return=(T_rotated, T_returned),
+                    gripper_events=[(T_in, "close"), (T_returned, "open")])

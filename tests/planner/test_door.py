@@ -152,6 +152,22 @@ def test_gripper_on_handle_arc_and_hinge_circle(planned) -> None:
     assert plan.planned_door_angle(push.t_end) == pytest.approx(plan.door_angle)
 
 
+def test_handle_returned_before_the_gripper_opens(planned) -> None:
+    door, plan, *_ = planned
+    geo = door_geometry(door)
+    _, grip = plan.trajectories()
+    t_open = dict((e, t) for t, e in plan.gripper_events)["open"]
+    assert plan.planned_handle_angle(t_open) == pytest.approx(0.0, abs=1e-12)
+    assert plan.planned_handle_angle(plan.phase("rotate_base").t_end) == pytest.approx(plan.handle_angle)
+    want = geo.handle_point(plan.door_angle, 0.0, plan.grasp_along)
+    assert np.allclose(grip.sample(t_open)[0][:3, 3], want, atol=1e-9)
+    # while turning back, the gripper stays on the lever (on the handle's arc about its turned axis)
+    t0, t1 = plan.handle_return
+    for tk in np.linspace(t0, t1, 9):
+        a = float(plan.planned_handle_angle(tk))
+        assert np.allclose(grip.sample(tk)[0][:3, 3], geo.handle_point(plan.door_angle, a, plan.grasp_along), atol=1e-9)
+
+
 def test_handle_turn_clamped_between_unlatch_and_stop() -> None:
     assert door_plan().handle_angle == pytest.approx(0.85)
     stiff = DoorParams(handle_max=0.8, unlatch_angle=0.5)
