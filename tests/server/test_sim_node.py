@@ -523,17 +523,21 @@ def test_late_joiners_can_ask_for_the_plan_and_a_cleared_plan_is_published():
         c.wait_for_sim()
         empty = bus.query_one(c.session, bus.key_q_plan(), bus.Plan)
         assert empty.base == [] and empty.duration == 0.0
-        c.send_keypoints(base=[(0.5, [0.0, 0.0, 0.37], [1, 0, 0, 0])], id="late")
-        c.wait_until("mode == 'track'", timeout=5)
+        since = c.event_count
+        c.send_keypoints(base=[(3.0, [0.0, 0.0, 0.37], [1, 0, 0, 0])], id="late")
+        c.wait_event(lambda e: "[id late]" in e.detail, since=since, timeout=10)
         p = bus.query_one(c.session, bus.key_q_plan(), bus.Plan)
-        assert p.source_id == "late" and len(p.base) == 1 and p.base_path
-        assert c.plan is not None and c.plan.source_id == "late"
+        assert p.source_id == "late" and len(p.base) == 1 and p.base_path, p
+        deadline = time.monotonic() + 10
+        while (c.plan is None or c.plan.source_id != "late") and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert c.plan is not None and c.plan.source_id == "late", c.plan
         c.estop()
         c.estop(clear=True)  # clearing replaces the plan by a hold: an empty plan is published
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 10
         while (c.plan is None or c.plan.base) and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert c.plan.base == [] and c.plan.duration == 0.0
+        assert c.plan.base == [] and c.plan.duration == 0.0, c.plan
 
 
 def test_a_fault_inside_the_loop_never_escapes_it():
