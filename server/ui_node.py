@@ -579,6 +579,7 @@ class UiNode:
         self.active_plan_version = 0  # bumps on every redraw of the bus plan
         self.follow = False
         self._stop = threading.Event()
+        self.scene_ready = threading.Event()  # set once the q/model scene is drawn
         self._thread: threading.Thread | None = None
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
@@ -787,6 +788,7 @@ class UiNode:
                                                 np.asarray(mesh.faces, np.uint32), color=(230, 30, 160),
                                                 opacity=0.35, cast_shadow=False, receive_shadow=False)
             self._status_label.remove()
+            self.scene_ready.set()
             self._base_frame.visible = True
             self._gripper_frame.visible = True
             self._forces.visible = True
@@ -958,8 +960,10 @@ class UiNode:
                     if lab is not None:
                         lab.remove()
 
-    def _make_drag_cb(self, kid: int) -> Callable[[Any], None]:
-        def cb(event: Any) -> None:
+    def _make_drag_cb(self, kid: int) -> Callable[[Any], Any]:
+        # async: viser awaits it on its loop, so start / update / end are handled in order (a plain def would
+        # run in the thread pool, possibly out of order); the planner takes a few ms per drag message
+        async def cb(event: Any) -> None:
             self.on_drag(kid, event.client_id, event.phase, event.target)
         return cb
 
@@ -993,6 +997,35 @@ class UiNode:
                 self._hide_lock(kid)
         except ValueError:  # keypoint deleted meanwhile
             pass
+
+    def gizmo_name(self, kid: int) -> str:
+        """The scene name of keypoint ``kid``'s transform gizmo."""
+        return self._gizmos[kid].name
+
+    def inject_gizmo(self, kid: int, client_id: int, phase: str, pose: np.ndarray | None = None,
+                     timeout: float = 5.0) -> None:
+        """Feed viser the message a browser sends when operator ``client_id`` drags keypoint ``kid``'s gizmo
+        (``phase`` "start", "update" with ``pose``, or "end"), through viser's own message dispatch, and wait
+        until it has been dispatched. For scripted demos, tests and benchmarks."""
+        from viser import _messages
+
+        name = self.gizmo_name(kid)
+        if phase == "start":
+            msg: Any = _messages.TransformControlsDragStartMessage(name=name)
+        elif phase == "end":
+            msg = _messages.TransformControlsDragEndMessage(name=name)
+        elif phase == "update":
+            if pose is None:
+                raise ValueError("a gizmo update needs a pose")
+            q, p = matrix_wxyz_xyz(_check_pose(pose, "gizmo pose"))
+            msg = _messages.TransformControlsUpdateMessage(name=name, wxyz=tuple(map(float, q)),
+                                                           position=tuple(map(float, p)))
+        else:
+            raise ValueError(f"unknown gizmo phase {phase!r}; expected start, update or end")
+        ws = self.server._websock_server
+        fut = asyncio.run_coroutine_threadsafe(ws._handle_incoming_message(client_id, msg),
+                                               self.server.get_event_loop())
+        fut.result(timeout)
 
     def _show_lock(self, kid: int, client_id: int) -> None:
         h = self._gizmos.get(kid)

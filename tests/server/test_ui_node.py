@@ -1,0 +1,352 @@
+"""server.ui_node without a browser: the keypoint editor, the local planner preview against independent formulas,
+the scene geometry, the help-page server, drag locks, and the node on a real bus next to a SimNode."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import http.client
+import json
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from server import bus
+from server.sim_node import JointHoldController, SimNode, Simulation
+from server.ui_node import (BODIES, STATIC_DIR, KeypointEditor, StaticFileServer, UiNode, _door_plan_to_command,
+                            body_meshes, geom_mesh)
+
+
+def pose(xyz=(0.0, 0.0, 0.4), rotvec=(0.0, 0.0, 0.0)) -> np.ndarray:
+    X = np.eye(4)
+    X[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    X[:3, 3] = xyz
+    return X
+
+
+# ================================================================================================ editor
+
+
+def test_add_insert_delete_and_times_are_running_sums_of_durations():
+    e = KeypointEditor()
+    a = e.add("gripper", pose((0.5, 0, 0.5)), duration=1.0)
+    b = e.add("gripper", pose((0.6, 0, 0.5)), duration=3.0)
+    assert e.times("gripper") == [1.0, 4.0]
+    c = e.insert("gripper", 1, pose((0.55, 0, 0.5)))  # splits the 3 s segment in two halves
+    assert [k.kid for k in e.points["gripper"]] == [a, c, b]
+    assert e.times("gripper") == [1.0, 2.5, 4.0]
+    e.delete(c)
+    assert [k.kid for k in e.points["gripper"]] == [a, b] and e.times("gripper") == [1.0, 2.5]
+    assert e.points["base"] == []
+    with pytest.raises(ValueError, match="no keypoint with id"):
+        e.delete(c)
+    with pytest.raises(ValueError, match="insert index 5 out of range"):
+        e.insert("gripper", 5, pose())
+    with pytest.raises(ValueError, match="unknown body 'arm'"):
+        e.add("arm", pose())
+
+
+def test_bad_segments_and_poses_are_refused_with_the_reason():
+    e = KeypointEditor()
+    kid = e.add("base", pose())
+    with pytest.raises(ValueError, match="duration must be a positive"):
+        e.set_segment(kid, duration=0.0)
+    with pytest.raises(ValueError, match="duration must be a positive"):
+        e.set_segment(kid, duration=float("nan"))
+    with pytest.raises(ValueError, match="unknown interpolation mode 'spline'"):
+        e.set_segment(kid, mode="spline")
+    with pytest.raises(ValueError, match="unknown time scaling 'linear'"):
+        e.set_segment(kid, scaling="linear")
+    bad = pose()
+    bad[:3, :3] *= 2.0
+    with pytest.raises(ValueError, match="not a rigid transform"):
+        e.set_pose(kid, bad)
+    with pytest.raises(ValueError, match="4x4"):
+        e.add("base", np.eye(3))
+    assert e.points["base"][0].duration == 2.0 and e.points["base"][0].mode == "decoupled"
+
+
+def test_drag_lock_refuses_other_operators_until_released():
+    e = KeypointEditor()
+    kid = e.add("gripper", pose((0.5, 0, 0.5)))
+    assert e.lock(kid, "A")
+    assert not e.lock(kid, "B")
+    with pytest.raises(ValueError, match="being dragged by operator A"):
+        e.set_pose(kid, pose((0.7, 0, 0.5)), operator="B")
+    with pytest.raises(ValueError, match="being dragged by operator A"):
+        e.delete(kid, operator="B")
+    e.set_pose(kid, pose((0.6, 0, 0.5)), operator="A")
+    assert e.points["gripper"][0].pose[0, 3] == 0.6
+    e.unlock(kid, "B")  # not B's lock: no effect
+    assert e.locks == {kid: "A"}
+    assert e.release_all("A") == [kid] and e.locks == {}
+    e.set_pose(kid, pose((0.7, 0, 0.5)), operator="B")
+    assert e.points["gripper"][0].pose[0, 3] == 0.7
+
+
+def test_json_file_round_trip_is_a_keypoints_command():
+    e = KeypointEditor()
+    e.add("base", pose((0.2, 0.1, 0.38), (0, 0, 0.3)), duration=2.0, mode="screw", scaling="quintic")
+    e.add("gripper", pose((0.6, 0.0, 0.6), (0.2, 0.1, 0.0)), duration=1.5)
+    e.add("gripper", pose((0.7, 0.1, 0.6)), duration=0.5, mode="smooth")
+    data = e.to_json()
+    cmd = bus.parse_command("keypoints", data)  # what the sim would accept
+    assert [k.t for k in cmd.gripper] == [1.5, 2.0] and cmd.base[0].mode == "screw"
+    f = KeypointEditor()
+    f.load_json(data)
+    for b in BODIES:
+        assert len(f.points[b]) == len(e.points[b])
+        for k0, k1 in zip(e.points[b], f.points[b]):
+            np.testing.assert_allclose(k1.pose, k0.pose, atol=1e-12)
+            assert (k1.duration, k1.mode, k1.scaling) == pytest.approx((k0.duration, k0.mode, k0.scaling))
+
+
+@pytest.mark.parametrize("data, reason", [
+    (b"not json", "not valid JSON"),
+    (b'{"gripper": [{"t": 1, "position": [0, 0], "quaternion": [1, 0, 0, 0]}]}', "wrong field"),
+    (b'{"gripper": [{"t": 2, "position": [0.5, 0, 0.5], "quaternion": [1, 0, 0, 0]},'
+     b' {"t": 1, "position": [0.5, 0, 0.5], "quaternion": [1, 0, 0, 0]}]}', "times must increase"),
+    (b'{"base": [{"t": 1, "position": [0, 0, 0.4], "quaternion": [0, 0, 0, 0]}]}', "zero quaternion"),
+])
+def test_loading_a_bad_file_names_the_problem_and_keeps_the_keypoints(data, reason):
+    e = KeypointEditor()
+    e.add("base", pose())
+    with pytest.raises(ValueError, match=reason):
+        e.load_json(data)
+    assert len(e.points["base"]) == 1
+
+
+# ================================================================================================ preview maths
+
+
+def _cubic(tau: float) -> float:
+    return 3 * tau**2 - 2 * tau**3
+
+
+def test_preview_decoupled_segment_matches_eq_2_with_cubic_scaling():
+    """p(s) = p0 + s (p1 - p0), R(s) = R0 exp(log(R0^T R1) s), s = 3 tau^2 - 2 tau^3 (scipy as the oracle)."""
+    X0 = pose((0.1, -0.2, 0.4), (0.1, 0.2, -0.3))
+    X1 = pose((0.5, 0.3, 0.45), (-0.4, 0.5, 0.9))
+    e = KeypointEditor()
+    e.add("base", X1, duration=2.0)
+    pv = e.preview({"base": X0}, dt=0.05)
+    assert pv.duration == 2.0 and pv.times["base"][0] == 0.0 and pv.times["base"][-1] == 2.0
+    R0, R1 = Rotation.from_matrix(X0[:3, :3]), Rotation.from_matrix(X1[:3, :3])
+    rel = (R0.inv() * R1).as_rotvec()
+    for t, X in zip(pv.times["base"], pv.poses["base"]):
+        s = _cubic(t / 2.0)
+        np.testing.assert_allclose(X[:3, 3], X0[:3, 3] + s * (X1[:3, 3] - X0[:3, 3]), atol=1e-9)
+        np.testing.assert_allclose(X[:3, :3], (R0 * Rotation.from_rotvec(s * rel)).as_matrix(), atol=1e-9)
+
+
+def test_preview_per_segment_modes_screw_leaves_the_straight_line():
+    """Segment 1 decoupled (straight), segment 2 screw: X(s) = X0 exp(s log(X0^-1 X1)), checked with scipy expm."""
+    from scipy.linalg import expm, logm
+
+    X0 = pose((0.0, 0.0, 0.4))
+    X1 = pose((0.3, 0.0, 0.4))
+    X2 = pose((0.3, 0.4, 0.4), (0, 0, 1.2))
+    e = KeypointEditor()
+    e.add("base", X1, duration=1.0)
+    e.add("base", X2, duration=2.0, mode="screw", scaling="quintic")
+    pv = e.preview({"base": X0}, dt=0.05)
+    ts, Xs = pv.times["base"], pv.poses["base"]
+    L = np.real(logm(np.linalg.inv(X1) @ X2))
+    off_line = 0.0
+    for t, X in zip(ts, Xs):
+        if t <= 1.0:
+            assert abs(X[1, 3]) < 1e-12  # straight along x
+        else:
+            tau = (t - 1.0) / 2.0
+            s = 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+            np.testing.assert_allclose(X, X1 @ expm(s * L), atol=1e-8)
+            # distance of the origin from the chord X1 -> X2
+            d = X[:2, 3] - X1[:2, 3]
+            c = (X2[:2, 3] - X1[:2, 3]) / np.linalg.norm(X2[:2, 3] - X1[:2, 3])
+            off_line = max(off_line, abs(d[0] * c[1] - d[1] * c[0]))
+    assert off_line > 0.02  # the screw's origin does not move straight
+
+
+def test_preview_without_keypoints_is_empty_and_door_preset_keeps_the_mission_times():
+    from planner.door import door_plan
+
+    e = KeypointEditor()
+    assert e.preview({"base": pose(), "gripper": pose((0.5, 0, 0.6))}).poses == {}
+    plan = door_plan()
+    cmd = _door_plan_to_command(plan)
+    np.testing.assert_allclose([k.t for k in cmd.base], plan.base.times[1:])
+    np.testing.assert_allclose([k.t for k in cmd.gripper], plan.gripper.times[1:])
+    assert [k.mode for k in cmd.base] == list(plan.base.modes)
+    e.load_door_preset()
+    np.testing.assert_allclose(e.times("gripper"), plan.gripper.times[1:], atol=1e-12)
+    np.testing.assert_allclose(e.points["gripper"][-1].pose, plan.gripper.poses[-1], atol=1e-12)
+
+
+# ================================================================================================ geometry
+
+
+def _geom(type_, size, pos=(0, 0, 0), quat=(1, 0, 0, 0), rgba=(0.5, 0.5, 0.5, 1.0), body="b", name="g"):
+    return bus.Geom(body=body, name=name, type=type_, size=list(size), pos=list(pos), quat=list(quat),
+                    rgba=list(rgba))
+
+
+def test_geom_meshes_have_mujoco_sizes_and_poses():
+    box = geom_mesh(_geom("box", (0.1, 0.2, 0.3), pos=(1, 2, 3)))
+    np.testing.assert_allclose(box.bounds, [[0.9, 1.8, 2.7], [1.1, 2.2, 3.3]], atol=1e-12)
+    # capsule along z: radius 0.05, half-length 0.2 -> total 0.5 tall; rotated 90 deg about x -> along y
+    q = [math.cos(math.pi / 4), math.sin(math.pi / 4), 0, 0]
+    cap = geom_mesh(_geom("capsule", (0.05, 0.2), quat=q))
+    ext = cap.bounds[1] - cap.bounds[0]
+    assert ext[1] == pytest.approx(0.5, abs=1e-6) and ext[2] == pytest.approx(0.1, abs=1e-3)
+    sph = geom_mesh(_geom("sphere", (0.03,)))
+    assert np.max(np.linalg.norm(sph.vertices, axis=1)) == pytest.approx(0.03, rel=1e-6)
+    cyl = geom_mesh(_geom("cylinder", (0.02, 0.1)))
+    np.testing.assert_allclose(cyl.bounds[1] - cyl.bounds[0], [0.04, 0.04, 0.2], atol=1e-3)
+    floor = geom_mesh(_geom("plane", (10, 10, 0.05)))
+    np.testing.assert_allclose(floor.bounds, [[-3, -3, -0.01], [3, 3, 0]], atol=1e-12)
+    assert geom_mesh(_geom("mesh", (1, 1, 1))) is None
+    assert geom_mesh(_geom("box", (1, 1, 1), rgba=(1, 0, 0, 0))) is None
+
+
+def test_body_meshes_batch_a_bodys_geoms_per_colour():
+    model = bus.ModelDescription(robot="r", bodies=["a", "b"], joints=[], actuators=[], nq=0, nv=0, nu=0, geoms=[
+        _geom("box", (0.1, 0.1, 0.1), body="a"),
+        _geom("sphere", (0.1,), pos=(1, 0, 0), body="a"),
+        _geom("box", (0.1, 0.1, 0.1), body="b", rgba=(1, 0, 0, 1)),
+        _geom("box", (0.1, 0.1, 0.1), body="b", rgba=(0, 0, 1, 1)),
+    ])
+    m = body_meshes(model)
+    assert len(m["a"]) == 1 and len(m["b"]) == 2
+    rgb, alpha, mesh = m["a"][0]
+    assert rgb == (128, 128, 128) and alpha == 1.0
+    assert mesh.bounds[1][0] == pytest.approx(1.1, abs=1e-6)  # the sphere joined the box
+    assert {c for c, _, _ in m["b"]} == {(255, 0, 0), (0, 0, 255)}
+
+
+# ================================================================================================ help server
+
+
+def _get(port: int, path: str, method: str = "GET") -> tuple[int, bytes]:
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    c.request(method, path)
+    r = c.getresponse()
+    out = r.status, r.read()
+    c.close()
+    return out
+
+
+def test_static_server_serves_the_help_page_and_nothing_outside_it():
+    srv = StaticFileServer(STATIC_DIR, "127.0.0.1", 0)
+    port = srv.start()
+    try:
+        status, body = _get(port, "/help.html")
+        assert status == 200 and b"E-STOP" in body and body == (STATIC_DIR / "help.html").read_bytes()
+        assert _get(port, "/")[0] == 200
+        assert _get(port, "/../pyproject.toml")[0] == 404
+        assert _get(port, "/%2e%2e/pyproject.toml")[0] == 404
+        assert _get(port, "/nope.html")[0] == 404
+        assert _get(port, "/help.html", "POST")[0] == 405
+    finally:
+        srv.stop()
+
+
+# ================================================================================================ node on the bus
+
+
+@contextlib.contextmanager
+def sim_and_ui():
+    ep = bus.free_endpoint()
+    s_sim = bus.open_session(listen=[ep])
+    sim = Simulation(controller=JointHoldController())
+    node = SimNode(sim, s_sim, "aliengo")
+    th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
+    th.start()
+    s_ui = bus.open_session(listen=[bus.free_endpoint()], connect=[ep])
+    ui = UiNode(s_ui, port=bus.free_port(), help_port=0).start()
+    try:
+        yield node, ui, s_ui
+    finally:
+        ui.stop()
+        node.stop()
+        th.join(10)
+        s_ui.close()
+        s_sim.close()
+
+
+def wait(pred, timeout=10.0, what="condition"):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class FakeHandle:
+    """What a gizmo event's target offers: wxyz and position."""
+
+    def __init__(self, X):
+        from server.ui_node import matrix_wxyz_xyz
+
+        self.wxyz, self.position = matrix_wxyz_xyz(X)
+
+
+def test_node_draws_the_model_follows_the_state_and_sends_commands():
+    with sim_and_ui() as (node, ui, s_ui):
+        wait(lambda: ui.scene_ready.is_set() and ui._state is not None and ui._state_seq > 5, what="model, state")
+        model = node.sim.describe()
+        drawn = {g.body for g in model.geoms if g.type in ("box", "sphere", "capsule", "cylinder", "plane")}
+        assert set(ui._body_handles) == drawn
+        # body poses in the scene are the state's (scene is updated at 30 Hz; compare with a recent state)
+        time.sleep(0.2)
+        st = ui._state
+        bp = np.asarray(st.body_poses).reshape(-1, 7)
+        i = model.bodies.index("trunk")
+        np.testing.assert_allclose(ui._body_handles["trunk"].position, bp[i, :3], atol=0.02)
+        # the help page is up on its port
+        assert _get(ui.help_port, "/help.html")[0] == 200
+
+        plans: list[bus.Plan] = []
+        sub = s_ui.declare_subscriber(bus.key_plan(), lambda s: plans.append(bus.decode(s.payload.to_bytes(), bus.Plan)))
+        g0 = bus.matrix_from_pose(st.gripper.position, st.gripper.quaternion)
+        goal = g0.copy()
+        goal[:3, 3] += [0.05, 0.0, 0.03]
+        kid = ui.editor.add("gripper", goal, duration=1.0)
+        ui._sync_gizmos()
+        pv = ui.replan()
+        np.testing.assert_allclose(pv.poses["gripper"][-1], goal, atol=1e-9)
+        np.testing.assert_allclose(pv.poses["gripper"][0][:3, 3], g0[:3, 3], atol=0.01)
+        assert "base" not in pv.poses or len(pv.poses["base"]) == 0
+        end = ui._edit_paths["gripper"].points[-1, 1]
+        np.testing.assert_allclose(end, goal[:3, 3], atol=1e-6)
+        cmd = ui.execute()
+        plan = wait(lambda: next((p for p in plans if p.source_id == cmd.id), None), what="plan on the bus")
+        assert len(plan.gripper) == 1 and plan.gripper[0].position == pytest.approx(list(goal[:3, 3]))
+        wait(lambda: ui.active_plan_version > 0, what="the bus plan drawn")
+
+        # drag locks through on_drag: operator 1 holds it, operator 2's move is undone
+        h1 = FakeHandle(goal)
+        ui.on_drag(kid, 1, "start", h1)
+        assert ui.editor.locks == {kid: 1}
+        moved = goal.copy()
+        moved[2, 3] += 0.1
+        h2 = FakeHandle(moved)
+        ui.on_drag(kid, 2, "update", h2)
+        np.testing.assert_allclose(ui.editor.points["gripper"][0].pose, goal, atol=1e-9)
+        np.testing.assert_allclose(h2.position, goal[:3, 3], atol=1e-9)  # snapped back
+        ui.on_drag(kid, 1, "update", FakeHandle(moved))
+        np.testing.assert_allclose(ui.editor.points["gripper"][0].pose, moved, atol=1e-9)
+        ui.on_drag(kid, 1, "end", FakeHandle(moved))
+        assert ui.editor.locks == {}
+
+        # e-stop through the node's publisher: the sim's state says so
+        ui.estop()
+        wait(lambda: ui._state.mode == "estop", what="estop mode")
+        ui.publish(bus.EstopCmd(action="clear"))
+        wait(lambda: ui._state.mode != "estop", what="estop cleared")
+        sub.undeclare()
