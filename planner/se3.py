@@ -134,7 +134,7 @@ class Segment:
         self.omega_dir = R0 @ self.w  # world angular velocity per unit sdot
 
     def poses(self, s: np.ndarray) -> np.ndarray:
-        """X(s) for a 1-D array s -> (N, 4, 4)."""
+        """X(s) for a 1-D array s -> (N, 4, 4); exactly X0 at s = 0 and X1 at s = 1."""
         s = np.asarray(s, dtype=float)
         n = len(s)
         if self.mode == "decoupled":
@@ -142,8 +142,12 @@ class Segment:
             X[:, :3, :3] = self.X0[:3, :3] @ _exp3_stack(s[:, None] * self.w)
             X[:, :3, 3] = self.X0[:3, 3] + s[:, None] * self.dp
             X[:, 3, 3] = 1.0
-            return X
-        return self.X0 @ _exp6_stack(s[:, None] * self.V)
+        else:
+            X = self.X0 @ _exp6_stack(s[:, None] * self.V)
+        # exp(log(.)) is exact only to rounding (worst near a half turn): pin the ends
+        X[s == 0.0] = self.X0
+        X[s == 1.0] = self.X1
+        return X
 
     def evaluate(self, s: np.ndarray, sdot: np.ndarray, sddot: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

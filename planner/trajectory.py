@@ -229,7 +229,12 @@ def _check_poses(poses: Sequence[np.ndarray] | np.ndarray, n: int) -> np.ndarray
 
 
 def _per_segment(value: str | Sequence[str], n_seg: int, allowed: Sequence[str], what: str) -> list[str]:
-    values = [value] * n_seg if isinstance(value, str) else list(value)
+    if isinstance(value, str):
+        values = [value] * n_seg
+    elif isinstance(value, Sequence):
+        values = list(value)
+    else:
+        raise ValueError(f"{what} must be a string or a list of strings, got {value!r}")
     if len(values) != n_seg:
         raise ValueError(f"{what} list must have one entry per segment ({n_seg}), got {len(values)}")
     for v in values:

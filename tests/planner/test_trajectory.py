@@ -191,6 +191,10 @@ def test_bad_input_raises() -> None:
         Trajectory.from_keypoints([0.0, 1.0], [X, bad_R])
     with pytest.raises(ValueError, match="pose 1 contains NaN"):
         Trajectory.from_keypoints([0.0, 1.0], [X, nan])
+    with pytest.raises(ValueError, match="pose 1 rotation has det -1"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, np.diag([1.0, -1.0, 1.0, 1.0])])
+    with pytest.raises(ValueError, match="mode must be a string or a list"):
+        Trajectory.from_keypoints([0.0, 1.0], [X, X], mode=None)
     with pytest.raises(ValueError, match="unknown mode 'spline'"):
         Trajectory.from_keypoints([0.0, 1.0], [X, X], mode="spline")
     with pytest.raises(ValueError, match="unknown scaling 'linear'"):
