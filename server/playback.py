@@ -273,6 +273,13 @@ def _segments(entries: list[Entry]) -> list[list[Entry]]:
     return out
 
 
+def _reset_time(seg: list[Entry]) -> float:
+    """Sim time at which the reset that ends ``seg`` was applied: its own ``t`` when that is the time before the
+    reset, else (a sim node that stamps the reset after it, at 0) the time of the segment's last entry."""
+    before = seg[-2].t if len(seg) > 1 else 0.0
+    return max(seg[-1].t, before)
+
+
 def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
            simulation_factory: Callable[[Recording], Any] | None = None) -> VerifyReport:
     """Re-simulate a recording and compare it with what was recorded.
@@ -312,17 +319,17 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
     stop = False
     for seg in _segments(r.entries[start:]):
         for e in seg:
-            if not _is_reset(e):
-                try:
-                    _step_to(sim, e.t)
-                except RuntimeError as err:
-                    problems.append(f"re-simulation stopped at t = {rec.sim_time(sim)}: {err}")
-                    stop = True
-                    break
-                if rec.sim_time(sim) != e.t:
-                    problems.append(f"recorded {e.kind} at t = {e.t!r} but the simulation steps to {rec.sim_time(sim)!r}")
-                    stop = True
-                    break
+            when = _reset_time(seg) if _is_reset(e) else e.t  # must be a step time of the simulation
+            try:
+                _step_to(sim, when)
+            except RuntimeError as err:
+                problems.append(f"re-simulation stopped at t = {rec.sim_time(sim)}: {err}")
+                stop = True
+                break
+            if rec.sim_time(sim) != when:
+                problems.append(f"recorded {e.kind} at t = {when!r} but the simulation steps to {rec.sim_time(sim)!r}")
+                stop = True
+                break
             if e.kind == "applied":
                 try:
                     _apply(sim, e.obj)
@@ -388,14 +395,13 @@ def branch(path: str | os.PathLike | Recording, tau: float, exact: bool = True,
     for seg in _segments(r.entries[_start_index(r):]):
         for e in seg:
             if e.tau > tau:
-                _step_to(sim, tau - offset)
+                _step_to(sim, tau - offset - 1e-9)  # 1e-9: the offset's rounding must not cost a step
                 return sim
             offset = e.tau - e.t
             if e.kind == "applied":
-                if not _is_reset(e):
-                    _step_to(sim, e.t)
+                _step_to(sim, _reset_time(seg) if _is_reset(e) else e.t)
                 _apply(sim, e.obj)
-    _step_to(sim, tau - offset)
+    _step_to(sim, tau - offset - 1e-9)
     return sim
 
 

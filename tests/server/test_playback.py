@@ -353,3 +353,28 @@ def test_export_viser_replay(session_file, tmp_path):
     assert len(payload) == size and b"door_leaf" in payload
     with pytest.raises(ValueError, match="fps"):
         P.export_viser(session_file["path"], tmp_path / "x.viser", fps=0)
+
+
+def test_verify_and_branch_across_a_reset(tmp_path):
+    """A reset turns the sim clock back: the timeline keeps going, verify and branch still match exactly."""
+    path = str(tmp_path / "reset.mcap")
+    sim = Simulation()
+    rec = R.SimulationRecorder(sim, path).start()
+    rec.apply(_reach_cmd(sim, 0.05, 0.05, 0.2))
+    rec.step(120)
+    rec.apply(bus.SimCmd(action="reset"))
+    assert sim.t == 0.0
+    rec.apply(_reach_cmd(sim, -0.04, 0.03, 0.2))
+    rec.step(80)
+    rec.close()
+    r = P.Recording.load(path)
+    taus = [e.tau for e in r.of("state")]
+    assert taus == sorted(taus) and r.t_end == pytest.approx(0.2)  # 0.12 s, then 0.08 s after the reset
+    rep = P.verify(r)
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.commands_applied == 3 and rep.states_compared == 22
+    after = [e for e in r.of("state") if e.tau > 0.15][0]  # in the second segment
+    b = P.branch(r, after.tau)
+    assert b.t == after.t and b.state().q == after.obj.q
+    bad = _tampered(path, tmp_path / "bad.mcap", _move_keypoint)  # the first plan, before the reset
+    assert P.verify(bad).max_divergence > 0.0
