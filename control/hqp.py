@@ -298,12 +298,12 @@ class _RRQR:
         qr, jpvt, tau, _, info = _geqp3(M.T)
         kk = min(r, m)
         diag = np.abs(qr.diagonal()[:kk])
-        if info != 0 or not np.isfinite(diag).all():
+        if info != 0:
             raise np.linalg.LinAlgError("dgeqp3 failed")
         tol = max(rtol * diag[0] if kk else 0.0, atol, 1e-12 * scale)
         self.rank = int(np.count_nonzero(diag > tol))
         self.perm = jpvt - 1
-        self.R = np.triu(qr[: self.rank])
+        self.R = qr[: self.rank]  # upper trapezoidal part only is meaningful (reflectors below)
         if full and r > kk:
             a = np.zeros((r, r), order="F")
             a[:, :kk] = qr[:, :kk]
@@ -317,6 +317,18 @@ class _RRQR:
         """Orthonormal basis of ker M (r x (r - rank)); only valid when built with ``full=True``."""
         return self.Q[:, self.rank :]
 
+    def multipliers(self, g: np.ndarray) -> np.ndarray | None:
+        """Least-squares ``nu`` of ``M^T nu = g`` when M has full row rank (else None).
+
+        ``M^T[:, perm] = Q R`` gives ``R nu[perm] = Q^T g`` (R square upper triangular).
+        """
+        if self.rank != self.m or self.m == 0:
+            return None
+        y = _trtrs(self.R[:, : self.m], self.Q[:, : self.m].T @ g, lower=0, trans=0)[0]
+        nu = np.empty(self.m)
+        nu[self.perm] = y
+        return nu
+
     def lstsq(self, c: np.ndarray) -> np.ndarray:
         """Minimum-norm least-squares solution of ``M u = c``."""
         rho = self.rank
@@ -327,7 +339,7 @@ class _RRQR:
         if rho == self.m:
             y = _trtrs(R1[:, :rho], cp, lower=0, trans=1)[0]
         else:  # rho < m: least squares min ||R_1^T y - c||, by a QR of R_1^T (m x rho, full column rank)
-            qr2, tau2, _, _ = _geqrf(R1.T)
+            qr2, tau2, _, _ = _geqrf(np.triu(R1).T)
             qc = _ormqr("L", "T", qr2, tau2, cp.reshape(-1, 1), max(1, 4 * self.m))[0]
             y = _trtrs(qr2[:rho, :rho], qc[:rho, 0], lower=0, trans=0)[0]
         return self.Q[:, :rho] @ y
@@ -343,6 +355,67 @@ def _lstsq_min_norm(M: np.ndarray, c: np.ndarray, rtol: float, atol: float, scal
 # ----------------------------------------------------------------------------------------------------------------
 # Solver
 # ----------------------------------------------------------------------------------------------------------------
+
+_EMPTY = np.zeros(0, dtype=np.intp)
+
+
+def _block(idx: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """The entries of the sorted index array ``idx`` in [lo, hi), shifted by -lo."""
+    if idx.size == 0:
+        return _EMPTY
+    i0, i1 = np.searchsorted(idx, (lo, hi))
+    return idx[i0:i1] - lo if i1 > i0 else _EMPTY
+
+
+class _Lv:
+    """One level's data of eq (4) in the coordinates u of ``x = x̄* + Z u``, with cached scales.
+
+    ``AZ = A Z``, ``r0 = b - A x̄*``; own rows ``CZo = C Z``, ``h_own = d - C x̄*``; higher rows ``CZh = C̄ Z``,
+    ``h_hi = d̄ + w̄* - C̄ x̄* >= 0``; ``dec`` the rank-revealing QR of ``(A Z)^T``.
+    """
+
+    __slots__ = ("r", "k", "K", "AZ", "r0", "dec", "CZo", "h_own", "CZh", "h_hi", "_rowh", "_rowo", "_sc")
+
+    def __init__(self, r: int, k: int, K: int) -> None:
+        self.r, self.k, self.K = r, k, K
+        self.AZ = self.r0 = self.dec = None
+        self.CZo = self.CZh = np.zeros((0, r))
+        self.h_own = self.h_hi = np.zeros(0)
+        self._rowh = self._rowo = self._sc = None
+
+    def rowh(self) -> np.ndarray:
+        """max_j |(C̄ Z)_ij| per higher row."""
+        if self._rowh is None:
+            self._rowh = np.abs(self.CZh).max(axis=1) if self.K else np.zeros(0)
+        return self._rowh
+
+    def rowo(self) -> np.ndarray:
+        """max_j |(C Z)_ij| per own row."""
+        if self._rowo is None:
+            self._rowo = np.abs(self.CZo).max(axis=1) if self.k else np.zeros(0)
+        return self._rowo
+
+    def chmax(self) -> float:
+        """max |C̄ Z|."""
+        rh = self.rowh()
+        return float(rh.max()) if rh.size else 0.0
+
+    def scales(self) -> tuple[float, float]:
+        """(s0, s1): ``s0 + s1 ||u||_inf`` bounds the rounding scale of ``grad F(u)`` (see ``_certify``)."""
+        if self._sc is None:
+            s0, s1 = 1.0, 0.0
+            if self.AZ is not None and self.AZ.size:
+                a = float(np.abs(self.AZ).max())
+                m = self.AZ.shape[0]
+                s0 += a * float(np.abs(self.r0).max()) * m
+                s1 += a * a * self.r * m
+            if self.k:
+                c = float(self.rowo().max())
+                s0 += c * float(np.abs(self.h_own).max()) * self.k
+                s1 += c * c * self.r * self.k
+            self._sc = (s0, s1)
+        return self._sc
+
 
 
 class _Profile:
@@ -487,7 +560,9 @@ class HierarchicalQP:
         prof = self.profile
         t_start = time.perf_counter()
         levels, n = _check_levels(levels, n)
-        key = (n,) + tuple((lev.m, lev.k) for lev in levels)
+        ms = [lev.m for lev in levels]
+        ks = [lev.k for lev in levels]
+        key = (n, *ms, *ks)
         if key != self._key:
             self._slots = [{} for _ in levels]
             self._key = key
@@ -499,24 +574,26 @@ class HierarchicalQP:
 
         # All inequality rows stacked in priority order; the block of level p is rows [off[p], off[p+1]).
         off = [0]
-        for lev in levels:
-            off.append(off[-1] + lev.k)
+        for k in ks:
+            off.append(off[-1] + k)
         K_tot = off[-1]
-        C_blocks = [lev.C for lev in levels if lev.k]
         if K_tot:
+            C_blocks = [lev.C for lev in levels if lev.k]
             C_all = C_blocks[0] if len(C_blocks) == 1 else np.vstack(C_blocks)
             d_all = np.concatenate([lev.d for lev in levels if lev.k])
         else:
             C_all = np.zeros((0, n))
             d_all = np.zeros(0)
         d_eff = np.empty(K_tot)  # d̄ + w̄* = max(d̄, C̄ x̄*) for the rows of the levels already solved
-        last_p = max([p for p, lev in enumerate(levels) if lev.m or lev.k], default=-1)
+        last_p = max([p for p in range(len(levels)) if ms[p] or ks[p]], default=-1)
         prev_x = self._prev_x if self.hot_start else None
-        prev_g = self._prev_g
         if prev_x is not None:
+            # rows of the previous solution: violated (w > 0) and met with equality, as index arrays
+            prev_g = self._prev_g
             cls_tol = 1e-6 * (1.0 + np.abs(d_all))
-            prev_viol = prev_g > cls_tol
-            prev_near = prev_g >= -cls_tol
+            viol_all = np.flatnonzero(prev_g > cls_tol)
+            near_all = np.flatnonzero(prev_g >= -cls_tol)
+            eqo_all = np.setdiff1d(near_all, viol_all, assume_unique=True) if near_all.size else near_all
 
         x = np.zeros(n)
         Z = self._identity(n)
@@ -532,74 +609,69 @@ class HierarchicalQP:
                 continue
             if prof is not None:
                 t0 = time.perf_counter()
-            K, k, m = off[p], lev.k, lev.m
+            K, k, m = off[p], ks[p], ms[p]
             # products: A Z, b - A x̄*, C Z and the right-hand sides of eq (4)
+            L = _Lv(r, k, K)
             if m:
-                AZ = lev.A if z_eye else lev.A @ Z
-                r0 = lev.b - lev.A @ x
-            else:
-                AZ = r0 = None
+                L.AZ = lev.A if z_eye else lev.A @ Z
+                L.r0 = lev.b - lev.A @ x
             if K + k:
                 Crows = C_all[: K + k]
                 CZ = Crows if z_eye else Crows @ Z
                 Cx = Crows @ x
-                h_hi = d_eff[:K] - Cx[:K]  # >= 0 exactly: d_eff = max(d, C x̄*) with the same C x̄*
-                h_own = lev.d - Cx[K:] if k else Cx[:0]
+                L.CZh = CZ[:K]
+                L.h_hi = d_eff[:K] - Cx[:K]  # >= 0 exactly: d_eff = max(d, C x̄*) with the same C x̄*
+                L.CZo = CZ[K:]
+                L.h_own = lev.d - Cx[K:] if k else Cx[:0]
             if prof is not None:
                 t1 = time.perf_counter()
                 prof.seconds["products"] += t1 - t0
             # rank-revealing QR of (A Z)^T: rank, kernel and the minimum-norm least-squares solution
             if m:
-                dec = _RRQR(AZ, self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
-            else:
-                dec = None
+                L.dec = _RRQR(L.AZ, self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
             if prof is not None:
                 t2 = time.perf_counter()
                 prof.seconds["nullspace"] += t2 - t1
 
             method, sstat, iters = "closed_form", "", 0
             if K + k == 0:
-                u = dec.lstsq(r0) if dec is not None else np.zeros(r)
+                u = L.dec.lstsq(L.r0) if m else np.zeros(r)
             else:
-                CZo, CZh = CZ[K:], CZ[:K]
                 u = None
                 if prev_x is not None:
                     # hot start: the previous solution's active rows, centred on the previous solution
                     dx = prev_x - x
-                    u_c = dx.copy() if z_eye else Z.T @ dx
-                    pv, pn = prev_viol[K : K + k], prev_near[K : K + k]
-                    viol = np.flatnonzero(pv)
-                    eq_o = np.flatnonzero(pn & ~pv)
-                    eq_h = np.flatnonzero(prev_near[:K])
-                    u = self._refine(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u_c, 2)
+                    u_c = dx if z_eye else Z.T @ dx
+                    viol = _block(viol_all, K, K + k)
+                    eq_o = _block(eqo_all, K, K + k)
+                    eq_h = _block(near_all, 0, K)
+                    u = self._refine(L, viol, eq_o, eq_h, u_c, 5)
                     if u is not None:
                         method = "hot_start"
                 if u is None:
                     # the unconstrained minimum-norm least-squares solution, if it is feasible
-                    u = dec.lstsq(r0) if dec is not None else np.zeros(r)
-                    if not self._certify(u, AZ, r0, CZo, h_own, CZh, h_hi):
+                    u = L.dec.lstsq(L.r0) if m else np.zeros(r)
+                    if not self._certify(L, u):
                         u = None
                 if prof is not None:
                     t3 = time.perf_counter()
                     prof.seconds["hot_start"] += t3 - t2
                 if u is None:
-                    X, z_u, method, sstat, iters, good = self._piqp_level(
-                        p, AZ, r0, r, CZo, h_own, CZh, h_hi, d_eff[:K]
-                    )
+                    X, z_u, method, sstat, iters, good = self._piqp_level(p, L, d_eff[:K])
                     piqp_calls += 1
                     u = X[:r]
                     if prof is not None:
                         t4 = time.perf_counter()
                         prof.seconds["piqp"] += t4 - t3
                     if method != "fallback" and self.polish:
-                        up = self._polish(u, z_u, AZ, r0, dec, r, CZo, h_own, CZh, h_hi)
+                        up = self._polish(L, u, z_u)
                         if up is not None:  # certified optimal, whatever piqp's accuracy was
                             u = up
                             method = "piqp+polish"
                             good = True
                     ok = ok and good
                     if prof is not None:
-                            prof.seconds["hot_start"] += time.perf_counter() - t4
+                        prof.seconds["hot_start"] += time.perf_counter() - t4
 
             if prof is not None:
                 t5 = time.perf_counter()
@@ -612,8 +684,8 @@ class HierarchicalQP:
             if prof is not None:
                 t6 = time.perf_counter()
                 prof.seconds["bookkeeping"] += t6 - t5
-            if dec is not None and dec.rank and p < last_p:
-                Z = dec.kernel() if z_eye else Z @ dec.kernel()
+            if m and L.dec.rank and p < last_p:
+                Z = L.dec.kernel() if z_eye else Z @ L.dec.kernel()
                 z_eye = False
             if prof is not None:
                 prof.seconds["nullspace"] += time.perf_counter() - t6
@@ -624,16 +696,19 @@ class HierarchicalQP:
         if not np.isfinite(x).all():  # cannot happen (every step is checked), but never hand out NaN
             x = np.zeros(n) if self.last_x is None or self.last_x.shape != (n,) else self.last_x.copy()
             ok = False
-        for lev, st in zip(levels, statuses):
-            if lev.m:
+        g_all = C_all @ x - d_all
+        tol = self.relax_tol
+        for p, (lev, st) in enumerate(zip(levels, statuses)):
+            if ms[p]:
                 e = lev.A @ x - lev.b
                 st.residual = float(e @ e)
-            if lev.k:
-                st.slack = float(np.maximum(lev.C @ x - lev.d, 0.0).sum())
-            st.relaxed = st.residual > self.relax_tol or st.slack > self.relax_tol
+            if ks[p]:
+                gp = g_all[off[p] : off[p + 1]]
+                st.slack = float(gp[gp > 0.0].sum())
+            st.relaxed = st.residual > tol or st.slack > tol
         self.last_x = x
         self._prev_x = x
-        self._prev_g = C_all @ x - d_all
+        self._prev_g = g_all
         t_end = time.perf_counter()
         if prof is not None:
             prof.seconds["bookkeeping"] += t_end - t7
@@ -650,187 +725,202 @@ class HierarchicalQP:
         return eye
 
     def _candidate(
-        self,
-        AZ: np.ndarray | None,
-        r0: np.ndarray | None,
-        dec: _RRQR | None,
-        r: int,
-        CZo: np.ndarray,
-        h_own: np.ndarray,
-        CZh: np.ndarray,
-        h_hi: np.ndarray,
-        viol: np.ndarray,
-        eq_o: np.ndarray,
-        eq_h: np.ndarray,
-        u_c: np.ndarray,
-    ) -> np.ndarray | None:
-        """Closed-form solution of eq (4) for a guessed active set, centred on ``u_c``; None if inconsistent.
+        self, L: "_Lv", viol: np.ndarray, eq_o: np.ndarray, eq_h: np.ndarray, u_c: np.ndarray
+    ) -> tuple[np.ndarray | None, _RRQR | None]:
+        """Closed-form solution of eq (4) for a guessed active set, centred on ``u_c``; (None, _) if inconsistent.
 
         Guess: own rows ``viol`` have ``w > 0`` (so ``w_j = C_j Z u - h_j`` joins the least-squares objective),
         own rows ``eq_o`` and higher rows ``eq_h`` hold with equality (``E u = f``), the other rows are inactive.
-        Returns the least-squares optimum ``min ||L u - t||^2`` (``L = [A Z; C_viol Z]``, ``t = [b - A x̄*; h_viol]``)
+        Returns the least-squares optimum ``min ||M u - t||^2`` (``M = [A Z; C_viol Z]``, ``t = [b - A x̄*; h_viol]``)
         over ``E u = f`` that is closest to ``u_c``: ``u = u_p + N y`` with ``u_p = u_c + E^+ (f - E u_c)``,
-        ``N`` an orthonormal basis of ``ker E`` and ``y`` the minimum-norm solution of ``L N y = t - L u_p``.
-        Whether it is the optimum is decided by :meth:`_certify`.
+        ``N`` an orthonormal basis of ``ker E`` and ``y`` the minimum-norm solution of ``M N y = t - M u_p``.
+        Whether it is the optimum is decided by :meth:`_certify`. Also returns the factorisation of E (rows:
+        ``eq_o`` then the kept ``eq_h``) for the multipliers, or None when no row is held.
         """
-        rt, at = self.rank_rtol, self.rank_atol
+        rt, at, r = self.rank_rtol, self.rank_atol, L.r
+        AZ = L.AZ
         if viol.size:
-            Lv, tv = CZo[viol], h_own[viol]
+            Mv, tv = L.CZo[viol], L.h_own[viol]
             if AZ is not None:
-                L, t = np.vstack((AZ, Lv)), np.concatenate((r0, tv))
+                M, t = np.vstack((AZ, Mv)), np.concatenate((L.r0, tv))
             else:
-                L, t = Lv, tv
+                M, t = Mv, tv
         else:
-            L, t = AZ, r0
-        if eq_h.size:  # rows that no longer depend on u (C̄ Z = 0) hold trivially: never hold them as equalities
-            eq_h = eq_h[np.abs(CZh[eq_h]).max(axis=1) > 1e-12 * (1.0 + np.abs(CZh).max())]
+            M, t = AZ, L.r0
         if eq_o.size or eq_h.size:
-            E = np.vstack((CZo[eq_o], CZh[eq_h]))
-            f = np.concatenate((h_own[eq_o], h_hi[eq_h]))
-            de = _RRQR(E, max(rt, 1e-8), at, True, float(np.abs(E).max()) * r**0.5)
+            if eq_h.size and eq_o.size:
+                E = np.vstack((L.CZo[eq_o], L.CZh[eq_h]))
+                f = np.concatenate((L.h_own[eq_o], L.h_hi[eq_h]))
+            elif eq_h.size:
+                E, f = L.CZh[eq_h], L.h_hi[eq_h]
+            else:
+                E, f = L.CZo[eq_o], L.h_own[eq_o]
+            emax = float(np.abs(E).max())
+            de = _RRQR(E, max(rt, 1e-8), at, True, emax * r**0.5)
             u_p = u_c + de.lstsq(f - E @ u_c)
-            if np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + np.abs(E).max() * np.abs(u_p).max()):
-                return None  # the guessed active rows are inconsistent
-            if L is None:
-                return u_p
+            if np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + emax * np.abs(u_p).max()):
+                return None, de  # the guessed active rows are inconsistent
+            if M is None:
+                return u_p, de
             N = de.kernel()
             if N.shape[1] == 0:
-                return u_p
-            return u_p + N @ _lstsq_min_norm(L @ N, t - L @ u_p, rt, at, float(np.abs(L).max()) * r**0.5)
-        if L is None:
-            return u_c
-        if not viol.size and dec is not None:
-            return u_c + dec.lstsq(r0 - AZ @ u_c)
-        return u_c + _lstsq_min_norm(L, t - L @ u_c, rt, at, float(np.abs(L).max()) * r**0.5)
+                return u_p, de
+            return u_p + N @ _lstsq_min_norm(M @ N, t - M @ u_p, rt, at, float(np.abs(M).max()) * r**0.5), de
+        if M is None:
+            return u_c, None
+        if not viol.size:
+            return u_c + L.dec.lstsq(L.r0 - AZ @ u_c), None
+        return u_c + _lstsq_min_norm(M, t - M @ u_c, rt, at, float(np.abs(M).max()) * r**0.5), None
 
-    def _certify(
-        self,
-        u: np.ndarray,
-        AZ: np.ndarray | None,
-        r0: np.ndarray | None,
-        CZo: np.ndarray,
-        h_own: np.ndarray,
-        CZh: np.ndarray,
-        h_hi: np.ndarray,
-    ) -> bool:
+    def _certify(self, L: "_Lv", u: np.ndarray) -> bool:
         """KKT certificate that ``u`` solves eq (4) (without the ``eps`` term), up to relative tolerances.
 
         Eliminating the slacks, eq (4) is ``min F(u) = 1/2||A Z u - r||^2 + 1/2||max(0, C Z u - h)||^2`` subject
         to ``C̄ Z u <= h̄``, with F convex and C^1. ``u`` is a global optimum iff it is feasible and some
         ``nu >= 0`` on the active higher rows gives ``grad F(u) + (C̄ Z)_act^T nu = 0`` (found by NNLS).
+        Tolerances: feasibility ``feas_tol (1 + |h_i| + r |C_i Z| |u|)`` per row, stationarity ``stat_tol``
+        times a bound on the rounding of ``grad F``.
         """
         if not np.isfinite(u).all():
             return False
-        feas = self.feas_tol
         unorm = float(np.abs(u).max()) if u.size else 0.0
-        grad = np.zeros(u.shape[0])
-        scale = 1.0
-        if AZ is not None:
-            e = AZ @ u - r0
-            grad += AZ.T @ e
-            a = float(np.abs(AZ).max()) if AZ.size else 0.0
-            scale += a * (a * u.size * unorm + float(np.abs(r0).max())) * AZ.shape[0]
-        if CZo.shape[0]:
-            w = np.maximum(CZo @ u - h_own, 0.0)
-            grad += CZo.T @ w
-            c = float(np.abs(CZo).max())
-            scale += c * (c * u.size * unorm + float(np.abs(h_own).max())) * CZo.shape[0]
-        tol_stat = self.stat_tol * scale
-        if CZh.shape[0]:
-            g = CZh @ u - h_hi
-            tol = feas * (1.0 + h_hi + np.abs(CZh).max(axis=1) * unorm * u.size)
+        s0, s1 = L.scales()
+        grad = self._grad(L, u)
+        if L.K:
+            g = L.CZh @ u - L.h_hi
+            tol = self.feas_tol * (1.0 + L.h_hi + L.rowh() * (unorm * L.r))
             if (g > tol).any():
                 return False
             act = g >= -tol
             if act.any():
-                Et = CZh[act].T
+                Et = L.CZh[act].T
                 nu, _ = _nnls(Et, -grad)
                 grad = grad + Et @ nu
-        return bool(np.abs(grad).max() <= tol_stat) if grad.size else True
+        return bool(np.abs(grad).max() <= self.stat_tol * (s0 + s1 * unorm)) if grad.size else True
 
-    def _polish(
-        self,
-        u: np.ndarray,
-        z_u: np.ndarray,
-        AZ: np.ndarray | None,
-        r0: np.ndarray | None,
-        dec: _RRQR | None,
-        r: int,
-        CZo: np.ndarray,
-        h_own: np.ndarray,
-        CZh: np.ndarray,
-        h_hi: np.ndarray,
-    ) -> np.ndarray | None:
+    def _polish(self, L: "_Lv", u: np.ndarray, z_u: np.ndarray) -> np.ndarray | None:
         """Re-solve with piqp's active set in closed form, centred on piqp's ``u``; None unless certified.
 
         Own rows with a positive multiplier are the violated ones (their multiplier equals w > 0); higher rows
         with a positive multiplier, or met with equality, are held as equalities. Rows the candidate still
         violates are added to the equalities, at most twice.
         """
-        k = CZo.shape[0]
+        k = L.k
         z_thr = 1e-6 * max(1.0, float(z_u.max()) if z_u.size else 0.0)
-        g_o = CZo @ u - h_own
         viol = np.flatnonzero(z_u[:k] > z_thr)
-        eq_o = np.flatnonzero((np.abs(g_o) <= 1e-9 * (1.0 + np.abs(h_own))) & (z_u[:k] <= z_thr))
-        g_h = CZh @ u - h_hi
-        eq_h = np.flatnonzero((z_u[k:] > z_thr) | (g_h >= -1e-9 * (1.0 + h_hi)))
-        return self._refine(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u, 3)
+        if k:
+            g_o = L.CZo @ u - L.h_own
+            eq_o = np.flatnonzero((np.abs(g_o) <= 1e-9 * (1.0 + np.abs(L.h_own))) & (z_u[:k] <= z_thr))
+        else:
+            eq_o = viol
+        if L.K:
+            g_h = L.CZh @ u - L.h_hi
+            eq_h = np.flatnonzero((z_u[k:] > z_thr) | (g_h >= -1e-9 * (1.0 + L.h_hi)))
+        else:
+            eq_h = _EMPTY
+        return self._refine(L, viol, eq_o, eq_h, u, 4)
+
+    def _grad(self, L: "_Lv", u: np.ndarray) -> np.ndarray:
+        """``grad F(u) = (A Z)^T (A Z u - r) + (C Z)^T max(0, C Z u - h)`` (see :meth:`_certify`)."""
+        grad = L.AZ.T @ (L.AZ @ u - L.r0) if L.AZ is not None else np.zeros(L.r)
+        if L.k:
+            w = L.CZo @ u - L.h_own
+            if (w > 0.0).any():
+                grad += L.CZo.T @ np.maximum(w, 0.0)
+        return grad
 
     def _refine(
-        self,
-        AZ: np.ndarray | None,
-        r0: np.ndarray | None,
-        dec: _RRQR | None,
-        r: int,
-        CZo: np.ndarray,
-        h_own: np.ndarray,
-        CZh: np.ndarray,
-        h_hi: np.ndarray,
-        viol: np.ndarray,
-        eq_o: np.ndarray,
-        eq_h: np.ndarray,
-        u_c: np.ndarray,
-        tries: int,
+        self, L: "_Lv", viol: np.ndarray, eq_o: np.ndarray, eq_h: np.ndarray, u_c: np.ndarray, tries: int
     ) -> np.ndarray | None:
-        """Candidate + certificate; if the candidate violates rows, hold them as equalities too and retry."""
+        """Candidate + certificate, then (at most ``tries`` candidates in all) a corrected guess.
+
+        The corrections are those of a primal active-set method, one row at a time: held rows that are linearly
+        dependent and inconsistent are reduced to an independent subset; an infeasible candidate adds the first
+        row it crosses on the segment from the last feasible candidate (or its most violated row); a feasible
+        one lets go of the held row with the most negative multiplier (``E^T nu = -grad F``), or gives a slack
+        to an own row held at its bound with ``nu > 0``. After the first candidate the centre moves to the last
+        feasible candidate. Whatever the guesses, only a candidate that passes :meth:`_certify` is returned, so
+        this decides how often piqp is needed, not the answer.
+        """
+        feas, r = self.feas_tol, L.r
+        if eq_h.size:  # rows that no longer depend on u (C̄ Z = 0) hold trivially: never hold them as equalities
+            eq_h = eq_h[L.rowh()[eq_h] > 1e-12 * (1.0 + L.chmax())]
+        u_feas = None
+        centre = u_c
         for _ in range(tries):
-            u = self._candidate(AZ, r0, dec, r, CZo, h_own, CZh, h_hi, viol, eq_o, eq_h, u_c)
+            u, de = self._candidate(L, viol, eq_o, eq_h, centre)
+            no = eq_o.size
             if u is None:
-                return None
-            if self._certify(u, AZ, r0, CZo, h_own, CZh, h_hi):
+                # dependent held rows that disagree: keep the independent ones the pivoting chose
+                keep = np.sort(de.perm[: de.rank])
+                eq_o, eq_h = eq_o[keep[keep < no]], eq_h[keep[keep >= no] - no]
+                continue
+            if self._certify(L, u):
                 return u
             unorm = float(np.abs(u).max()) if u.size else 0.0
-            added = False
-            if CZh.shape[0]:
-                g = CZh @ u - h_hi
-                bad = g > self.feas_tol * (1.0 + h_hi + np.abs(CZh).max(axis=1) * unorm * r)
-                bad[eq_h] = False
-                if bad.any():
-                    eq_h = np.union1d(eq_h, np.flatnonzero(bad))
-                    added = True
-            if CZo.shape[0]:
-                g = CZo @ u - h_own
-                bad = g > self.feas_tol * (1.0 + np.abs(h_own) + np.abs(CZo).max(axis=1) * unorm * r)
-                bad[viol] = False
-                bad[eq_o] = False
-                if bad.any():
-                    eq_o = np.union1d(eq_o, np.flatnonzero(bad))
-                    added = True
-            if not added:
+            # rows violated by u (not held, not given a slack), scaled by their norms
+            g_h = L.CZh @ u - L.h_hi if L.K else None
+            g_o = L.CZo @ u - L.h_own if L.k else None
+            bad_h = bad_o = None
+            if L.K:
+                bad_h = g_h > feas * (1.0 + L.h_hi + L.rowh() * (unorm * r))
+                bad_h[eq_h] = False
+            if L.k:
+                bad_o = g_o > feas * (1.0 + np.abs(L.h_own) + L.rowo() * (unorm * r))
+                bad_o[viol] = False
+                bad_o[eq_o] = False
+            infeasible = (bad_h is not None and bad_h.any()) or (bad_o is not None and bad_o.any())
+            if infeasible:
+                if u_feas is not None:  # ratio test: the first row crossed on the way from u_feas to u
+                    best, which, row = 2.0, 0, -1
+                    for kind, bad, g, CZ, h in ((1, bad_h, g_h, L.CZh, L.h_hi), (2, bad_o, g_o, L.CZo, L.h_own)):
+                        if bad is None or not bad.any():
+                            continue
+                        idx = np.flatnonzero(bad)
+                        g0 = CZ[idx] @ u_feas - h[idx]
+                        alpha = np.clip(-g0 / np.maximum(g[idx] - g0, 1e-300), 0.0, 1.0)
+                        j = int(np.argmin(alpha))
+                        if alpha[j] < best:
+                            best, which, row = float(alpha[j]), kind, int(idx[j])
+                    u_feas = u_feas + best * (u - u_feas)
+                    centre = u_feas
+                else:  # no feasible point yet: hold the most violated row
+                    ex_h = np.where(bad_h, g_h / (1.0 + L.rowh()), -1.0) if bad_h is not None else None
+                    ex_o = np.where(bad_o, g_o / (1.0 + L.rowo()), -1.0) if bad_o is not None else None
+                    mh = float(ex_h.max()) if ex_h is not None and ex_h.size else -1.0
+                    mo = float(ex_o.max()) if ex_o is not None and ex_o.size else -1.0
+                    which, row = (1, int(np.argmax(ex_h))) if mh >= mo else (2, int(np.argmax(ex_o)))
+                if which == 1:
+                    eq_h = np.union1d(eq_h, [row])
+                else:
+                    eq_o = np.union1d(eq_o, [row])
+                continue
+            # feasible but not optimal: correct the held set by the multipliers
+            u_feas = u
+            centre = u
+            if de is None:
                 return None
+            nu = de.multipliers(-self._grad(L, u))
+            if nu is None:
+                return None
+            thr = 1e-9 * (1.0 + float(np.abs(nu).max()))
+            nu_o = nu[:no]
+            if no and nu_o.max() > thr:  # an own row held at its bound wants a slack
+                j = int(np.argmax(nu_o))
+                viol = np.union1d(viol, [eq_o[j]])
+                eq_o = np.delete(eq_o, j)
+                continue
+            j = int(np.argmin(nu))
+            if nu[j] >= -thr:
+                return None
+            if j < no:
+                eq_o = np.delete(eq_o, j)
+            else:
+                eq_h = np.delete(eq_h, j - no)
         return None
 
     def _piqp_level(
-        self,
-        p: int,
-        AZ: np.ndarray | None,
-        r0: np.ndarray | None,
-        r: int,
-        CZo: np.ndarray,
-        h_own: np.ndarray,
-        CZh: np.ndarray,
-        h_hi: np.ndarray,
-        d_hi: np.ndarray,
+        self, p: int, L: "_Lv", d_hi: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, str, str, int, bool]:
         """Solve eq (4) with piqp's dense solver; returns ([u; w], z, method, status, iterations, success).
 
@@ -839,7 +929,8 @@ class HierarchicalQP:
         polish, or the ``max(d̄, C̄ x)`` bookkeeping, absorbs what piqp uses of it. On failure the level falls back
         to u = 0 (the previous levels' solution, always feasible).
         """
-        k, K = CZo.shape[0], CZh.shape[0]
+        AZ, r0, r, CZo, h_own, CZh, h_hi = L.AZ, L.r0, L.r, L.CZo, L.h_own, L.CZh, L.h_hi
+        k, K = L.k, L.K
         slots = self._slots[p]
         slot = slots.get((r, k, K))
         if slot is None:
