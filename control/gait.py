@@ -498,7 +498,9 @@ class GaitParams:
     @property
     def nominal_xy(self) -> np.ndarray:
         """Nominal foot xy in the trunk frame, (4, 2)."""
-        return nominal_feet_xy(self.hip_x, self.hip_y)
+        # the foot pattern is centred on the COM (not the trunk origin), so that a trot's diagonal support line
+        # passes under the COM and a crawl's support triangles stay around it
+        return nominal_feet_xy(self.hip_x, self.hip_y) + np.asarray(self.com_offset_b, dtype=float)
 
     @property
     def turn_radius(self) -> float:

@@ -34,6 +34,7 @@ import pinocchio as pin
 import models
 from control import hqp
 from control.description import RobotDescription, Workspace
+from control.gait import GaitCommand, GaitParams, GaitScheduler
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
@@ -61,6 +62,7 @@ class WbcConfig:
     finger_kp: float = 400.0
     finger_kd: float = 40.0
     torque_margin: float = 0.95
+    contact_kd: float = 20.0  # 1/s: a stance foot's residual speed decays with this rate
     base_xy_weight: float = 10.0
     gripper_orientation_weight: float = 0.01
     arm_posture: tuple[float, ...] = models.robot.READY_ARM
@@ -108,7 +110,7 @@ class WholeBodyController:
         stand = models.standing_qpos(r.params, arm=c.arm_posture)
         self.tasks: dict[str, Task] = {
             "floating_base": FloatingBaseDynamics(),
-            "contact": StanceContact(),
+            "contact": StanceContact(kd=c.contact_kd),
             "friction_cone": FrictionCone(mu=c.mu),
             "torque_limits": TorqueLimits(margin=c.torque_margin),
             "joint_limits": JointLimits(),
@@ -141,6 +143,9 @@ class WholeBodyController:
         self.gripper_hold = np.eye(4)  # world pose, or relative to the base when gripper_in_base
         self.stance = np.ones(4, dtype=bool)
         self.last_x = np.zeros(r.nx)
+        self.gait = GaitScheduler()
+        self.walking = True  # base keypoints beyond the legs' reach make the robot step
+        self.last_gait: GaitCommand | None = None
 
     # ---- targets ---------------------------------------------------------------------------------
     def reset(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
@@ -154,6 +159,11 @@ class WholeBodyController:
         self.gripper_in_base = True
         self.base_trajectory = self.gripper_trajectory = None
         self.solver = hqp.HierarchicalQP()
+        com = pin.centerOfMass(self.robot.model, self.ws.data, q)
+        com_b = Xb[:3, :3].T @ (com - Xb[:3, 3])
+        self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1]))))
+        self.last_gait = None
+        self.stance = np.ones(4, dtype=bool)
 
     @staticmethod
     def _level(X: np.ndarray) -> np.ndarray:
@@ -173,6 +183,7 @@ class WholeBodyController:
         self.base_trajectory = base
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
+        self.gait.set_base_trajectory(base.sample if base is not None else None)
 
     def set_gripper(self, width: float) -> None:
         """Finger opening (distance between the finger pads, m), clamped to the finger travel."""
@@ -221,8 +232,13 @@ class WholeBodyController:
                 C=np.vstack(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name="+".join(names)))
         return out
 
-    def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray, stance=None) -> tuple[np.ndarray, WbcStatus]:
-        """Joint torques (actuator order, (nu,)) for the MuJoCo state (qpos, qvel) at time t."""
+    def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray, stance=None,
+                foot_contact=None) -> tuple[np.ndarray, WbcStatus]:
+        """Joint torques (actuator order, (nu,)) for the MuJoCo state (qpos, qvel) at time t.
+
+        ``stance`` forces the contact set (no gait); otherwise, with ``walking`` on, the gait scheduler chooses it
+        from the base plan, using ``foot_contact`` (measured touch per foot, FL FR RL RR) to detect touchdown.
+        """
         start = time.perf_counter()
         status = WbcStatus()
         if stance is not None:
@@ -231,9 +247,25 @@ class WholeBodyController:
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
             status.ok, status.message = False, "state contains NaN or inf"
             return np.zeros(self.robot.nu), status
+        Xb, tb, ab = self.base_target(t)
+        if stance is None and self.walking:
+            self.ws.update(q, v, self.stance, t)
+            Xm = self.ws.frame_pose(self.robot.base_frame)
+            measured = self.ws.frame_twist(self.robot.base_frame)
+            contact = self.stance if foot_contact is None else np.asarray(foot_contact, dtype=bool)
+            cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured)
+            self.last_gait = cmd
+            self.stance = np.asarray(cmd.contact, dtype=bool)
+            self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc)
+            if np.any(cmd.base_shift):
+                Xb = Xb.copy()
+                Xb[:2, 3] += cmd.base_shift[:2]
+                tb = tb.copy()
+                ab = ab.copy()
+                tb[:2] += cmd.base_shift_vel[:2]
+                ab[:2] += cmd.base_shift_acc[:2]
         self.ws.update(q, v, self.stance, t)
         base, grip = self.tasks["base"], self.tasks["gripper"]
-        Xb, tb, ab = self.base_target(t)
         base.set_target(Xb, tb, ab)
         self.tasks["base_xy"].set_target(Xb, tb, ab)
         Xg, tg, ag = self.gripper_target(t)

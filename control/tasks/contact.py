@@ -1,5 +1,6 @@
-"""Stance-foot contact: a foot in stance does not accelerate, J_i vdot + Jdot_i v = 0; a swing foot carries
-no force, lambda_i = 0."""
+"""Stance-foot contact: a foot in stance does not move, J_i vdot + Jdot_i v = -K_d J_i v (zero acceleration,
+plus a damping term that stops a foot which touched down with some speed); a swing foot carries no force,
+lambda_i = 0."""
 
 from __future__ import annotations
 
@@ -14,6 +15,11 @@ class StanceContact(Task):
 
     name = "contact"
 
+    def __init__(self, kd: float = 0.0) -> None:
+        if kd < 0:
+            raise ValueError(f"contact damping must not be negative, got {kd}")
+        self.kd = kd
+
     def compute(self, ws: Workspace) -> TaskRows:
         nv, n = ws.robot.nv, ws.robot.ncontact
         A = np.zeros((3 * n, ws.robot.nx))
@@ -22,7 +28,7 @@ class StanceContact(Task):
             rows = slice(3 * i, 3 * i + 3)
             if ws.stance[i]:
                 A[rows, :nv] = ws.foot_jacobians[i]
-                b[rows] = -ws.foot_drift[i]
+                b[rows] = -ws.foot_drift[i] - self.kd * ws.foot_velocities[i]
             else:
                 A[rows, nv + 3 * i:nv + 3 * i + 3] = np.eye(3)
         return TaskRows(A=A, b=b)
