@@ -253,42 +253,38 @@ def fg_time(t: float) -> FgTime:
 TF_DECIMALS = 6  # tf positions and quaternions are rounded to 1e-6 (a micrometre): they are for viewing only
 
 
-def frame_transforms_json(state: Any, bodies: list[str] | None) -> bytes:
+def frame_transforms_json(state: Any, bodies: list[str] | None, _cache: dict = {}) -> bytes:
     """JSON of the ``foxglove.FrameTransforms`` of a state (see :class:`FgFrameTransforms`): ``world -> body``
     for every body whose pose the state carries (``State.body_poses``, 7 numbers per body ``x y z qw qx qy qz``
     in the order of ``bodies``; ``world -> trunk`` from ``State.base`` when ``bodies`` is unknown) and
     ``world -> gripper`` from ``State.gripper``. Quaternions go from [w, x, y, z] to Foxglove's (x, y, z, w);
-    numbers are rounded to :data:`TF_DECIMALS` decimals (the exact values are in the state). Built as text
-    because it runs for every state on the writer thread."""
-    stamp = fg_time(state.t)
-    ts = f'{{"sec":{stamp.sec},"nsec":{stamp.nsec}}}'
+    numbers are rounded to :data:`TF_DECIMALS` decimals (the exact values are in the state). It runs for every
+    recorded state on the writer thread, so it fills a cached message template in place and encodes it."""
     bp = state.body_poses
     if bodies and len(bp) == 7 * len(bodies):
-        names = list(bodies)
+        names = tuple(bodies)
         rows = np.round(np.asarray(bp, dtype=float).reshape(-1, 7), TF_DECIMALS).tolist()
     else:
-        names = ["trunk"]
+        names = ("trunk",)
         rows = [np.round(state.base.position + state.base.quaternion, TF_DECIMALS).tolist()]
-    names.append("gripper")
     rows.append(np.round(state.gripper.position + state.gripper.quaternion, TF_DECIMALS).tolist())
-    parts = []
-    for name, (x, y, z, qw, qx, qy, qz) in zip(names, rows):
-        if name == WORLD_FRAME:
-            continue
-        parts.append(f'{{"timestamp":{ts},"parent_frame_id":"{WORLD_FRAME}","child_frame_id":{_json_str(name)},'
-                     f'"translation":{{"x":{x!r},"y":{y!r},"z":{z!r}}},'
-                     f'"rotation":{{"x":{qx!r},"y":{qy!r},"z":{qz!r},"w":{qw!r}}}}}')
-    return ('{"transforms":[' + ",".join(parts) + "]}").encode()
-
-
-_JSON_STR: dict[str, str] = {}
-
-
-def _json_str(name: str) -> str:
-    out = _JSON_STR.get(name)
-    if out is None:
-        out = _JSON_STR[name] = json.dumps(name)
-    return out
+    names = names + ("gripper",)
+    tmpl = _cache.get(names)
+    if tmpl is None:
+        stamp = {"sec": 0, "nsec": 0}
+        items = [(i, {"timestamp": stamp, "parent_frame_id": WORLD_FRAME, "child_frame_id": n,
+                      "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})
+                 for i, n in enumerate(names) if n != WORLD_FRAME]
+        tmpl = _cache[names] = (stamp, items, {"transforms": [d for _, d in items]})
+    stamp, items, msg = tmpl
+    t = fg_time(state.t)
+    stamp["sec"], stamp["nsec"] = t.sec, t.nsec
+    for i, d in items:
+        x, y, z, qw, qx, qy, qz = rows[i]
+        tr, ro = d["translation"], d["rotation"]
+        tr["x"], tr["y"], tr["z"] = x, y, z
+        ro["x"], ro["y"], ro["z"], ro["w"] = qx, qy, qz, qw
+    return msgspec.json.encode(msg)
 
 
 def frame_transforms(state: bus.State, bodies: list[str] | None) -> FgFrameTransforms:
@@ -645,8 +641,6 @@ class McapSink:
                 tcid = self._channel(topic, "foxglove.FrameTransforms", _FG_TF_SCHEMA)
                 self._add(topic, tcid, tf, item.log_ns, sim_t)
             self._n_state += 1
-            if self._model is not None and item.log_ns - self._last_scene_ns > 2_000_000_000:
-                self._write_scene(split[0], item.log_ns, sim_t)
         elif suffix == "q/model":
             self._model = decoded
             self._write_scene(split[0], item.log_ns, sim_t)
@@ -654,7 +648,8 @@ class McapSink:
             self._write_initial(decoded)
 
     def _write_scene(self, robot: str, log_ns: int, sim_t: float) -> None:
-        """The scene again every 2 s, so that a viewer that seeks into the middle still draws it."""
+        """The scene, once per model description (entities without lifetime stay; a viewer that seeks takes
+        the last message of each topic before the seek time, so one is enough)."""
         topic = key(robot, "scene")
         cid = self._channel(topic, "foxglove.SceneUpdate", _FG_SCENE_SCHEMA)
         self._add(topic, cid, msgspec.json.encode(scene_update(self._model, sim_t)), log_ns, sim_t)
