@@ -772,6 +772,10 @@ def main(args: Any = None) -> int:
         print(f"quadmanip play: no such file: {args.file}", file=sys.stderr)
         return 2
     recording = Recording.load(args.file)
+    if not recording.of("state"):
+        why = f" ({recording.stopped_by})" if recording.stopped_by and not recording.complete else ""
+        print(f"quadmanip play: {args.file} has no recorded states of robot {recording.robot!r}{why}", file=sys.stderr)
+        return 2
     if getattr(args, "export_viser", None):
         n = export_viser(recording, args.export_viser)
         print(json.dumps({"output": args.export_viser, "frames": n}), flush=True)

@@ -378,3 +378,11 @@ def test_verify_and_branch_across_a_reset(tmp_path):
     assert b.t == after.t and b.state().q == after.obj.q
     bad = _tampered(path, tmp_path / "bad.mcap", _move_keypoint)  # the first plan, before the reset
     assert P.verify(bad).max_divergence > 0.0
+
+
+def test_play_refuses_a_file_that_is_not_a_recording(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    assert P.main([str(junk), "--verify"]) == 2
+    assert P.main([str(junk)]) == 2
+    assert P.main([str(tmp_path / "missing.mcap")]) == 2
