@@ -604,8 +604,11 @@ class HierarchicalQP:
         for p, lev in enumerate(levels):
             r = Z.shape[1]
             name = lev.name
-            if r == 0:
-                statuses.append(LevelStatus(name, 0.0, 0.0, False, "skipped", freedom=0))
+            if r == 0 or p > last_p:  # no freedom left, or only empty levels below: u = 0
+                statuses.append(LevelStatus(name, 0.0, 0.0, False, "skipped", freedom=r))
+                continue
+            if not (ms[p] or ks[p]):  # an empty level: any u is optimal, u = 0 keeps x
+                statuses.append(LevelStatus(name, 0.0, 0.0, False, "closed_form", freedom=r))
                 continue
             if prof is not None:
                 t0 = time.perf_counter()
