@@ -279,6 +279,17 @@ class HQPStatus:
 # ----------------------------------------------------------------------------------------------------------------
 
 
+_MASKS: dict[int, np.ndarray] = {}
+
+
+def _strict_upper(k: int) -> np.ndarray:
+    """Cached boolean mask of the strictly upper triangle of a k x k matrix."""
+    mask = _MASKS.get(k)
+    if mask is None:
+        mask = _MASKS[k] = np.triu(np.ones((k, k), dtype=bool), 1)
+    return mask
+
+
 class _RRQR:
     """Rank-revealing QR with column pivoting of ``M^T``: ``M^T[:, perm] = Q R`` (LAPACK dgeqp3).
 
@@ -339,17 +350,53 @@ class _RRQR:
         if rho == self.m:
             y = _trtrs(R1[:, :rho], cp, lower=0, trans=1)[0]
         else:  # rho < m: least squares min ||R_1^T y - c||, by a QR of R_1^T (m x rho, full column rank)
-            qr2, tau2, _, _ = _geqrf(np.triu(R1).T)
+            R1t = R1.T.copy()
+            R1t[:rho][_strict_upper(rho)] = 0.0  # drop the reflectors stored below R's diagonal
+            qr2, tau2, _, _ = _geqrf(R1t)
             qc = _ormqr("L", "T", qr2, tau2, cp.reshape(-1, 1), max(1, 4 * self.m))[0]
             y = _trtrs(qr2[:rho, :rho], qc[:rho, 0], lower=0, trans=0)[0]
         return self.Q[:, :rho] @ y
+
+
+class _TallQR:
+    """QR with column pivoting of a tall ``M`` (m > r) of full column rank: ``M[:, perm] = Q R``.
+
+    The least-squares solution is ``u[perm] = R^{-1} (Q^T c)_{1..r}`` (unique). Three LAPACK calls instead of the
+    five that :class:`_RRQR` needs for a tall matrix; :func:`_factor` falls back to :class:`_RRQR` when the
+    rank test (as in :class:`_RRQR`) finds M rank-deficient.
+    """
+
+    __slots__ = ("qr", "tau", "perm", "rank", "m", "r")
+
+    def __init__(self, qr: np.ndarray, tau: np.ndarray, jpvt: np.ndarray, m: int, r: int) -> None:
+        self.qr, self.tau, self.perm, self.rank, self.m, self.r = qr, tau, jpvt - 1, r, m, r
+
+    def lstsq(self, c: np.ndarray) -> np.ndarray:
+        """Least-squares solution of ``M u = c``."""
+        qc = _ormqr("L", "T", self.qr, self.tau, c.reshape(-1, 1), max(1, 4 * self.m))[0]
+        y = _trtrs(self.qr[: self.r, : self.r], qc[: self.r, 0], lower=0, trans=0)[0]
+        u = np.empty(self.r)
+        u[self.perm] = y
+        return u
+
+
+def _factor(M: np.ndarray, rtol: float, atol: float, full: bool, scale: float) -> "_RRQR | _TallQR":
+    """Rank-revealing factorisation of M for :meth:`lstsq` (and, with ``full``, :meth:`_RRQR.kernel`)."""
+    m, r = M.shape
+    if not full and m > r:
+        qr, jpvt, tau, _, info = _geqp3(M)
+        if info == 0:
+            diag = np.abs(qr.diagonal())
+            if diag[-1] > max(rtol * diag[0], atol, 1e-12 * scale):
+                return _TallQR(qr, tau, jpvt, m, r)
+    return _RRQR(M, rtol, atol, full, scale)
 
 
 def _lstsq_min_norm(M: np.ndarray, c: np.ndarray, rtol: float, atol: float, scale: float) -> np.ndarray:
     """Minimum-norm least-squares solution of ``M u = c`` (an empty M gives u = 0)."""
     if M.shape[0] == 0 or M.shape[1] == 0:
         return np.zeros(M.shape[1])
-    return _RRQR(M, rtol, atol, False, scale).lstsq(c)
+    return _factor(M, rtol, atol, False, scale).lstsq(c)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -631,7 +678,7 @@ class HierarchicalQP:
                 prof.seconds["products"] += t1 - t0
             # rank-revealing QR of (A Z)^T: rank, kernel and the minimum-norm least-squares solution
             if m:
-                L.dec = _RRQR(L.AZ, self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
+                L.dec = _factor(L.AZ, self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
             if prof is not None:
                 t2 = time.perf_counter()
                 prof.seconds["nullspace"] += t2 - t1
@@ -761,8 +808,10 @@ class HierarchicalQP:
             emax = float(np.abs(E).max())
             de = _RRQR(E, max(rt, 1e-8), at, True, emax * r**0.5)
             u_p = u_c + de.lstsq(f - E @ u_c)
-            if np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + emax * np.abs(u_p).max()):
-                return None, de  # the guessed active rows are inconsistent
+            if de.rank < E.shape[0] and (
+                np.abs(E @ u_p - f).max() > 1e-9 * (1.0 + np.abs(f).max() + emax * np.abs(u_p).max())
+            ):
+                return None, de  # the guessed active rows are dependent and inconsistent
             if M is None:
                 return u_p, de
             N = de.kernel()
@@ -775,12 +824,15 @@ class HierarchicalQP:
             return u_c + L.dec.lstsq(L.r0 - AZ @ u_c), None
         return u_c + _lstsq_min_norm(M, t - M @ u_c, rt, at, float(np.abs(M).max()) * r**0.5), None
 
-    def _certify(self, L: "_Lv", u: np.ndarray) -> bool:
+    def _certify(self, L: "_Lv", u: np.ndarray, de: "_RRQR | None" = None, n_own: int = 0,
+                 eq_h: np.ndarray = _EMPTY) -> bool:
         """KKT certificate that ``u`` solves eq (4) (without the ``eps`` term), up to relative tolerances.
 
         Eliminating the slacks, eq (4) is ``min F(u) = 1/2||A Z u - r||^2 + 1/2||max(0, C Z u - h)||^2`` subject
         to ``C̄ Z u <= h̄``, with F convex and C^1. ``u`` is a global optimum iff it is feasible and some
-        ``nu >= 0`` on the active higher rows gives ``grad F(u) + (C̄ Z)_act^T nu = 0`` (found by NNLS).
+        ``nu >= 0`` on the active higher rows gives ``grad F(u) + (C̄ Z)_act^T nu = 0``: first tried with the
+        least-squares multipliers of the rows the candidate held (``de``: their factorisation, own rows first,
+        whose multipliers must vanish), then by NNLS over all active higher rows.
         Tolerances: feasibility ``feas_tol (1 + |h_i| + r |C_i Z| |u|)`` per row, stationarity ``stat_tol``
         times a bound on the rounding of ``grad F``.
         """
@@ -795,10 +847,19 @@ class HierarchicalQP:
             if (g > tol).any():
                 return False
             act = g >= -tol
+            tol_stat = self.stat_tol * (s0 + s1 * unorm)
+            if de is not None and eq_h.size:
+                nu = de.multipliers(-grad)
+                if nu is not None:
+                    nu_h = np.maximum(nu[n_own:], 0.0)
+                    res = grad + L.CZh[eq_h].T @ nu_h
+                    if np.abs(res).max() <= tol_stat and act[eq_h].all():
+                        return True
             if act.any():
                 Et = L.CZh[act].T
                 nu, _ = _nnls(Et, -grad)
                 grad = grad + Et @ nu
+            return bool(np.abs(grad).max() <= tol_stat)
         return bool(np.abs(grad).max() <= self.stat_tol * (s0 + s1 * unorm)) if grad.size else True
 
     def _polish(self, L: "_Lv", u: np.ndarray, z_u: np.ndarray) -> np.ndarray | None:
@@ -858,7 +919,7 @@ class HierarchicalQP:
                 keep = np.sort(de.perm[: de.rank])
                 eq_o, eq_h = eq_o[keep[keep < no]], eq_h[keep[keep >= no] - no]
                 continue
-            if self._certify(L, u):
+            if self._certify(L, u, de, no, eq_h):
                 return u
             unorm = float(np.abs(u).max()) if u.size else 0.0
             # rows violated by u (not held, not given a slack), scaled by their norms

@@ -397,6 +397,17 @@ def test_same_problem_twice_gives_same_answer_and_uses_hot_start() -> None:
     assert {lv.method for lv in st2.levels} <= {"hot_start", "closed_form"}
 
 
+def test_empty_trailing_level_keeps_the_solution_across_warm_ticks() -> None:
+    """An empty level (or levels below the last non-empty one) must leave x alone, warm or cold."""
+    solver = HierarchicalQP()
+    for i in range(30):
+        levels = _moving_problem(0.05 * i)[:2]
+        x_ref, _ = HierarchicalQP().solve(levels)
+        x, st_ = solver.solve(levels + [Level()], n=8)
+        np.testing.assert_allclose(x, x_ref, atol=1e-9, err_msg=f"tick {i}")
+        assert st_.levels[2].method == "skipped"
+
+
 def test_shape_change_resets_and_still_solves() -> None:
     solver = HierarchicalQP()
     x1, _ = solver.solve(_moving_problem(0.1, n=8))
