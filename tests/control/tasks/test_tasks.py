@@ -1,0 +1,179 @@
+"""Each task's rows against independent formulas (Pinocchio's own algorithms, finite differences)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
+                           Posture, StanceContact, SwingFoot, TorqueLimits, actuated_rows, pose_error)
+
+WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def split(ws, x):
+    nv = ws.robot.nv
+    return x[:nv], x[nv:].reshape(-1, 3)
+
+
+def random_x(ws, seed=0):
+    return np.random.default_rng(seed).normal(0, 3, ws.robot.nx)
+
+
+def test_floating_base_rows_are_the_unactuated_equations_of_motion(ws):
+    """[M_u, -J_u^T] x = -h_u  <=>  rnea(q, v, vdot) - sum J^T f has zero unactuated rows."""
+    rows = FloatingBaseDynamics().compute(ws)
+    x = random_x(ws)
+    vdot, f = split(ws, x)
+    tau = pin.rnea(ws.robot.model, ws.robot.model.createData(), ws.q, ws.v, vdot)
+    tau = tau + ws.robot.model.damping * ws.v + ws.robot.model.friction * np.tanh(ws.v / 0.05)
+    for i in range(4):
+        tau -= ws.foot_jacobians[i].T @ f[i]
+    np.testing.assert_allclose(rows.A @ x - rows.b, tau[:6], atol=1e-8)
+
+
+def test_eq5_torque_map_matches_inverse_dynamics(ws):
+    T, t0 = actuated_rows(ws)
+    x = random_x(ws, 1)
+    vdot, f = split(ws, x)
+    data = ws.robot.model.createData()
+    tau = pin.rnea(ws.robot.model, data, ws.q, ws.v, vdot)
+    tau = tau + ws.robot.model.damping * ws.v + ws.robot.model.friction * np.tanh(ws.v / 0.05)
+    for i in range(4):
+        tau -= ws.foot_jacobians[i].T @ f[i]
+    np.testing.assert_allclose(T @ x + t0, tau[6:], atol=1e-8)
+
+
+def test_torque_limit_rows_bound_eq5(ws):
+    rows = TorqueLimits(margin=0.9).compute(ws)
+    T, t0 = actuated_rows(ws)
+    x = random_x(ws, 2)
+    tau = T @ x + t0
+    lim = 0.9 * ws.robot.effort
+    np.testing.assert_allclose(rows.C @ x - rows.d, np.concatenate([tau - lim, -tau - lim]), atol=1e-9)
+    with pytest.raises(ValueError, match="margin"):
+        TorqueLimits(margin=1.5)
+
+
+def test_stance_contact_zeroes_foot_acceleration_and_swing_force(ws):
+    rows = StanceContact(kd=0.0).compute(ws)
+    # a vdot satisfying the rows gives zero classical foot acceleration: check with Pinocchio's own forward pass
+    x = np.linalg.lstsq(rows.A, rows.b, rcond=None)[0]
+    vdot, f = split(ws, x)
+    model, data = ws.robot.model, ws.robot.model.createData()
+    pin.forwardKinematics(model, data, ws.q, ws.v, vdot)
+    pin.updateFramePlacements(model, data)
+    for i, fid in enumerate(ws.robot.foot_frames):
+        if ws.stance[i]:
+            acc = pin.getFrameClassicalAcceleration(model, data, fid, WORLD).linear
+            np.testing.assert_allclose(acc, 0.0, atol=1e-7)
+        else:
+            np.testing.assert_allclose(f[i], 0.0, atol=1e-9)
+
+
+def test_stance_contact_damping_decelerates_the_foot(ws):
+    rows = StanceContact(kd=20.0).compute(ws)
+    x = np.linalg.lstsq(rows.A, rows.b, rcond=None)[0]
+    vdot, _ = split(ws, x)
+    i = 0  # FL is in stance in the fixture
+    acc = ws.foot_jacobians[i] @ vdot + ws.foot_drift[i]
+    np.testing.assert_allclose(acc, -20.0 * ws.foot_velocities[i], atol=1e-7)
+
+
+def test_friction_pyramid(ws):
+    cone = FrictionCone(mu=0.5, f_min=5.0, f_max=300.0)
+    rows = cone.compute(ws)
+    nv = ws.robot.nv
+
+    def feasible(forces):
+        x = np.zeros(ws.robot.nx)
+        x[nv:] = np.asarray(forces, dtype=float).ravel()
+        return bool(np.all(rows.C @ x <= rows.d + 1e-12))
+
+    inside = [[10, 10, 100], [0, 0, 0], [1, -1, 50], [0, 0, 6]]  # the swing foot (index 1) is unconstrained
+    assert feasible(inside)
+    assert not feasible([[60, 0, 100], [0, 0, 0], [1, -1, 50], [0, 0, 6]])  # |fx| > mu fz
+    assert not feasible([[0, 0, 100], [0, 0, 0], [1, -1, 50], [0, 0, 2]])  # below f_min
+    assert not feasible([[0, 0, 400], [0, 0, 0], [1, -1, 50], [0, 0, 6]])  # above f_max
+    for bad in (dict(mu=0.0), dict(mu=-1.0), dict(f_min=10.0, f_max=5.0)):
+        with pytest.raises(ValueError):
+            FrictionCone(**bad)
+
+
+def test_joint_limits_keep_the_joints_inside_over_the_horizon(ws):
+    task = JointLimits(horizon=0.05, velocity_horizon=0.02, margin=0.0)
+    lower, upper = task.bounds(ws)
+    assert np.all(lower <= upper + 1e-12)
+    qa, va = ws.q[7:], ws.v[6:]
+    r = ws.robot
+    for a in (lower, upper):
+        q_end = qa + va * 0.05 + 0.5 * a * 0.05**2
+        inside = (r.q_lower - 1e-9 <= qa) & (qa <= r.q_upper + 1e-9)
+        assert np.all(q_end[inside] <= r.q_upper[inside] + 1e-9)
+        assert np.all(q_end[inside] >= r.q_lower[inside] - 1e-9)
+        assert np.all(np.abs(va + a * 0.02) <= r.speed + 1e-9)
+
+
+def test_pose_error_matches_independent_formula():
+    X = pin.SE3.Random().homogeneous
+    Xd = pin.SE3.Random().homogeneous
+    e = pose_error(X, Xd)
+    np.testing.assert_allclose(e[:3], Xd[:3, 3] - X[:3, 3])
+    # world-frame rotation vector from R to R_d: R_d R^T = exp(e_w)
+    from scipy.spatial.transform import Rotation
+    ew = Rotation.from_matrix(Xd[:3, :3] @ X[:3, :3].T).as_rotvec()
+    np.testing.assert_allclose(e[3:], ew, atol=1e-9)
+
+
+def test_frame_pose_rows_realise_the_desired_acceleration(ws):
+    task = FramePose(ws.robot.gripper_frame, kp=(100.0, 50.0), kd=(20.0, 10.0))
+    Xd = ws.frame_pose(ws.robot.gripper_frame).copy()
+    Xd[:3, 3] += [0.02, -0.01, 0.03]
+    task.set_target(Xd, twist=np.ones(6) * 0.1, accel=np.ones(6) * 0.2)
+    rows = task.compute(ws)
+    x = np.linalg.lstsq(rows.A, rows.b, rcond=None)[0]
+    vdot = x[:ws.robot.nv]
+    model, data = ws.robot.model, ws.robot.model.createData()
+    pin.forwardKinematics(model, data, ws.q, ws.v, vdot)
+    pin.updateFramePlacements(model, data)
+    acc = pin.getFrameClassicalAcceleration(model, data, ws.robot.gripper_frame, WORLD).vector
+    expected = task.accel + np.repeat(task.kp, 3) * pose_error(ws.frame_pose(ws.robot.gripper_frame), Xd) \
+        + np.repeat(task.kd, 3) * (task.twist - ws.frame_twist(ws.robot.gripper_frame))
+    np.testing.assert_allclose(acc, expected, atol=1e-6)
+    with pytest.raises(ValueError):
+        FramePose(ws.robot.gripper_frame, directions=(7,))
+    with pytest.raises(ValueError):
+        task.set_target(np.full((4, 4), np.nan))
+
+
+def test_swing_foot_rows_only_for_swing_feet(ws):
+    task = SwingFoot(kp=100.0, kd=10.0)
+    target = ws.foot_positions + [0.0, 0.0, 0.05]
+    task.set_targets(target, np.zeros((4, 3)), np.zeros((4, 3)))
+    rows = task.compute(ws)
+    for i in range(4):
+        block = rows.A[3 * i:3 * i + 3]
+        if ws.stance[i]:
+            assert not block.any()
+        else:
+            a = 100.0 * (target[i] - ws.foot_positions[i]) - 10.0 * ws.foot_velocities[i]
+            np.testing.assert_allclose(rows.b[3 * i:3 * i + 3], a - ws.foot_drift[i])
+
+
+def test_posture_is_joint_pd(ws):
+    dofs = (6, 7, 8)
+    ref = np.array([0.1, 0.2, -0.3])
+    rows = Posture(dofs, ref, kp=10.0, kd=2.0).compute(ws)
+    idx = np.asarray(dofs)
+    np.testing.assert_allclose(rows.b, 10.0 * (ref - ws.q[idx + 1]) - 2.0 * ws.v[idx])
+    with pytest.raises(ValueError):
+        Posture(dofs, np.zeros(2))
+
+
+def test_force_regularisation_shares_the_weight(ws):
+    rows = ForceRegularization().compute(ws)
+    b = rows.b.reshape(4, 3)
+    share = ws.robot.mass * 9.81 / ws.stance.sum()
+    np.testing.assert_allclose(b[ws.stance, 2], share)
+    assert not b[~ws.stance].any()
