@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 
 from models import figures as F
-from models.door import DoorParams, add_door, update_latch
+from models.door import DoorParams, add_door, add_grasp_weld, update_latch
 from models.robot import RobotParams, add_robot, standing_qpos
 
 TIMESTEP = 0.001
@@ -24,6 +24,8 @@ def scene_spec(door: DoorParams | None = None, robot: RobotParams | None = None,
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0
+    spec.visual.global_.offwidth = 1280  # offscreen snapshots (mission --snapshots, README pictures)
+    spec.visual.global_.offheight = 960
     floor = spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10, 10, 0.05],
                                     rgba=[0.45, 0.5, 0.55, 1])
     floor.contype, floor.conaffinity = 0, 1
@@ -33,6 +35,7 @@ def scene_spec(door: DoorParams | None = None, robot: RobotParams | None = None,
     qpos0 = standing_qpos(robot, pose=(start[0], start[1], 0.0, start[2]))
     add_robot(spec.worldbody, robot, spec, pos=(0.0, 0.0, 0.0))
     add_door(spec, door)
+    add_grasp_weld(spec)
     spec.add_numeric(name="door_unlatch_angle", data=[door.unlatch_angle], size=1)
     spec.add_numeric(name="door_relatch_angle", data=[door.relatch_angle], size=1)
     key = spec.add_key(name="stand", qpos=list(qpos0) + [0.0, 0.0])
