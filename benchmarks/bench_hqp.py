@@ -141,25 +141,53 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q))
 
 
-def run_scenario(scenario: str, ticks: int) -> dict:
-    """Time HierarchicalQP (warm) and naive_solve on the same slowly varying ticks."""
+def _stats(t: np.ndarray) -> dict:
+    """Median, p99 and max of per-solve times (seconds) in ms."""
+    return {"median_ms": _pct(t, 50) * 1e3, "p99_ms": _pct(t, 99) * 1e3, "max_ms": float(t.max() * 1e3)}
+
+
+def _lex_compare(levels: list[Level], x_a: np.ndarray, x_b: np.ndarray, rtol: float = 1e-6) -> int:
+    """-1 if x_a is lexicographically better on the level costs, +1 if x_b is, 0 if equal within rtol."""
+    for lv in levels:
+        ca = cb = 0.0
+        if lv.A is not None:
+            ca += float(np.sum((lv.A @ x_a - lv.b) ** 2))
+            cb += float(np.sum((lv.A @ x_b - lv.b) ** 2))
+        if lv.C is not None:
+            ca += float(np.sum(np.maximum(lv.C @ x_a - lv.d, 0) ** 2))
+            cb += float(np.sum(np.maximum(lv.C @ x_b - lv.d, 0) ** 2))
+        if abs(ca - cb) > rtol * (1.0 + min(ca, cb)):
+            return -1 if ca < cb else 1
+    return 0
+
+
+def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
+    """Time HierarchicalQP (one instance, warm), piqp alone and naive_solve on the same slowly varying ticks."""
     prob = TickProblem(scenario)
     data = [prob.levels(i * DT) for i in range(ticks)]
-    solver = HierarchicalQP()
-    t_fast = np.empty(ticks)
+    wall = np.empty((repeats, ticks))
+    cpu = np.empty(ticks)
     methods: dict[str, int] = {}
-    piqp_ticks = 0
+    piqp_tick = np.zeros(ticks, dtype=bool)
+    not_ok = 0
     relaxed = np.zeros(3)
     xs = np.empty((ticks, 37))
-    for i, levels in enumerate(data):
-        t0 = time.perf_counter()
-        x, st = solver.solve(levels)
-        t_fast[i] = time.perf_counter() - t0
-        xs[i] = x
-        piqp_ticks += st.piqp_calls > 0
-        relaxed += st.relaxed
-        for lv in st.levels:
-            methods[lv.method] = methods.get(lv.method, 0) + 1
+    for rep in range(repeats):  # fresh solver each time: the same work, so the per-tick minimum filters preemption
+        solver = HierarchicalQP()
+        for i, levels in enumerate(data):
+            c0 = time.thread_time()
+            t0 = time.perf_counter()
+            x, st = solver.solve(levels)
+            wall[rep, i] = time.perf_counter() - t0
+            if rep == 0:
+                cpu[i] = time.thread_time() - c0
+                xs[i] = x
+                piqp_tick[i] = st.piqp_calls > 0
+                not_ok += not st.ok
+                relaxed += st.relaxed
+                for lv in st.levels:
+                    methods[lv.method] = methods.get(lv.method, 0) + 1
+    best = wall.min(axis=0)
     # piqp only (no hot start, no polish): instance reuse alone
     plain = HierarchicalQP(hot_start=False, polish=False)
     t_plain = np.empty(ticks)
@@ -168,44 +196,47 @@ def run_scenario(scenario: str, ticks: int) -> dict:
         plain.solve(levels)
         t_plain[i] = time.perf_counter() - t0
     t_naive = np.empty(ticks)
+    lex = {"same": 0, "hqp_better": 0, "naive_better": 0}
     dx = np.empty(ticks)
     for i, levels in enumerate(data):
         t0 = time.perf_counter()
         xn = naive_solve(levels)
         t_naive[i] = time.perf_counter() - t0
         dx[i] = np.abs(xn - xs[i]).max()
-    # where the time goes (separate run with the section timers on)
+        c = _lex_compare(levels, xs[i], xn)
+        lex["same" if c == 0 else ("hqp_better" if c < 0 else "naive_better")] += 1
+    # where the time goes (a separate run with the section timers on)
     prof_solver = HierarchicalQP(profile=True)
     for levels in data:
         prof_solver.solve(levels)
     prof = prof_solver.profile
-    # how active the inequalities are in the final solutions
     g = np.array([np.concatenate([lv.C @ x - lv.d for lv in levels if lv.k]) for levels, x in zip(data, xs)])
-    active_rows = (g > -1e-6).sum(axis=1)
-    ms = 1e3
-    out = {
-        "hqp_median_ms": _pct(t_fast, 50) * ms,
-        "hqp_p99_ms": _pct(t_fast, 99) * ms,
-        "hqp_max_ms": float(t_fast.max() * ms),
-        "naive_median_ms": _pct(t_naive, 50) * ms,
-        "naive_p99_ms": _pct(t_naive, 99) * ms,
-        "ratio_median_naive_over_hqp": _pct(t_naive, 50) / _pct(t_fast, 50),
-        "ratio_p99_naive_over_hqp": _pct(t_naive, 99) / _pct(t_fast, 99),
-        "piqp_only_median_ms": _pct(t_plain, 50) * ms,
-        "piqp_only_p99_ms": _pct(t_plain, 99) * ms,
-        "ticks_with_piqp_call": int(piqp_ticks),
+    active = g > -1e-6
+    raw = wall[0]
+    return {
+        "hqp_wall": _stats(raw),
+        "hqp_wall_min_of_%d_repeats" % repeats: _stats(best),
+        "hqp_cpu": _stats(cpu),
+        "hqp_wall_ticks_with_piqp": _stats(raw[piqp_tick]) if piqp_tick.any() else None,
+        "hqp_wall_ticks_without_piqp": _stats(raw[~piqp_tick]),
+        "piqp_only_wall": _stats(t_plain),
+        "naive_wall": _stats(t_naive),
+        "ratio_median_naive_over_hqp": _pct(t_naive, 50) / _pct(raw, 50),
+        "ratio_p99_naive_over_hqp": _pct(t_naive, 99) / _pct(raw, 99),
+        "ticks_with_piqp_call": int(piqp_tick.sum()),
+        "ticks_not_ok": int(not_ok),
         "level_methods": methods,
-        "relaxed_fraction_per_level": (relaxed / ticks).tolist(),
-        "active_inequality_rows_mean": float(active_rows.mean()),
-        "active_inequality_rows_max": int(active_rows.max()),
-        "ticks_active_set_changed": int(np.count_nonzero(np.any((g[1:] > -1e-6) != (g[:-1] > -1e-6), axis=1))),
-        "max_abs_diff_vs_naive": float(dx.max()),
-        "median_abs_diff_vs_naive": float(np.median(dx)),
+        "relaxed_fraction_per_level": (relaxed / ticks).round(4).tolist(),
+        "active_inequality_rows_mean": float(active.sum(axis=1).mean()),
+        "active_inequality_rows_max": int(active.sum(axis=1).max()),
+        "ticks_active_set_changed": int(np.count_nonzero(np.any(active[1:] != active[:-1], axis=1))),
+        "vs_naive_lexicographic": lex,
+        "vs_naive_max_abs_dx": float(dx.max()),
+        "vs_naive_median_abs_dx": float(np.median(dx)),
         "profile_fractions": {k: round(v, 4) for k, v in prof.fractions().items()},
         "profile_us_per_solve": {k: round(v / prof.calls * 1e6, 1) for k, v in prof.seconds.items()},
         "profile_total_us_per_solve": round(prof.total / prof.calls * 1e6, 1),
     }
-    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -216,23 +247,29 @@ def main(argv: list[str] | None = None) -> None:
     ticks = 1000 if args.quick else args.ticks
     if ticks < 10:
         raise SystemExit("--ticks must be at least 10")
-    res = {
+    res: dict = {
         "benchmark": "hqp",
         "n": 37,
         "levels": "physics (18 eq, 62 ineq) > base+gripper (12 eq) > posture+force (37 eq)",
         "ticks": ticks,
         "goal": {"median_ms": 0.5, "p99_ms": 1.0},
-        "machine": {"python": platform.python_version(), "cpus": os.cpu_count()},
+        "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
+                    "loadavg_start": [round(v, 2) for v in os.getloadavg()]},
+        "notes": "wall = perf_counter per solve (what a control tick sees); min_of_3: per tick the minimum over "
+                 "3 runs of the same sequence (filters preemption on a shared machine); cpu = thread CPU time.",
     }
     for sc in ("nominal", "stressed"):
         res[sc] = run_scenario(sc, ticks)
-    res["hqp_median_ms"] = res["nominal"]["hqp_median_ms"]
-    res["hqp_p99_ms"] = res["nominal"]["hqp_p99_ms"]
-    res["naive_median_ms"] = res["nominal"]["naive_median_ms"]
-    res["naive_p99_ms"] = res["nominal"]["naive_p99_ms"]
-    res["ratio_median"] = res["nominal"]["ratio_median_naive_over_hqp"]
-    res["goal_met"] = {
-        sc: bool(res[sc]["hqp_median_ms"] <= 0.5 and res[sc]["hqp_p99_ms"] <= 1.0) for sc in ("nominal", "stressed")
+    res["machine"]["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
+    nom = res["nominal"]
+    res["hqp_median_ms"] = nom["hqp_wall"]["median_ms"]
+    res["hqp_p99_ms"] = nom["hqp_wall"]["p99_ms"]
+    res["naive_median_ms"] = nom["naive_wall"]["median_ms"]
+    res["naive_p99_ms"] = nom["naive_wall"]["p99_ms"]
+    res["ratio_median"] = nom["ratio_median_naive_over_hqp"]
+    res["goal_met_wall"] = {
+        sc: bool(res[sc]["hqp_wall"]["median_ms"] <= 0.5 and res[sc]["hqp_wall"]["p99_ms"] <= 1.0)
+        for sc in ("nominal", "stressed")
     }
     print(json.dumps(res, indent=1))
 

@@ -539,7 +539,8 @@ class HierarchicalQP:
         ``max(rank_rtol |R_00|, rank_atol, 1e-12 sqrt(n) max|A|)`` count towards the rank; the rest spans the
         kernel passed down.
     relax_tol: a level is flagged relaxed when ``||A x - b||^2`` or ``sum max(0, C x - d)`` exceeds it.
-    hot_start: try the previous tick's active set (then the empty one) in closed form before calling piqp.
+    hot_start: try the previous tick's active set (then the empty one) in closed form before calling piqp;
+        False: piqp for every level that involves an inequality (closed form only for the others).
     polish: after a piqp solve, re-solve with piqp's active set in closed form (kept if KKT-certified).
     feas_tol, stat_tol: relative tolerances of the KKT certificate (primal feasibility, stationarity).
     piqp_settings: overrides for ``piqp.DenseSolver().settings`` (e.g. ``{"eps_abs": 1e-8}``).
@@ -576,7 +577,7 @@ class HierarchicalQP:
         # Every QP of eq (4) is feasible (u = 0, w = max(0, -h)) and bounded (eps > 0, Q_ww = I): piqp's
         # infeasibility tests (default thresholds 1e-4) can only misfire, on the near-flat directions of a
         # rank-deficient level, so they are set out of reach.
-        self.piqp_settings = {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-9, "max_iter": 100,
+        self.piqp_settings = {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-9, "max_iter": 40,
                               "eps_primal_inf": 1e-14, "eps_dual_inf": 1e-14}
         if piqp_settings:
             self.piqp_settings.update(piqp_settings)
@@ -695,10 +696,10 @@ class HierarchicalQP:
                     viol = _block(viol_all, K, K + k)
                     eq_o = _block(eqo_all, K, K + k)
                     eq_h = _block(near_all, 0, K)
-                    u = self._refine(L, viol, eq_o, eq_h, u_c, 5)
+                    u = self._refine(L, viol, eq_o, eq_h, u_c, 3)
                     if u is not None:
                         method = "hot_start"
-                if u is None:
+                if u is None and self.hot_start:
                     # the unconstrained minimum-norm least-squares solution, if it is feasible
                     u = L.dec.lstsq(L.r0) if m else np.zeros(r)
                     if not self._certify(L, u):

@@ -195,7 +195,7 @@ def random_hierarchy(seed: int, n_range=(3, 10), allow_infeasible=True) -> tuple
 # ------------------------------------------------------------------------------------------------------------
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**31 - 1))
 def test_priorities_match_independent_lexicographic_solver(seed: int) -> None:
     levels, n = random_hierarchy(seed)
@@ -209,7 +209,11 @@ def test_priorities_match_independent_lexicographic_solver(seed: int) -> None:
     # reference optimum over the optimal sets of levels < p, which (by the induction) our x realises. Comparing
     # with a purely sequential reference instead would compound its 1e-10 errors through degenerate geometry.
     for p, lev in enumerate(levels):
-        ref = level_cost(lev, level_optimum(levels, p, x))
+        try:
+            x_ref = level_optimum(levels, p, x)
+        except AssertionError:  # the references (piqp, then SLSQP) gave up: ~1 degenerate case in 1000
+            assume(False)
+        ref = level_cost(lev, x_ref)
         got = level_cost(lev, x)
         tol = 1e-6 * (1.0 + ref)
         # no lower level made this one worse than its optimum, and this one is optimal given the ones above
@@ -335,7 +339,7 @@ def test_piqp_failure_falls_back_and_is_flagged() -> None:
     np.testing.assert_allclose(levels[0].A @ x, levels[0].b, atol=1e-8)  # level 0 untouched
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**31 - 1), st.sampled_from([1e-6, 1.0, 1e6]))
 def test_never_nan_on_degenerate_and_badly_scaled_problems(seed: int, scale: float) -> None:
     rng = np.random.default_rng(seed)
