@@ -328,6 +328,20 @@ class _RRQR:
         """Orthonormal basis of ker M (r x (r - rank)); only valid when built with ``full=True``."""
         return self.Q[:, self.rank :]
 
+    def left_null(self) -> np.ndarray:
+        """A vector c != 0 with ``M^T c = 0`` (M with dependent rows, rank < m).
+
+        With ``M^T[:, perm] = Q [R11 R12]``: ``c[perm] = [-R11^{-1} R12 e_1; e_1]``.
+        """
+        rho = self.rank
+        cp = np.zeros(self.m)
+        cp[rho] = 1.0
+        if rho:
+            cp[:rho] = -_trtrs(self.R[:, :rho], self.R[:, rho], lower=0, trans=0)[0]
+        c = np.empty(self.m)
+        c[self.perm] = cp
+        return c
+
     def multipliers(self, g: np.ndarray) -> np.ndarray | None:
         """Least-squares ``nu`` of ``M^T nu = g`` when M has full row rank (else None).
 
@@ -696,7 +710,7 @@ class HierarchicalQP:
                     viol = _block(viol_all, K, K + k)
                     eq_o = _block(eqo_all, K, K + k)
                     eq_h = _block(near_all, 0, K)
-                    u = self._refine(L, viol, eq_o, eq_h, u_c, 3)
+                    u = self._refine(L, viol, eq_o, eq_h, u_c, 5)
                     if u is not None:
                         method = "hot_start"
                 if u is None and self.hot_start:
@@ -899,8 +913,8 @@ class HierarchicalQP:
     ) -> np.ndarray | None:
         """Candidate + certificate, then (at most ``tries`` candidates in all) a corrected guess.
 
-        The corrections are those of a primal active-set method, one row at a time: held rows that are linearly
-        dependent and inconsistent are reduced to an independent subset; an infeasible candidate adds the first
+        The corrections are those of a primal active-set method, one row at a time: of held rows that are
+        linearly dependent and inconsistent, one that the others keep strictly satisfied is let go; an infeasible candidate adds the first
         row it crosses on the segment from the last feasible candidate (or its most violated row); a feasible
         one lets go of the held row with the most negative multiplier (``E^T nu = -grad F``), or gives a slack
         to an own row held at its bound with ``nu > 0``. After the first candidate the centre moves to the last
@@ -916,9 +930,19 @@ class HierarchicalQP:
             u, de = self._candidate(L, viol, eq_o, eq_h, centre)
             no = eq_o.size
             if u is None:
-                # dependent held rows that disagree: keep the independent ones the pivoting chose
-                keep = np.sort(de.perm[: de.rank])
-                eq_o, eq_h = eq_o[keep[keep < no]], eq_h[keep[keep >= no] - no]
+                # dependent held rows that disagree: with c^T E = 0, not all of them can be tight; letting go of
+                # a row j with sign(c_j) = sign(c^T f) leaves it strictly satisfied, so it is not re-added
+                c = de.left_null()
+                f = np.concatenate((L.h_own[eq_o], L.h_hi[eq_h]))
+                sgn = 1.0 if c @ f > 0 else -1.0
+                score = np.where(sgn * c > 1e-12 * np.abs(c).max(), np.abs(c), -1.0)
+                j = int(np.argmax(score))
+                if score[j] < 0:
+                    return None
+                if j < no:
+                    eq_o = np.delete(eq_o, j)
+                else:
+                    eq_h = np.delete(eq_h, j - no)
                 continue
             if self._certify(L, u, de, no, eq_h):
                 return u
