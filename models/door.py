@@ -244,3 +244,146 @@ def update_latch(model, data, door: DoorParams | None = None) -> None:
             data.eq_active[eq] = 0
     elif door_angle < relatch and handle_angle < unlatch:
         data.eq_active[eq] = 1
+
+
+# ---- the grasp: a weld between the gripper and the lever, engaged only around a closed grasp -----------------
+GRASP_WELD = "grasp"
+GRASP_AXIS_TOLERANCE = 0.015  # m: gripper site to the lever's axis, for the weld to engage
+GRASP_CLOSED_SLACK = 0.004  # m: finger travel beyond the lever's radius that still counts as "closed on it"
+# The weld's torquescale: 0 makes it a point constraint at the grasp point (forces only, no torque). Two narrow
+# finger pads around a round lever resist little torque; a rigid weld would load the 1 N m wrist_rotate with the
+# whole handle-spring torque (1.3 N m at 0.85 rad) and stall the turn at ~0.6 rad.
+GRASP_TORQUE_SCALE = 0.0
+
+
+def add_grasp_weld(spec) -> None:
+    """Add the weld equality ``grasp`` between body ``gripper_link`` (body1) and ``door_handle`` (body2),
+    inactive. Needs both bodies in ``spec`` (call after the robot and the door are added).
+
+    MuJoCo's weld holds body2's anchor point (eq_data[0:3], body2 frame) on the point eq_data[3:6] of body1's
+    frame, and body2's orientation at quat(body1) * eq_data[6:10]; :func:`engage_grasp` writes these.
+    """
+    import mujoco
+
+    eq = spec.add_equality(name=GRASP_WELD, type=mujoco.mjtEq.mjEQ_WELD, name1="gripper_link", name2="door_handle")
+    eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+    eq.active = False
+    eq.solref = [0.01, 1.0]
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from point p to the segment [a, b]: |p - (a + clip(((p-a).(b-a))/|b-a|^2, 0, 1) (b-a))|."""
+    ab = b - a
+    s = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + s * ab)))
+
+
+def grasp_check(model, data) -> dict:
+    """Whether the closed fingers are around the lever, and why not.
+
+    Returns {"ok", "axis_distance" (m, gripper site to the lever's axis segment), "pad_contacts" (how many of the
+    two finger pads touch ``handle_lever``), "fingers_closed" (both finger joints within
+    ``GRASP_CLOSED_SLACK`` of the lever's radius), "reason"}. ok = axis_distance <= GRASP_AXIS_TOLERANCE and
+    (both pads touch the lever or both fingers are closed on its radius).
+    """
+    import mujoco
+
+    from models import figures as F
+
+    lever = model.geom("handle_lever")
+    lever_id = lever.id
+    half = float(model.geom_size[lever_id][1])
+    centre = data.geom_xpos[lever_id]
+    axis = data.geom_xmat[lever_id].reshape(3, 3)[:, 2]  # a capsule's axis is its local z
+    site = data.site_xpos[model.site("gripper").id]
+    dist = _segment_distance(site, centre - half * axis, centre + half * axis)
+    pads = {model.geom("left_finger_pad").id, model.geom("right_finger_pad").id}
+    touching = set()
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if c.geom1 == lever_id and c.geom2 in pads:
+            touching.add(int(c.geom2))
+        elif c.geom2 == lever_id and c.geom1 in pads:
+            touching.add(int(c.geom1))
+    radius = float(model.geom_size[lever_id][0])
+    fq = [float(data.qpos[model.jnt_qposadr[model.joint(j).id]]) for j in ("left_finger", "right_finger")]
+    closed = all(q - F.FINGER.lower <= radius + GRASP_CLOSED_SLACK for q in fq)
+    near = dist <= GRASP_AXIS_TOLERANCE
+    ok = near and (len(touching) == 2 or closed)
+    reason = "" if ok else ("gripper site %.1f mm from the lever axis (max %.0f)" % (dist * 1e3, GRASP_AXIS_TOLERANCE * 1e3)
+                            if not near else f"fingers not closed on the lever ({len(touching)} pad contacts, "
+                            f"finger travel {fq[0]:.4f}/{fq[1]:.4f} m)")
+    del mujoco
+    return {"ok": ok, "axis_distance": dist, "pad_contacts": len(touching), "fingers_closed": closed, "reason": reason}
+
+
+def grasp_engaged(model, data) -> bool:
+    """Whether the ``grasp`` weld is active."""
+    return bool(data.eq_active[model.equality(GRASP_WELD).id])
+
+
+def engage_grasp(model, data) -> bool:
+    """Engage the ``grasp`` weld at the current relative pose, only if :func:`grasp_check` passes.
+
+    With the gripper site at p_s (body1 = gripper_link at (p1, R1, q1), body2 = door_handle at (p2, R2, q2)):
+    eq_data anchor = R2^T (p_s - p2) (the grasp point on the lever), relpose position = R1^T (p_s - p1) (the
+    same point in the hand), relpose quaternion = q1^-1 q2, torquescale ``GRASP_TORQUE_SCALE``. So the weld's
+    residual is zero when engaged. Returns whether it is engaged.
+    """
+    import mujoco
+
+    eq = model.equality(GRASP_WELD).id
+    if data.eq_active[eq]:
+        return True
+    if not grasp_check(model, data)["ok"]:
+        return False
+    b1, b2 = model.eq_obj1id[eq], model.eq_obj2id[eq]
+    p1, p2 = data.xpos[b1], data.xpos[b2]
+    R1, R2 = data.xmat[b1].reshape(3, 3), data.xmat[b2].reshape(3, 3)
+    site = data.site_xpos[model.site("gripper").id]
+    q1inv = np.zeros(4)
+    mujoco.mju_negQuat(q1inv, data.xquat[b1])
+    rel = np.zeros(4)
+    mujoco.mju_mulQuat(rel, q1inv, data.xquat[b2])
+    model.eq_data[eq, 0:3] = R2.T @ (site - p2)  # the grasp point on the lever
+    model.eq_data[eq, 3:6] = R1.T @ (site - p1)  # the same point in the hand
+    model.eq_data[eq, 6:10] = rel
+    model.eq_data[eq, 10] = GRASP_TORQUE_SCALE
+    data.eq_active[eq] = 1
+    return True
+
+
+def release_grasp(model, data) -> None:
+    """Deactivate the ``grasp`` weld."""
+    data.eq_active[model.equality(GRASP_WELD).id] = 0
+
+
+def weld_force(model, data) -> float:
+    """|f| (N) of the ``grasp`` weld's translational constraint force: the first three of its equality rows
+    in data.efc_force (0 when the weld is off)."""
+    import mujoco
+
+    eq = model.equality(GRASP_WELD).id
+    if not data.eq_active[eq] or not data.nefc:
+        return 0.0
+    rows = np.nonzero((data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+                      & (data.efc_id[:data.nefc] == eq))[0]
+    return float(np.linalg.norm(data.efc_force[rows[:3]])) if len(rows) else 0.0
+
+
+def grasp_force(model, data) -> float:
+    """Gripper force (N): |f| of the weld's translational constraint rows (data.efc_force of the equality
+    rows of ``grasp``, the first three are the force) plus the |force| of every contact between a finger pad
+    and the lever."""
+    import mujoco
+
+    total = weld_force(model, data)
+    lever = model.geom("handle_lever").id
+    pads = {model.geom("left_finger_pad").id, model.geom("right_finger_pad").id}
+    f6 = np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if (c.geom1 == lever and c.geom2 in pads) or (c.geom2 == lever and c.geom1 in pads):
+            mujoco.mj_contactForce(model, data, i, f6)
+            total += float(np.linalg.norm(f6[:3]))
+    return total

@@ -1,0 +1,872 @@
+"""The door mission, end to end: ``quadmanip mission door`` (registered in :data:`server.mission.MISSIONS`).
+
+The robot starts in front of the closed, latched door. Key poses come from :func:`planner.door.door_plan`,
+computed from the door's geometry only (:class:`models.DoorGeometry`: pose, width, handle position), as a
+perception system would report it; the springs, damping and latch stay unknown to the planner and the
+controller. The phases of the plan are executed one at a time as ``cmd/keypoints`` commands (times relative to
+the moment the previous phase's condition held), and each phase ends on a condition on the measured state:
+
+=============  ==================================================================  ===========================
+phase          done when                                                           on failure
+=============  ==================================================================  ===========================
+approach       base within 5 cm / 5 deg of the stance                              fail (timeout)
+grasp          the ``grasp`` weld engaged after closing (fingers around the lever)  re-approach, re-grasp (x2)
+turn_handle    handle within 0.1 rad of the planned turn, grasp still engaged       re-approach, re-grasp (x2)
+push_open      door angle >= planned angle - 5 deg, grasp still engaged             fail
+rotate_base    base yaw within 6 deg of the plan, door still open                   fail (timeout)
+release        weld released, gripper backed off                                    fail
+walk_through   base past the door plane by the planned distance (or timeout)        fail
+=============  ==================================================================  ===========================
+
+Each phase has a timeout of its planned duration + :attr:`DoorMission.grace` seconds of sim time.
+
+The grasp is a weld (see :func:`models.engage_grasp`): :class:`DoorSimulation` engages it when the gripper has
+been commanded closed for ``GRASP_SETTLE`` s and the closed fingers are actually around the lever, and releases
+it when the gripper is commanded open, or when its force exceeds ``GRASP_BREAK_N`` (the grasp slipped). Its
+constraint force counts as gripper force (``state.gripper_force``).
+
+The report holds DESIGN's "Mission metrics", computed by :func:`metrics_from_states` from the 100 Hz states,
+the very states that ``--record`` writes, so a recording reproduces the report's figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import mujoco
+import numpy as np
+
+import models
+from planner import door as door_planner
+from server import bus
+from server.mission import register
+from server.sim_node import Simulation
+
+GRASP_SETTLE = 0.3  # s after the close command before the weld may engage (fingers closing)
+GRASP_BREAK_N = 80.0  # N: a weld force above this means the grasp slipped: the weld lets go
+STATE_HZ = 100.0
+# Workaround (reported to the lead): with the published 0.1 N m dry friction on the arm joints, the controller's
+# friction compensation (h += F tanh(v / 0.05)) exceeds what MuJoCo's soft frictionloss constraint resists on the
+# light wrist_rotate (2e-4 kg m^2): the wrist coasts at ~0.9 rad/s against a -200 rad/s^2 command and the
+# gripper's roll runs away. The mission's robot has frictionless arm joints until that is fixed in models/control.
+MISSION_ROBOT = models.RobotParams(arm_friction=0.0)
+# The gripper position task's integral term (control.tasks.FramePose.integral_limit, 8 m/s^2 by default) is what
+# lets the position-controlled hand push against unknown loads (the handle spring, the door closer); the mission
+# allows it more authority. A configuration of the controller, not knowledge of the door.
+GRIPPER_INTEGRAL_LIMIT = 40.0
+FALL_HEIGHT = 0.2  # m: trunk below this is a fall
+CLOSED_DEG = 5.0  # door "closed" below this angle
+CLOSE_WINDOW = 10.0  # s after release within which the door must close
+SUCCESS = {"door_deg": 75.0, "past_m": 0.5, "grip_n": 40.0}
+SWEEP_RANGES = {
+    "hinge_stiffness": (4.0, 14.0), "hinge_preload": (1.0, 6.0), "hinge_damping": (0.5, 5.0),
+    "handle_spring_scale": (0.5, 2.0), "handle_height": (0.86, 0.95), "width": (0.8, 1.0), "mass": (15.0, 40.0),
+    "unlatch_angle": (0.45, 0.8),
+}
+
+
+# ==============================================================================================================
+# The simulation with the grasp weld
+# ==============================================================================================================
+
+
+class DoorSimulation(Simulation):
+    """A :class:`server.sim_node.Simulation` whose scene starts the robot at ``start`` = (x, y, yaw) and whose
+    hand engages the ``grasp`` weld (see the module docstring). ``state().gripper_force`` adds the weld's
+    constraint force to the finger contact forces. Robot bodies other than the feet and the hand touching the
+    floor or the door are reported once each as ``fall contact`` warning events and listed in
+    :attr:`fall_contacts`.
+    """
+
+    def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 robot: models.RobotParams | None = None, **kw: Any) -> None:
+        door = door or models.DoorParams()
+        robot = robot or MISSION_ROBOT
+        self.start = tuple(float(v) for v in start)
+        self.fall_contacts: dict[str, float] = {}
+        self.grasp_log: list[tuple[float, str, str]] = []
+        self._closed_since: float | None = None
+        self._checked_fail = False
+        if "controller" not in kw:
+            from control.wbc import WholeBodyController
+
+            kw["controller"] = WholeBodyController(robot)
+            kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
+        super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
+        m = self.model
+        self._weld = m.equality(models.GRASP_WELD).id
+        self._feet_set = set(self._feet)
+        self._touch_forbidden = {m.geom(n).id for n in ("floor", "door_leaf", "handle_rose", "handle_lever")}
+
+    def reset(self) -> None:
+        """:meth:`Simulation.reset`; the weld is off (its ``eq_active0``)."""
+        super().reset()
+        self._closed_since = None
+        self._checked_fail = False
+
+    def _grasp_tick(self) -> None:
+        m, d = self.model, self.data
+        engaged = bool(d.eq_active[self._weld])
+        closed = self.gripper_width <= 1e-6 and not (self.estop or self.damping)
+        if not closed:
+            self._closed_since = None
+            self._checked_fail = False
+            if engaged:
+                models.release_grasp(m, d)
+                self.grasp_log.append((self.t, "released", "gripper opened"))
+                self.event("info", "grasp released", "gripper opened")
+            return
+        if self._closed_since is None:
+            self._closed_since = self.t
+        if engaged:
+            f = models.weld_force(m, d)
+            if f > GRASP_BREAK_N:
+                models.release_grasp(m, d)
+                self.grasp_log.append((self.t, "slipped", f"{f:.0f} N"))
+                self.event("warning", "grasp slipped", f"weld force {f:.0f} N above {GRASP_BREAK_N:.0f} N")
+            return
+        if self.t - self._closed_since >= GRASP_SETTLE and not self._checked_fail:
+            chk = models.grasp_check(m, d)
+            if chk["ok"] and models.engage_grasp(m, d):
+                self.grasp_log.append((self.t, "engaged", f"{chk['axis_distance'] * 1e3:.1f} mm from the axis"))
+                self.event("info", "grasp engaged", f"gripper {chk['axis_distance'] * 1e3:.1f} mm from the lever axis, "
+                           f"{chk['pad_contacts']} pad contacts")
+            elif self.t - self._closed_since >= GRASP_SETTLE + 0.5:
+                self._checked_fail = True
+                self.grasp_log.append((self.t, "missed", chk["reason"]))
+                self.event("warning", "grasp not engaged", chk["reason"])
+
+    def _fall_tick(self) -> None:
+        d = self.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            for a, b in ((g1, g2), (g2, g1)):
+                if a in self._robot_geoms and b in self._touch_forbidden and a not in self._feet_set \
+                        and a not in self._hand_geoms:
+                    body = self.model.body(self.model.geom_bodyid[a]).name
+                    if body not in self.fall_contacts:
+                        self.fall_contacts[body] = self.t
+                        self.event("warning", "fall contact",
+                                   f"{body} touches {self.model.geom(b).name} at t={self.t:.3f} s")
+
+    def step(self, n: int = 1) -> None:
+        """Physics steps; the grasp and the contacts are checked before every control tick."""
+        for _ in range(n):
+            if self.steps % self.control_every == 0:
+                self._grasp_tick()
+                self._fall_tick()
+            super().step(1)
+
+    def _contact_forces(self) -> tuple[list[float], float]:
+        feet, grip = super()._contact_forces()
+        return feet, grip + models.weld_force(self.model, self.data)
+
+    @property
+    def grasped(self) -> bool:
+        """Whether the weld holds the lever."""
+        return bool(self.data.eq_active[self._weld])
+
+
+# ==============================================================================================================
+# Metrics from states
+# ==============================================================================================================
+
+
+def _yaw(quat: list[float]) -> float:
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def metrics_from_states(states: list[bus.State], door: models.DoorParams, release_t: float | None,
+                        fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0,
+                        start_yaw: float = 0.0) -> dict[str, Any]:
+    """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go).
+
+    - door/handle max: max over states of ``door_angle``/``handle_angle``;
+    - ``base_past_door_m``: the last state's trunk position along the approach (world +x for this layout)
+      minus the door plane ``door.distance``;
+    - ``door_closed_after_release``: some state within ``CLOSE_WINDOW`` s after ``release_t`` has door < 5 deg;
+    - ``fell``: trunk below ``FALL_HEIGHT`` in some state, or a forbidden body contact (``fall_contacts``);
+    - ``peak_gripper_force_n``: max ``gripper_force`` (contacts + weld); ``peak_arm_torque_ratio``:
+      max |tau_arm| / limit; RMSEs: sqrt(mean(error^2)) of the controller's base/gripper errors;
+      HQP times: median and 99th percentile of ``controller.solve_ms``.
+    """
+    if not states:
+        raise ValueError("no states to compute metrics from")
+    arm_limits = models.effort_limits()[12:17]
+    door_deg = math.degrees(max(s.door_angle for s in states))
+    handle_deg = math.degrees(max(s.handle_angle for s in states))
+    past = float(states[-1].base.position[0] - door.distance)
+    min_z = min(s.base.position[2] for s in states)
+    falls = dict(fall_contacts or {})
+    fell = bool(min_z < FALL_HEIGHT or falls)
+    peak_f = max(s.gripper_force for s in states)
+    peak_arm = max(float(np.max(np.abs(np.asarray(s.tau[12:17])) / arm_limits)) if len(s.tau) >= 17 else 0.0
+                   for s in states)
+    closed_after = False
+    closed_at = None
+    if release_t is not None:
+        for s in states:
+            if release_t <= s.t <= release_t + CLOSE_WINDOW and math.degrees(s.door_angle) < CLOSED_DEG:
+                closed_after, closed_at = True, s.t - release_t
+                break
+    ms = np.array([s.controller.solve_ms for s in states if s.controller.solve_ms > 0] or [0.0])
+    dur = states[-1].t - states[0].t
+    out = {
+        "door_max_angle_deg": door_deg,
+        "handle_max_angle_deg": handle_deg,
+        "base_past_door_m": past,
+        "door_closed_after_release": closed_after,
+        "door_closed_s_after_release": closed_at,
+        "fell": fell,
+        "fall_contacts": falls,
+        "min_base_height_m": float(min_z),
+        "peak_gripper_force_n": float(peak_f),
+        "peak_arm_torque_ratio": float(peak_arm),
+        "gripper_rmse_m": float(math.sqrt(np.mean([s.gripper_error ** 2 for s in states]))),
+        "base_rmse_m": float(math.sqrt(np.mean([s.base_error ** 2 for s in states]))),
+        "duration_s": float(dur),
+        "wall_s": float(wall_s),
+        "realtime_factor": float(dur / wall_s) if wall_s > 0 else 0.0,
+        "hqp_ms_median": float(np.median(ms)),
+        "hqp_ms_p99": float(np.percentile(ms, 99)),
+    }
+    out["success_criteria"] = {
+        "door_opened_75deg": door_deg >= SUCCESS["door_deg"],
+        "base_0p5m_past_door": past >= SUCCESS["past_m"],
+        "no_fall": not fell,
+        "door_closed_within_10s": closed_after,
+        "gripper_force_le_40n": peak_f <= SUCCESS["grip_n"],
+        "arm_torques_within_limits": peak_arm <= 1.0 + 1e-9,
+    }
+    out["success"] = bool(all(out["success_criteria"].values()))
+    return out
+
+
+# ==============================================================================================================
+# The mission
+# ==============================================================================================================
+
+
+@dataclass
+class PhaseResult:
+    """What one phase did: sim times, attempts, whether its condition held, and why not."""
+
+    name: str
+    t_start: float
+    t_end: float = 0.0
+    ok: bool = False
+    attempts: int = 1
+    detail: str = ""
+    plan_start: float = 0.0  # the phase's start in plan time (for re-timing the tracked poses onto the plan)
+
+
+class MissionFailed(Exception):
+    """A phase's condition did not hold in time (after its retries)."""
+
+
+def _matrix(p: bus.Pose) -> np.ndarray:
+    return bus.matrix_from_pose(p.position, p.quaternion)
+
+
+class DoorMission:
+    """Run the door mission on an embedded :class:`DoorSimulation` (as fast as it runs).
+
+    ``door``: the real door (its springs reach only the physics); ``start``: the robot's start (x, y, yaw);
+    ``record``: an MCAP path; ``snapshots``: a folder for one PNG per phase; ``retries``: re-grasps allowed;
+    ``grace``: seconds of sim time each phase may take beyond its plan; ``stop_after``: a phase name after
+    which the mission stops (for partial runs and tests); ``plan_kwargs``: passed to ``door_plan``.
+    """
+
+    def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
+                 record: str | None = None, snapshots: str | None = None, progress: bool = False,
+                 retries: int = 2, grace: float = 3.0, stop_after: str | None = None,
+                 plan_kwargs: dict[str, Any] | None = None, robot_name: str | None = None,
+                 robot: models.RobotParams | None = None) -> None:
+        self.door = door or models.DoorParams()
+        self.robot = robot or MISSION_ROBOT
+        self.start = tuple(float(v) for v in start)
+        if stop_after is not None and stop_after not in door_planner.PHASES:
+            raise ValueError(f"stop_after must be one of {door_planner.PHASES}, got {stop_after!r}")
+        if retries < 0:
+            raise ValueError(f"retries must not be negative, got {retries}")
+        self.core = DoorSimulation(self.door, self.start, self.robot, robot_name=robot_name)
+        self.sim: Any = self.core
+        self.recorder = None
+        if record:
+            from server.recorder import SimulationRecorder
+
+            self.recorder = SimulationRecorder(self.core, record, metadata={
+                "mission": "door", "start": list(self.start)}, state_hz=STATE_HZ).start()
+            self.sim = self.recorder
+        self.snapshots = snapshots
+        self.snapshot_states: list[tuple[str, float, list[float]]] = []
+        self.progress = progress
+        self.retries = int(retries)
+        self.grace = float(grace)
+        self.stop_after = stop_after
+        self.every = max(1, int(round(self.core.physics_hz / STATE_HZ)))
+        self.states: list[bus.State] = [self.core.state()]
+        self.phases: list[PhaseResult] = []
+        self.release_t: float | None = None
+        geo = models.door_geometry(self.door)  # geometry only: what perception would give
+        st = self.states[0]
+        base0 = self.core._level(_matrix(st.base)) if hasattr(self.core, "_level") else _level(_matrix(st.base))
+        kwargs = dict(plan_kwargs or {})
+        self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
+        self._t_wall0 = time.perf_counter()
+
+    # ---- driving the sim ---------------------------------------------------------------------------------
+    def send(self, kind: str, cmd: Any) -> None:
+        """Validate like the bus does, then apply (recorded when recording)."""
+        core = self.core
+        typed = bus.parse_command(kind, bus.encode(cmd), base_position=core.data.xpos[core._trunk].copy(), now=core.t)
+        self.sim.apply(typed)
+        core.pop_events()
+
+    def advance(self, until: Callable[[bus.State], bool], timeout: float) -> bool:
+        """Step (one state period at a time) until ``until(state)`` or ``timeout`` s of sim time; returns whether
+        the condition held."""
+        t_end = self.core.t + timeout
+        while True:
+            st = self.states[-1]
+            if until(st):
+                return True
+            if self.core.t >= t_end - 1e-9:
+                return False
+            self.sim.step(self.every)
+            self.core.pop_events()
+            self.states.append(self.core.state())
+            self._show()
+
+    def wait(self, seconds: float) -> None:
+        """Step ``seconds`` of sim time."""
+        t1 = self.core.t + seconds
+        self.advance(lambda s: s.t >= t1 - 1e-9, seconds + 1.0)
+
+    def _show(self) -> None:
+        if not self.progress or len(self.states) % 25:
+            return
+        st = self.states[-1]
+        name = self.phases[-1].name if self.phases else ""
+        done = sum(p.ok for p in self.phases)
+        n = len(door_planner.PHASES)
+        bar = "#" * (3 * done) + "." * (3 * (n - done))
+        sys.stderr.write(f"\r[{bar}] {name:<12} t={st.t:6.2f}s door {math.degrees(st.door_angle):5.1f} deg "
+                         f"handle {st.handle_angle:4.2f} rad base x {st.base.position[0]:5.2f} m")
+        sys.stderr.flush()
+
+    def keypoints(self, t0: float, t1: float, base: bool = True, gripper: bool = True) -> float:
+        """Send the plan's keypoints with plan times in (t0, t1] (relative to now); returns the sim time at
+        which they end. A frame without keypoints there holds (base: its world pose; gripper: world pose
+        when the base moves is not what the plan means, so the gripper's current reference is repeated)."""
+        out: dict[str, list[bus.Keypoint]] = {"base": [], "gripper": []}
+        for name, path, use in (("base", self.plan.base, base), ("gripper", self.plan.gripper, gripper)):
+            if not use:
+                continue
+            for i, tk in enumerate(path.times):
+                if t0 + 1e-9 < tk <= t1 + 1e-9:
+                    p = bus.pose_from_matrix(path.poses[i])
+                    out[name].append(bus.Keypoint(t=float(tk - t0), position=p.position, quaternion=p.quaternion,
+                                                  mode=path.modes[i - 1]))
+        if not out["base"] and not out["gripper"]:
+            return self.core.t
+        if out["base"] and not out["gripper"]:
+            # keep the gripper where it is in the world (it holds a lever, or waits in front of it)
+            Xg = self.core._reference("gripper")
+            p = bus.pose_from_matrix(Xg)
+            out["gripper"] = [bus.Keypoint(t=out["base"][-1].t, position=p.position, quaternion=p.quaternion)]
+        cmd = bus.KeypointsCmd(base=out["base"], gripper=out["gripper"], mode="decoupled")
+        self.send("keypoints", cmd)
+        return self.core.t + max(k.t for k in out["base"] + out["gripper"])
+
+    def gripper(self, action: str) -> None:
+        """Open or close the gripper."""
+        self.send("gripper", bus.GripperCmd(action=action))
+
+    # ---- phases ------------------------------------------------------------------------------------------
+    def _begin(self, name: str) -> PhaseResult:
+        ph = PhaseResult(name=name, t_start=self.core.t, plan_start=self.plan.phase(name).t_start)
+        self.phases.append(ph)
+        self.core.event("info", "phase", f"{name} starts")
+        return ph
+
+    def _end(self, ph: PhaseResult, ok: bool, detail: str = "") -> None:
+        ph.t_end, ph.ok, ph.detail = self.core.t, ok, detail
+        self.core.event("info" if ok else "error", "phase", f"{ph.name} {'done' if ok else 'FAILED'}: {detail}")
+        self._snapshot(ph.name)
+        if not ok:
+            raise MissionFailed(f"{ph.name}: {detail}")
+
+    def _snapshot(self, name: str) -> None:
+        if self.snapshots:
+            self.snapshot_states.append((name, self.core.t, self.core.get_full_state().tolist()))
+
+    def _follow(self, t0: float, t1: float, cond: Callable[[bus.State], bool] | None = None, **kw: Any) -> bool:
+        """Send (t0, t1] and step to its end; then up to ``grace`` s more until ``cond``."""
+        end = self.keypoints(t0, t1, **kw)
+        self.advance(lambda s: s.t >= end - 1e-9, end - self.core.t + 1.0)
+        if cond is None:
+            return True
+        return self.advance(cond, self.grace)
+
+    def run_phases(self) -> None:
+        """Every phase in order (raises :class:`MissionFailed` at the first that fails)."""
+        P = self.plan
+        ph_names = [p.name for p in P.phases]
+        T = {p.name: (p.t_start, p.t_end) for p in P.phases}
+        (t_close, _), (t_open, _) = P.gripper_events[0], P.gripper_events[1]
+        geo = P.geometry
+        stance = P.base.poses[1]
+
+        # approach
+        ph = self._begin("approach")
+        self.gripper("open")
+
+        def at_stance(s: bus.State) -> bool:
+            X = _matrix(s.base)
+            dyaw = abs(math.remainder(_yaw(s.base.quaternion) - math.atan2(stance[1, 0], stance[0, 0]), 2 * math.pi))
+            return bool(np.linalg.norm(X[:2, 3] - stance[:2, 3]) < 0.05 and dyaw < math.radians(5))
+
+        ok = self._follow(*T["approach"], cond=at_stance)
+        st = self.states[-1]
+        self._end(ph, ok, f"base {np.linalg.norm(_matrix(st.base)[:2, 3] - stance[:2, 3]) * 100:.1f} cm from the stance")
+        if self.stop_after == "approach":
+            return
+
+        # grasp (+ turn handle), with re-grasps
+        t_app = T["approach"][1]
+        attempts = 0
+        while True:
+            attempts += 1
+            ph = self._begin("grasp")
+            ph.attempts = attempts
+            self._follow(t_app, t_close)
+            self.gripper("close")
+            engaged = self.advance(lambda s: self.core.grasped, GRASP_SETTLE + 0.6 + P.phase("grasp").t_end - t_close)
+            if not engaged:
+                why = self.core.grasp_log[-1][2] if self.core.grasp_log else "no grasp"
+                if attempts <= self.retries:
+                    ph.t_end, ph.detail = self.core.t, f"not engaged ({why}); re-grasp"
+                    self.core.event("warning", "phase", f"grasp attempt {attempts} missed: {why}; re-approaching")
+                    self._regrasp()
+                    continue
+                self._end(ph, False, f"not engaged after {attempts} attempts: {why}")
+            self.wait(0.2)
+            self._end(ph, True, f"engaged at attempt {attempts}")
+            if self.stop_after == "grasp":
+                return
+            ph = self._begin("turn_handle")
+            ph.attempts = attempts
+            target = P.handle_angle - 0.1
+            ok = self._follow(*T["turn_handle"], cond=lambda s: s.handle_angle >= target and self.core.grasped)
+            st = self.states[-1]
+            if ok:
+                self._end(ph, True, f"handle at {st.handle_angle:.2f} rad (plan {P.handle_angle:.2f})")
+                break
+            why = "grasp slipped" if not self.core.grasped else f"handle only at {st.handle_angle:.2f} rad"
+            if attempts <= self.retries:
+                ph.t_end, ph.detail = self.core.t, f"{why}; re-grasp"
+                self.core.event("warning", "phase", f"turn attempt {attempts}: {why}; re-approaching")
+                self._regrasp()
+                continue
+            self._end(ph, False, f"{why} after {attempts} attempts")
+        if self.stop_after == "turn_handle":
+            return
+
+        # push open: the door angle reached
+        ph = self._begin("push_open")
+        goal = P.door_angle - math.radians(5.0)
+        ok = self._follow(*T["push_open"], cond=lambda s: s.door_angle >= goal and self.core.grasped)
+        st = self.states[-1]
+        self._end(ph, ok, f"door at {math.degrees(st.door_angle):.1f} deg (plan {math.degrees(P.door_angle):.0f}), "
+                  f"grasp {'held' if self.core.grasped else 'lost'}")
+        if self.stop_after == "push_open":
+            return
+
+        # rotate base, holding the door
+        ph = self._begin("rotate_base")
+        yaw_goal = math.atan2(P.base.poses[-2][1, 0], P.base.poses[-2][0, 0])
+        ok = self._follow(*T["rotate_base"], cond=lambda s: abs(math.remainder(_yaw(s.base.quaternion) - yaw_goal,
+                                                                              2 * math.pi)) < math.radians(6))
+        st = self.states[-1]
+        self._end(ph, ok and math.degrees(st.door_angle) >= SUCCESS["door_deg"] - 5,
+                  f"yaw {math.degrees(_yaw(st.base.quaternion)):.1f} deg (plan {math.degrees(yaw_goal):.1f}), "
+                  f"door {math.degrees(st.door_angle):.1f} deg")
+        if self.stop_after == "rotate_base":
+            return
+
+        # release: handle back up, open, back off
+        ph = self._begin("release")
+        self._follow(T["release"][0], t_open)
+        self.gripper("open")
+        self.release_t = self.core.t
+        self._follow(t_open, T["release"][1])
+        self._end(ph, not self.core.grasped, "gripper open, weld released" if not self.core.grasped else "still welded")
+        if self.stop_after == "release":
+            return
+
+        # walk through
+        ph = self._begin("walk_through")
+        beyond = float(P.base.poses[-1][0, 3] - geo.hinge_point[0])
+        ok = self._follow(*T["walk_through"], cond=lambda s: s.base.position[0] - self.door.distance >= beyond - 0.1)
+        st = self.states[-1]
+        self._end(ph, ok, f"base {st.base.position[0] - self.door.distance:.2f} m past the door plane "
+                  f"(plan {beyond:.2f})")
+        del ph_names
+
+    def _regrasp(self) -> None:
+        """Re-approach: open, back off to the pre-grasp pose (handle up), wait for the handle to return."""
+        P = self.plan
+        self.gripper("open")
+        self.wait(0.4)
+        X_pre = P.gripper.poses[1]
+        p = bus.pose_from_matrix(X_pre)
+        self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=1.5, position=p.position,
+                                                                      quaternion=p.quaternion)]))
+        self.wait(1.6)
+
+    def finish(self) -> None:
+        """After the last phase: keep simulating until the door has closed (< 5 deg) after the release, at most
+        ``CLOSE_WINDOW`` s after it; then hold 0.5 s."""
+        if self.release_t is None:
+            return
+        t_lim = self.release_t + CLOSE_WINDOW
+        self.advance(lambda s: math.degrees(s.door_angle) < CLOSED_DEG or s.t >= t_lim, t_lim - self.core.t + 0.1)
+        self.wait(0.5)
+
+    def run(self) -> dict[str, Any]:
+        """Run everything and return the report (DESIGN's metrics + phases, failure, plan facts)."""
+        wall0 = time.perf_counter()
+        failure = None
+        try:
+            self.run_phases()
+            if self.stop_after is None:
+                self.finish()
+        except MissionFailed as e:
+            failure = str(e)
+            self.wait(1.0)  # let the outcome show (e.g. the door swinging back)
+        except bus.CommandError as e:
+            failure = f"command refused: {e}"
+        wall = time.perf_counter() - wall0
+        if self.progress:
+            sys.stderr.write("\n")
+        report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall,
+                                     start_yaw=self.start[2])
+        complete = failure is None and self.stop_after is None
+        report["success"] = bool(report["success"] and complete)
+        report.update({
+            "mission": "door", "failure": failure, "completed_phases": [p.name for p in self.phases if p.ok],
+            "phases": [dataclasses.asdict(p) for p in self.phases],
+            "grasp_log": [list(x) for x in self.core.grasp_log],
+            "release_t": self.release_t,
+            "door": dataclasses.asdict(self.door), "start": list(self.start),
+            "plan": {"door_angle_deg": math.degrees(self.plan.door_angle), "handle_angle": self.plan.handle_angle,
+                     "duration_s": self.plan.duration},
+            "states": len(self.states), "missed_deadlines": self.core.missed_deadlines,
+        })
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        return report
+
+    # ---- outputs -----------------------------------------------------------------------------------------
+    def tracked(self) -> dict[str, np.ndarray]:
+        """Measured base and gripper poses re-timed onto the plan's clock (per phase: plan start + time since the
+        phase's last attempt started, clamped to the phase's planned duration), for Fig. 3."""
+        last: dict[str, PhaseResult] = {}
+        for p in self.phases:
+            last[p.name] = p
+        t_out, base, grip = [], [], []
+        order = sorted(last.values(), key=lambda p: p.t_start)
+        for s in self.states:
+            ph = None
+            for p in order:
+                if s.t >= p.t_start - 1e-9:
+                    ph = p
+            if ph is None:
+                continue
+            dur = self.plan.phase(ph.name).t_end - self.plan.phase(ph.name).t_start
+            t_out.append(ph.plan_start + min(s.t - ph.t_start, dur))
+            base.append(_matrix(s.base))
+            grip.append(_matrix(s.gripper))
+        return {"t": np.array(t_out), "base": np.array(base), "gripper": np.array(grip)}
+
+    def plot(self, path: str) -> Path:
+        """Fig. 3: the planned and the tracked base and gripper trajectories."""
+        from planner.plot import plot_plan
+
+        return plot_plan(self.plan, path, tracked=self.tracked())
+
+    def write_snapshots(self) -> list[str]:
+        """Render the phase-end states to PNGs in :attr:`snapshots` (a child process with an offscreen GL);
+        RuntimeError with the renderer's message when it cannot render."""
+        if not self.snapshots:
+            return []
+        return render_snapshots(self.door, self.start, self.snapshot_states, self.snapshots, robot=self.robot)
+
+
+def _level(X: np.ndarray) -> np.ndarray:
+    yaw = math.atan2(X[1, 0], X[0, 0])
+    out = np.eye(4)
+    out[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    out[:3, 3] = X[:3, 3]
+    return out
+
+
+# ==============================================================================================================
+# Snapshots (MuJoCo's offscreen renderer in a child process: MUJOCO_GL is read when mujoco is imported)
+# ==============================================================================================================
+
+
+def render_snapshots(door: models.DoorParams, start: tuple[float, float, float],
+                     states: list[tuple[str, float, list[float]]], folder: str, width: int = 640,
+                     height: int = 480, robot: models.RobotParams | None = None) -> list[str]:
+    """PNG per (phase, t, full state) under ``folder``, rendered by a child process with MUJOCO_GL=egl, else
+    osmesa. Raises RuntimeError naming why when neither works."""
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    job = {"door": dataclasses.asdict(door), "robot": dataclasses.asdict(robot or MISSION_ROBOT), "start": list(start), "states": states, "folder": str(folder),
+           "width": width, "height": height}
+    job_path = Path(folder) / ".snapshots.json"
+    job_path.write_text(json.dumps(job))
+    errors = []
+    try:
+        backends = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]
+        for gl in backends:
+            env = dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl)
+            r = subprocess.run([sys.executable, "-m", "server.door_mission", "--render-job", str(job_path)],
+                               capture_output=True, text=True, env=env, timeout=600,
+                               cwd=str(Path(__file__).resolve().parent.parent))
+            if r.returncode == 0:
+                return json.loads(r.stdout.strip().splitlines()[-1])
+            errors.append(f"MUJOCO_GL={gl}: {(r.stderr.strip().splitlines() or ['exit ' + str(r.returncode)])[-1]}")
+    finally:
+        job_path.unlink(missing_ok=True)
+    raise RuntimeError("cannot render snapshots with MuJoCo's offscreen renderer (" + "; ".join(errors) +
+                       "); install Debian's libegl1 libgl1-mesa-dri (EGL) or libosmesa6 (OSMesa)")
+
+
+def _render_job(path: str) -> int:
+    """Child process: render the job file of :func:`render_snapshots`; prints the list of files as JSON."""
+    job = json.loads(Path(path).read_text())
+    door = models.DoorParams(**job["door"])
+    m = models.build_scene(door, models.RobotParams(**{k: tuple(v) if isinstance(v, list) else v
+                                                      for k, v in job["robot"].items()}), start=tuple(job["start"]))
+    d = mujoco.MjData(m)
+    r = mujoco.Renderer(m, job["height"], job["width"])
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.lookat[:] = [door.distance - 0.1, 0.0, 0.55]
+    cam.distance, cam.azimuth, cam.elevation = 2.6, -140.0, -22.0
+    out = []
+    for i, (name, t, state) in enumerate(job["states"]):
+        mujoco.mj_setState(m, d, np.asarray(state), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(m, d)
+        r.update_scene(d, camera=cam)
+        img = r.render()
+        f = Path(job["folder"]) / f"{i:02d}_{name}.png"
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.image
+
+        matplotlib.image.imsave(f, img)
+        out.append(str(f))
+    r.close()
+    print(json.dumps(out))
+    return 0
+
+
+# ==============================================================================================================
+# Sweep
+# ==============================================================================================================
+
+
+def random_door(rng: np.random.Generator, base: models.DoorParams | None = None) -> tuple[models.DoorParams, dict]:
+    """A door with parameters drawn uniformly over :data:`SWEEP_RANGES` (the handle spring's preload and
+    stiffness scaled together), and the drawn values."""
+    base = base or models.DoorParams()
+    v = {k: float(rng.uniform(*r)) for k, r in SWEEP_RANGES.items()}
+    s = v["handle_spring_scale"]
+    door = dataclasses.replace(base, hinge_stiffness=v["hinge_stiffness"], hinge_preload=v["hinge_preload"],
+                               hinge_damping=v["hinge_damping"], handle_preload=base.handle_preload * s,
+                               handle_stiffness=base.handle_stiffness * s, handle_height=v["handle_height"],
+                               width=v["width"], mass=v["mass"], unlatch_angle=v["unlatch_angle"])
+    return door, v
+
+
+def random_start(rng: np.random.Generator) -> tuple[float, float, float]:
+    """Start pose (x, y, yaw) within +-0.1 m and +-10 deg of the origin."""
+    return (float(rng.uniform(-0.1, 0.1)), float(rng.uniform(-0.1, 0.1)), float(rng.uniform(-1, 1) * math.radians(10)))
+
+
+def _sweep_one(job: tuple[int, dict, tuple[float, float, float]]) -> dict[str, Any]:
+    i, door_kw, start = job
+    door = models.DoorParams(**door_kw)
+    try:
+        rep = DoorMission(door, start).run()
+    except Exception as e:  # one bad door must not end the sweep
+        rep = {"success": False, "failure": f"{type(e).__name__}: {e}"}
+    return {"i": i, "report": rep}
+
+
+def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int = 2, progress: bool = True,
+              base: models.DoorParams | None = None) -> dict[str, Any]:
+    """N random doors and start poses in ``processes`` processes; a table on stderr, CSV and PNG next to
+    ``out_prefix`` (``{prefix}.csv``, ``{prefix}.png``). Returns the summary."""
+    import multiprocessing as mp
+
+    if n < 1:
+        raise ValueError(f"--sweep needs N >= 1, got {n}")
+    rng = np.random.default_rng(seed)
+    jobs, drawn = [], []
+    for i in range(n):
+        door, v = random_door(rng, base)
+        start = random_start(rng)
+        v.update({"start_x": start[0], "start_y": start[1], "start_yaw_deg": math.degrees(start[2])})
+        drawn.append(v)
+        jobs.append((i, dataclasses.asdict(door), start))
+    wall0 = time.perf_counter()
+    results: list[dict | None] = [None] * n
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(processes) as pool:
+        for k, res in enumerate(pool.imap_unordered(_sweep_one, jobs)):
+            results[res["i"]] = res["report"]
+            if progress:
+                done = int(30 * (k + 1) / n)
+                ok = sum(1 for r in results if r and r.get("success"))
+                sys.stderr.write(f"\rsweep [{'#' * done}{'.' * (30 - done)}] {k + 1}/{n} doors, {ok} succeeded, "
+                                 f"{time.perf_counter() - wall0:6.0f} s")
+                sys.stderr.flush()
+    if progress:
+        sys.stderr.write("\n")
+    wall = time.perf_counter() - wall0
+    rows = []
+    for v, r in zip(drawn, results):
+        r = r or {}
+        rows.append({**{k: round(x, 4) for k, x in v.items()}, "success": bool(r.get("success")),
+                     "door_max_angle_deg": round(float(r.get("door_max_angle_deg", 0.0)), 2),
+                     "base_past_door_m": round(float(r.get("base_past_door_m", 0.0)), 3),
+                     "peak_gripper_force_n": round(float(r.get("peak_gripper_force_n", 0.0)), 1),
+                     "fell": bool(r.get("fell", False)), "failure": r.get("failure") or ""})
+    summary = {"n": n, "seed": seed, "succeeded": sum(r["success"] for r in rows),
+               "success_rate": sum(r["success"] for r in rows) / n, "wall_s": wall, "rows": rows}
+    cols = list(rows[0].keys())
+    print_table(rows, cols)
+    if out_prefix:
+        Path(out_prefix).parent.mkdir(parents=True, exist_ok=True)
+        with open(f"{out_prefix}.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=cols)
+            w.writeheader()
+            w.writerows(rows)
+        plot_sweep(rows, f"{out_prefix}.png")
+        summary["csv"], summary["png"] = f"{out_prefix}.csv", f"{out_prefix}.png"
+    return summary
+
+
+def print_table(rows: list[dict], cols: list[str], stream: Any = None) -> None:
+    """A fixed-width table of the sweep's rows."""
+    stream = stream or sys.stderr
+    short = [c for c in cols if c != "failure"]
+    stream.write(" ".join(f"{c[:11]:>11}" for c in short) + "  failure\n")
+    for r in rows:
+        stream.write(" ".join(f"{str(r[c])[:11]:>11}" for c in short) + f"  {r['failure'][:70]}\n")
+
+
+def plot_sweep(rows: list[dict], path: str) -> None:
+    """One panel per swept parameter: door angle reached against it, successes green, failures red."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    params = list(SWEEP_RANGES) + ["start_x", "start_y", "start_yaw_deg"]
+    fig, axes = plt.subplots(3, 4, figsize=(14, 9), constrained_layout=True)
+    for ax, p in zip(axes.ravel(), params):
+        for ok, c in ((True, "tab:green"), (False, "tab:red")):
+            xs = [r[p] for r in rows if r["success"] == ok]
+            ys = [r["door_max_angle_deg"] for r in rows if r["success"] == ok]
+            ax.scatter(xs, ys, c=c, s=18, label="success" if ok else "failure")
+        ax.axhline(SUCCESS["door_deg"], color="0.5", ls=":")
+        ax.set_xlabel(p)
+        ax.set_ylabel("door max (deg)")
+    axes.ravel()[-1].axis("off")
+    axes.ravel()[0].legend(fontsize=7)
+    ok = sum(r["success"] for r in rows)
+    fig.suptitle(f"door sweep: {ok}/{len(rows)} succeeded")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ==============================================================================================================
+# quadmanip mission door
+# ==============================================================================================================
+
+
+@register("door")
+def main(args: argparse.Namespace) -> int:
+    """``quadmanip mission door [--door F.toml] [--report F.json] [--record F.mcap] [--plot F.png]
+    [--snapshots DIR] [--sweep N --seed S]``: 0 on success, 1 on failure, 2 when it cannot start."""
+    try:
+        door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else models.DoorParams()
+    except (ValueError, OSError) as e:
+        print(f"quadmanip mission door: {e}", file=sys.stderr)
+        return 2
+    if getattr(args, "connect", None):
+        print("quadmanip mission door: runs against an embedded simulation only (no --connect)", file=sys.stderr)
+        return 2
+    progress = not getattr(args, "no_progress", False)
+    if getattr(args, "sweep", None):
+        prefix = str(Path(args.report).with_suffix("")) if args.report else "door_sweep"
+        try:
+            summary = run_sweep(int(args.sweep), int(args.seed), prefix, progress=progress, base=door)
+        except ValueError as e:
+            print(f"quadmanip mission door: {e}", file=sys.stderr)
+            return 2
+        if args.report:
+            Path(args.report).write_text(json.dumps(summary, indent=2))
+        print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
+        return 0 if summary["succeeded"] == summary["n"] else 1
+    mission = DoorMission(door, record=getattr(args, "record", None), snapshots=getattr(args, "snapshots", None),
+                          progress=progress, robot_name=getattr(args, "robot", None))
+    report = mission.run()
+    rc = 0 if report["success"] else 1
+    if getattr(args, "plot", None):
+        mission.plot(args.plot)
+        report["plot"] = args.plot
+    if getattr(args, "snapshots", None):
+        try:
+            report["snapshots"] = mission.write_snapshots()
+        except RuntimeError as e:
+            print(f"quadmanip mission door: --snapshots: {e}", file=sys.stderr)
+            rc = 2 if rc == 0 else rc
+            report["snapshots_error"] = str(e)
+    if getattr(args, "report", None):
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2, default=str))
+    keys = ("success", "failure", "door_max_angle_deg", "base_past_door_m", "duration_s", "wall_s", "realtime_factor")
+    print(json.dumps({k: report[k] for k in keys}))
+    if progress:
+        print(f"door mission {'succeeded' if report['success'] else 'FAILED'}: {report['failure'] or 'all phases'}",
+              file=sys.stderr)
+    return rc
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--render-job":
+        raise SystemExit(_render_job(sys.argv[2]))
+    from server.cli import main as cli_main
+
+    raise SystemExit(cli_main(["mission", "door", *sys.argv[1:]]))
