@@ -535,16 +535,18 @@ class UiNode:
 
     ``session_or_config``: an open ``zenoh.Session`` (not closed by :meth:`stop`), a ``zenoh.Config``, or None
     (a default loopback peer, :func:`bus.open_session`). ``help_port`` (0: a free one) serves ``web_static/``.
+    ``shadows=False`` makes rendering cheaper for software WebGL.
     """
 
     def __init__(self, session_or_config: Any = None, robot: str = bus.DEFAULT_ROBOT, host: str = "127.0.0.1",
-                 port: int = 8080, help_port: int | None = None, verbose: bool = False) -> None:
+                 port: int = 8080, help_port: int | None = None, verbose: bool = False, shadows: bool = True) -> None:
         bus.key_state(robot)  # validates the name
         self.robot = robot
         self.host = host
         self.port = port
         self.help_port = port + 1 if help_port is None else help_port
         self.verbose = verbose
+        self.shadows = shadows
         self._session_arg = session_or_config
         self.session: Any = None
         self._own_session = False
@@ -700,10 +702,8 @@ class UiNode:
             pass
 
     def _on_playback_sample(self, sample: Any) -> None:
-        from server import recorder
-
         try:
-            self._playback = bus.decode(sample.payload.to_bytes(), recorder.PlaybackStatus)
+            self._playback = bus.decode(sample.payload.to_bytes(), bus.PlaybackStatus)
             self._playback_stamp = time.monotonic()
         except (msgspec.ValidationError, msgspec.DecodeError):
             pass
@@ -738,6 +738,7 @@ class UiNode:
     def _build_static_scene(self) -> None:
         s = self.server
         s.scene.set_up_direction("+z")
+        s.scene.configure_default_lights(enabled=True, cast_shadow=self.shadows)
         s.initial_camera.position = (-1.1, -1.7, 1.2)
         s.initial_camera.look_at = (0.5, 0.0, 0.45)
         s.scene.add_grid("/grid", width=8.0, height=8.0, cell_size=0.5, position=(0.0, 0.0, 0.001))
@@ -1307,12 +1308,10 @@ class UiNode:
 
     def _on_timeline(self, event: Any) -> None:
         """An operator moved the timeline slider: seek the playback (``cmd/playback`` seek)."""
-        from server import recorder
-
         v = float(event.target.value)
         if event.client_id is None or abs(v - self._timeline_set) < 1e-9:
             return  # our own update echoing back
-        self._pub_playback.put(bus.encode(recorder.PlaybackCmd(action="seek", t=v)))
+        self._pub_playback.put(bus.encode(bus.PlaybackCmd(action="seek", t=v)))
 
     # --- panel refresh ---
     def _refresh_operators(self, pose_only: bool = False) -> None:
@@ -1494,6 +1493,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="address to serve the UI on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="UI port (default 8080)")
     parser.add_argument("--help-port", type=int, default=None, help="help page port (default: UI port + 1)")
+    parser.add_argument("--no-shadows", action="store_true", help="no shadows (cheaper for software WebGL)")
 
 
 def main(args: argparse.Namespace | None = None) -> int:
@@ -1505,7 +1505,8 @@ def main(args: argparse.Namespace | None = None) -> int:
         args = p.parse_args()
     session = bus.session_from_args(args)
     node = UiNode(session, robot=getattr(args, "robot", bus.DEFAULT_ROBOT), host=getattr(args, "host", "127.0.0.1"),
-                  port=getattr(args, "port", 8080), help_port=getattr(args, "help_port", None), verbose=False)
+                  port=getattr(args, "port", 8080), help_port=getattr(args, "help_port", None), verbose=False,
+                  shadows=not getattr(args, "no_shadows", False))
     node.start()
     print(f"quadmanip UI on {node.url} (help: {node.help_url})", flush=True)
     try:
