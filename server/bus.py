@@ -17,6 +17,8 @@ channels carry. Key expressions are functions of the robot name ``r`` (default `
 ``quadmanip/{r}/q/status``          queryable    :class:`Status`
 ``quadmanip/{r}/q/model``           queryable    :class:`ModelDescription`
 ``quadmanip/{r}/q/plan``            queryable    :class:`Plan` (the active one; empty when none)
+``quadmanip/{r}/playback``          publisher    :class:`PlaybackStatus` (``quadmanip play``, 10 Hz)
+``quadmanip/{r}/cmd/playback``      subscriber   :class:`PlaybackCmd` (``quadmanip play``)
 ``quadmanip/{r}/alive/**``          liveliness   ``alive/sim``, ``alive/operator/<id>``, ``alive/mission/<id>``
 ==================================  ===========  ==========================================
 
@@ -111,6 +113,17 @@ def key_fullstate(r: str = DEFAULT_ROBOT) -> str:
 def key_applied(r: str = DEFAULT_ROBOT) -> str:
     """``quadmanip/{r}/applied``: :class:`AppliedCmd` for every command the sim applied or refused."""
     return f"{PREFIX}/{_check_robot(r)}/applied"
+
+
+def key_playback(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/playback``: :class:`PlaybackStatus`, published by ``quadmanip play``."""
+    return f"{PREFIX}/{_check_robot(r)}/playback"
+
+
+def key_cmd_playback(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/playback``: :class:`PlaybackCmd`, to a running ``quadmanip play`` (not a sim command:
+    :func:`key_cmd` does not know it, :func:`parse_command` refuses it)."""
+    return f"{PREFIX}/{_check_robot(r)}/cmd/playback"
 
 
 def key_q_status(r: str = DEFAULT_ROBOT) -> str:
@@ -259,7 +272,8 @@ class State(msgspec.Struct):
     normal contact forces (N) of FL, FR, RL, RR; ``gripper_force`` the magnitude (N) of the contact forces on
     the hand from anything but the robot. ``q``/``v`` are MuJoCo's full qpos/qvel (robot free joint, robot
     joints, door joints); ``tau`` the 19 actuator commands. ``rtf`` is sim seconds per wall second over the
-    last ~0.4 s; ``steps`` the physics step count; ``wall_time`` Unix seconds at publication.
+    last ~0.4 s; ``steps`` the physics step count; ``wall_time`` Unix seconds at publication. ``source`` is
+    ``"live"`` from a sim node and ``"playback"`` when ``quadmanip play`` republishes a recorded state.
     """
 
     t: float
@@ -286,6 +300,7 @@ class State(msgspec.Struct):
     rtf: float = 0.0
     steps: int = 0
     wall_time: float = 0.0
+    source: str = "live"
 
 
 class Plan(msgspec.Struct):
@@ -309,7 +324,8 @@ class Plan(msgspec.Struct):
 
 
 class Status(msgspec.Struct):
-    """``q/status``: the node's current status."""
+    """``q/status``: the node's current status; ``source`` ``"live"`` from a sim node, ``"playback"`` from
+    ``quadmanip play``."""
 
     robot: str
     t: float
@@ -330,6 +346,7 @@ class Status(msgspec.Struct):
     operators: list[str] = []
     hold_on_operator_loss: bool = True
     last_error: str = ""
+    source: str = "live"
 
 
 class Geom(msgspec.Struct):
@@ -396,10 +413,41 @@ class AppliedCmd(msgspec.Struct):
     wall_time: float = 0.0
 
 
+class PlaybackCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``cmd/playback``: control a running ``quadmanip play``.
+
+    ``action``: ``pause``, ``resume``, ``seek`` (to sim time ``t``), ``speed`` (``speed`` x real time),
+    ``step`` (to the next recorded message), ``takeover`` (stop the playback at sim time ``t``, or now when
+    ``t`` is None, and start a live simulation from the recorded state at that time).
+    """
+
+    action: Literal["pause", "resume", "seek", "speed", "step", "takeover"]
+    t: float | None = None
+    speed: float | None = None
+
+
+class PlaybackStatus(msgspec.Struct):
+    """``playback``: published by ``quadmanip play`` at 10 Hz and on every change.
+
+    ``source`` is ``"playback"`` (``"live"`` after a takeover); ``t`` the sim time being shown; ``t_start``,
+    ``t_end`` the recording's sim time range (for a timeline slider); ``speed``, ``paused`` the player's state;
+    ``finished`` once it reached the end.
+    """
+
+    file: str
+    t: float
+    t_start: float
+    t_end: float
+    speed: float = 1.0
+    paused: bool = False
+    source: str = "playback"
+    finished: bool = False
+
+
 MESSAGE_TYPES: dict[str, type] = {
     "state": State, "plan": Plan, "keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd,
     "estop": EstopCmd, "events": Event, "status": Status, "model": ModelDescription, "fullstate": FullState,
-    "applied": AppliedCmd,
+    "applied": AppliedCmd, "playback": PlaybackStatus, "cmd_playback": PlaybackCmd,
 }
 COMMAND_TYPES: dict[str, type] = {"keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd, "estop": EstopCmd}
 

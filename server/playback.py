@@ -2,11 +2,11 @@
 
 ``quadmanip play FILE``: the recorded ``state``, ``plan`` and ``events`` messages go back on the bus under
 their original key expressions, at their original sim-time spacing scaled by ``--speed``. Every republished
-state carries ``"source": "playback"``; the player also publishes :class:`server.recorder.PlaybackStatus` on
+state carries ``"source": "playback"``; the player also publishes :class:`server.bus.PlaybackStatus` on
 ``quadmanip/{r}/playback`` (10 Hz and on every change: file, shown sim time ``t``, the range ``t_start`` ..
 ``t_end``, ``speed``, ``paused``) so that the UI can show a timeline slider, and it answers ``q/model`` (the
 recorded scene) and ``q/status`` like a sim node. It is controlled on ``quadmanip/{r}/cmd/playback`` with
-:class:`server.recorder.PlaybackCmd` (``pause``, ``resume``, ``seek`` to ``t``, ``speed``, ``takeover``);
+:class:`server.bus.PlaybackCmd` (``pause``, ``resume``, ``seek`` to ``t``, ``speed``, ``takeover``);
 ``cmd/sim`` ``pause``/``resume``/``speed``/``reset`` (= seek to the start) work too, so the UI's ordinary
 buttons drive a playback.
 
@@ -38,7 +38,8 @@ import numpy as np
 
 from server import bus
 from server import recorder as rec
-from server.recorder import AppliedCmd, FullState, PlaybackCmd, PlaybackStatus, RecordedMessage
+from server.bus import AppliedCmd, FullState, PlaybackCmd, PlaybackStatus
+from server.recorder import RecordedMessage
 
 REPUBLISHED = ("state", "plan", "events")
 COMMAND_TYPES = bus.COMMAND_TYPES
@@ -274,10 +275,12 @@ def _segments(entries: list[Entry]) -> list[list[Entry]]:
 
 
 def _reset_time(seg: list[Entry]) -> float:
-    """Sim time at which the reset that ends ``seg`` was applied: its own ``t`` when that is the time before the
-    reset, else (a sim node that stamps the reset after it, at 0) the time of the segment's last entry."""
+    """Sim time at which the reset that ends ``seg`` was applied: its own ``t`` (the sim time before the reset,
+    as the sim node stamps it). Only a recording made before resets were stamped so (their ``t`` is 0, earlier
+    than what preceded them) falls back to the time of the segment's last entry."""
+    t = seg[-1].t
     before = seg[-2].t if len(seg) > 1 else 0.0
-    return max(seg[-1].t, before)
+    return t if t >= before else before
 
 
 def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
@@ -411,7 +414,12 @@ def branch(path: str | os.PathLike | Recording, tau: float, exact: bool = True,
 
 
 def mark_playback(data: bytes, source: str = "playback") -> bytes:
-    """A state's JSON with ``"source": source`` set (inserted as the first field, or replaced)."""
+    """A state's JSON with ``"source": source`` set (inserted as the first field, or replaced). A live state
+    as msgspec writes it carries ``"source":"live"`` once: that is replaced in the bytes; anything else with
+    a ``"source"`` is decoded and re-encoded."""
+    live = b'"source":"live"'
+    if data.count(live) == 1 and data.count(b'"source"') == 1:
+        return data.replace(live, b'"source":' + msgspec.json.encode(source))
     if b'"source"' in data:
         d = msgspec.json.decode(data)
         d["source"] = source
@@ -566,7 +574,7 @@ class Player:
         st = self.rec.status
         base = dict(robot=self.robot, t=self.t, mode="playback", paused=self.paused, estop=False, speed=self.speed,
                     fast=False, physics_hz=st.physics_hz if st else 0.0, control_hz=st.control_hz if st else 0.0,
-                    state_hz=st.state_hz if st else 100.0)
+                    state_hz=st.state_hz if st else 100.0, source="playback")
         return bus.Status(**base)
 
     def command(self, cmd: PlaybackCmd) -> None:

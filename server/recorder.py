@@ -71,42 +71,14 @@ STATE_SPEC = bus.STATE_SPEC
 WORLD_FRAME = "world"
 
 # ----------------------------------------------------------------------------------------------------------------
-# Playback messages (to be moved into server/bus.py by its owner)
+# Messages defined in server.bus (names kept here for older imports)
 # ----------------------------------------------------------------------------------------------------------------
 
 
-FullState = bus.FullState  # ``quadmanip/{r}/fullstate`` (defined in server.bus)
-AppliedCmd = bus.AppliedCmd  # ``quadmanip/{r}/applied`` (defined in server.bus)
-
-
-class PlaybackCmd(msgspec.Struct, forbid_unknown_fields=True):
-    """``quadmanip/{r}/cmd/playback``: control a running ``quadmanip play``.
-
-    ``action``: ``pause``, ``resume``, ``seek`` (to sim time ``t``), ``speed`` (``speed`` x real time),
-    ``takeover`` (stop the playback at sim time ``t``, or now when ``t`` is None, and start a live simulation
-    from the recorded state at that time).
-    """
-
-    action: str
-    t: float | None = None
-    speed: float | None = None
-
-
-class PlaybackStatus(msgspec.Struct):
-    """``quadmanip/{r}/playback``: published by ``quadmanip play`` at 10 Hz and on every change.
-
-    ``source`` is ``"playback"`` (``"live"`` after a takeover); ``t`` the sim time being shown; ``t_start``,
-    ``t_end`` the recording's sim time range (for a timeline slider); ``speed``, ``paused`` the player's state.
-    """
-
-    file: str
-    t: float
-    t_start: float
-    t_end: float
-    speed: float = 1.0
-    paused: bool = False
-    source: str = "playback"
-    finished: bool = False
+FullState = bus.FullState  # ``quadmanip/{r}/fullstate``
+AppliedCmd = bus.AppliedCmd  # ``quadmanip/{r}/applied``
+PlaybackCmd = bus.PlaybackCmd  # ``quadmanip/{r}/cmd/playback``
+PlaybackStatus = bus.PlaybackStatus  # ``quadmanip/{r}/playback``
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -353,7 +325,8 @@ def message_types() -> dict[str, type]:
         "state": bus.State, "plan": bus.Plan, "events": bus.Event,
         "cmd/keypoints": bus.KeypointsCmd, "cmd/gripper": bus.GripperCmd, "cmd/sim": bus.SimCmd,
         "cmd/estop": bus.EstopCmd, "q/status": bus.Status, "q/model": bus.ModelDescription,
-        "fullstate": FullState, "applied": AppliedCmd, "cmd/playback": PlaybackCmd, "playback": PlaybackStatus,
+        "fullstate": bus.FullState, "applied": bus.AppliedCmd, "cmd/playback": bus.PlaybackCmd,
+        "playback": bus.PlaybackStatus,
     }
 
 
@@ -834,14 +807,15 @@ class SimulationRecorder:
         self.sink = McapSink(path, self.robot, meta, model=model, initial_state=fs, **sink_options)
         self._initial = fs
         self._hooked = False
+        self._unhook: Any = None
 
     def _full_state(self, reason: str) -> FullState:
         return FullState(t=sim_time(self.sim), state=[float(x) for x in self.sim.get_full_state()], reason=reason)
 
     def start(self) -> "SimulationRecorder":
-        """Open the file; write the initial full state and state; hook the simulation's ``event`` and
-        ``log_applied`` so that events and applied commands are recorded as they happen, without taking them
-        from whoever else reads them (``pop_events``)."""
+        """Open the file; write the initial full state and state; listen to the simulation
+        (``Simulation.add_listener``) so that events and applied commands are recorded as they happen, without
+        taking them from whoever else reads them (``pop_events``)."""
         self.sink.start()
         self.sink.put_message("fullstate", self._initial, sim_t=self._initial.t)
         self._since_state = 0
@@ -852,26 +826,14 @@ class SimulationRecorder:
         return self
 
     def _hook(self) -> None:
+        """Record the simulation's events and applied commands the moment they happen (its listener hook); a
+        simulation without ``add_listener`` is drained after every step instead (:meth:`_drain`)."""
         sim, sink = self.sim, self.sink
-        if self._hooked or not (hasattr(sim, "event") and hasattr(sim, "log_applied")):
+        if self._hooked or not hasattr(sim, "add_listener"):
             return
+        self._unhook = sim.add_listener(on_event=lambda ev: sink.put_message("events", ev, sim_t=ev.t),
+                                        on_applied=lambda a: sink.put_message("applied", a, sim_t=a.t))
         self._hooked = True
-        orig_event, orig_log = sim.event, sim.log_applied
-
-        def event(*a: Any, **kw: Any) -> Any:
-            ev = orig_event(*a, **kw)
-            sink.put_message("events", ev, sim_t=ev.t)
-            return ev
-
-        def log_applied(*a: Any, **kw: Any) -> Any:
-            out = orig_log(*a, **kw)  # appends exactly one AppliedCmd to the simulation's queue
-            queued = getattr(sim, "_applied", None)
-            if queued:
-                sink.put_message("applied", queued[-1], sim_t=queued[-1].t)
-            return out
-
-        sim.event = event  # instance attributes shadow the methods; removed again by close()
-        sim.log_applied = log_applied
 
     def _write_state(self) -> None:
         st = self.sim.state()
@@ -956,10 +918,10 @@ class SimulationRecorder:
         self.sink.put_message(suffix, msg, sim_t=sim_time(self.sim))
 
     def close(self) -> None:
-        """Finish the file and unhook the simulation."""
+        """Finish the file and remove the listener from the simulation."""
         if self._hooked:
-            for name in ("event", "log_applied"):
-                self.sim.__dict__.pop(name, None)
+            self._unhook()
+            self._unhook = None
             self._hooked = False
         self.sink.close()
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import copy
 import json
 import logging
 import math
@@ -46,6 +47,11 @@ GRIPPER_CLOSED_WIDTH = 0.0  # m: close until the fingers stop (on the object or 
 FULLSTATE_PERIOD = 0.1  # s of sim time between two published full states
 FOOT_CONTACT_N = 1.0  # N: a foot with more normal force than this touches the ground
 DAMPING_KD = 2.0  # N m s/rad of the damping mode on every robot joint
+
+
+def _is_reset(cmd: Any) -> bool:
+    """A ``sim`` command whose action is ``reset``."""
+    return isinstance(cmd, bus.SimCmd) and cmd.action == "reset"
 
 
 def _mat_to_quat(R: np.ndarray) -> list[float]:
@@ -140,7 +146,13 @@ class Simulation:
     Public API: :attr:`t`, :attr:`steps`, :attr:`control_ticks`, :attr:`mode`, :attr:`estop`,
     :meth:`apply`, :meth:`submit` (bytes -> parse -> apply, refusals become error events), :meth:`step`,
     :meth:`state`, :meth:`plan_message`, :meth:`describe`, :meth:`status`, :meth:`reset`,
-    :meth:`get_full_state`/:meth:`set_full_state` and :meth:`pop_events`.
+    :meth:`get_full_state`/:meth:`set_full_state`, :meth:`pop_events`/:meth:`pop_applied` and
+    :meth:`add_listener` (events and applied commands as they happen).
+
+    :meth:`reset` behaves exactly like a new Simulation: the physics goes back to the standing keyframe and
+    the controller is rebuilt from a pristine copy of the one given (taken before its first use), so no
+    integrator, hot start, gait phase or hold survives; only counters (plan ids, refusals, missed deadlines,
+    resets) and the e-stop carry over.
 
     Modes: ``stand`` (no plan: hold the pose of the last reset/plan end), ``track``, ``hold`` (operator lost),
     ``damping`` (controller failure), ``estop``. Base keypoints are world poses; gripper keypoints are world
@@ -168,6 +180,13 @@ class Simulation:
 
             controller = WholeBodyController(self.robot)
         self.controller = controller
+        try:  # a pristine copy: every reset starts from a controller that never ran
+            self._controller_template: Any = copy.deepcopy(controller)
+        except Exception as e:  # a controller that cannot be copied is only reset (its reset must be complete)
+            log.warning("controller %s cannot be copied (%s): a reset only calls its reset()",
+                        type(controller).__name__, e)
+            self._controller_template = None
+        self._controller_used = False
         try:
             import inspect
 
@@ -188,6 +207,8 @@ class Simulation:
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=10000)
         self._applied: collections.deque[bus.AppliedCmd] = collections.deque(maxlen=10000)
         self.applied_seq = 0
+        self._listeners: list[tuple[Callable[[bus.Event], Any] | None, Callable[[bus.AppliedCmd], Any] | None]] = []
+        self.resets = -1  # reset() below makes it 0: the number of resets since construction
         self.reset()
 
     # ---------------------------------------------------------------------------------------------- basics
@@ -219,9 +240,12 @@ class Simulation:
         return self.control_every * self.dt
 
     def reset(self) -> None:
-        """Standing keyframe, door closed and latched, no plan, gripper open, sim time 0. The e-stop is kept as
-        it was; a controller failure's damping is cleared; refusal, deadline and plan counters continue."""
+        """Standing keyframe, door closed and latched, no plan, gripper open, sim time 0, and a controller as
+        new (:meth:`_fresh_controller`): from here on the simulation behaves bit for bit like a new one given
+        the same commands at the same steps. The e-stop is kept as it was; a controller failure's damping is
+        cleared; refusal, deadline, plan and reset counters continue."""
         estop = getattr(self, "estop", False)
+        self.resets += 1
         models.reset_to_stand(self.model, self.data)
         self._bad_qacc = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         self.steps = 0
@@ -245,12 +269,21 @@ class Simulation:
         self.holding = False
         self.gripper_width = GRIPPER_OPEN_WIDTH
         self.estop_tick: int | None = None
-        self.command_log: list[tuple[int, str, bytes]] = []
-        self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
+        self.command_log: list[tuple[int, str, bytes]] = []  # (step, kind, JSON) accepted since the last reset
+        self._fresh_controller()
         self._hold_here()
         self.plan_changed = True
         self._set_controller_targets()
         self.controller.set_gripper(self.gripper_width)
+
+    def _fresh_controller(self) -> None:
+        """Replace the controller by a copy of its pristine template (unless it never ran) and reset it at the
+        current state: no state of the old one (QP hot start, gait phase, task integrators, holds) survives.
+        A controller that could not be copied is only reset."""
+        if self._controller_used and self._controller_template is not None:
+            self.controller = copy.deepcopy(self._controller_template)
+        self._controller_used = True  # reset() and compute() change it from here on
+        self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
 
     @property
     def mode(self) -> str:
@@ -271,7 +304,37 @@ class Simulation:
         self._events.append(ev)
         if level == "error":
             self.last_error = f"{what}: {detail}"
+        self._notify(0, ev)
         return ev
+
+    def add_listener(self, on_event: Callable[[bus.Event], Any] | None = None,
+                     on_applied: Callable[[bus.AppliedCmd], Any] | None = None) -> Callable[[], None]:
+        """Call ``on_event(event)`` for every event and ``on_applied(applied)`` for every command applied or
+        refused, at the moment it happens (on the simulation's thread, after it is queued: listeners take
+        nothing from :meth:`pop_events`/:meth:`pop_applied`). A listener that raises is logged, never
+        propagated. Returns a function that removes this listener."""
+        if on_event is None and on_applied is None:
+            raise ValueError("add_listener needs on_event, on_applied or both")
+        entry = (on_event, on_applied)
+        self._listeners.append(entry)
+
+        def remove() -> None:
+            try:
+                self._listeners.remove(entry)
+            except ValueError:
+                pass
+
+        return remove
+
+    def _notify(self, which: int, msg: Any) -> None:
+        for entry in list(self._listeners):
+            fn = entry[which]
+            if fn is None:
+                continue
+            try:
+                fn(msg)
+            except Exception:  # a listener never breaks the simulation
+                log.exception("simulation listener %r failed", fn)
 
     def pop_events(self) -> list[bus.Event]:
         """The events queued since the last call."""
@@ -311,14 +374,20 @@ class Simulation:
 
     # ---------------------------------------------------------------------------------------------- commands
 
-    def log_applied(self, kind: str, cmd: Any, accepted: bool = True, detail: str = "") -> None:
-        """Remember an applied (or refused) command as an :class:`server.bus.AppliedCmd` (see :meth:`pop_applied`)."""
+    def log_applied(self, kind: str, cmd: Any, accepted: bool = True, detail: str = "", *,
+                    t: float | None = None, step: int | None = None) -> bus.AppliedCmd:
+        """Remember an applied (or refused) command as an :class:`server.bus.AppliedCmd` (see :meth:`pop_applied`)
+        and hand it to the listeners. ``t`` (default: now) is the sim time the command was applied at, ``step``
+        the physics step count then: a reset passes the time before it."""
         raw = msgspec.Raw(bus.encode(cmd)) if cmd is not None else msgspec.Raw(b"null")
-        self._applied.append(bus.AppliedCmd(t=self.t, kind=kind, cmd=raw, seq=self.applied_seq, accepted=accepted,
-                                            detail=detail, wall_time=time.time()))
+        a = bus.AppliedCmd(t=self.t if t is None else float(t), kind=kind, cmd=raw, seq=self.applied_seq,
+                           accepted=accepted, detail=detail, wall_time=time.time())
+        self._applied.append(a)
         self.applied_seq += 1
-        if accepted:
-            self.command_log.append((self.steps, kind, bytes(raw)))
+        if accepted and not _is_reset(cmd):
+            self.command_log.append((self.steps if step is None else step, kind, bytes(raw)))
+        self._notify(1, a)
+        return a
 
     def pop_applied(self) -> list[bus.AppliedCmd]:
         """The commands applied or refused since the last call."""
@@ -354,14 +423,16 @@ class Simulation:
     def apply(self, cmd: bus.Command) -> None:
         """Apply a typed command at the current sim time; raises :class:`server.bus.CommandError` if refused
         (after queuing the error event). Pacing commands (pause/resume/step/speed) are logged only: the node
-        paces."""
+        paces. The ``applied`` record carries the sim time at which the command arrived, for a reset the time
+        before it (a reset applied at t ends the run that reached t)."""
         kind = bus.command_kind(cmd)
+        t, step = self.t, self.steps
         try:
             self._apply(cmd)
         except bus.CommandError as e:
             self.refuse(kind, str(e), cmd)
             raise
-        self.log_applied(kind, cmd)
+        self.log_applied(kind, cmd, t=t, step=step)
 
     def _apply(self, cmd: bus.Command) -> None:
         if isinstance(cmd, bus.EstopCmd):
@@ -684,7 +755,7 @@ class Simulation:
 
     def set_full_state(self, state: np.ndarray, *, reset_controller: bool = True) -> None:
         """Restore a :meth:`get_full_state` array (``mj_setState``); the plan is kept, the controller is
-        reset at the restored state (so a branch starts from exactly that physics state)."""
+        rebuilt as new and reset at the restored state (so a branch starts from exactly that physics state)."""
         state = np.asarray(state, dtype=float)
         if state.shape != (self._state_size,):
             raise ValueError(f"full state must have {self._state_size} numbers, got shape {state.shape}")
@@ -695,7 +766,7 @@ class Simulation:
         self.steps = int(round(self.t / self.dt))
         self.tau = np.array(self.data.ctrl, dtype=float)
         if reset_controller:
-            self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
+            self._fresh_controller()
             self._set_controller_targets()
             self.controller.set_gripper(self.gripper_width)
 
@@ -713,6 +784,11 @@ class SimNode:
         sim = Simulation()
         with bus.open_session(listen=["tcp/127.0.0.1:7447"]) as session:
             asyncio.run(SimNode(sim, session, robot="aliengo").run())
+
+    Publishing order is causal order: an ``applied`` record and an event go out the moment they happen (a
+    :meth:`Simulation.add_listener` hook), a changed plan right after the command that changed it, a state
+    after the physics step that produced it. A reset is followed at once by its ``fullstate`` (reason
+    ``reset``) and the state at t = 0; states then continue every ``1/state_hz`` of sim time.
 
     Pacing: sim time advances at ``speed`` x wall time, one control period at a time; with ``fast`` it runs
     as fast as it can (yielding to the loop every control tick so commands are still served). A tick that
@@ -740,6 +816,9 @@ class SimNode:
         self._handles: list[Any] = []
         self.published_states = 0
         self._state_every = max(1, int(round(sim.physics_hz / self.state_hz)))
+        self._last_state_step = -10**9  # the step count at the last published state
+        self._seen_resets = sim.resets
+        self._remove_listener: Callable[[], None] | None = None
 
     # --------------------------------------------------------------------------------------- bus handlers
 
@@ -752,11 +831,13 @@ class SimNode:
                 self.sim.refuse("sim", str(e))
                 return
             self._apply_sim(cmd)
+            self._publish_plan()
             return
         if kind not in bus.COMMAND_TYPES:
             self.sim.refuse(kind, f"unknown command key {key!r}; expected cmd/ one of {sorted(bus.COMMAND_TYPES)}")
             return
         self.sim.submit(kind, payload)
+        self._publish_plan()
 
     def _apply_sim(self, cmd: bus.SimCmd) -> None:
         if cmd.action != "reset":
@@ -779,10 +860,19 @@ class SimNode:
             self._resync()
             self.sim.event("info", "speed", f"{cmd.speed:g}x wall time")
         elif cmd.action == "reset":
-            self.sim.apply(cmd)
-            self._resync()
-            self._pub_full.put(bus.encode(self.sim.full_state_message("reset")))
-            self._next_full = self.sim.t + FULLSTATE_PERIOD
+            self.sim.apply(cmd)  # its applied record (stamped before the reset) is published by the listener
+            self._after_reset()
+
+    def _after_reset(self) -> None:
+        """Right after a reset: pace from the new sim time, publish the ``reset`` full state and the state at
+        the new step count, and count states from there (the step count went back)."""
+        s = self.sim
+        self._seen_resets = s.resets
+        self._resync()
+        self._pub_full.put(bus.encode(s.full_state_message("reset")))
+        self._next_full = s.t + FULLSTATE_PERIOD
+        self._last_state_step = s.steps
+        self.publish_state()
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
         who = key.rsplit("/", 1)[-1]
@@ -824,20 +914,29 @@ class SimNode:
 
     # --------------------------------------------------------------------------------------- publishing
 
+    def _on_sim_event(self, ev: bus.Event) -> None:
+        self._pub_events.put(bus.encode(ev))
+        if ev.level == "error":
+            log.info("%s: %s", ev.what, ev.detail)
+
+    def _on_sim_applied(self, a: bus.AppliedCmd) -> None:
+        self._pub_applied.put(bus.encode(a))
+
+    def _publish_plan(self) -> None:
+        if self.sim.plan_changed:
+            self.sim.plan_changed = False
+            self._pub_plan.put(bus.encode(self.plan_message()))
+
     def _publish(self) -> None:
+        """After a tick: the periodic full state when due, the plan if it changed. (Events and applied records
+        went out as they happened; their queues are emptied here.)"""
         s = self.sim
-        for a in s.pop_applied():
-            self._pub_applied.put(bus.encode(a))
+        s.pop_applied()
+        s.pop_events()
         if s.t >= self._next_full - 1e-9:
             self._pub_full.put(bus.encode(s.full_state_message("periodic")))
             self._next_full = s.t + FULLSTATE_PERIOD
-        for ev in s.pop_events():
-            self._pub_events.put(bus.encode(ev))
-            if ev.level == "error":
-                log.info("%s: %s", ev.what, ev.detail)
-        if s.plan_changed:
-            s.plan_changed = False
-            self._pub_plan.put(bus.encode(self.plan_message()))
+        self._publish_plan()
 
     def plan_message(self) -> bus.Plan:
         """The active plan, or an empty one (no keypoints, ``duration`` 0, mode ``"hold"``) when there is none."""
@@ -888,9 +987,13 @@ class SimNode:
                                               history=True),
             z.liveliness().declare_token(bus.key_alive_sim(r)),
         ]
+        self._remove_listener = self.sim.add_listener(on_event=self._on_sim_event, on_applied=self._on_sim_applied)
 
     def undeclare(self) -> None:
         """Undeclare everything :meth:`declare` made (the liveliness token goes first)."""
+        if self._remove_listener is not None:
+            self._remove_listener()
+            self._remove_listener = None
         for h in reversed(self._handles):
             try:
                 h.undeclare()
@@ -907,8 +1010,10 @@ class SimNode:
         self._resync()
         self._pub_full.put(bus.encode(s.full_state_message("initial")))
         self._next_full = s.t + FULLSTATE_PERIOD
-        last_state_step = -10**9
-        last_paused_pub = 0.0
+        self._seen_resets = s.resets
+        self._last_state_step = s.steps
+        self.publish_state()  # the state at the start; then every 1/state_hz of sim time from it
+        last_paused_pub = time.perf_counter()
         self.sim.event("info", "sim started", f"robot {self.robot}, {'fast' if self.fast else f'{self.speed:g}x'}")
         try:
             while not self._stopping:
@@ -917,8 +1022,8 @@ class SimNode:
                 if self.paused and self.pending_steps <= 0:
                     self._publish()
                     now = time.perf_counter()
-                    if s.steps != last_state_step or now - last_paused_pub > 0.1:
-                        last_state_step = s.steps
+                    if s.steps != self._last_state_step or now - last_paused_pub > 0.1:
+                        self._last_state_step = s.steps
                         last_paused_pub = now
                         self.publish_state()  # at 10 Hz while paused, so that watchers see it
                     await asyncio.sleep(0.01)
@@ -931,8 +1036,12 @@ class SimNode:
                 missed0 = s.missed_deadlines
                 try:
                     s.step(n)
-                    if s.steps - last_state_step >= self._state_every:
-                        last_state_step = s.steps
+                    if s.resets != self._seen_resets:  # reset inside the step (physics diverged)
+                        self._seen_resets = s.resets
+                        self._next_full = s.t  # periodic full states again from the new clock
+                        self._last_state_step = s.steps - self._state_every
+                    if s.steps - self._last_state_step >= self._state_every:
+                        self._last_state_step = s.steps
                         self.publish_state()
                     self._publish()
                 except Exception as e:  # never out of the loop: report, damp, keep stepping

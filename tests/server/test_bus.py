@@ -33,6 +33,8 @@ def test_key_expressions_follow_design():
     assert bus.key_alive_sim("spot") == "quadmanip/spot/alive/sim"
     assert bus.key_alive_operator("spot", "ui1") == "quadmanip/spot/alive/operator/ui1"
     assert bus.key_alive_operator("spot") == "quadmanip/spot/alive/operator/*"
+    assert bus.key_playback(r) == "quadmanip/aliengo/playback"
+    assert bus.key_cmd_playback(r) == "quadmanip/aliengo/cmd/playback"
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "$x", "a?", " a", 3])
@@ -264,3 +266,25 @@ def test_pub_sub_and_query_between_two_sessions():
         assert bus.query_one(b, bus.key_q_status("t1"), bus.Event, timeout=5.0).what == "status"
         sub.undeclare()
         qa.undeclare()
+
+
+def test_playback_messages_live_in_the_bus_and_states_say_where_they_come_from():
+    from server import recorder
+
+    assert recorder.PlaybackCmd is bus.PlaybackCmd and recorder.PlaybackStatus is bus.PlaybackStatus
+    assert bus.MESSAGE_TYPES["playback"] is bus.PlaybackStatus and bus.MESSAGE_TYPES["cmd_playback"] is bus.PlaybackCmd
+    cmd = bus.decode(b'{"action": "seek", "t": 1.5}', bus.PlaybackCmd)
+    assert cmd.action == "seek" and cmd.t == 1.5
+    with pytest.raises(msgspec.ValidationError, match="warp"):
+        bus.decode(b'{"action": "warp"}', bus.PlaybackCmd)
+    with pytest.raises(msgspec.ValidationError, match="unknown"):
+        bus.decode(b'{"action": "pause", "when": 1}', bus.PlaybackCmd)
+    with pytest.raises(bus.CommandError, match="unknown command kind"):
+        bus.parse_command("playback", b'{"action": "pause"}')  # not a sim command
+    pose = bus.Pose(position=[0.0, 0.0, 0.0], quaternion=[1.0, 0.0, 0.0, 0.0])
+    st = bus.State(t=0.0, base=pose, gripper=pose, door_angle=0.0, handle_angle=0.0, q=[], v=[], mode="stand")
+    assert json.loads(bus.encode(st))["source"] == "live"
+    status = bus.Status(robot="a", t=0.0, mode="stand", paused=False, estop=False, speed=1.0, fast=False,
+                        physics_hz=1000.0, control_hz=500.0, state_hz=100.0)
+    assert status.source == "live"
+    assert bus.decode(b'{"file": "f", "t": 0, "t_start": 0, "t_end": 1}', bus.PlaybackStatus).source == "playback"

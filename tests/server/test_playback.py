@@ -386,3 +386,39 @@ def test_play_refuses_a_file_that_is_not_a_recording(tmp_path):
     assert P.main([str(junk), "--verify"]) == 2
     assert P.main([str(junk)]) == 2
     assert P.main([str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_a_reset_between_two_states_is_replayed_at_its_own_time(tmp_path):
+    """A reset at 0.125 s (between the states at 0.12 and 0.13): its applied record says 0.125, the timeline
+    loses nothing (0.125 + 0.08 s), and verify and branch re-run it exactly."""
+    path = str(tmp_path / "reset125.mcap")
+    sim = Simulation()
+    rec = R.SimulationRecorder(sim, path).start()
+    rec.apply(_reach_cmd(sim, 0.05, 0.05, 0.2))
+    rec.step(125)
+    rec.apply(bus.SimCmd(action="reset"))
+    rec.apply(_reach_cmd(sim, -0.04, 0.03, 0.2))
+    rec.step(80)
+    rec.close()
+    r = P.Recording.load(path)
+    reset = [e for e in r.of("applied") if e.obj.kind == "sim"]
+    assert len(reset) == 1 and reset[0].t == pytest.approx(0.125, abs=1e-12)
+    assert r.t_end == pytest.approx(0.205, abs=1e-9)
+    seg = P._segments(r.entries[P._start_index(r):])[0]
+    assert P._is_reset(seg[-1]) and P._reset_time(seg) == reset[0].t
+    rep = P.verify(r)
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.commands_applied == 3
+    after = [e for e in r.of("state") if e.tau > 0.17][0]
+    b = P.branch(r, after.tau)
+    assert b.t == after.t and b.state().q == after.obj.q
+
+
+def test_playback_marks_states_and_status_as_playback(session_file):
+    r = P.Recording.load(session_file["path"])
+    raw = r.of("state")[5].msg.data
+    assert bus.decode(raw, bus.State).source == "live"
+    marked = bus.decode(P.mark_playback(raw), bus.State)
+    assert marked.source == "playback" and marked.q == bus.decode(raw, bus.State).q
+    player = P.Player(None, r)
+    assert player._playback_node_status().source == "playback" and player._status().source == "playback"

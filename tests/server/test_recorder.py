@@ -219,3 +219,36 @@ def test_recorder_stopped_with_sigterm_leaves_a_finished_file(tmp_path):
     n = summary.statistics.channel_message_counts[states.id]
     assert n == report["per_topic"]["quadmanip/aliengo/state"] == len(res.topic("state"))
     assert 0.5 * i < n <= i
+
+
+def test_simulation_recorder_listens_without_wrapping_the_simulation(tmp_path):
+    """Events and applied commands are recorded through ``Simulation.add_listener``, as they happen and in
+    causal order; the simulation's methods are not replaced, another listener and ``pop_*`` still see all."""
+    from server.sim_node import JointHoldController, Simulation
+
+    sim = Simulation(controller=JointHoldController())
+    other: list = []
+    sim.add_listener(on_applied=other.append)
+    path = tmp_path / "listen.mcap"
+    rec = R.SimulationRecorder(sim, path).start()
+    assert "event" not in vars(sim) and "log_applied" not in vars(sim) and len(sim._listeners) == 2
+    rec.step(30)
+    rec.apply(bus.GripperCmd(action="close"))
+    assert not rec.submit("keypoints", b"not json")
+    rec.step(95)
+    rec.apply(bus.SimCmd(action="reset"))
+    rec.step(10)
+    rec.close()
+    assert len(sim._listeners) == 1  # the recorder's listener is gone, the other one stays
+    assert [a.kind for a in other] == ["gripper", "keypoints", "sim"]
+    res = R.read_recording(path)
+    order = [(m.topic.rsplit("/", 1)[-1], msgspec.json.decode(m.data)) for m in res.messages
+             if m.topic.endswith(("/applied", "/events", "/fullstate"))]
+    applied = [m for k, m in order if k == "applied"]
+    assert [(a["kind"], a["accepted"], a["t"]) for a in applied] == [
+        ("gripper", True, pytest.approx(0.03)), ("keypoints", False, pytest.approx(0.03)),
+        ("sim", True, pytest.approx(0.125))]  # the reset at the time before it
+    whats = [m["what"] for k, m in order if k == "events"]
+    assert whats == ["gripper", "refused keypoints command", "sim reset"]
+    i = next(j for j, (k, m) in enumerate(order) if k == "applied" and m["kind"] == "sim")
+    assert [(k, m.get("reason")) for k, m in order[i + 1:]][:1] == [("fullstate", "reset")]

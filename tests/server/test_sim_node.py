@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 import models
 from server import bus
 from server.client import Client
-from server.sim_node import DAMPING_KD, HoldTrajectory, JointHoldController, Simulation, SimNode
+from server.sim_node import DAMPING_KD, GRIPPER_OPEN_WIDTH, HoldTrajectory, JointHoldController, Simulation, SimNode
 
 K = lambda t=1.0, pos=(0.0, 0.0, 0.38), q=(1.0, 0.0, 0.0, 0.0): {"t": t, "position": list(pos), "quaternion": list(q)}
 
@@ -579,3 +579,168 @@ def test_the_client_docstring_example_runs_against_a_sim(capsys):
     assert t > 2.5
     assert node.sim.mode == "stand" and node.sim.plan_id == 1
     assert re.search(r"\[.*\]", out)
+
+
+# ================================================================================================ resets, listeners
+
+
+def _reach(sim: Simulation, dx: float, dz: float, dt: float) -> bus.KeypointsCmd:
+    """Move the gripper by (dx, 0, dz) in the world in ``dt`` seconds, keeping its orientation."""
+    X = sim.gripper_matrix()
+    q = bus.pose_from_matrix(X).quaternion
+    return bus.KeypointsCmd(gripper=[bus.Keypoint(t=dt, position=[X[0, 3] + dx, X[1, 3], X[2, 3] + dz], quaternion=q)])
+
+
+def test_a_reset_behaves_bit_for_bit_like_a_fresh_simulation_with_the_real_controller():
+    """120 ms of a reach, a reset, then 30 ms of another plan == the same 30 ms on a new Simulation (the
+    controller's integrators, hot start and gait must not survive the reset)."""
+    a = Simulation()
+    a.apply(_reach(a, 0.05, 0.05, 0.2))
+    a.step(120)
+    old = a.controller
+    a.apply(bus.SimCmd(action="reset"))
+    assert a.controller is not old and a.resets == 1
+    assert a.mode == "stand" and a.plan is None and not np.any(a.tau)
+    a.apply(_reach(a, -0.04, 0.03, 0.2))
+    a.step(30)
+    b = Simulation()
+    b.apply(_reach(b, -0.04, 0.03, 0.2))
+    b.step(30)
+    assert np.array_equal(a.get_full_state(), b.get_full_state())
+    assert np.array_equal(a.tau, b.tau)
+    assert a.plan_id == b.plan_id + 1  # counters outlive the reset
+
+
+def test_a_reset_is_applied_and_recorded_at_the_time_before_it(sim):
+    sim.submit("gripper", b'{"action": "close"}')
+    sim.step(125)
+    before = sim.t
+    sim.pop_applied()
+    sim.apply(bus.SimCmd(action="reset"))
+    (a,) = sim.pop_applied()
+    assert a.kind == "sim" and a.accepted and json.loads(bytes(a.cmd))["action"] == "reset"
+    assert a.t == before and before == pytest.approx(0.125, abs=1e-12)
+    assert sim.t == 0.0 and sim.steps == 0 and sim.command_log == []  # the log starts again after a reset
+    assert sim.gripper_width == GRIPPER_OPEN_WIDTH and sim.mode == "stand"
+
+
+def test_listeners_see_events_and_applied_commands_as_they_happen(sim):
+    seen: list = []
+    remove = sim.add_listener(on_event=lambda e: seen.append(("event", e.what, sim.steps)),
+                              on_applied=lambda a: seen.append(("applied", a.kind, a.accepted, sim.steps)))
+    sim.add_listener(on_applied=lambda a: 1 / 0)  # a broken listener breaks nothing
+    sim.step(3)
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0.0, 0.0, 0.37))]))
+    assert not sim.submit("gripper", b'{"action": "squeeze"}')
+    assert seen == [("event", "plan accepted", 3), ("applied", "keypoints", True, 3),
+                    ("event", "refused gripper command", 3), ("applied", "gripper", False, 3)]
+    # listeners take nothing from the queues
+    assert [a.kind for a in sim.pop_applied()] == ["keypoints", "gripper"] and len(sim.pop_events()) == 2
+    remove()
+    remove()  # twice is harmless
+    sim.submit("gripper", b'{"action": "close"}')
+    assert len(seen) == 4
+    with pytest.raises(ValueError, match="on_event"):
+        sim.add_listener()
+
+
+class _Pub:
+    """A publisher of :class:`_FakeSession`: logs (key, payload, physics step at the put)."""
+
+    def __init__(self, key, log, node_box):
+        self.key, self.log, self.box = key, log, node_box
+
+    def put(self, payload):
+        self.log.append((self.key, bytes(payload), self.box[0].sim.steps))
+
+    def undeclare(self):
+        pass
+
+
+class _FakeSession:
+    """Just enough of a zenoh.Session for SimNode: publishers that log what is put, inert subscribers."""
+
+    class _Handle:
+        def undeclare(self):
+            pass
+
+    def __init__(self):
+        self.log: list[tuple[str, bytes, int]] = []
+        self.box: list = [None]
+
+    def declare_publisher(self, key, **kw):
+        return _Pub(key, self.log, self.box)
+
+    def declare_subscriber(self, *a, **kw):
+        return self._Handle()
+
+    def declare_queryable(self, *a, **kw):
+        return self._Handle()
+
+    def liveliness(self):
+        return self
+
+    def declare_token(self, *a, **kw):
+        return self._Handle()
+
+
+def test_node_publishes_in_causal_order_and_states_resume_at_once_after_a_reset():
+    """With the node's own loop: a command's applied record and events go out before the next physics step;
+    a reset's applied record carries the time before the reset and is followed by the reset full state and
+    the state at t = 0; states then come every 10 ms from 0 again (not only once the old step count is
+    passed)."""
+    z = _FakeSession()
+    sim = Simulation(controller=JointHoldController())
+    plan = kp_bytes(base=[K(t=0.3, pos=(0.0, 0.0, 0.37))])
+    node = SimNode(sim, z, fast=True)
+    z.box[0] = node
+    sent = {}
+
+    def on_state(st):
+        loop = asyncio.get_running_loop()
+        if node.published_states == 9 and "reset" not in sent:  # t = 0.08: arrives before the next tick
+            sent["reset"] = st.t
+            loop.call_soon(node._on_command, bus.key_cmd_sim(), b'{"action": "reset"}')
+        elif sent.get("reset") is not None and st.t == pytest.approx(0.03) and "plan" not in sent:
+            sent["plan"] = st.t
+            loop.call_soon(node._on_command, bus.key_cmd_keypoints(), plan)
+
+    node.on_state = on_state
+    asyncio.run(node.run(duration=0.1))
+    log = [(k.rsplit("/", 1)[-1], json.loads(p), step) for k, p, step in z.log]
+    i = next(j for j, (k, m, _) in enumerate(log) if k == "applied" and m["kind"] == "sim")
+    k, reset, step = log[i]
+    assert reset["t"] == sent["reset"] == pytest.approx(0.08)  # stamped with the time before the reset
+    assert [m["t"] for k, m, _ in log[:i] if k == "state"][:3] == pytest.approx([0.0, 0.01, 0.02])
+    after = [(k, m) for k, m, _ in log[i + 1:] if k != "events"]
+    assert after[0][0] == "fullstate" and after[0][1]["reason"] == "reset" and after[0][1]["t"] == 0.0
+    assert after[1][0] == "state" and after[1][1]["t"] == 0.0 and after[1][1]["source"] == "live"
+    ts = [m["t"] for k, m in after if k == "state"]
+    assert np.allclose(ts[:6], [0.0, 0.01, 0.02, 0.03, 0.04, 0.05])
+    # the keypoints command: its applied record, event and plan go out at the step it was applied at
+    j = next(j for j, (k, m, _) in enumerate(log) if k == "applied" and m["kind"] == "keypoints")
+    applied_step = log[j][2]
+    assert log[j][1]["t"] == pytest.approx(applied_step * sim.dt)
+    assert any(k == "events" and m["what"] == "plan accepted" and s == applied_step for k, m, s in log)
+    assert any(k == "plan" and m["base"] and s == applied_step for k, m, s in log[j:])
+    prev_state = [m for k, m, s in log[:j] if k == "state"][-1]
+    assert prev_state["t"] == pytest.approx(log[j][1]["t"])  # the state at the time of the command came first
+    assert not sim._listeners  # removed when the node stopped
+
+
+def test_sim_main_records_the_simulation_parameters(tmp_path):
+    """``quadmanip sim --record`` (sim_node.main) writes the simulation entry that verify rebuilds from."""
+    from server import cli, sim_node
+    from server import playback as P
+
+    out = str(tmp_path / "main.mcap")
+    args = cli.build_parser().parse_args(["sim", "--headless", "--fast", "--duration", "0.2", "--controller",
+                                          "joint-hold", "--listen", bus.free_endpoint(), "--record", out])
+    assert sim_node.main(args) == 0
+    r = P.Recording.load(out)
+    meta = r.metadata["simulation"]
+    assert meta["controller"] == "server.sim_node:JointHoldController"
+    assert meta["robot"] == json.loads(json.dumps({f: getattr(models.RobotParams(), f)
+                                                   for f in meta["robot"]}, default=list))
+    assert meta["door"]["width"] == models.DoorParams().width
+    assert r.of("state") and r.model is not None
