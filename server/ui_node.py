@@ -1064,8 +1064,22 @@ class UiNode:
             self._readout = g.add_markdown("waiting for the sim node...", order=2)
             self._events_md = g.add_markdown("", order=3)
         safety.float(x=15, y=-15, width=320)
-        cmd = g.add_command("Emergency stop", hotkey="escape", description="cmd/estop engage")
-        cmd.on_trigger(lambda e: self.estop(source="hotkey"))
+        # hotkeys (also in the command palette); the help page lists them
+        def toggle_pause() -> None:
+            st = self._state
+            self.publish(bus.SimCmd(action="resume" if st is not None and st.paused else "pause"))
+
+        for label, key, desc, fn in (
+            ("Emergency stop", "escape", "cmd/estop engage", lambda: self.estop(source="hotkey")),
+            ("Play / pause", "space", "cmd/sim pause or resume", toggle_pause),
+            ("Step", "N", "cmd/sim step 10 physics steps (while paused)",
+             lambda: self.publish(bus.SimCmd(action="step", n=10))),
+            ("Execute keypoints", "X", "cmd/keypoints with the edited keypoints", lambda: self.execute("hotkey")),
+            ("Camera follows", "F", "toggle: the camera follows the base",
+             lambda: self._set_follow(not self.follow)),
+        ):
+            cmd = g.add_command(label, hotkey=key, description=desc)  # type: ignore[arg-type]
+            cmd.on_trigger(lambda e, fn=fn: fn())
 
         self._plots: dict[str, Any] = {}
         t = np.zeros(2)
@@ -1140,7 +1154,7 @@ class UiNode:
             h["speed"] = g.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=1.0)
             h["speed"].on_update(lambda e: self.publish(bus.SimCmd(action="speed", speed=float(e.target.value))))
             h["follow"] = g.add_checkbox("Camera follows", initial_value=self.follow)
-            h["follow"].on_update(lambda e: setattr(self, "follow", bool(e.target.value)))
+            h["follow"].on_update(lambda e: self._set_follow(bool(e.target.value)))
             h["grip"] = g.add_button_group("Gripper", ("Open", "Close"))
             h["grip"].on_click(lambda e: self.publish(bus.GripperCmd(action=e.target.value.lower())))
         for b in BODIES:
@@ -1180,6 +1194,15 @@ class UiNode:
             h["plan_info"] = g.add_markdown("")
 
     # --- GUI actions (thread pool) ---
+    def _set_follow(self, on: bool) -> None:
+        """Camera follow on/off for everyone (the checkbox of every operator shows it)."""
+        self.follow = on
+        with self._ops_lock:
+            ops = list(self._ops.values())
+        for op in ops:
+            if "follow" in op.h and op.h["follow"].value != on:
+                op.h["follow"].value = on
+
     def _sim_button(self, which: str) -> None:
         action = {"Play": "resume", "Pause": "pause", "Step": "step", "Reset": "reset"}[which]
         self.publish(bus.SimCmd(action=action, n=10))
