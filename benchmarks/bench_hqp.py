@@ -146,19 +146,21 @@ def _stats(t: np.ndarray) -> dict:
     return {"median_ms": _pct(t, 50) * 1e3, "p99_ms": _pct(t, 99) * 1e3, "max_ms": float(t.max() * 1e3)}
 
 
-def _lex_compare(levels: list[Level], x_a: np.ndarray, x_b: np.ndarray, rtol: float = 1e-6) -> int:
-    """-1 if x_a is lexicographically better on the level costs, +1 if x_b is, 0 if equal within rtol."""
-    for lv in levels:
-        ca = cb = 0.0
+def _level_costs(levels: list[Level], x: np.ndarray) -> np.ndarray:
+    """Eq (4)'s value per level at x: ||A x - b||^2 + ||max(0, C x - d)||^2."""
+    out = np.zeros(len(levels))
+    for p, lv in enumerate(levels):
         if lv.A is not None:
-            ca += float(np.sum((lv.A @ x_a - lv.b) ** 2))
-            cb += float(np.sum((lv.A @ x_b - lv.b) ** 2))
+            out[p] += float(np.sum((lv.A @ x - lv.b) ** 2))
         if lv.C is not None:
-            ca += float(np.sum(np.maximum(lv.C @ x_a - lv.d, 0) ** 2))
-            cb += float(np.sum(np.maximum(lv.C @ x_b - lv.d, 0) ** 2))
-        if abs(ca - cb) > rtol * (1.0 + min(ca, cb)):
-            return -1 if ca < cb else 1
-    return 0
+            out[p] += float(np.sum(np.maximum(lv.C @ x - lv.d, 0) ** 2))
+    return out
+
+
+def _physics_error(levels: list[Level], x: np.ndarray) -> tuple[float, float]:
+    """(max |A_0 x - b_0|, max(C_0 x - d_0)): how exactly the top level (dynamics, contacts, limits) holds."""
+    lv = levels[0]
+    return float(np.abs(lv.A @ x - lv.b).max()), float((lv.C @ x - lv.d).max())
 
 
 def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
@@ -196,15 +198,17 @@ def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
         plain.solve(levels)
         t_plain[i] = time.perf_counter() - t0
     t_naive = np.empty(ticks)
-    lex = {"same": 0, "hqp_better": 0, "naive_better": 0}
     dx = np.empty(ticks)
+    rel = np.empty((ticks, 3))  # (naive - hqp) / (1 + hqp) per level
+    phys = np.empty((ticks, 4))  # hqp |A0 x - b0|, hqp max(C0 x - d0), the same for naive
     for i, levels in enumerate(data):
         t0 = time.perf_counter()
         xn = naive_solve(levels)
         t_naive[i] = time.perf_counter() - t0
         dx[i] = np.abs(xn - xs[i]).max()
-        c = _lex_compare(levels, xs[i], xn)
-        lex["same" if c == 0 else ("hqp_better" if c < 0 else "naive_better")] += 1
+        ch, cn = _level_costs(levels, xs[i]), _level_costs(levels, xn)
+        rel[i] = (cn - ch) / (1.0 + ch)
+        phys[i] = (*_physics_error(levels, xs[i]), *_physics_error(levels, xn))
     # where the time goes (a separate run with the section timers on)
     prof_solver = HierarchicalQP(profile=True)
     for levels in data:
@@ -230,9 +234,17 @@ def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
         "active_inequality_rows_mean": float(active.sum(axis=1).mean()),
         "active_inequality_rows_max": int(active.sum(axis=1).max()),
         "ticks_active_set_changed": int(np.count_nonzero(np.any(active[1:] != active[:-1], axis=1))),
-        "vs_naive_lexicographic": lex,
-        "vs_naive_max_abs_dx": float(dx.max()),
-        "vs_naive_median_abs_dx": float(np.median(dx)),
+        "vs_naive": {
+            "max_abs_dx": float(dx.max()),
+            "median_abs_dx": float(np.median(dx)),
+            "level_cost_rel_diff_naive_minus_hqp_median": np.median(rel, axis=0).tolist(),
+            "level_cost_rel_diff_naive_minus_hqp_min": rel.min(axis=0).tolist(),
+            "level_cost_rel_diff_naive_minus_hqp_max": rel.max(axis=0).tolist(),
+            "hqp_top_level_max_eq_residual": float(phys[:, 0].max()),
+            "hqp_top_level_max_ineq_violation": float(phys[:, 1].max()),
+            "naive_top_level_max_eq_residual": float(phys[:, 2].max()),
+            "naive_top_level_max_ineq_violation": float(phys[:, 3].max()),
+        },
         "profile_fractions": {k: round(v, 4) for k, v in prof.fractions().items()},
         "profile_us_per_solve": {k: round(v / prof.calls * 1e6, 1) for k, v in prof.seconds.items()},
         "profile_total_us_per_solve": round(prof.total / prof.calls * 1e6, 1),

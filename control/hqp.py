@@ -13,32 +13,41 @@ null space of all higher equality parts (``Z = I`` before the first level), leve
           C̄ Z u     <= d̄ - C̄ x̄* + w̄*          (all higher inequalities, kept as they were met)
           w >= 0.
 
-``eps`` (``reg``, default 1e-9) is a tiny Tikhonov term on ``u`` only: it makes ``Q`` positive definite so the
-level has a unique solution, and among the optimal points of a rank-deficient level it selects the one with the
-smallest ``||u||`` (Z is orthonormal, so this is the smallest step ``||x - x̄*||``). Its effect on the level's
-cost is of order ``eps ||u||^2``.
+Regularisation: ``eps`` (``reg``, default 1e-9) is a tiny Tikhonov term on ``u`` only, in the QPs given to
+piqp: it makes ``Q`` positive definite. The closed forms below compute its ``eps -> 0`` limit (the least-squares
+optimum; among several, the one nearest a centre: ``u = 0`` or the previous tick's solution). Either way the
+level's cost differs from the exact optimum by O(eps ||u||^2) at most, and directions the level leaves free are
+settled by the levels below.
 
 "Kept as they were met" is implemented as ``d̄ + w̄* = max(d̄, C̄ x̄*)`` row by row after every level (see
 API-NOTES): the previous solution stays exactly feasible, so ``u = 0`` is always a feasible point of the next
-level (a lower level can never be infeasible because of a higher one). After the level,
-``x̄* <- x̄* + Z u`` and ``Z <- Z kernel(A Z)``; the kernel comes from a rank-revealing QR (column pivoting, LAPACK dgeqp3) of
-``(A Z)^T`` with the rank decided by ``|R_ii| > max(rank_rtol |R_00|, rank_atol, 1e-12 sqrt(n) max|A|)``. The loop stops early when ``Z`` has no columns left.
+level (a lower level can never be infeasible because of a higher one). After the level, ``x̄* <- x̄* + Z u`` and
+``Z <- Z kernel(A Z)``; the kernel comes from a rank-revealing QR (column pivoting, LAPACK dgeqp3) of ``(A Z)^T``
+with the rank decided by ``|R_ii| > max(rank_rtol |R_00|, rank_atol, 1e-12 sqrt(n) max|A|)``. The loop stops
+early when ``Z`` has no columns left (the remaining levels are ``skipped`` and only evaluated).
 
-How each level's QP is solved (the result is the same optimum, only the cost differs):
+How each level's QP is solved (the answer is the optimum of eq (4) either way; only the cost differs):
 
-* no inequality at all (neither this level's nor a higher one): closed form,
-  ``u = (Z^T A^T A Z + eps I)^{-1} Z^T A^T (b - A x̄*)`` through the SVD of ``A Z``;
-* otherwise, with ``hot_start=True``, first the *active-set hot start*: the previous tick's active set at this
-  level (own rows with ``w > 0`` and active higher rows), then the empty set, turns the QP into an
-  equality-constrained least-squares problem solved in closed form; the candidate is accepted only when it
-  passes the KKT conditions of eq (4) (primal feasibility of every row, non-negative multipliers of the
-  active higher rows, ``w = max(0, C x - d) >= 0``), which for a convex QP certify the global optimum;
-* otherwise piqp's dense interior-point solver (one ``piqp.DenseSolver`` per level and problem shape, set up
-  once, then ``update`` + ``solve``); its active set is then "polished" by the same closed form and certificate
-  (kept only if the certificate holds), and remembered as the next tick's hot start.
+* a level without any inequality (neither its own nor a higher one): closed form, the minimum-norm
+  least-squares ``u = (A Z)^+ (b - A x̄*)``;
+* otherwise, with ``hot_start=True``, the *active-set hot start*: a guess of the active set (the previous tick's
+  final solution: own rows with ``w > 0``, rows met with equality) turns eq (4) into an equality-constrained
+  least squares, solved in closed form (null-space method) nearest the previous solution. Up to 5 such
+  candidates are tried, each corrected from the last one like a primal active-set method (add the first row
+  crossed, let go of the row with the most negative multiplier, break ties among dependent rows). A candidate
+  is accepted only if it passes the KKT conditions of eq (4) (:meth:`HierarchicalQP._certify`: every row
+  feasible, ``w = max(0, C x - d)``, a ``nu >= 0`` on the active higher rows with a vanishing gradient of the
+  Lagrangian), which certify the global optimum of this convex QP; then the empty active set (the
+  unconstrained least squares) is tried the same way;
+* otherwise piqp's dense interior-point solver: one ``piqp.DenseSolver`` per level and problem shape, set up
+  once, then ``update`` + ``solve`` on preallocated arrays. Its active set is then *polished* by the same closed
+  form and certificate (machine-precision answer; piqp's own is kept if the certificate fails). If piqp fails
+  (status not solved: "infeasible" can only be numerical here), it retries once with its cost scaling on; if
+  that fails too, the level keeps ``u = 0`` (the higher levels' solution) and is flagged ``fallback``.
 
 piqp (an interior-point method) cannot start from a given point, so the warm start across ticks is the reuse of
-its allocations plus the active-set hot start above.
+its allocations plus the active-set hot start above. ``hot_start=False`` gives the plain piqp path (piqp for every
+level that involves an inequality).
 """
 
 from __future__ import annotations
@@ -914,8 +923,9 @@ class HierarchicalQP:
         """Candidate + certificate, then (at most ``tries`` candidates in all) a corrected guess.
 
         The corrections are those of a primal active-set method, one row at a time: of held rows that are
-        linearly dependent and inconsistent, one that the others keep strictly satisfied is let go; an infeasible candidate adds the first
-        row it crosses on the segment from the last feasible candidate (or its most violated row); a feasible
+        linearly dependent and inconsistent, one that the others keep strictly satisfied is let go; an
+        infeasible candidate adds the first row it crosses on the segment from the last feasible candidate (or
+        its most violated row); a feasible
         one lets go of the held row with the most negative multiplier (``E^T nu = -grad F``), or gives a slack
         to an own row held at its bound with ``nu > 0``. After the first candidate the centre moves to the last
         feasible candidate. Whatever the guesses, only a candidate that passes :meth:`_certify` is returned, so
