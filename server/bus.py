@@ -400,7 +400,8 @@ class AppliedCmd(msgspec.Struct):
 
     ``kind`` is the ``cmd/{kind}`` it came from; ``cmd`` the JSON of the validated typed command (``null`` for
     bytes that did not decode); ``t`` the sim time of application (before the physics step that starts at
-    ``t``); ``seq`` counts commands from 0; ``accepted`` False for a refusal, with ``detail`` saying why;
+    ``t``; for a ``sim`` reset, the sim time before the reset, which turns the clock back to 0); ``seq`` counts
+    commands from 0; ``accepted`` False for a refusal, with ``detail`` saying why;
     ``wall_time`` Unix seconds when it was applied.
     """
 

@@ -824,6 +824,8 @@ class SimNode:
 
     def _on_command(self, key: str, payload: bytes) -> None:
         kind = key.rsplit("/", 1)[-1]
+        if kind == "playback":
+            return  # cmd/playback (server.bus.PlaybackCmd) is for a player (quadmanip play), not for the sim
         if kind == "sim":
             try:
                 cmd = bus.parse_command("sim", payload)

@@ -599,7 +599,6 @@ def test_a_reset_behaves_bit_for_bit_like_a_fresh_simulation_with_the_real_contr
     a.step(120)
     old = a.controller
     a.apply(bus.SimCmd(action="reset"))
-    assert a.controller is not old and a.resets == 1
     assert a.mode == "stand" and a.plan is None and not np.any(a.tau)
     a.apply(_reach(a, -0.04, 0.03, 0.2))
     a.step(30)
@@ -609,6 +608,7 @@ def test_a_reset_behaves_bit_for_bit_like_a_fresh_simulation_with_the_real_contr
     assert np.array_equal(a.get_full_state(), b.get_full_state())
     assert np.array_equal(a.tau, b.tau)
     assert a.plan_id == b.plan_id + 1  # counters outlive the reset
+    assert a.controller is not old and a.resets == 1  # rebuilt from the pristine copy
 
 
 def test_a_reset_is_applied_and_recorded_at_the_time_before_it(sim):
@@ -726,6 +726,9 @@ def test_node_publishes_in_causal_order_and_states_resume_at_once_after_a_reset(
     prev_state = [m for k, m, s in log[:j] if k == "state"][-1]
     assert prev_state["t"] == pytest.approx(log[j][1]["t"])  # the state at the time of the command came first
     assert not sim._listeners  # removed when the node stopped
+    n = sim.refused
+    node._on_command(bus.key_cmd_playback(), b'{"action": "pause"}')  # for a player: not refused, ignored
+    assert sim.refused == n and not sim.pop_events()
 
 
 def test_sim_main_records_the_simulation_parameters(tmp_path):
