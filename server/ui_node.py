@@ -55,6 +55,7 @@ PLOT_HZ = 20.0  # samples per second kept for the plots
 PREVIEW_DT = 0.05  # s between samples of the preview paths
 TRIAD_EVERY_S = 0.5  # s between frame triads along the preview paths
 FORCE_SCALE = 0.004  # m of arrow per newton
+POSE_EPS = 2e-4  # m / quaternion units: smaller pose changes are not sent to the browsers
 STATIC_DIR = Path(__file__).resolve().parent.parent / "web_static"
 GHOST_BODY_WORDS = ("gripper", "finger")
 FOOT_ORDER = ("FL", "FR", "RL", "RR")
@@ -568,6 +569,8 @@ class UiNode:
         self._ops_lock = threading.RLock()
         self._scene_lock = threading.RLock()
         self._body_handles: dict[str, Any] = {}
+        self._sent: dict[str, np.ndarray] = {}  # last pose sent per scene node
+        self._feet: list[tuple[int, np.ndarray]] | None = None
         self._body_index: dict[str, int] = {}
         self._ghost_handles: dict[str, Any] = {}
         self._gizmos: dict[int, Any] = {}
@@ -795,43 +798,60 @@ class UiNode:
             self._forces.visible = True
 
     def _update_scene(self, st: bus.State) -> None:
-        """Pose every body from ``st.body_poses`` (7 numbers per body: x y z qw qx qy qz) in one atomic batch."""
+        """Pose every body from ``st.body_poses`` (7 numbers per body: x y z qw qx qy qz) in one atomic batch.
+
+        Only what moved more than :data:`POSE_EPS` (m, or quaternion components) since it was last sent goes out,
+        so a still robot and the static world cost nothing."""
         s = self.server
         bp = np.asarray(st.body_poses, dtype=float).reshape(-1, 7) if st.body_poses else np.zeros((0, 7))
+        frames = np.array([st.base.position + st.base.quaternion, st.gripper.position + st.gripper.quaternion])
+        feet = self._feet_positions(bp)
+        pts = None
+        if feet is not None and len(st.foot_forces) >= len(feet):
+            pts = np.zeros((len(feet), 2, 3))
+            pts[:, 0] = feet
+            pts[:, 1] = feet
+            pts[:, 1, 2] += FORCE_SCALE * np.maximum(np.asarray(st.foot_forces[:len(feet)]), 0.0) + 1e-3
         with self._scene_lock, s.atomic():
             for name, h in self._body_handles.items():
                 i = self._body_index.get(name)
                 if i is None or i >= len(bp):
                     continue
-                h.position = bp[i, :3]
-                h.wxyz = bp[i, 3:]
-            self._base_frame.position = st.base.position
-            self._base_frame.wxyz = st.base.quaternion
-            self._gripper_frame.position = st.gripper.position
-            self._gripper_frame.wxyz = st.gripper.quaternion
-            feet = self._feet_positions(bp)
-            if feet is not None and len(st.foot_forces) >= len(feet):
-                pts = np.zeros((len(feet), 2, 3))
-                pts[:, 0] = feet
-                pts[:, 1] = feet
-                pts[:, 1, 2] += FORCE_SCALE * np.maximum(np.asarray(st.foot_forces[:len(feet)]), 0.0) + 1e-3
+                last = self._sent.get(name)
+                if last is None or np.max(np.abs(last - bp[i])) > POSE_EPS:
+                    h.position = bp[i, :3]
+                    h.wxyz = bp[i, 3:]
+                    self._sent[name] = bp[i].copy()
+            for key, h, row in (("/frames/base", self._base_frame, frames[0]),
+                                ("/frames/gripper", self._gripper_frame, frames[1])):
+                last = self._sent.get(key)
+                if last is None or np.max(np.abs(last - row)) > POSE_EPS:
+                    h.position, h.wxyz = row[:3], row[3:]
+                    self._sent[key] = row
+            last = self._sent.get("/forces")
+            if pts is not None and (last is None or np.max(np.abs(last - pts)) > 2e-3):
                 self._forces.points = pts
+                self._sent["/forces"] = pts
         if self.follow:
             self._follow_camera(np.asarray(st.base.position))
 
     def _feet_positions(self, bp: np.ndarray) -> np.ndarray | None:
-        """World positions of the foot geoms (``ModelDescription.feet``, FL FR RL RR)."""
+        """World positions of the foot geoms (``ModelDescription.feet``, FL FR RL RR): p = R_body p_local + t."""
         if self.model is None:
             return None
-        feet = self.model.feet or [f"{f}_foot" for f in FOOT_ORDER]
-        out = []
-        for f in feet:
-            g = next((g for g in self.model.geoms if g.name == f), None)
-            if g is None or g.body not in self._body_index or self._body_index[g.body] >= len(bp):
-                return None
-            row = bp[self._body_index[g.body]]
-            out.append(wxyz_xyz_matrix(row[3:], row[:3]) @ np.append(g.pos, 1.0))
-        return np.asarray(out)[:, :3]
+        if self._feet is None:
+            feet = self.model.feet or [f"{f}_foot" for f in FOOT_ORDER]
+            found = []
+            for f in feet:
+                g = next((g for g in self.model.geoms if g.name == f), None)
+                if g is None or g.body not in self._body_index:
+                    self._feet = []
+                    return None
+                found.append((self._body_index[g.body], np.asarray(g.pos, dtype=float)))
+            self._feet = found
+        if not self._feet or max(i for i, _ in self._feet) >= len(bp):
+            return None
+        return np.asarray([wxyz_xyz_matrix(bp[i, 3:], bp[i, :3])[:3, :3] @ p + bp[i, :3] for i, p in self._feet])
 
     def _follow_camera(self, base: np.ndarray) -> None:
         """Translate each client's camera with the base (keeps the operator's viewing direction)."""

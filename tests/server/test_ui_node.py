@@ -308,6 +308,17 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         bp = np.asarray(st.body_poses).reshape(-1, 7)
         i = model.bodies.index("trunk")
         np.testing.assert_allclose(ui._body_handles["trunk"].position, bp[i, :3], atol=0.02)
+        # foot-force arrows start at the feet and are FORCE_SCALE m per newton of normal force, pointing up
+        from server.ui_node import FORCE_SCALE
+
+        feet = np.asarray([node.sim.data.geom_xpos[node.sim.model.geom(f"{f}_foot").id] for f in ("FL", "FR", "RL", "RR")])
+        pts = ui._forces.points
+        np.testing.assert_allclose(pts[:, 0], feet, atol=0.01)
+        np.testing.assert_allclose(pts[:, 1, :2], pts[:, 0, :2], atol=1e-6)
+        lengths = (pts[:, 1, 2] - pts[:, 0, 2]) / FORCE_SCALE
+        total = sum(ui._state.foot_forces)
+        assert total > 100.0  # the robot (~25 kg) stands on its feet
+        np.testing.assert_allclose(lengths.sum(), total, rtol=0.1)
         # the help page is up on its port
         assert _get(ui.help_port, "/help.html")[0] == 200
 
