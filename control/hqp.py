@@ -310,11 +310,11 @@ class _RRQR:
     least-squares sense).
     """
 
-    __slots__ = ("Q", "R", "perm", "rank", "m", "r")
+    __slots__ = ("Q", "R", "perm", "rank", "m", "r", "full", "qr2")
 
     def __init__(self, M: np.ndarray, rtol: float, atol: float, full: bool, scale: float = 0.0) -> None:
         m, r = M.shape
-        self.m, self.r = m, r
+        self.m, self.r, self.full, self.qr2 = m, r, full, None
         qr, jpvt, tau, _, info = _geqp3(M.T)
         kk = min(r, m)
         diag = np.abs(qr.diagonal()[:kk])
@@ -373,9 +373,11 @@ class _RRQR:
         if rho == self.m:
             y = _trtrs(R1[:, :rho], cp, lower=0, trans=1)[0]
         else:  # rho < m: least squares min ||R_1^T y - c||, by a QR of R_1^T (m x rho, full column rank)
-            R1t = R1.T.copy()
-            R1t[:rho][_strict_upper(rho)] = 0.0  # drop the reflectors stored below R's diagonal
-            qr2, tau2, _, _ = _geqrf(R1t)
+            if self.qr2 is None:
+                R1t = R1.T.copy()
+                R1t[:rho][_strict_upper(rho)] = 0.0  # drop the reflectors stored below R's diagonal
+                self.qr2 = _geqrf(R1t)[:2]
+            qr2, tau2 = self.qr2
             qc = _ormqr("L", "T", qr2, tau2, cp.reshape(-1, 1), max(1, 4 * self.m))[0]
             y = _trtrs(qr2[:rho, :rho], qc[:rho, 0], lower=0, trans=0)[0]
         return self.Q[:, :rho] @ y
@@ -389,10 +391,11 @@ class _TallQR:
     rank test (as in :class:`_RRQR`) finds M rank-deficient.
     """
 
-    __slots__ = ("qr", "tau", "perm", "rank", "m", "r")
+    __slots__ = ("qr", "tau", "perm", "rank", "m", "r", "full")
 
     def __init__(self, qr: np.ndarray, tau: np.ndarray, jpvt: np.ndarray, m: int, r: int) -> None:
         self.qr, self.tau, self.perm, self.rank, self.m, self.r = qr, tau, jpvt - 1, r, m, r
+        self.full = False
 
     def lstsq(self, c: np.ndarray) -> np.ndarray:
         """Least-squares solution of ``M u = c``."""
@@ -830,6 +833,17 @@ class HierarchicalQP:
             else:
                 E, f = L.CZo[eq_o], L.h_own[eq_o]
             emax = float(np.abs(E).max())
+            if not viol.size and AZ is not None and L.dec.full:
+                # Fast path: the held rows met inside the least-squares optimal set u_0 + ker(A Z) (the usual case
+                # where the rows only pin directions the task leaves free). Then grad F = 0 there, so the
+                # certificate needs no multiplier; ker(A Z) is the next level's basis, already computed.
+                u0 = u_c + L.dec.lstsq(L.r0 - AZ @ u_c)
+                K = L.dec.kernel()
+                if K.shape[1]:
+                    z = _lstsq_min_norm(E @ K, f - E @ u0, max(rt, 1e-8), at, emax * r**0.5)
+                    u = u0 + K @ z
+                    if np.abs(E @ u - f).max() <= 1e-9 * (1.0 + np.abs(f).max() + emax * np.abs(u).max()):
+                        return u, None
             de = _RRQR(E, max(rt, 1e-8), at, True, emax * r**0.5)
             u_p = u_c + de.lstsq(f - E @ u_c)
             if de.rank < E.shape[0] and (
