@@ -215,6 +215,57 @@ def test_bus_recording_of_a_sim_node_verifies(tmp_path):
     assert rep.max_divergence == 0.0 and rep.states_compared >= 35 and rep.commands_applied == 2
 
 
+@pytest.mark.e2e
+def test_bus_recording_across_a_reset_verifies(tmp_path):
+    """A sim node (fast) recorded from the bus, reset mid-plan by a second peer, then given a new plan: the
+    reset's applied record carries the time before it, states resume at t = 0 every 10 ms, verify is exact."""
+    path = str(tmp_path / "bus_reset.mcap")
+    ep = bus.free_endpoint()
+    sim = Simulation()
+    first = _reach_cmd(sim, 0.05, 0.05, 0.2)
+    second = _reach_cmd(sim, -0.03, 0.02, 0.1)
+    with bus.open_session(listen=[ep]) as s1, bus.open_session(connect=[ep]) as s2:
+        recorder = R.start_embedded(s1, "aliengo", path, sim=sim)
+        node = SimNode(sim, s1, "aliengo", fast=True)
+
+        def wait(cond) -> None:
+            deadline = time.monotonic() + 60
+            while not cond() and time.monotonic() < deadline:
+                time.sleep(0.002)
+
+        def operator() -> None:
+            try:
+                wait(lambda: sim.t >= 0.05)
+                s2.put(bus.key_cmd_keypoints(), bus.encode(first))
+                wait(lambda: sim.t >= 0.15)
+                s2.put(bus.key_cmd_sim(), b'{"action": "reset"}')
+                wait(lambda: sim.resets >= 1 and sim.t >= 0.05)
+                s2.put(bus.key_cmd_keypoints(), bus.encode(second))
+                wait(lambda: sim.resets >= 1 and sim.plan_id >= 2 and sim.t >= 0.2)
+            finally:
+                node.stop()
+
+        th = threading.Thread(target=operator)
+        th.start()
+        asyncio.run(node.run())
+        th.join()
+        time.sleep(0.3)
+        recorder.close()
+    r = P.Recording.load(path)
+    applied = [(a.obj.kind, a.t) for a in r.of("applied") if a.obj.accepted]
+    assert [k for k, _ in applied] == ["keypoints", "sim", "keypoints"], applied
+    t_reset = applied[1][1]
+    assert t_reset >= 0.15 and applied[2][1] >= 0.05
+    states = r.of("state")
+    i = next(j for j in range(1, len(states)) if states[j].t < states[j - 1].t)  # the clock went back
+    assert states[i - 1].t <= t_reset and states[i].t == 0.0  # the state at t = 0 right after the reset
+    assert np.allclose(np.diff([e.t for e in states[i:i + 10]]), 0.01)
+    assert [e.tau for e in states] == sorted(e.tau for e in states)
+    rep = P.verify(r)
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.commands_applied == 3
+
+
 # -- branching -----------------------------------------------------------------------------------------------
 
 
