@@ -1208,7 +1208,8 @@ class UiNode:
             h["clear"] = g.add_button("Clear keypoints", color="gray")
             h["clear"].on_click(lambda e: self._after_edit(self.editor.clear))
             h["save"] = g.add_button("Save keypoints")
-            h["save"].on_click(lambda e: op.client.send_file_download("keypoints.json", self.editor.to_json()))
+            h["save"].on_click(lambda e: op.client.send_file_download("keypoints.json", self.editor.to_json(),
+                                                                      save_immediately=True))
             h["load"] = g.add_upload_button("Load keypoints", mime_type="application/json")
             h["load"].on_upload(lambda e: self._gui_load(op, e.target.value.content))
             h["plan_info"] = g.add_markdown("")

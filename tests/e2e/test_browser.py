@@ -313,3 +313,39 @@ def test_a_gizmo_drag_updates_the_plan_on_the_bus_and_in_the_scene_within_100_ms
     # the median over six drag messages, so one scheduling hiccup on a shared CI machine does not decide it
     assert np.median(scene_ms) < 100.0 and np.median(bus_ms) < 100.0
     page.get_by_role("checkbox", name="Live edit").uncheck(no_wait_after=True)
+
+
+def test_keypoint_sets_save_to_a_json_file_and_load_back(stack, page, tmp_path):
+    node, ui, watcher, _ = stack
+    ui._after_edit(ui.editor.clear)
+    g = bus.matrix_from_pose(watcher.state.gripper.position, watcher.state.gripper.quaternion)
+    b = bus.matrix_from_pose(watcher.state.base.position, watcher.state.base.quaternion)
+    g[:3, 3] += [0.05, -0.02, 0.04]
+    b[:3, 3] += [0.05, 0.0, 0.0]
+    ui._after_edit(ui.editor.add, "gripper", g, 1.5, "screw", "quintic")
+    ui._after_edit(ui.editor.add, "base", b, 2.5)
+    with page.expect_download() as dl:
+        click(page, "Save keypoints")
+    path = tmp_path / "saved.json"
+    dl.value.save_as(path)
+    saved = bus.parse_command("keypoints", path.read_bytes())
+    assert [k.t for k in saved.gripper] == [1.5] and saved.gripper[0].mode == "screw"
+    assert saved.gripper[0].scaling == "quintic" and [k.t for k in saved.base] == [2.5]
+    np.testing.assert_allclose(saved.gripper[0].position, g[:3, 3], atol=1e-12)
+
+    ui._after_edit(ui.editor.clear)
+    with page.expect_file_chooser() as fc:
+        page.get_by_role("button", name="Load keypoints").click(no_wait_after=True)
+    fc.value.set_files(str(path))
+    wait(lambda: len(ui.editor.points["gripper"]) == 1 and len(ui.editor.points["base"]) == 1, what="the file loaded")
+    np.testing.assert_allclose(ui.editor.points["gripper"][0].pose, g, atol=1e-9)
+    assert ui.editor.points["gripper"][0].mode == "screw" and ui.editor.times("base") == [2.5]
+
+    bad = tmp_path / "bad.json"
+    bad.write_bytes(b'{"gripper": [{"t": -1, "position": [0, 0, 0.5], "quaternion": [1, 0, 0, 0]}]}')
+    with page.expect_file_chooser() as fc:
+        page.get_by_role("button", name="Load keypoints").click(no_wait_after=True)
+    fc.value.set_files(str(bad))
+    page.get_by_text("Not loaded").first.wait_for()  # the operator is told why
+    page.get_by_text("negative").first.wait_for()
+    assert len(ui.editor.points["gripper"]) == 1  # nothing changed

@@ -361,3 +361,52 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         ui.publish(bus.EstopCmd(action="clear"))
         wait(lambda: ui._state.mode != "estop", what="estop cleared")
         sub.undeclare()
+
+
+def test_door_preset_is_planned_from_the_robot_and_accepted_by_the_sim():
+    from planner.door import door_plan
+
+    with sim_and_ui() as (node, ui, s_ui):
+        wait(lambda: ui.scene_ready.is_set() and ui._state is not None, what="model, state")
+        plans: list[bus.Plan] = []
+        sub = s_ui.declare_subscriber(bus.key_plan(), lambda s: plans.append(bus.decode(s.payload.to_bytes(), bus.Plan)))
+        start = ui._current_start()
+        ui._after_edit(ui.editor.load_door_preset, None, start)
+        ref = door_plan(None, start_pose=start["base"], gripper_start=start["gripper"])
+        np.testing.assert_allclose(ui.editor.times("base"), ref.base.times[1:], atol=1e-12)
+        np.testing.assert_allclose(ui.preview.poses["gripper"][-1], ref.gripper.poses[-1], atol=1e-9)
+        assert len(ui._gizmos) == len(ref.base.times) - 1 + len(ref.gripper.times) - 1
+        cmd = ui.execute()
+        plan = wait(lambda: next((p for p in plans if p.source_id == cmd.id), None), what="the door plan on the bus")
+        assert len(plan.base) == len(ref.base.times) - 1 and plan.duration == pytest.approx(ref.duration, abs=0.02)
+        sub.undeclare()
+
+
+def test_timeline_follows_a_playback_and_seeks_it():
+    from server import recorder
+
+    with sim_and_ui() as (node, ui, s_ui):
+        seeks: list[recorder.PlaybackCmd] = []
+        sub = s_ui.declare_subscriber(f"quadmanip/{ui.robot}/cmd/playback",
+                                      lambda s: seeks.append(bus.decode(s.payload.to_bytes(), recorder.PlaybackCmd)))
+        pub = s_ui.declare_publisher(f"quadmanip/{ui.robot}/playback")
+        assert not ui._timeline.visible
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and not (ui._timeline.visible and ui._timeline.value == 3.25):
+            pub.put(bus.encode(recorder.PlaybackStatus(file="x.mcap", t=3.25, t_start=1.0, t_end=9.5)))
+            time.sleep(0.05)
+        assert ui._timeline.visible and (ui._timeline.min, ui._timeline.max, ui._timeline.value) == (1.0, 9.5, 3.25)
+
+        class Ev:  # what viser hands the callback when an operator moves the slider
+            client_id = 7
+
+            class target:
+                value = 6.5
+
+        ui._on_timeline(Ev)
+        wait(lambda: seeks, what="the seek command")
+        assert (seeks[0].action, seeks[0].t) == ("seek", 6.5)
+        # the playback stops publishing: the slider hides again
+        wait(lambda: not ui._timeline.visible, timeout=5.0, what="the timeline to hide")
+        pub.undeclare()
+        sub.undeclare()
