@@ -339,6 +339,19 @@ def test_piqp_failure_falls_back_and_is_flagged() -> None:
     np.testing.assert_allclose(levels[0].A @ x, levels[0].b, atol=1e-8)  # level 0 untouched
 
 
+def test_piqp_failure_below_kept_rows_keeps_the_higher_solution() -> None:
+    """Level 1 pushes x to 10 against level 0's x <= 0; piqp stopped after one iteration would cross the kept
+    rows, so level 1 falls back to u = 0: x stays where level 0 left it (x <= 0 still holds)."""
+    levels = [Level(C=np.eye(4), d=np.zeros(4), name="bounds"), Level(A=np.eye(4), b=10 * np.ones(4), name="push")]
+    settings_ = {"hot_start": False, "polish": False, "piqp_settings": {"max_iter": 1}}
+    x, st_ = HierarchicalQP(**settings_).solve(levels)
+    x0, _ = HierarchicalQP(**settings_).solve(levels[:1])
+    assert st_.levels[1].method == "fallback" and not st_.ok
+    assert "MAX_ITER" in st_.levels[1].solver_status
+    np.testing.assert_array_equal(x, x0)
+    assert np.all(x <= 1e-9)
+
+
 @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**31 - 1), st.sampled_from([1e-6, 1.0, 1e6]))
 def test_never_nan_on_degenerate_and_badly_scaled_problems(seed: int, scale: float) -> None:
@@ -370,8 +383,9 @@ def _moving_problem(t: float, n: int = 8) -> list[Level]:
     C1 = rng.standard_normal((3, n))
     s = np.sin(t)
     return [
-        Level(A0 + 0.05 * s, rng.standard_normal(3) + 0.3 * np.cos(t), C0, 0.2 * rng.standard_normal(6) + 0.1 * s),
-        Level(A1, 3 * rng.standard_normal(3) + s, C1, -0.5 + 0.2 * np.cos(2 * t) * np.ones(3)),
+        Level(A0 + 0.05 * s, rng.standard_normal(3) + 0.3 * np.cos(t), C0,
+              0.2 * rng.standard_normal(6) + s * np.cos(np.arange(6) + t)),
+        Level(A1, 3 * rng.standard_normal(3) + s, C1, -0.5 + np.cos(2 * t + np.arange(3))),
         Level(np.eye(n), 2 * rng.standard_normal(n) * np.cos(t)),
     ]
 
@@ -379,8 +393,9 @@ def _moving_problem(t: float, n: int = 8) -> list[Level]:
 def test_warm_started_repeated_solves_equal_cold_solves() -> None:
     warm = HierarchicalQP()
     methods = set()
+    active = []
     for i in range(150):
-        levels = _moving_problem(0.02 * i)
+        levels = _moving_problem(0.04 * i)
         x_w, st_w = warm.solve(levels)
         x_c, st_c = HierarchicalQP().solve(levels)
         x_p, _ = HierarchicalQP(hot_start=False, polish=False).solve(levels)
@@ -388,7 +403,9 @@ def test_warm_started_repeated_solves_equal_cold_solves() -> None:
         np.testing.assert_allclose(x_w, x_p, atol=1e-5, err_msg=f"tick {i}")  # piqp alone, at its accuracy
         np.testing.assert_allclose(st_w.level_costs, st_c.level_costs, rtol=1e-7, atol=1e-9)
         methods.update(lv.method for lv in st_w.levels)
+        active.append(tuple(np.flatnonzero(np.concatenate([lv.C @ x_w - lv.d for lv in levels if lv.k]) > -1e-7)))
     assert "hot_start" in methods  # the warm path was exercised...
+    assert sum(a != b for a, b in zip(active, active[1:])) >= 5  # ...through changes of the active set
 
 
 def test_same_problem_twice_gives_same_answer_and_uses_hot_start() -> None:
