@@ -61,14 +61,17 @@ STATE_HZ = 100.0
 # light wrist_rotate (2e-4 kg m^2): the wrist coasts at ~0.9 rad/s against a -200 rad/s^2 command and the
 # gripper's roll runs away. The mission's robot has frictionless arm joints until that is fixed in models/control.
 MISSION_ROBOT = models.RobotParams(arm_friction=0.0)
-# The gripper position task's integral term (control.tasks.FramePose.integral_limit, 8 m/s^2 by default) is what
-# lets the position-controlled hand push against unknown loads (the handle spring, the door closer); the mission
-# allows it more authority. A configuration of the controller, not knowledge of the door.
-GRIPPER_INTEGRAL_LIMIT = 40.0
+# The handle turn the plan asks for (rad): the planner's largest (handle_max - 0.05 of the default door). The
+# position-controlled hand lags the handle spring by ~0.3 rad (measured: 0.65 rad reached for 0.95 asked), so
+# asking for the largest turn is what gets the lever past the latch. (Raising the gripper task's integral limit
+# instead gets 0.8 rad, but then the hand pulls the door shut when the push begins: measured -7 N m at the hinge.)
+HANDLE_TURN = 0.95
+TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
 CLOSE_WINDOW = 10.0  # s after release within which the door must close
 SUCCESS = {"door_deg": 75.0, "past_m": 0.5, "grip_n": 40.0}
+STANCE_DEFAULT = (0.42, -0.295, 0.0)  # the plan's stance for the default door (start here: no walk to the lever)
 SWEEP_RANGES = {
     "hinge_stiffness": (4.0, 14.0), "hinge_preload": (1.0, 6.0), "hinge_damping": (0.5, 5.0),
     "handle_spring_scale": (0.5, 2.0), "handle_height": (0.86, 0.95), "width": (0.8, 1.0), "mass": (15.0, 40.0),
@@ -98,11 +101,6 @@ class DoorSimulation(Simulation):
         self.grasp_log: list[tuple[float, str, str]] = []
         self._closed_since: float | None = None
         self._checked_fail = False
-        if "controller" not in kw:
-            from control.wbc import WholeBodyController
-
-            kw["controller"] = WholeBodyController(robot)
-            kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
         m = self.model
         self._weld = m.equality(models.GRASP_WELD).id
@@ -287,15 +285,19 @@ class DoorMission:
     ``door``: the real door (its springs reach only the physics); ``start``: the robot's start (x, y, yaw);
     ``record``: an MCAP path; ``snapshots``: a folder for one PNG per phase; ``retries``: re-grasps allowed;
     ``grace``: seconds of sim time each phase may take beyond its plan; ``stop_after``: a phase name after
-    which the mission stops (for partial runs and tests); ``plan_kwargs``: passed to ``door_plan``.
+    which the mission stops (for partial runs and tests); ``plan_kwargs``: passed to ``door_plan``;
+    ``standing_push``: instead of the plan's walking push, push the door to this angle (rad) with the base
+    standing, and stop there (the part of the task that needs no stepping).
     """
 
     def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
                  record: str | None = None, snapshots: str | None = None, progress: bool = False,
                  retries: int = 2, grace: float = 3.0, stop_after: str | None = None,
                  plan_kwargs: dict[str, Any] | None = None, robot_name: str | None = None,
-                 robot: models.RobotParams | None = None) -> None:
+                 robot: models.RobotParams | None = None, standing_push: float | None = None) -> None:
         self.door = door or models.DoorParams()
+        self.standing_push = standing_push
+        self.turn_tolerance = TURN_TOLERANCE
         self.robot = robot or MISSION_ROBOT
         self.start = tuple(float(v) for v in start)
         if stop_after is not None and stop_after not in door_planner.PHASES:
@@ -324,7 +326,7 @@ class DoorMission:
         geo = models.door_geometry(self.door)  # geometry only: what perception would give
         st = self.states[0]
         base0 = self.core._level(_matrix(st.base)) if hasattr(self.core, "_level") else _level(_matrix(st.base))
-        kwargs = dict(plan_kwargs or {})
+        kwargs = {"handle_angle": HANDLE_TURN, **(plan_kwargs or {})}
         self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
         self._t_wall0 = time.perf_counter()
 
@@ -470,7 +472,7 @@ class DoorMission:
                 return
             ph = self._begin("turn_handle")
             ph.attempts = attempts
-            target = P.handle_angle - 0.1
+            target = P.handle_angle - self.turn_tolerance
             ok = self._follow(*T["turn_handle"], cond=lambda s: s.handle_angle >= target and self.core.grasped)
             st = self.states[-1]
             if ok:
@@ -486,10 +488,23 @@ class DoorMission:
         if self.stop_after == "turn_handle":
             return
 
+        if self.standing_push is not None:
+            self._push_standing(self.standing_push)
+            return
+
         # push open: the door angle reached
         ph = self._begin("push_open")
         goal = P.door_angle - math.radians(5.0)
-        ok = self._follow(*T["push_open"], cond=lambda s: s.door_angle >= goal and self.core.grasped)
+        t0, t1 = T["push_open"]
+        end = self.keypoints(t0, t1)
+        moved = self.advance(lambda s: s.door_angle >= math.radians(1.0) or not self.core.grasped, 0.4 * (t1 - t0))
+        if not moved or not self.core.grasped:
+            st = self.states[-1]
+            self._end(ph, False, f"the door did not move ({math.degrees(st.door_angle):.1f} deg after "
+                      f"{st.t - ph.t_start:.1f} s; still latched, or the hand does not push), grasp "
+                      f"{'held' if self.core.grasped else 'lost'}")
+        self.advance(lambda s: s.t >= end - 1e-9, end - self.core.t + 1.0)
+        ok = self.advance(lambda s: s.door_angle >= goal and self.core.grasped, self.grace)
         st = self.states[-1]
         self._end(ph, ok, f"door at {math.degrees(st.door_angle):.1f} deg (plan {math.degrees(P.door_angle):.0f}), "
                   f"grasp {'held' if self.core.grasped else 'lost'}")
@@ -526,6 +541,24 @@ class DoorMission:
         self._end(ph, ok, f"base {st.base.position[0] - self.door.distance:.2f} m past the door plane "
                   f"(plan {beyond:.2f})")
         del ph_names
+
+    def _push_standing(self, angle: float) -> None:
+        """Push the door to ``angle`` (rad) with the base standing still: the gripper follows the handle's circle
+        about the hinge (one screw segment, eq 3), for the arm-reach part of the push; condition: door angle
+        within 3 deg of ``angle`` with the grasp held."""
+        P = self.plan
+        ph = self._begin("push_open")
+        X = door_planner.gripper_on_handle(P.geometry, angle, P.handle_angle, P.grasp_along)
+        dur = max(3.0, (P.phase("push_open").t_end - P.phase("push_open").t_start) * angle / P.door_angle)
+        p = bus.pose_from_matrix(X)
+        self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=dur, position=p.position,
+                                                                      quaternion=p.quaternion, mode="screw")]))
+        self.wait(dur)
+        goal = angle - math.radians(3.0)
+        ok = self.advance(lambda s: s.door_angle >= goal and self.core.grasped, self.grace)
+        st = self.states[-1]
+        self._end(ph, ok, f"standing push: door at {math.degrees(st.door_angle):.1f} deg "
+                  f"(target {math.degrees(angle):.0f}), grasp {'held' if self.core.grasped else 'lost'}")
 
     def _regrasp(self) -> None:
         """Re-approach: open, back off to the pre-grasp pose (handle up), wait for the handle to return."""
@@ -565,7 +598,7 @@ class DoorMission:
             sys.stderr.write("\n")
         report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall,
                                      start_yaw=self.start[2])
-        complete = failure is None and self.stop_after is None
+        complete = failure is None and self.stop_after is None and self.standing_push is None
         report["success"] = bool(report["success"] and complete)
         report.update({
             "mission": "door", "failure": failure, "completed_phases": [p.name for p in self.phases if p.ok],
@@ -668,8 +701,8 @@ def _render_job(path: str) -> int:
     r = mujoco.Renderer(m, job["height"], job["width"])
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.lookat[:] = [door.distance - 0.1, 0.0, 0.55]
-    cam.distance, cam.azimuth, cam.elevation = 2.6, -140.0, -22.0
+    cam.lookat[:] = [door.distance - 0.35, 0.0, 0.5]  # the robot side, seen from behind its right shoulder
+    cam.distance, cam.azimuth, cam.elevation = 3.0, 35.0, -25.0
     out = []
     for i, (name, t, state) in enumerate(job["states"]):
         mujoco.mj_setState(m, d, np.asarray(state), mujoco.mjtState.mjSTATE_INTEGRATION)

@@ -1,0 +1,55 @@
+"""Door mission benchmark: headless wall time against sim time, HQP tick times, and the sweep's wall time.
+
+Prints one JSON object:
+- ``mission``: the default door from the default start (outcome, the phase it reached, sim s, wall s,
+  realtime factor (goal >= 3), HQP median/p99 ms);
+- ``standing``: the part that needs no walking (start at the stance; grasp, turn, push to 15 deg standing);
+- ``sweep``: ``--sweep N`` random doors (default 0: skipped, since 40 doors take long on 2 shared cores) in 2
+  processes; its wall time and success rate; ``sweep_40_estimate_s`` extrapolates 40 doors from the mission's
+  wall time on 2 processes (goal <= 600 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _summary(rep: dict) -> dict:
+    keys = ("success", "failure", "completed_phases", "door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m",
+            "peak_gripper_force_n", "duration_s", "wall_s", "realtime_factor", "hqp_ms_median", "hqp_ms_p99")
+    return {k: rep.get(k) for k in keys}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--sweep", type=int, default=int(os.environ.get("QUADMANIP_BENCH_SWEEP", "0")))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--skip-mission", action="store_true", help="only the standing part (quicker)")
+    a = p.parse_args()
+    from server.door_mission import STANCE_DEFAULT, DoorMission, run_sweep
+
+    out: dict = {"load_average_1min": os.getloadavg()[0], "cpus": os.cpu_count()}
+    t0 = time.perf_counter()
+    out["standing"] = _summary(DoorMission(start=STANCE_DEFAULT, standing_push=math.radians(15.0)).run())
+    if not a.skip_mission:
+        rep = DoorMission().run()
+        out["mission"] = _summary(rep)
+        out["sweep_40_estimate_s"] = rep["wall_s"] * 40 / 2
+    if a.sweep > 0:
+        s = run_sweep(a.sweep, a.seed, None, progress=False)
+        out["sweep"] = {"n": s["n"], "succeeded": s["succeeded"], "success_rate": s["success_rate"], "wall_s": s["wall_s"],
+                        "failures": [r["failure"] for r in s["rows"] if not r["success"]]}
+    out["bench_total_s"] = time.perf_counter() - t0
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

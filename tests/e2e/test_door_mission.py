@@ -1,0 +1,216 @@
+"""The door mission: the grasp weld, the phases that work while standing, the metrics against the recording,
+snapshots, the sweep's door draw, and the full mission (expected to fail until walking with a load is robust).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+import models
+from server import bus
+from server.door_mission import (SWEEP_RANGES, DoorMission, DoorSimulation, metrics_from_states, random_door,
+                                 random_start, render_snapshots)
+
+pytestmark = pytest.mark.e2e
+
+STANCE = (0.42, -0.295, 0.0)  # the plan's stance for the default door: no walking needed to reach the lever
+
+
+# ---------------------------------------------------------------------------------------------- the weld
+
+
+def _scene():
+    m = models.build_scene()
+    d = mujoco.MjData(m)
+    models.reset_to_stand(m, d)
+    return m, d
+
+
+def test_weld_exists_inactive_between_gripper_and_handle():
+    m, d = _scene()
+    eq = m.equality(models.GRASP_WELD)
+    assert m.eq_type[eq.id] == mujoco.mjtEq.mjEQ_WELD
+    assert m.body(m.eq_obj1id[eq.id]).name == "gripper_link" and m.body(m.eq_obj2id[eq.id]).name == "door_handle"
+    assert not d.eq_active[eq.id] and not models.grasp_engaged(m, d)
+    assert models.grasp_force(m, d) == 0.0
+
+
+def test_weld_refuses_to_engage_away_from_the_lever():
+    m, d = _scene()
+    chk = models.grasp_check(m, d)
+    # independent distance: gripper site to the lever's end points / centre (the closest point is no closer than
+    # the distance to the segment's supporting line)
+    site = d.site_xpos[m.site("gripper").id]
+    g = m.geom("handle_lever").id
+    axis = d.geom_xmat[g].reshape(3, 3)[:, 2]
+    r = site - d.geom_xpos[g]
+    line = np.linalg.norm(r - (r @ axis) * axis)
+    assert chk["axis_distance"] >= line - 1e-12 and chk["axis_distance"] > 0.3
+    assert not chk["ok"] and "from the lever axis" in chk["reason"]
+    assert models.engage_grasp(m, d) is False
+    assert not models.grasp_engaged(m, d)
+
+
+def test_weld_engages_with_zero_residual_and_holds_the_grasp_point():
+    """Fingers placed around the lever by the standing mission; once engaged the weld's residual is ~0 and
+    the gripper site stays on the same lever point while the handle turns."""
+    mission = DoorMission(start=STANCE, stop_after="grasp")
+    rep = mission.run()
+    assert rep["completed_phases"] == ["approach", "grasp"], rep["failure"]
+    sim = mission.core
+    m, d = sim.model, sim.data
+    assert sim.grasped
+    chk = models.grasp_check(m, d)
+    assert chk["axis_distance"] <= models.door.GRASP_AXIS_TOLERANCE
+    eq = m.equality(models.GRASP_WELD).id
+    rows = np.nonzero((d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id[:d.nefc] == eq))[0]
+    assert len(rows) == 6 and np.max(np.abs(d.efc_pos[rows[:3]])) < 2e-3
+    # the lever point of the weld, in world coordinates, against the gripper site
+    b2 = m.eq_obj2id[eq]
+    anchor = d.xpos[b2] + d.xmat[b2].reshape(3, 3) @ m.eq_data[eq, 0:3]
+    assert np.linalg.norm(anchor - d.site_xpos[m.site("gripper").id]) < 3e-3
+    # its force counts as gripper force: the state's gripper force includes it
+    assert sim.state().gripper_force >= models.weld_force(m, d) - 1e-9 > 0.0
+    models.release_grasp(m, d)
+    assert not models.grasp_engaged(m, d)
+
+
+# ---------------------------------------------------------------------------------------------- standing phases
+
+
+@pytest.fixture(scope="module")
+def standing_push(tmp_path_factory):
+    """Approach, grasp, turn the handle and push the door to 15 deg with the base standing (recorded)."""
+    path = tmp_path_factory.mktemp("door") / "standing.mcap"
+    mission = DoorMission(start=STANCE, standing_push=math.radians(15.0), record=str(path))
+    report = mission.run()
+    return mission, report, path
+
+
+def test_handle_turned_past_unlatch_and_door_pushed_open_standing(standing_push):
+    mission, rep, _ = standing_push
+    assert rep["completed_phases"] == ["approach", "grasp", "turn_handle", "push_open"], rep["failure"]
+    door = mission.door
+    assert rep["handle_max_angle_deg"] > math.degrees(door.unlatch_angle)
+    assert not models.latch_engaged(mission.core.model, mission.core.data)
+    assert rep["door_max_angle_deg"] >= 12.0
+    assert not rep["fell"] and rep["fall_contacts"] == {}
+    assert rep["peak_gripper_force_n"] <= 40.0
+    assert rep["peak_arm_torque_ratio"] <= 1.0
+    assert rep["success"] is False  # a partial run is never a success
+
+
+def test_report_agrees_with_the_recording(standing_push):
+    from server.recorder import read_recording
+
+    mission, rep, path = standing_push
+    res = read_recording(path)
+    assert res.complete
+    states = [bus.decode(msg.data, bus.State) for msg in res.topic("state")]
+    # the recording holds the mission's states (the initial one is written twice: by the recorder and here)
+    assert abs(states[-1].t - mission.states[-1].t) < 1e-9
+    door_deg = math.degrees(max(s.q[-2] for s in states))  # door_hinge qpos, independently of door_angle
+    assert door_deg == pytest.approx(rep["door_max_angle_deg"], abs=1e-9)
+    assert math.degrees(max(s.handle_angle for s in states)) == pytest.approx(rep["handle_max_angle_deg"], abs=1e-9)
+    assert max(s.gripper_force for s in states) == pytest.approx(rep["peak_gripper_force_n"], abs=1e-9)
+    assert states[-1].base.position[0] - mission.door.distance == pytest.approx(rep["base_past_door_m"], abs=1e-9)
+    again = metrics_from_states(states, mission.door, rep["release_t"], rep["fall_contacts"], rep["wall_s"])
+    for k in ("door_max_angle_deg", "peak_arm_torque_ratio", "gripper_rmse_m", "base_rmse_m", "hqp_ms_median",
+              "fell", "min_base_height_m"):
+        assert again[k] == pytest.approx(rep[k], rel=1e-6, abs=1e-9), k
+    events = [bus.decode(msg.data, bus.Event) for msg in res.topic("events")]
+    assert any(e.what == "grasp engaged" for e in events)
+
+
+def test_plot_of_planned_and_tracked(standing_push, tmp_path):
+    mission, _, _ = standing_push
+    tr = mission.tracked()
+    assert tr["base"].shape == (len(tr["t"]), 4, 4) and np.all(np.diff(tr["t"]) >= -1e-9)
+    out = mission.plot(str(tmp_path / "fig3.png"))
+    assert out.stat().st_size > 10_000
+
+
+def test_snapshots_render_or_say_why(standing_push, tmp_path):
+    mission, _, _ = standing_push
+    mission.snapshots = str(tmp_path / "snaps")
+    if not mission.snapshot_states:
+        mission._snapshot("now")
+    try:
+        files = mission.write_snapshots()
+    except RuntimeError as e:
+        assert "cannot render" in str(e)
+        pytest.skip(f"no offscreen GL here: {e}")
+    assert len(files) == len(mission.snapshot_states)
+    import matplotlib.image
+
+    img = matplotlib.image.imread(files[-1])
+    assert img.shape[:2] == (480, 640) and img.std() > 0.01  # not a blank frame
+
+
+# ---------------------------------------------------------------------------------------------- metrics and sweep
+
+
+def _state(t, door=0.0, z=0.38, x=0.0, force=0.0, tau_arm=0.0):
+    return bus.State(t=t, base=bus.Pose(position=[x, 0.0, z], quaternion=[1, 0, 0, 0]),
+                     gripper=bus.Pose(position=[0, 0, 0], quaternion=[1, 0, 0, 0]), door_angle=door,
+                     handle_angle=0.0, q=[], v=[], mode="track", gripper_force=force,
+                     tau=[0.0] * 12 + [tau_arm] + [0.0] * 6)
+
+
+def test_metrics_success_rules():
+    d = models.DoorParams()
+    ok = [_state(0.0), _state(1.0, door=math.radians(80), x=1.6, force=30.0, tau_arm=9.0),
+          _state(5.0, door=math.radians(3), x=1.6)]
+    r = metrics_from_states(ok, d, release_t=1.0)
+    assert r["success"] and r["door_closed_s_after_release"] == pytest.approx(4.0)
+    assert r["peak_arm_torque_ratio"] == pytest.approx(9.0 / 10.0)
+    late = ok[:2] + [_state(11.5, door=math.radians(3), x=1.6)]  # closes 10.5 s after release: too late
+    assert not metrics_from_states(late, d, release_t=1.0)["door_closed_after_release"]
+    fell = ok[:2] + [_state(2.0, z=0.15, x=1.6), ok[2]]
+    assert metrics_from_states(fell, d, 1.0)["fell"]
+    assert metrics_from_states(ok, d, 1.0, fall_contacts={"trunk": 0.5})["fell"]
+    heavy = [ok[0], _state(1.0, door=math.radians(80), x=1.6, force=41.0), ok[2]]
+    assert not metrics_from_states(heavy, d, 1.0)["success_criteria"]["gripper_force_le_40n"]
+    short = [ok[0], _state(1.0, door=math.radians(74), x=1.6), ok[2]]
+    assert not metrics_from_states(short, d, 1.0)["success"]
+    with pytest.raises(ValueError):
+        metrics_from_states([], d, None)
+
+
+def test_sweep_draws_within_the_issue_ranges():
+    rng = np.random.default_rng(3)
+    base = models.DoorParams()
+    for _ in range(50):
+        door, v = random_door(rng, base)
+        for k, (lo, hi) in SWEEP_RANGES.items():
+            assert lo <= v[k] <= hi
+        assert door.handle_stiffness == pytest.approx(base.handle_stiffness * v["handle_spring_scale"])
+        assert door.width == v["width"] and door.unlatch_angle == v["unlatch_angle"]
+        x, y, yaw = random_start(rng)
+        assert abs(x) <= 0.1 and abs(y) <= 0.1 and abs(yaw) <= math.radians(10)
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="stop_after"):
+        DoorMission(stop_after="dance")
+    with pytest.raises(ValueError, match="retries"):
+        DoorMission(retries=-1)
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-13 (default door, start at the origin): push_open fails. "
+                   "As soon as the base starts stepping in the push (gait under the arm's door load), the trunk "
+                   "pitches and rises, the weld force spikes to 81 N (> 80 N: the grasp slips), the handle springs "
+                   "up, the latch catches again at 0 deg and the robot falls (thighs, calves, arm on the floor). "
+                   "Needs walking that is robust with the gripper held by the door (control/, in progress).")
+def test_full_mission_default_door_succeeds(tmp_path):
+    rep = DoorMission(record=str(tmp_path / "door.mcap")).run()
+    assert rep["success"], rep["failure"]
