@@ -349,3 +349,14 @@ def test_keypoint_sets_save_to_a_json_file_and_load_back(stack, page, tmp_path):
     page.get_by_text("Not loaded").first.wait_for()  # the operator is told why
     page.get_by_text("negative").first.wait_for()
     assert len(ui.editor.points["gripper"]) == 1  # nothing changed
+
+
+def test_camera_follows_the_base_when_asked(stack, page):
+    node, ui, watcher, _ = stack
+    client = ui.server.get_clients()[page.client_id]
+    page.get_by_role("checkbox", name="Camera follows").check(no_wait_after=True)
+    wait(lambda: ui.follow, what="follow on")
+    base = np.asarray(watcher.state.base.position)
+    wait(lambda: np.allclose(client.camera.look_at, [base[0], base[1], 0.4], atol=0.02), what="camera on the base")
+    ui._set_follow(False)  # the F hotkey's path: every operator's checkbox follows
+    wait(lambda: not page.get_by_role("checkbox", name="Camera follows").is_checked(), what="checkbox cleared")
