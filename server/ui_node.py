@@ -28,13 +28,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
-import json
+import logging
 import mimetypes
-import os
 import secrets
 import threading
 import time
-import typing
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +56,7 @@ FORCE_SCALE = 0.004  # m of arrow per newton
 POSE_EPS = 2e-4  # m / quaternion units: smaller pose changes are not sent to the browsers
 STATIC_DIR = Path(__file__).resolve().parent.parent / "web_static"
 GHOST_BODY_WORDS = ("gripper", "finger")
+log = logging.getLogger("quadmanip.ui")
 FOOT_ORDER = ("FL", "FR", "RL", "RR")
 
 
@@ -443,6 +442,8 @@ class StaticFileServer:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: asyncio.base_events.Server | None = None
         self._thread: threading.Thread | None = None
+        self._qthread: threading.Thread | None = None
+        self._logged: set[str] = set()
 
     def start(self) -> int:
         """Start serving; returns the port (a free one when ``port`` was 0)."""
@@ -586,6 +587,8 @@ class UiNode:
         self._stop = threading.Event()
         self.scene_ready = threading.Event()  # set once the q/model scene is drawn
         self._thread: threading.Thread | None = None
+        self._qthread: threading.Thread | None = None
+        self._logged: set[str] = set()
         self._pubs: dict[str, Any] = {}
         self._subs: list[Any] = []
         self._playback: Any = None
@@ -624,13 +627,16 @@ class UiNode:
         self.server.on_client_disconnect(self._on_disconnect)
         self._thread = threading.Thread(target=self._loop, name="ui-loop", daemon=True)
         self._thread.start()
+        self._qthread = threading.Thread(target=self._query_loop, name="ui-query", daemon=True)
+        self._qthread.start()
         return self
 
     def stop(self) -> None:
         """Stop the update thread, the servers, the operators' tokens and (if owned) the session."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5)
+        for th in (self._thread, self._qthread):
+            if th is not None:
+                th.join(5)
         with self._ops_lock:
             for op in self._ops.values():
                 if op.token is not None:
@@ -1410,36 +1416,49 @@ class UiNode:
             op.refreshing = False
 
     # ---------------------------------------------------------------------------------------------- loop
+    def _query_loop(self) -> None:
+        """Blocking bus queries, off the drawing loop: ``q/model`` until it answers (then the scene is built),
+        ``q/status`` every second."""
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                if self.model is None:
+                    try:
+                        model = bus.query_one(self.session, bus.key_q_model(self.robot), bus.ModelDescription,
+                                              timeout=1.0)
+                        self.model = model
+                        self._build_model_scene(model)
+                    except TimeoutError:
+                        pass
+                try:
+                    self.status = bus.query_one(self.session, bus.key_q_status(self.robot), bus.Status, timeout=1.0)
+                except TimeoutError:
+                    self.status = None
+            except Exception as e:  # noqa: BLE001 - keep asking
+                self._log_once(e)
+            self._stop.wait(max(0.0, 1.0 - (time.monotonic() - t0)))
+
+    def _log_once(self, e: Exception) -> None:
+        key = f"{type(e).__name__}: {e}"
+        if key not in self._logged:
+            self._logged.add(key)
+            log.exception("ui update: %s", key)
+
     def _loop(self) -> None:
-        """Fetch the model, then: scene at SCENE_HZ, readouts and plots at READOUT_HZ, status at 1 Hz."""
+        """Scene at SCENE_HZ (when a new state came), readouts, plots and the timeline at READOUT_HZ."""
         period = 1.0 / SCENE_HZ
-        next_readout = next_status = next_model = 0.0
+        next_readout = 0.0
         seen_state = seen_plan = seen_events = 0
         while not self._stop.is_set():
             t0 = time.monotonic()
             try:
-                if self.model is None and t0 >= next_model:
-                    next_model = t0 + 1.0
-                    try:
-                        self.model = bus.query_one(self.session, bus.key_q_model(self.robot), bus.ModelDescription,
-                                                   timeout=1.0)
-                        self._build_model_scene(self.model)
-                    except TimeoutError:
-                        pass
                 st = self._state
-                if st is not None and self._state_seq != seen_state and self.model is not None:
+                if st is not None and self._state_seq != seen_state and self.scene_ready.is_set():
                     seen_state = self._state_seq
                     self._update_scene(st)
                 if self._plan_seq != seen_plan and self._plan is not None:
                     seen_plan = self._plan_seq
                     self._draw_active_plan(self._plan)
-                if t0 >= next_status:
-                    next_status = t0 + 1.0
-                    try:
-                        self.status = bus.query_one(self.session, bus.key_q_status(self.robot), bus.Status,
-                                                    timeout=0.5)
-                    except TimeoutError:
-                        self.status = None
                 if t0 >= next_readout:
                     next_readout = t0 + 1.0 / READOUT_HZ
                     self._update_readouts()
@@ -1450,12 +1469,7 @@ class UiNode:
                         self._update_events()
                     self._maybe_refresh_preview()
             except Exception as e:  # noqa: BLE001 - the loop must survive a bad message
-                if not getattr(self, "_loop_error_shown", False):
-                    import traceback
-
-                    traceback.print_exc()
-                    self._loop_error_shown = True
-                print(f"[ui] update loop: {type(e).__name__}: {e}")
+                self._log_once(e)
             self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
     def _maybe_refresh_preview(self) -> None:

@@ -410,3 +410,20 @@ def test_timeline_follows_a_playback_and_seeks_it():
         wait(lambda: not ui._timeline.visible, timeout=5.0, what="the timeline to hide")
         pub.undeclare()
         sub.undeclare()
+
+
+def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
+    import zenoh
+
+    cfg = bus.make_config(listen=[bus.free_endpoint()])
+    assert isinstance(cfg, zenoh.Config)
+    ui = UiNode(cfg, port=bus.free_port(), help_port=0).start()  # owns the session made from the config
+    try:
+        assert _get(ui.port, "/")[0] == 200 and _get(ui.help_port, "/help.html")[0] == 200
+        time.sleep(1.5)
+        assert ui.model is None and not ui.scene_ready.is_set() and ui._state is None
+        assert "no state yet" in ui._readout.content
+    finally:
+        t0 = time.monotonic()
+        ui.stop()
+    assert time.monotonic() - t0 < 8.0 and ui.session is None
