@@ -447,7 +447,8 @@ class _Lv:
     ``h_hi = d̄ + w̄* - C̄ x̄* >= 0``; ``dec`` the rank-revealing QR of ``(A Z)^T``.
     """
 
-    __slots__ = ("r", "k", "K", "AZ", "r0", "dec", "CZo", "h_own", "CZh", "h_hi", "_rowh", "_rowo", "_sc")
+    __slots__ = ("r", "k", "K", "AZ", "r0", "dec", "CZo", "h_own", "CZh", "h_hi", "_rowh", "_rowo", "_sc",
+                 "_aA", "_aCo", "_aCh", "crow")
 
     def __init__(self, r: int, k: int, K: int) -> None:
         self.r, self.k, self.K = r, k, K
@@ -455,6 +456,26 @@ class _Lv:
         self.CZo = self.CZh = np.zeros((0, r))
         self.h_own = self.h_hi = np.zeros(0)
         self._rowh = self._rowo = self._sc = None
+        self._aA = self._aCo = self._aCh = None
+        self.crow = np.zeros(0)  # max_j |C̄_ij| of the higher rows (original, not projected)
+
+    def absAZ(self) -> np.ndarray:
+        """|A Z| (cached)."""
+        if self._aA is None:
+            self._aA = np.abs(self.AZ)
+        return self._aA
+
+    def absCZo(self) -> np.ndarray:
+        """|C Z| of the own rows (cached)."""
+        if self._aCo is None:
+            self._aCo = np.abs(self.CZo)
+        return self._aCo
+
+    def absCZh(self) -> np.ndarray:
+        """|C̄ Z| of the higher rows (cached)."""
+        if self._aCh is None:
+            self._aCh = np.abs(self.CZh)
+        return self._aCh
 
     def rowh(self) -> np.ndarray:
         """max_j |(C̄ Z)_ij| per higher row."""
@@ -568,7 +589,8 @@ class HierarchicalQP:
     hot_start: try the previous tick's active set (then the empty one) in closed form before calling piqp;
         False: piqp for every level that involves an inequality (closed form only for the others).
     polish: after a piqp solve, re-solve with piqp's active set in closed form (kept if KKT-certified).
-    feas_tol, stat_tol: relative tolerances of the KKT certificate (primal feasibility, stationarity).
+    feas_tol, stat_tol: tolerances of the KKT certificate, relative to rounding bounds of the quantities
+        tested (primal feasibility of the higher rows, stationarity); see ``_certify``.
     piqp_settings: overrides for ``piqp.DenseSolver().settings`` (e.g. ``{"eps_abs": 1e-8}``).
     profile: accumulate time per section in ``self.profile`` (costs a few microseconds per solve).
     """
@@ -582,7 +604,7 @@ class HierarchicalQP:
         hot_start: bool = True,
         polish: bool = True,
         feas_tol: float = 1e-9,
-        stat_tol: float = 1e-9,
+        stat_tol: float = 1e-10,
         piqp_settings: dict | None = None,
         profile: bool = False,
     ) -> None:
@@ -659,6 +681,7 @@ class HierarchicalQP:
             C_all = np.zeros((0, n))
             d_all = np.zeros(0)
         d_eff = np.empty(K_tot)  # d̄ + w̄* = max(d̄, C̄ x̄*) for the rows of the levels already solved
+        crow_all = np.abs(C_all).max(axis=1) if K_tot else d_all
         last_p = max([p for p in range(len(levels)) if ms[p] or ks[p]], default=-1)
         prev_x = self._prev_x if self.hot_start else None
         if prev_x is not None:
@@ -698,6 +721,7 @@ class HierarchicalQP:
                 Cx = Crows @ x
                 L.CZh = CZ[:K]
                 L.h_hi = d_eff[:K] - Cx[:K]  # >= 0 exactly: d_eff = max(d, C x̄*) with the same C x̄*
+                L.crow = crow_all[:K]
                 L.CZo = CZ[K:]
                 L.h_own = lev.d - Cx[K:] if k else Cx[:0]
             if prof is not None:
@@ -864,41 +888,58 @@ class HierarchicalQP:
 
     def _certify(self, L: "_Lv", u: np.ndarray, de: "_RRQR | None" = None, n_own: int = 0,
                  eq_h: np.ndarray = _EMPTY) -> bool:
-        """KKT certificate that ``u`` solves eq (4) (without the ``eps`` term), up to relative tolerances.
+        """KKT certificate that ``u`` solves eq (4) (without the ``eps`` term), up to rounding.
 
         Eliminating the slacks, eq (4) is ``min F(u) = 1/2||A Z u - r||^2 + 1/2||max(0, C Z u - h)||^2`` subject
         to ``C̄ Z u <= h̄``, with F convex and C^1. ``u`` is a global optimum iff it is feasible and some
         ``nu >= 0`` on the active higher rows gives ``grad F(u) + (C̄ Z)_act^T nu = 0``: first tried with the
         least-squares multipliers of the rows the candidate held (``de``: their factorisation, own rows first,
         whose multipliers must vanish), then by NNLS over all active higher rows.
-        Tolerances: feasibility ``feas_tol (1 + |h_i| + r |C_i Z| |u|)`` per row, stationarity ``stat_tol``
-        times a bound on the rounding of ``grad F``.
+
+        Tolerances are multiples of the rounding bounds of the quantities tested: a higher row is feasible when
+        ``(C̄ Z u - h̄)_i <= feas_tol (|h̄_i| + |C̄_i Z| |u|) + 1e-12 max|C̄_i| (1 + |u|)``; the Lagrangian gradient must be below
+        ``stat_tol max(|A Z|^T (|A Z| |u| + |r|) + |C Z|_+^T (|C Z|_+ |u| + |h|_+) + |C̄ Z|_act^T nu)`` (``_+``: the
+        violated own rows), i.e. about 1e6 ulps of the terms that cancel in it (stat_tol = 1e-10).
         """
         if not np.isfinite(u).all():
             return False
-        unorm = float(np.abs(u).max()) if u.size else 0.0
-        s0, s1 = L.scales()
-        grad = self._grad(L, u)
+        au = np.abs(u)
+        if L.AZ is not None:
+            grad = L.AZ.T @ (L.AZ @ u - L.r0)
+            aA = L.absAZ()
+            scale = aA.T @ (aA @ au + np.abs(L.r0))
+        else:
+            grad = np.zeros(L.r)
+            scale = np.zeros(L.r)
+        if L.k:
+            w = L.CZo @ u - L.h_own
+            pos = w > 0.0
+            if pos.any():
+                grad += L.CZo[pos].T @ w[pos]
+                aC = L.absCZo()[pos]
+                scale += aC.T @ (aC @ au + np.abs(L.h_own[pos]))
         if L.K:
+            aH = L.absCZh()
             g = L.CZh @ u - L.h_hi
-            tol = self.feas_tol * (1.0 + L.h_hi + L.rowh() * (unorm * L.r))
+            # + the rounding of C̄ Z itself (~ulps of |C̄|): rows with C̄ Z = 0 up to rounding hold (h̄ >= 0)
+            tol = self.feas_tol * (L.h_hi + aH @ au) + 1e-12 * L.crow * (1.0 + float(au.max()))
             if (g > tol).any():
                 return False
             act = g >= -tol
-            tol_stat = self.stat_tol * (s0 + s1 * unorm)
             if de is not None and eq_h.size:
                 nu = de.multipliers(-grad)
                 if nu is not None:
                     nu_h = np.maximum(nu[n_own:], 0.0)
                     res = grad + L.CZh[eq_h].T @ nu_h
-                    if np.abs(res).max() <= tol_stat and act[eq_h].all():
+                    bound = self.stat_tol * float((scale + aH[eq_h].T @ nu_h).max())
+                    if float(np.abs(res).max()) <= bound and act[eq_h].all():
                         return True
             if act.any():
                 Et = L.CZh[act].T
                 nu, _ = _nnls(Et, -grad)
                 grad = grad + Et @ nu
-            return bool(np.abs(grad).max() <= tol_stat)
-        return bool(np.abs(grad).max() <= self.stat_tol * (s0 + s1 * unorm)) if grad.size else True
+                scale = scale + aH[act].T @ nu
+        return bool(np.abs(grad).max() <= self.stat_tol * float(scale.max())) if grad.size else True
 
     def _polish(self, L: "_Lv", u: np.ndarray, z_u: np.ndarray) -> np.ndarray | None:
         """Re-solve with piqp's active set in closed form, centred on piqp's ``u``; None unless certified.
