@@ -1001,6 +1001,7 @@ class UiNode:
             if phase == "start":
                 if self.editor.lock(kid, client_id):
                     self._show_lock(kid, client_id)
+                    self._select(client_id, kid)  # grabbing a gizmo selects its keypoint in that operator's panel
                 else:
                     self._notify(client_id, "Keypoint locked",
                                  f"operator {self.editor.locks.get(kid)} is dragging this keypoint")
@@ -1053,6 +1054,16 @@ class UiNode:
         fut = asyncio.run_coroutine_threadsafe(ws._handle_incoming_message(client_id, msg),
                                                self.server.get_event_loop())
         fut.result(timeout)
+
+    def _select(self, client_id: int, kid: int) -> None:
+        with self._ops_lock:
+            op = self._ops.get(client_id)
+        if op is None:
+            return
+        body, _, _ = self.editor.find(kid)
+        if op.selected[body] != kid:
+            op.selected[body] = kid
+            self._refresh_operator(op)
 
     def _show_lock(self, kid: int, client_id: int) -> None:
         h = self._gizmos.get(kid)

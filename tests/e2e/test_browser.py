@@ -360,3 +360,38 @@ def test_camera_follows_the_base_when_asked(stack, page):
     wait(lambda: np.allclose(client.camera.look_at, [base[0], base[1], 0.4], atol=0.02), what="camera on the base")
     ui._set_follow(False)  # the F hotkey's path: every operator's checkbox follows
     wait(lambda: not page.get_by_role("checkbox", name="Camera follows").is_checked(), what="checkbox cleared")
+
+
+def test_sim_buttons_pause_step_and_play(stack, page):
+    node, ui, watcher, _ = stack
+    clear_estop(ui, watcher)
+    click(page, "Pause")
+    wait(lambda: watcher.state.paused and node.paused, what="paused")
+    time.sleep(0.3)
+    t0 = watcher.state.t
+    time.sleep(0.5)
+    assert watcher.state.t == t0  # sim time stands still
+    click(page, "Step")  # 10 physics steps of 1 ms
+    wait(lambda: watcher.state.t > t0, what="a step")
+    time.sleep(0.3)
+    assert watcher.state.t == pytest.approx(t0 + 0.010, abs=1e-9)
+    click(page, "Play")
+    wait(lambda: not watcher.state.paused and watcher.state.t > t0 + 0.5, what="running again")
+
+
+def test_stop_ends_the_motion_and_grabbing_a_gizmo_selects_its_keypoint(stack, page):
+    node, ui, watcher, _ = stack
+    clear_estop(ui, watcher)
+    ui._after_edit(ui.editor.clear)
+    g = bus.matrix_from_pose(watcher.state.gripper.position, watcher.state.gripper.quaternion)
+    g[:3, 3] += [0.05, 0.0, 0.05]
+    kid = ui._after_edit(ui.editor.add, "gripper", g, 30.0)  # a slow 30 s move
+    ui.inject_gizmo(kid, page.client_id, "start")
+    wait(lambda: ui._ops[page.client_id].h["gripper_sel"].value == "G1 t=30.00s", what="selected in the panel")
+    page.locator('input[value="G1 t=30.00s"]').first.wait_for()  # and the browser shows it as the selection
+    ui.inject_gizmo(kid, page.client_id, "end")
+    click(page, "Execute")
+    wait(lambda: watcher.state.mode == "track", what="tracking")
+    click(page, "Stop")
+    wait(lambda: watcher.state.mode == "stand", what="standing after Stop")
+    assert watcher.plans[-1][1].gripper == [] and watcher.plans[-1][1].source_id.endswith("-stop")

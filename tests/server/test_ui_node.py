@@ -319,6 +319,16 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         total = sum(ui._state.foot_forces)
         assert total > 100.0  # the robot (~25 kg) stands on its feet
         np.testing.assert_allclose(lengths.sum(), total, rtol=0.1)
+        # plots: time increasing, door closed, feet carrying the weight, errors not negative
+        wait(lambda: len(ui._plot) > 5, what="plot samples")
+        ui._update_plots()
+        t_feet = ui._plots["feet"].data
+        assert np.all(np.diff(t_feet[0]) > 0) and len(t_feet) == 5
+        np.testing.assert_allclose(np.sum(t_feet[1:], axis=0), [sum(ui._state.foot_forces)] * len(t_feet[0]), rtol=0.2)
+        door = ui._plots["door"].data
+        assert np.max(np.abs(door[1])) < 0.01 and np.max(np.abs(door[2])) < 0.05
+        err = ui._plots["error"].data
+        assert np.all(np.asarray(err[1:]) >= 0)
         # the help page is up on its port
         assert _get(ui.help_port, "/help.html")[0] == 200
 
