@@ -67,6 +67,10 @@ MISSION_ROBOT = models.RobotParams(arm_friction=0.0)
 # instead gets 0.8 rad, but then the hand pulls the door shut when the push begins: measured -7 N m at the hinge.)
 HANDLE_TURN = 0.95
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
+# The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
+# mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the
+# door shut when the push begins (measured -7 N m at the hinge, the weld slips at 80 N); 8 pushes it open.
+GRIPPER_INTEGRAL_LIMIT = 8.0
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
 CLOSE_WINDOW = 10.0  # s after release within which the door must close
@@ -101,6 +105,11 @@ class DoorSimulation(Simulation):
         self.grasp_log: list[tuple[float, str, str]] = []
         self._closed_since: float | None = None
         self._checked_fail = False
+        if "controller" not in kw:
+            from control.wbc import WholeBodyController
+
+            kw["controller"] = WholeBodyController(robot)
+            kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
         m = self.model
         self._weld = m.equality(models.GRASP_WELD).id
@@ -298,6 +307,7 @@ class DoorMission:
         self.door = door or models.DoorParams()
         self.standing_push = standing_push
         self.turn_tolerance = TURN_TOLERANCE
+        self.held_handle = 0.0  # rad: the measured handle angle at the end of turn_handle
         self.robot = robot or MISSION_ROBOT
         self.start = tuple(float(v) for v in start)
         if stop_after is not None and stop_after not in door_planner.PHASES:
@@ -485,6 +495,7 @@ class DoorMission:
                 self._regrasp()
                 continue
             self._end(ph, False, f"{why} after {attempts} attempts")
+        self._retarget_handle(self.states[-1].handle_angle)
         if self.stop_after == "turn_handle":
             return
 
@@ -542,13 +553,28 @@ class DoorMission:
                   f"(plan {beyond:.2f})")
         del ph_names
 
+    def _retarget_handle(self, handle: float) -> None:
+        """Hold the lever where it is: the gripper keypoints of the push and of the base rotation become
+        ``gripper_on_handle(geometry, phi, handle, along)`` for the measured handle angle instead of the
+        planned one (the hand lags the handle spring; twisting the lever to the planned angle through the
+        finger pads would squeeze it with large contact forces)."""
+        P = self.plan
+        g = P.gripper
+        t_push, t_rot = P.phase("push_open").t_end, P.phase("rotate_base").t_end
+        poses = g.poses.copy()
+        for i, tk in enumerate(g.times):
+            if abs(tk - t_push) < 1e-9 or abs(tk - t_rot) < 1e-9:
+                poses[i] = door_planner.gripper_on_handle(P.geometry, P.door_angle, handle, P.grasp_along)
+        self.plan = dataclasses.replace(P, gripper=dataclasses.replace(g, poses=poses))
+        self.held_handle = float(handle)
+
     def _push_standing(self, angle: float) -> None:
         """Push the door to ``angle`` (rad) with the base standing still: the gripper follows the handle's circle
         about the hinge (one screw segment, eq 3), for the arm-reach part of the push; condition: door angle
         within 3 deg of ``angle`` with the grasp held."""
         P = self.plan
         ph = self._begin("push_open")
-        X = door_planner.gripper_on_handle(P.geometry, angle, P.handle_angle, P.grasp_along)
+        X = door_planner.gripper_on_handle(P.geometry, angle, self.held_handle, P.grasp_along)
         dur = max(3.0, (P.phase("push_open").t_end - P.phase("push_open").t_start) * angle / P.door_angle)
         p = bus.pose_from_matrix(X)
         self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=dur, position=p.position,
