@@ -253,22 +253,31 @@ def bump(s: float) -> tuple[float, float, float]:
 
 
 def swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration: float,
-                     s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     s: float, touchdown_speed: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Swing-foot position, velocity and acceleration at normalised time s = (t - t_liftoff)/T_swing.
 
-    p(s) = p0 + (pf - p0) q(s) + clearance b(s) e_z, with q the quintic blend and b the bump above;
-    v = (dp/ds) / T_swing, a = (d2p/ds2) / T_swing^2. Zero velocity and acceleration at lift-off and touchdown;
-    at s = 1/2 the foot is ``clearance`` above the midpoint of p0 and pf.
+    p(s) = p0 + (pf - p0) q(s) + [clearance b(s) + v_td T (s^3 - s^4)] e_z, with q the quintic blend, b the bump
+    above and v_td = ``touchdown_speed``; v = (dp/ds) / T_swing, a = (d2p/ds2) / T_swing^2. Zero velocity and
+    acceleration at lift-off; at touchdown (s = 1) the foot is at pf moving straight down at v_td (zero
+    velocity when v_td = 0), so that it presses into the soft ground instead of hovering on it. At s = 1/2 the
+    foot is ``clearance`` (+ v_td T / 16) above the midpoint of p0 and pf. Past s = 1 (a late foot searching
+    for the ground) the foot keeps descending: p = pf - v_td (s - 1) T e_z, v = -v_td e_z, a = 0.
     """
     if duration <= 0.0 or not math.isfinite(duration):
         raise ValueError(f"swing duration must be > 0, got {duration!r}")
+    ez = np.array([0.0, 0.0, 1.0])
+    pf = np.asarray(pf, dtype=float)
+    if s > 1.0:
+        return pf - touchdown_speed * (s - 1.0) * duration * ez, -touchdown_speed * ez, np.zeros(3)
     q, dq, ddq = quintic_blend(s)
     b, db, ddb = bump(s)
-    d = np.asarray(pf, dtype=float) - np.asarray(p0, dtype=float)
-    ez = np.array([0.0, 0.0, 1.0])
-    p = np.asarray(p0, dtype=float) + d * q + clearance * b * ez
-    v = (d * dq + clearance * db * ez) / duration
-    a = (d * ddq + clearance * ddb * ez) / duration**2
+    d = pf - np.asarray(p0, dtype=float)
+    sc = min(max(s, 0.0), 1.0)
+    w = touchdown_speed * duration
+    g, dg, ddg = (sc**3 - sc**4, 3.0 * sc**2 - 4.0 * sc**3, 6.0 * sc - 12.0 * sc**2) if s > 0.0 else (0.0, 0.0, 0.0)
+    p = np.asarray(p0, dtype=float) + d * q + (clearance * b + w * g) * ez
+    v = (d * dq + (clearance * db + w * dg) * ez) / duration
+    a = (d * ddq + (clearance * ddb + w * ddg) * ez) / duration**2
     return p, v, a
 
 
@@ -441,6 +450,12 @@ class GaitParams:
     from the trunk centre), maximised over the look-ahead, picks a crawl below ``crawl_max_speed`` (or when
     ``precise``) and a trot above; a trot falls back to a crawl only below ``crawl_max_speed * hysteresis``.
     A walking robot returns to stand when the base needs no steps and the effective speed is below ``stop_speed``.
+
+    Contact switching: a swing foot reaches its foothold moving down at ``touchdown_speed`` (m/s); if no contact is
+    measured by the scheduled touchdown it keeps descending for up to ``touchdown_search`` (fraction of T_swing)
+    before the timing fallback puts it in stance. ``load_ramp`` (s) is the time over which a stance foot's load
+    factor (:attr:`GaitCommand.load`) rises after touchdown and falls before lift-off. The defaults (all zero)
+    give the plain schedule: zero touchdown speed, fallback at the scheduled end, no ramps.
     """
 
     trot: GaitSchedule = field(default_factory=trot_schedule)
@@ -455,7 +470,12 @@ class GaitParams:
     reach_radius: float = 0.18
     min_foot_separation: float = 0.10
     capture_gain: float = 1.0
+    position_gain: float = 0.0
+    max_position_error: float = 0.15
     touchdown_min_phase: float = 0.6
+    touchdown_speed: float = 0.0
+    touchdown_search: float = 0.0
+    load_ramp: float = 0.0
     late_liftoff_tolerance: float = 0.25
     foothold_freeze_phase: float = 0.5
     crawl_margin: float = 0.03
@@ -478,9 +498,10 @@ class GaitParams:
             raise ValueError("GaitParams.trot and .crawl must be GaitSchedule objects")
         if not self.crawl.is_static:
             raise ValueError("GaitParams.crawl must be a crawl schedule (see crawl_schedule)")
-        positive = ("stand_height", "hip_x", "hip_y", "reach_radius", "lookahead", "choice_interval",
+        positive = ("stand_height", "hip_x", "hip_y", "reach_radius", "lookahead", "choice_interval", "max_position_error",
                     "shift_return_time", "crawl_max_speed")
-        nonneg = ("trot_clearance", "crawl_clearance", "foot_radius", "min_foot_separation", "capture_gain",
+        nonneg = ("trot_clearance", "crawl_clearance", "foot_radius", "min_foot_separation", "capture_gain", "position_gain",
+                  "touchdown_speed", "touchdown_search", "load_ramp",
                   "crawl_margin", "stand_position_tol", "stand_yaw_tol", "stop_speed", "square_tol")
         unit = ("touchdown_min_phase", "late_liftoff_tolerance", "foothold_freeze_phase", "hysteresis")
         for name in positive + nonneg + unit + ("ground_z",):
@@ -532,6 +553,10 @@ class GaitCommand:
       was put in stance by the timing fallback. Both flags stay set until the leg lifts again.
     - ``gait``: the gait being executed; ``gait_desired``: the automatic/forced choice; ``stopping``: walking
       towards a four-foot stand (remaining swings, optional squaring-up step).
+    - ``load`` (4,): load factor in [0, 1] of each foot: 0 for swing legs; for a stance leg
+      min(1, (t - t_touchdown)/load_ramp, (t_liftoff - t)/load_ramp), with t_liftoff its next scheduled lift-off
+      (only counted while no other leg swings, i.e. while the leg could lift). The controller caps the normal
+      force with it, so a foot takes its share of the weight over load_ramp instead of in one tick.
     """
 
     t: float
@@ -555,6 +580,7 @@ class GaitCommand:
     stopping: bool
     swing_duration: float
     stance_duration: float
+    load: np.ndarray = field(default_factory=lambda: np.ones(4))
 
     @property
     def stance_legs(self) -> list[str]:
@@ -652,6 +678,7 @@ class GaitScheduler:
         self._swing_cycle = np.full(4, -(10**9), dtype=np.int64)
         self._early = np.zeros(4, dtype=bool)
         self._late = np.zeros(4, dtype=bool)
+        self._t_touch = np.full(4, -math.inf)
         self._slot = -(10**9)
         self._c_prev = np.zeros(2)
         self._c_target = np.zeros(2)
@@ -663,6 +690,7 @@ class GaitScheduler:
         self._choice_speed = 0.0
         self._X_now = np.eye(4)
         self._twist_now = np.zeros(6)
+        self._err_xy = np.zeros(2)
 
     # ------------------------------------------------------------------ base prediction
     def _base(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -797,6 +825,13 @@ class GaitScheduler:
             self._hold = feet.copy()
             self._initialised = True
         self._X_now, self._twist_now = X_now, tw_des
+        self._cache_t = math.nan
+        if self._base_at is not None:  # tracking error of the base xy (measured - planned, crawl shift included)
+            e = X_now[:2, 3] - (self._base(t)[0][:2, 3] + self._last_shift)
+            n = float(np.hypot(e[0], e[1]))
+            self._err_xy = e if n <= p.max_position_error else e * (p.max_position_error / n)
+        else:
+            self._err_xy = np.zeros(2)
         self._cache_t = math.nan  # base_at may have been replanned since the last tick
         self._t_last = t
 
@@ -831,11 +866,12 @@ class GaitScheduler:
                 if not self._in_swing[i]:
                     continue
                 s = (t - self._t_lo[i]) / T_sw
-                if (cm_arr[i] and s >= p.touchdown_min_phase) or t >= self._t_td[i]:
+                if (cm_arr[i] and s >= p.touchdown_min_phase) or t >= self._t_td[i] + p.touchdown_search * T_sw:
                     self._early[i] = bool(cm_arr[i] and t < self._t_td[i])
                     self._late[i] = bool(not cm_arr[i])
                     self._in_swing[i] = False
                     self._hold[i] = feet[i]
+                    self._t_touch[i] = t
                     touchdown[i] = True
                     if self._stopping:
                         self._done[i] = True
@@ -845,8 +881,9 @@ class GaitScheduler:
                 if m != self._slot:
                     self._new_slot(m, t)
                 slot_ready = m == self._slot
+            others_swinging = bool(np.any(self._in_swing))  # a leg lifts only once the others are down
             for i in range(4):
-                if self._in_swing[i] or (self._stopping and self._done[i]) or not slot_ready:
+                if self._in_swing[i] or (self._stopping and self._done[i]) or not slot_ready or others_swinging:
                     continue
                 win = sched.swing_window(i, t, self._t0)
                 if win is None:
@@ -854,9 +891,12 @@ class GaitScheduler:
                 n, t_lo, t_td = win
                 if n == self._swing_cycle[i] or t - t_lo > p.late_liftoff_tolerance * T_sw or t >= t_td:
                     continue
+                if t < self._t_ready(i):
+                    continue  # the others took over the load only just now: unload this foot first
                 self._swing_cycle[i] = n
                 self._in_swing[i] = True
-                self._t_lo[i], self._t_td[i] = t_lo, t_td
+                delay = t - t_lo  # a late lift-off keeps the full swing duration (touchdown shifted too)
+                self._t_lo[i], self._t_td[i] = t_lo + delay, t_td + delay
                 self._lo_pos[i] = feet[i]
                 self._early[i] = self._late[i] = False
                 liftoff[i] = True
@@ -889,11 +929,12 @@ class GaitScheduler:
         clearance = p.crawl_clearance if self._gait == "crawl" else p.trot_clearance
         for i in np.flatnonzero(self._in_swing):
             T_sw = sched.swing_duration  # type: ignore[union-attr]
-            s = min(1.0, max(0.0, (t - self._t_lo[i]) / T_sw))
-            swing_phase[i] = s
+            s = max(0.0, (t - self._t_lo[i]) / T_sw)
+            swing_phase[i] = min(1.0, s)
             foot_pos[i], foot_vel[i], foot_acc[i] = swing_trajectory(
-                self._lo_pos[i], self._foothold[i], clearance, T_sw, s)
+                self._lo_pos[i], self._foothold[i], clearance, T_sw, s, p.touchdown_speed)
             foothold[i] = self._foothold[i]
+        load = self._load(t, contact)
         com = self._com(t)[0] + shift
         stance_pts = self._hold[contact, :2]
         margin = polygon_margin(com, stance_pts) if len(stance_pts) >= 3 else math.nan
@@ -904,19 +945,58 @@ class GaitScheduler:
             stability_margin=margin, touchdown=touchdown, liftoff=liftoff,
             early_touchdown=self._early.copy(), late_touchdown=self._late.copy(), stopping=self._stopping,
             swing_duration=sched.swing_duration if sched is not None else 0.0,
-            stance_duration=sched.stance_duration if sched is not None else 0.0)
+            stance_duration=sched.stance_duration if sched is not None else 0.0, load=load)
+
+    def _load(self, t: float, contact: np.ndarray) -> np.ndarray:
+        """Load factor of each foot (see :attr:`GaitCommand.load`)."""
+        ramp = self.params.load_ramp
+        load = contact.astype(float)
+        if ramp <= 0.0:
+            return load
+        sched = self._sched
+        phase = sched.phase(t, self._t0) if sched is not None else None
+        anyone_swinging = bool(np.any(self._in_swing))
+        for i in np.flatnonzero(contact):
+            up = (t - self._t_touch[i]) / ramp
+            down = math.inf
+            if sched is not None and not anyone_swinging and not (self._stopping and self._done[i]):
+                win = sched.swing_window(i, t, self._t0)
+                if win is not None and win[0] != self._swing_cycle[i]:  # due to lift now (late)
+                    t_lift = t
+                elif phase[i] < sched.duty:  # type: ignore[index]
+                    t_lift = t + (sched.duty - phase[i]) * sched.period  # type: ignore[index]
+                else:
+                    t_lift = math.inf
+                down = (max(t_lift, self._t_ready(i)) - t) / ramp
+            load[i] = min(1.0, max(0.0, min(up, down)))
+        return load
+
+    def _t_ready(self, i: int) -> float:
+        """Earliest lift-off of leg i: load_ramp after the latest touchdown of the other legs."""
+        others = [self._t_touch[j] for j in range(4) if j != i]
+        return max(others) + self.params.load_ramp
 
     # ------------------------------------------------------------------ internals
     def _plan_foothold(self, i: int, tw_meas: np.ndarray, tw_des: np.ndarray, stale: np.ndarray) -> np.ndarray:
         """Foothold of swing leg i: Raibert + capture point at its touchdown time, clipped to the reach disc
         around the nominal foot point under the hip at touchdown, and kept away from the other feet (stance
-        feet where they stand, other swing legs at their footholds unless ``stale``, i.e. not planned yet)."""
+        feet where they stand, other swing legs at their footholds unless ``stale``, i.e. not planned yet).
+
+        The hip at touchdown is predicted from the plan plus the current tracking error e = p_measured - p_planned
+        (xy, clipped to ``max_position_error``): the base is assumed to keep its error until then. The desired
+        velocity of the capture-point term carries a position feedback, v_des' = v_des - K_p e
+        (K_p = ``position_gain``), so footholds = Raibert(planned hip + e) + k (v - v_des + K_p e) sqrt(h/g).
+        Placing feet under the *planned* hip instead would be a positive feedback for the inverted pendulum
+        (a lagging base would step ahead of itself and lag more)."""
         p = self.params
         sched = self._sched
         assert sched is not None
         X_td, tw_td, _ = self._base(float(self._t_td[i]))
+        e = np.array([self._err_xy[0], self._err_xy[1], 0.0])
+        X_td = X_td.copy()
+        X_td[:3, 3] += e
         nom = p.nominal_xy[i]
-        xy = raibert_foothold(X_td, tw_td, nom, sched.stance_duration, tw_meas[:3], tw_des[:3],
+        xy = raibert_foothold(X_td, tw_td, nom, sched.stance_duration, tw_meas[:3], tw_des[:3] - p.position_gain * e,
                               p.stand_height, p.capture_gain)
         center = (X_td[:3, :3] @ np.array([nom[0], nom[1], 0.0]))[:2] + X_td[:2, 3]
         others = [self._hold[j, :2] if not self._in_swing[j] else self._foothold[j, :2]

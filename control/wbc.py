@@ -62,10 +62,16 @@ class WbcConfig:
     finger_kp: float = 400.0
     finger_kd: float = 40.0
     torque_margin: float = 0.95
-    contact_kd: float = 20.0  # 1/s: a stance foot's residual speed decays with this rate
+    contact_kd: float = 0.0  # 1/s: a stance foot's residual speed decays with this rate (0: plain zero acceleration)
     base_xy_weight: float = 10.0
     gripper_orientation_weight: float = 0.01
     arm_posture: tuple[float, ...] = models.robot.READY_ARM
+    touchdown_speed: float = 0.3  # m/s: a swing foot meets the ground moving down (see GaitParams)
+    touchdown_search: float = 0.3  # of T_swing: a late foot keeps descending this long before the fallback
+    load_ramp: float = 0.03  # s: a foot's normal-force cap ramps up after touchdown and down before lift-off
+    stand_yaw_tol: float = math.radians(20.0)  # a base yaw within this of the feet's needs no steps
+    contact_height: float = 0.003  # m: kinematic touch detection when compute() gets no foot_contact
+    late_liftoff_tolerance: float = 0.6  # of T_swing: a lift-off delayed by late touchdowns still happens
 
 
 @dataclass
@@ -161,7 +167,11 @@ class WholeBodyController:
         self.solver = hqp.HierarchicalQP()
         com = pin.centerOfMass(self.robot.model, self.ws.data, q)
         com_b = Xb[:3, :3].T @ (com - Xb[:3, 3])
-        self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1]))))
+        c = self.config
+        self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1])),
+                                             touchdown_speed=c.touchdown_speed, touchdown_search=c.touchdown_search,
+                                             load_ramp=c.load_ramp, late_liftoff_tolerance=c.late_liftoff_tolerance,
+                                             stand_yaw_tol=c.stand_yaw_tol))
         self.last_gait = None
         self.stance = np.ones(4, dtype=bool)
 
@@ -252,11 +262,16 @@ class WholeBodyController:
             self.ws.update(q, v, self.stance, t)
             Xm = self.ws.frame_pose(self.robot.base_frame)
             measured = self.ws.frame_twist(self.robot.base_frame)
-            contact = self.stance if foot_contact is None else np.asarray(foot_contact, dtype=bool)
+            if foot_contact is None:  # no touch sensing: a foot within contact_height of the ground touches it
+                contact = self.ws.foot_positions[:, 2] <= self.gait.params.foot_z + self.config.contact_height
+            else:
+                contact = np.asarray(foot_contact, dtype=bool)
             cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured)
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)
             self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc)
+            self.tasks["friction_cone"].load = cmd.load
+            self.tasks["force_regularization"].load = cmd.load
             if np.any(cmd.base_shift):
                 Xb = Xb.copy()
                 Xb[:2, 3] += cmd.base_shift[:2]
@@ -264,6 +279,9 @@ class WholeBodyController:
                 ab = ab.copy()
                 tb[:2] += cmd.base_shift_vel[:2]
                 ab[:2] += cmd.base_shift_acc[:2]
+        else:
+            self.tasks["friction_cone"].load = np.ones(4)
+            self.tasks["force_regularization"].load = np.ones(4)
         self.ws.update(q, v, self.stance, t)
         base, grip = self.tasks["base"], self.tasks["gripper"]
         base.set_target(Xb, tb, ab)

@@ -1,8 +1,9 @@
-"""Force regularisation: stance-foot forces stay near an even share of the weight, lambda_i = (0, 0, m g / n_stance)."""
+"""Force regularisation: stance-foot forces stay near a share of the weight, lambda_i = (0, 0, m g l_i / sum_j l_j),
+with l_i the foot's load factor (1 for every stance foot by default: an even share, m g / n_stance)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -18,14 +19,18 @@ class ForceRegularization(Task):
 
     name: str = "force_regularization"
     weight: float = 0.01
+    load: np.ndarray = field(default_factory=lambda: np.ones(4))
 
     def compute(self, ws: Workspace) -> TaskRows:
         n, nv = ws.robot.ncontact, ws.robot.nv
         A = np.zeros((3 * n, ws.robot.nx))
         A[:, nv:] = np.eye(3 * n)
         b = np.zeros(3 * n)
-        k = max(int(ws.stance.sum()), 1)
+        share = np.where(ws.stance, np.clip(self.load, 0.0, 1.0), 0.0)
+        total = float(share.sum())
+        if total <= 1e-9:
+            share, total = ws.stance.astype(float), max(float(ws.stance.sum()), 1.0)
         for i in range(n):
             if ws.stance[i]:
-                b[3 * i + 2] = ws.robot.mass * GRAVITY / k
+                b[3 * i + 2] = ws.robot.mass * GRAVITY * share[i] / total
         return TaskRows(A=A, b=b)

@@ -1,71 +1,200 @@
-"""Walking with the whole-body controller in MuJoCo: base keypoints beyond the legs' reach make the robot step."""
+"""Walking with the whole-body controller in MuJoCo: base keypoints beyond the legs' reach make the robot step.
+
+The controller knows nothing of the disturbances. The robot starts 3 m behind the origin (``START``): the default
+scene has its closed door at x = 1.0, and 1-2 m walks from the origin would run the gripper into the door leaf.
+Every run also measures what must hold for all of them: no foot slips more than 1 cm while in stance (slip =
+the integrated horizontal velocity of the foot's material point at the contact, so rolling of the spherical
+foot is not counted as slip), and the controller never asks for torques beyond the limits (no tick clips eq 5).
+"""
 
 from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pinocchio as pin
 
 import models
+from control.wbc import WholeBodyController
 from planner import Trajectory
-from tests.control.sim import setup
+
+START = (-3.0, 0.0)  # world xy of the robot's start; the door is at x = 1.0
+SLIP_FORCE = 5.0  # N: a foot pressed at least this hard is in stance for the slip measurement
 
 
-def yaw_of(X: np.ndarray) -> float:
-    return math.atan2(X[1, 0], X[0, 0])
+def yaw_of(R: np.ndarray) -> float:
+    return math.atan2(R[1, 0], R[0, 0])
 
 
-def walk(keys_times, keys, settle=2.5, gripper=None, gripper_in_base=True, disturb=None):
-    """Run the controller with the gait on; returns (model, data, controller, measurements)."""
+def trunk_rotation(d: mujoco.MjData) -> np.ndarray:
+    return pin.Quaternion(d.qpos[3], d.qpos[4], d.qpos[5], d.qpos[6]).toRotationMatrix()  # w, x, y, z
+
+
+def pose(x=0.0, y=0.0, yaw=0.0) -> np.ndarray:
+    """Base pose relative to the start (x forward, y left), at the standing height."""
+    X = np.eye(4)
+    X[:3, :3] = pin.utils.rpyToMatrix(0.0, 0.0, yaw)
+    X[:3, 3] = [START[0] + x, START[1] + y, models.RobotParams().standing_height()]
+    return X
+
+
+def setup():
+    """Scene with the robot at START, the arm ready, a controller holding that pose."""
+    m = models.build_scene(start=(START[0], START[1], 0.0))
+    d = mujoco.MjData(m)
+    models.reset_to_stand(m, d)
+    d.qpos[19:24] = models.robot.READY_ARM
+    mujoco.mj_forward(m, d)
+    c = WholeBodyController()
+    c.reset(d.qpos, d.qvel)
+    return m, d, c
+
+
+class SlipMeter:
+    """Per foot, the horizontal displacement of the contact's material point during one stance episode:
+    s = integral of (v_o + w x (p_c - p_o))_xy dt while the foot is pressed (v_o, w: foot body velocity)."""
+
+    def __init__(self, m: mujoco.MjModel) -> None:
+        self.floor = m.geom("floor").id
+        self.geoms = [m.geom(f).id for f in models.FEET]
+        self.bodies = [m.geom_bodyid[g] for g in self.geoms]
+        self.acc = np.zeros((4, 2))
+        self.max_slip = 0.0
+        self.vel = np.zeros(6)
+        self.force = np.zeros(6)
+
+    def step(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
+        pressed = np.zeros(4, dtype=bool)
+        for k in range(d.ncon):
+            con = d.contact[k]
+            if self.floor not in (con.geom1, con.geom2):
+                continue
+            other = con.geom2 if con.geom1 == self.floor else con.geom1
+            if other not in self.geoms:
+                continue
+            i = self.geoms.index(other)
+            mujoco.mj_contactForce(m, d, k, self.force)
+            if abs(self.force[0]) < SLIP_FORCE:
+                continue
+            pressed[i] = True
+            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, self.bodies[i], self.vel, 0)
+            w, v = self.vel[:3], self.vel[3:]
+            vc = v + np.cross(w, con.pos - d.xpos[self.bodies[i]])
+            self.acc[i] += vc[:2] * m.opt.timestep
+            self.max_slip = max(self.max_slip, float(np.linalg.norm(self.acc[i])))
+        self.acc[~pressed] = 0.0
+
+
+def walk(times, keys, settle=2.0, gripper=None, gripper_in_base=True, disturb=None, force_gait=None):
+    """Close the loop (1 kHz physics, 500 Hz control) over the keypoints plus ``settle`` seconds."""
     m, d, c = setup()
-    c.set_targets(base=Trajectory.from_keypoints(keys_times, keys), gripper=gripper, gripper_in_base=gripper_in_base)
+    c.set_targets(base=Trajectory.from_keypoints(times, keys), gripper=gripper, gripper_in_base=gripper_in_base)
+    if force_gait is not None:
+        c.gait.force_gait = force_gait
     tau = np.zeros(models.NU)
-    limits = models.effort_limits()
-    out = {"max_torque_ratio": 0.0, "min_z": 1.0, "lateral": 0.0, "gripper_error": [], "gaits": set()}
-    steps = int((keys_times[-1] + settle) / m.opt.timestep)
+    slip = SlipMeter(m)
+    out = {"clipped": 0, "min_z": 1.0, "max_tilt": 0.0, "lateral": 0.0, "heading": 0.0, "gripper_error": [],
+           "gaits": set(), "ticks": 0}
+    steps = int(round((times[-1] + settle) / m.opt.timestep))
     for k in range(steps):
         if k % 2 == 0:
             contact = models.foot_contact_forces(m, d) > 1.0
             tau, st = c.compute(d.time, d.qpos, d.qvel, foot_contact=contact)
-            out["max_torque_ratio"] = max(out["max_torque_ratio"], float(np.max(np.abs(tau) / limits)))
-            out["gripper_error"].append(st.gripper_error)
-            if c.last_gait is not None:
-                out["gaits"].add(c.last_gait.gait)
+            out["clipped"] += st.message == "torque clipped to the limits"
+            out["gripper_error"].append((d.time, st.gripper_error))
+            out["gaits"].add(c.last_gait.gait)
+            if abs(d.time - 2.0) < 1e-6:
+                out["gait_at_push"] = c.last_gait.gait
+            out["ticks"] += 1
+            Xd = c.base_target(d.time)[0]
+            R = trunk_rotation(d)
+            e = d.qpos[:2] - Xd[:2, 3]
+            out["lateral"] = max(out["lateral"], abs(float(-Xd[1, 0] * e[0] + Xd[0, 0] * e[1])))
+            out["heading"] = max(out["heading"], abs(math.atan2(math.sin(yaw_of(R) - yaw_of(Xd)),
+                                                                math.cos(yaw_of(R) - yaw_of(Xd)))))
+            out["max_tilt"] = max(out["max_tilt"], math.acos(min(1.0, R[2, 2])))
         d.xfrc_applied[:] = 0.0
         if disturb is not None:
             disturb(d.time, d)
         d.ctrl[:] = tau
         models.sim_step(m, d)
+        slip.step(m, d)
         out["min_z"] = min(out["min_z"], float(d.qpos[2]))
+    out["max_slip"] = slip.max_slip
     return m, d, c, out
 
 
-def pose(x=0.0, y=0.0, yaw=0.0, z=0.38) -> np.ndarray:
-    X = np.eye(4)
-    X[:3, :3] = pin.utils.rpyToMatrix(0.0, 0.0, yaw)
-    X[:3, 3] = [x, y, z]
-    return X
+def final_error(d: mujoco.MjData, goal: np.ndarray) -> tuple[float, float]:
+    """(xy distance, |yaw difference|) of the trunk to a goal pose."""
+    dyaw = yaw_of(trunk_rotation(d)) - yaw_of(goal)
+    return float(np.hypot(*(d.qpos[:2] - goal[:2, 3]))), abs(math.atan2(math.sin(dyaw), math.cos(dyaw)))
 
 
-def test_walks_forward_half_a_metre_and_stands():
-    start = pose(z=models.RobotParams().standing_height())
-    goal = start.copy()
-    goal[0, 3] += 0.5
-    m, d, c, out = walk([0.0, 3.0], [start, goal])
-    assert abs(d.qpos[0] - 0.5) < 0.05 and abs(d.qpos[1]) < 0.05
-    assert out["min_z"] > 0.3
-    assert out["max_torque_ratio"] <= 1.0
+def assert_walked_well(c, out) -> None:
+    """What every walking run must show: upright, no slip, no torque beyond the limits, back to a stand."""
+    assert out["min_z"] > 0.3 and out["max_tilt"] < math.radians(20)
+    assert out["max_slip"] <= 0.01, out["max_slip"]
+    assert out["clipped"] == 0
     assert "trot" in out["gaits"] or "crawl" in out["gaits"]
     assert c.last_gait.gait == "stand" and c.stance.all()
 
 
+def test_straight_two_metres_at_0_3_m_s():
+    """2 m in 6.67 s (mean 0.3 m/s, peak 0.45 m/s of the cubic scaling): lateral <= 5 cm, heading <= 5 deg."""
+    T = 2.0 / 0.3
+    m, d, c, out = walk([0.0, T], [pose(), pose(x=2.0)])
+    assert out["lateral"] <= 0.05 and out["heading"] <= math.radians(5)
+    dist, dyaw = final_error(d, pose(x=2.0))
+    assert dist <= 0.05 and dyaw <= math.radians(5)
+    assert_walked_well(c, out)
+
+
+def test_turn_in_place_then_sideways():
+    """A quarter turn in place in 4 s, then 0.5 m to the robot's left in 3 s."""
+    goal = pose(x=-0.5, yaw=math.pi / 2)  # after the turn the robot's left is -x
+    m, d, c, out = walk([0.0, 4.0, 7.0], [pose(), pose(yaw=math.pi / 2), goal])
+    dist, dyaw = final_error(d, goal)
+    assert dist <= 0.05 and dyaw <= math.radians(5)
+    assert_walked_well(c, out)
+
+
 def test_design_keypoints_walk_then_quarter_turn():
-    h = models.RobotParams().standing_height()
-    keys = [pose(z=h), pose(x=1.0, z=h), pose(x=1.0, yaw=math.pi / 2, z=h)]
-    m, d, c, out = walk([0.0, 5.0, 9.0], keys, settle=3.0)
-    X = np.eye(4)
-    X[:3, :3] = pin.Quaternion(d.qpos[3], d.qpos[4], d.qpos[5], d.qpos[6]).toRotationMatrix()  # w, x, y, z
-    assert math.hypot(d.qpos[0] - 1.0, d.qpos[1]) <= 0.10
-    assert abs(yaw_of(X) - math.pi / 2) <= math.radians(10)
-    assert out["min_z"] > 0.3 and out["max_torque_ratio"] <= 1.0
+    """DESIGN's bus example: the base 1 m ahead in 5 s, then a quarter turn by 9 s; ends within 10 cm, 10 deg."""
+    goal = pose(x=1.0, yaw=math.pi / 2)
+    m, d, c, out = walk([0.0, 5.0, 9.0], [pose(), pose(x=1.0), goal])
+    dist, dyaw = final_error(d, goal)
+    assert dist <= 0.10 and dyaw <= math.radians(10)
+    assert_walked_well(c, out)
+
+
+def test_walk_with_gripper_fixed_in_the_world():
+    """0.3 m forward while the gripper holds its start pose in the world: error <= 2 cm throughout."""
+    m, d, c = setup()
+    Xg = c.ws.frame_pose(c.robot.gripper_frame).copy()
+    m, d, c, out = walk([0.0, 2.0], [pose(), pose(x=0.3)], gripper=Trajectory.hold(Xg), gripper_in_base=False)
+    assert max(e for _, e in out["gripper_error"]) <= 0.02
+    dist, dyaw = final_error(d, pose(x=0.3))
+    assert dist <= 0.05 and dyaw <= math.radians(5)
+    assert_walked_well(c, out)
+
+
+def test_sideways_push_during_a_trot_does_not_fell_the_robot():
+    """30 N to the robot's left on the trunk for 0.3 s in the middle of a 1 m trot."""
+    trunk = None
+
+    def push(t, data):
+        nonlocal trunk
+        if 2.0 <= t < 2.3:
+            data.xfrc_applied[trunk, 1] = 30.0
+
+    m, d, c = setup()
+    trunk = m.body("trunk").id
+    goal = pose(x=1.0)
+    m, d, c, out = walk([0.0, 4.0], [pose(), goal], disturb=push)
+    assert out["gait_at_push"] == "trot"
+    dist, dyaw = final_error(d, goal)
+    assert dist <= 0.10 and dyaw <= math.radians(10)
+    assert out["min_z"] > 0.3 and out["max_tilt"] < math.radians(20)
+    assert out["max_slip"] <= 0.01, out["max_slip"]
+    assert out["clipped"] == 0
