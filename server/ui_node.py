@@ -5,9 +5,16 @@ for the node's status, and publishes ``cmd/keypoints``, ``cmd/sim``, ``cmd/estop
 (see :mod:`server.bus`). It never touches the simulation directly, so it can watch a live session, a remote
 one or a playback.
 
-Scene: one mesh per MuJoCo body (all the body's visual geoms concatenated into one vertex-coloured trimesh,
-sent as one GLB), posed from ``State.body_poses`` inside ``server.atomic()`` at :data:`SCENE_HZ`; foot
-normal-force arrows; base and gripper frames; an optional camera that follows the base.
+Scene: per MuJoCo body one frame node holding the body's visual geoms batched into one mesh per colour (one
+mesh for almost every body; ``add_mesh_simple``, since viser's GLB path renders vertex colours washed out),
+posed from ``State.body_poses`` inside ``server.atomic()`` at :data:`SCENE_HZ` (only poses that changed are
+sent); foot normal-force arrows; base and gripper frames; an optional camera that follows the base; the
+active plan from the bus in grey.
+
+Controls: play / pause / step / reset / speed (``cmd/sim``), gripper open/close, a red E-STOP in its own
+floating panel (and the Esc hotkey), readouts of the mode, real-time factor, controller status and missed
+deadlines, recent events, uPlot plots, and a timeline slider while a playback publishes
+``quadmanip/{r}/playback`` (seeking with ``cmd/playback``).
 
 Keypoints: an editor (:class:`KeypointEditor`) holds the base and gripper keypoints; every keypoint is a
 shared transform gizmo. Keypoint ``i`` ends segment ``i`` whose duration, interpolation mode and time scaling
