@@ -186,7 +186,8 @@ def cmd_sim(args: argparse.Namespace, with_ui: bool) -> int:
     try:
         if ui_mod is not None:
             ui = ui_mod.UiNode(session, robot=args.robot, host=args.host, port=args.port,
-                               help_port=getattr(args, "help_port", None))
+                               help_port=getattr(args, "help_port", None),
+                               shadows=not getattr(args, "no_shadows", False))
             ui.start()
             print(f"quadmanip: browser UI on {getattr(ui, 'url', f'http://{args.host}:{args.port}')}", flush=True)
         if args.record:
