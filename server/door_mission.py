@@ -71,6 +71,10 @@ TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this
 # mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the
 # door shut when the push begins (measured -7 N m at the hinge, the weld slips at 80 N); 8 pushes it open.
 GRIPPER_INTEGRAL_LIMIT = 8.0
+# push_open starts with the hand alone cracking the door open this far (rad), base standing, before the plan's
+# walking push: measured, stepping at once made the trunk sway 7 cm sideways while the hand was on a still
+# latched door (the handle sagging to the unlatch angle lets the latch catch again below 0.6 deg).
+CRACK_OPEN = math.radians(12.0)
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
 CLOSE_WINDOW = 10.0  # s after release within which the door must close
@@ -307,6 +311,7 @@ class DoorMission:
         self.door = door or models.DoorParams()
         self.standing_push = standing_push
         self.turn_tolerance = TURN_TOLERANCE
+        self.crack_open = CRACK_OPEN
         self.held_handle = 0.0  # rad: the measured handle angle at the end of turn_handle
         self.robot = robot or MISSION_ROBOT
         self.start = tuple(float(v) for v in start)
@@ -507,6 +512,21 @@ class DoorMission:
         ph = self._begin("push_open")
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
+        if self.crack_open > 0:
+            # stage 1: the hand alone cracks the door open (base standing), past where the latch could catch
+            # again; stage 2: the plan's walking push from the plan time at which it expects that angle
+            self._crack(self.crack_open)
+            st = self.states[-1]
+            if st.door_angle < 0.5 * self.crack_open or not self.core.grasped:
+                self._end(ph, False, f"the door did not open ({math.degrees(st.door_angle):.1f} deg after "
+                          f"{st.t - ph.t_start:.1f} s; still latched, or the hand does not push), grasp "
+                          f"{'held' if self.core.grasped else 'lost'}")
+            frac = min(st.door_angle / P.door_angle, 0.95)  # cubic s(t) = frac -> t (bisection)
+            lo, hi = t0, t1
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if float(P.planned_door_angle(mid)) / P.door_angle < frac else (lo, mid)
+            t0 = lo
         end = self.keypoints(t0, t1)
         moved = self.advance(lambda s: s.door_angle >= math.radians(1.0) or not self.core.grasped, 0.4 * (t1 - t0))
         if not moved or not self.core.grasped:
@@ -568,18 +588,22 @@ class DoorMission:
         self.plan = dataclasses.replace(P, gripper=dataclasses.replace(g, poses=poses))
         self.held_handle = float(handle)
 
-    def _push_standing(self, angle: float) -> None:
-        """Push the door to ``angle`` (rad) with the base standing still: the gripper follows the handle's circle
-        about the hinge (one screw segment, eq 3), for the arm-reach part of the push; condition: door angle
-        within 3 deg of ``angle`` with the grasp held."""
+    def _crack(self, angle: float) -> None:
+        """The hand alone pushes the door to ``angle`` (rad) along the handle's circle (screw, eq 3), base still."""
         P = self.plan
-        ph = self._begin("push_open")
         X = door_planner.gripper_on_handle(P.geometry, angle, self.held_handle, P.grasp_along)
         dur = max(3.0, (P.phase("push_open").t_end - P.phase("push_open").t_start) * angle / P.door_angle)
         p = bus.pose_from_matrix(X)
         self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=dur, position=p.position,
                                                                       quaternion=p.quaternion, mode="screw")]))
         self.wait(dur)
+
+    def _push_standing(self, angle: float) -> None:
+        """Push the door to ``angle`` (rad) with the base standing still: the gripper follows the handle's circle
+        about the hinge (one screw segment, eq 3), for the arm-reach part of the push; condition: door angle
+        within 3 deg of ``angle`` with the grasp held."""
+        ph = self._begin("push_open")
+        self._crack(angle)
         goal = angle - math.radians(3.0)
         ok = self.advance(lambda s: s.door_angle >= goal and self.core.grasped, self.grace)
         st = self.states[-1]

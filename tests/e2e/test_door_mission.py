@@ -218,11 +218,11 @@ def test_bad_options_are_refused():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured 2026-12-13, default door from the origin: approach (walking "
-                   "0.5 m, 2.3 cm from the stance), grasp (weld at 0.1 mm) and turn_handle (0.66 rad, unlatched) "
-                   "succeed; push_open fails: 0.8 s into the walking push, with the door at ~14 deg, the weld force "
-                   "reaches 81 N (> GRASP_BREAK_N: the grasp slips), the handle springs up and the robot falls "
-                   "(RR thigh and calf on the floor 1.3 s later). Needs the base to step while the hand is held by "
-                   "the door without loading it (control/, walking in progress).")
+                   "0.5 m, 2.3 cm from the stance), grasp (weld at 0.1 mm), turn_handle (0.66 rad, unlatched) and "
+                   "the standing crack-open to 12 deg succeed; the walking push fails: 0.3 s after the base starts "
+                   "stepping the weld force reaches 81 N (> GRASP_BREAK_N: the grasp slips) and the robot falls "
+                   "(trunk on the floor 0.2 s later; door max 45 deg). Needs the base to step while the hand is "
+                   "held by the door (control/, walking in progress).")
 def test_full_mission_default_door_succeeds(tmp_path):
     rep = DoorMission(record=str(tmp_path / "door.mcap")).run()
     assert rep["success"], rep["failure"]
