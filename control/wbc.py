@@ -20,6 +20,33 @@ gripper's orientation and the base's horizontal position. The base's x and y car
 the support polygon is narrow (feet 0.27 m apart sideways): letting the base wander under the gripper tips the
 robot over, while a few degrees of gripper orientation cost little. Base height and orientation keep level 1
 because balance and the legs' reach depend on them.
+
+How walking works (``walking`` on, the default; control.gait has the details and the maths):
+- Each tick the gait scheduler (control.gait.GaitScheduler) looks at the base plan: when every planned pose of
+  the next second stays within the feet's reach (6 cm, 20 deg of the pose the feet support) it stands; otherwise
+  it walks, a static crawl below 0.15 m/s of effective speed (|v_xy| + |w_z| r_turn) and a trot above, and it
+  returns to a square four-foot stand when the plan comes to rest. ``gait.force_gait`` overrides the choice.
+- Stance legs carry the contact task (foot acceleration zero) and the friction pyramid; swing legs carry the
+  swing-foot task (level 1, with the base orientation) and zero force. The gait gives each swing foot a
+  quintic-plus-bump trajectory from its lift-off point to its foothold, ``clearance`` high, that meets the ground
+  moving down at ``touchdown_speed`` (0.3 m/s): MuJoCo's soft contact needs a few millimetres of penetration to
+  carry load, and a foot that arrives with zero speed hovers on the surface.
+- Touchdown is measured: ``compute(..., foot_contact=...)`` (touch per foot, e.g. models.foot_contact_forces > 1 N;
+  without it the controller takes a foot within ``contact_height`` of the ground as touching). A foot touching
+  after 60 % of its swing is in stance at once; a foot still in the air at the scheduled touchdown keeps
+  descending for up to ``touchdown_search`` of the swing, then the timing fallback puts it in stance.
+- Loads change over ``load_ramp`` (30 ms), not in one tick: a stance foot's normal force is capped at
+  f_min + l m g with its load factor l rising from 0 after touchdown and falling to 0 before lift-off, and the
+  force regularisation shares the weight in proportion to l. A leg lifts only when no other leg swings and the
+  others have had load_ramp to take its load; a late lift-off keeps the full swing (its touchdown moves too).
+- Footholds: Raibert's rule with a capture-point term at the planned touchdown time, about the hip of the
+  *measured* base (planned hip + the current xy tracking error): stepping under the planned hip would be a
+  positive feedback for the inverted pendulum of a trot, a lagging or drifting base stepping away from itself.
+  They are clipped to a reach disc around the nominal foot and kept 10 cm from the other feet.
+- Crawl: before each leg lifts, the base shifts its centre of mass into the support triangle of the other three
+  legs (``GaitCommand.base_shift`` added to the base xy target).
+- The gripper keeps its own target throughout: relative to the base target by default, or fixed in the world
+  (``set_targets(gripper=..., gripper_in_base=False)``), loco-manipulation.
 """
 
 from __future__ import annotations

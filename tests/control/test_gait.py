@@ -542,3 +542,108 @@ def test_bad_update_input_raises() -> None:
         GaitScheduler(base_at=nan_base).update(**ok)
     with pytest.raises(ValueError, match="base_at"):
         GaitScheduler(base_at=42)  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------- touchdown at speed, search, load ramps
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), st.floats(0.0, 0.15), st.floats(0.1, 1.0),
+       st.floats(0.01, 1.0))
+def test_swing_trajectory_meets_the_ground_at_touchdown_speed(xs: list[float], clearance: float, T: float,
+                                                               v_td: float) -> None:
+    p0, pf = np.array(xs[:3]), np.array(xs[3:])
+    pa, va, aa = swing_trajectory(p0, pf, clearance, T, 0.0, v_td)
+    pb, vb, _ = swing_trajectory(p0, pf, clearance, T, 1.0, v_td)
+    np.testing.assert_allclose(pa, p0, atol=1e-12)
+    np.testing.assert_allclose(va, 0.0, atol=1e-12)
+    np.testing.assert_allclose(aa, 0.0, atol=1e-12)
+    np.testing.assert_allclose(pb, pf, atol=1e-12)
+    np.testing.assert_allclose(vb, [0.0, 0.0, -v_td], atol=1e-12)  # straight down at the touchdown speed
+    h = 1e-6
+    for s in np.linspace(0.05, 1.3, 12):  # derivatives by finite differences, also past s = 1 (search)
+        if abs(s - 1.0) < 1e-3:
+            continue
+        t = s * T
+        p_plus, v_plus, _ = swing_trajectory(p0, pf, clearance, T, (t + h) / T, v_td)
+        p_minus, v_minus, _ = swing_trajectory(p0, pf, clearance, T, (t - h) / T, v_td)
+        _, v, a = swing_trajectory(p0, pf, clearance, T, s, v_td)
+        np.testing.assert_allclose((p_plus - p_minus) / (2 * h), v, atol=1e-5 * (1 + np.abs(v).max()))
+        np.testing.assert_allclose((v_plus - v_minus) / (2 * h), a, atol=1e-4 * (1 + np.abs(a).max()))
+    p_late = swing_trajectory(p0, pf, clearance, T, 1.2, v_td)[0]
+    np.testing.assert_allclose(p_late, pf - [0.0, 0.0, v_td * 0.2 * T], atol=1e-12)
+
+
+def test_late_foot_searches_down_then_falls_back_to_stance() -> None:
+    params = GaitParams(touchdown_speed=0.3, touchdown_search=0.3)
+    sched = GaitScheduler(params, base_at=constant_velocity(0.0))
+    sched.force_gait = "trot"
+    feet = feet_under(pose())
+    dt, T_sw = 0.002, params.trot.swing_duration
+    t_td = 0.25  # RL swings in [0.05, 0.25] s and never reports contact; the others always do when down
+    z_prev, searched = math.inf, 0
+    for k in range(0, 200):
+        t = k * dt
+        contact = feet[:, 2] <= FOOT_RADIUS + 1e-3
+        contact[RL] = False
+        cmd = sched.update(t, pose(), np.zeros(6), feet, contact)
+        feet = cmd.foot_pos.copy()
+        if t_td + dt <= t < t_td + params.touchdown_search * T_sw - 1e-9:
+            assert not cmd.contact[RL], t  # still searching, moving down at the touchdown speed
+            assert cmd.foot_pos[RL, 2] < z_prev and np.isclose(cmd.foot_vel[RL, 2], -0.3)
+            searched += 1
+        if t_td + params.touchdown_search * T_sw + 1e-9 <= t < 0.35:
+            assert cmd.contact[RL] and cmd.late_touchdown[RL], t  # the timing fallback
+        z_prev = cmd.foot_pos[RL, 2]
+    assert searched >= 0.3 * T_sw / dt - 2
+
+
+def test_loads_ramp_and_a_leg_lifts_only_when_the_others_carry() -> None:
+    ramp = 0.03
+    params = GaitParams(load_ramp=ramp, touchdown_speed=0.3, touchdown_search=0.3, late_liftoff_tolerance=0.6)
+    sched = GaitScheduler(params, base_at=constant_velocity(0.3))
+    dt = 0.002
+    ticks = walk(sched, constant_velocity(0.3), 3.0, dt=dt)
+    assert {tk.cmd.gait for tk in ticks} == {"trot"}
+    lifts = 0
+    for a, b in zip(ticks, ticks[1:]):
+        la, lb = a.cmd.load, b.cmd.load
+        assert np.all((lb >= 0.0) & (lb <= 1.0))
+        assert np.all(lb[~b.cmd.contact] == 0.0)
+        assert np.sum(lb) >= 1.0 - 1e-9  # someone always carries the robot
+        assert np.all(np.abs(lb - la)[a.cmd.contact & b.cmd.contact] <= dt / ramp + 1e-9)  # ramps, no jumps
+        for i in np.flatnonzero(b.cmd.liftoff):
+            lifts += 1
+            assert la[i] <= dt / ramp + 1e-9  # unloaded before it lifts
+            others = [j for j in range(4) if j != i and not b.cmd.liftoff[j]]
+            assert all(a.cmd.contact[j] for j in others)  # no leg lifts while another swings
+        for i in np.flatnonzero(b.cmd.touchdown):
+            assert lb[i] <= dt / ramp + 1e-9  # a foot that just landed takes its load gradually
+    assert lifts >= 20
+
+
+def test_footholds_step_about_the_measured_base_not_the_planned_one() -> None:
+    """A base that lags the plan by e steps about its own hips: foothold = Raibert(planned hip + e) at touchdown."""
+    base_at = constant_velocity(0.2)
+    sched = GaitScheduler(base_at=base_at)
+    sched.force_gait = "trot"
+    e = np.array([-0.04, 0.02])
+    feet = feet_under(pose())
+    dt = 0.002
+    checked = 0
+    for k in range(0, 300):
+        t = k * dt
+        X, tw = base_at(t)
+        Xm = X.copy()
+        Xm[:2, 3] += e
+        contact = feet[:, 2] <= FOOT_RADIUS + 1e-3
+        cmd = sched.update(t, Xm, tw, feet, contact, base_twist_measured=tw)
+        feet = cmd.foot_pos.copy()
+        for i in np.flatnonzero(cmd.liftoff):
+            _, _, t_td = sched._sched.swing_window(i, t)  # type: ignore[union-attr]
+            X_td, tw_td = base_at(t_td)
+            X_td = X_td.copy()
+            X_td[:2, 3] += e
+            expect = raibert_foothold(X_td, tw_td, sched.params.nominal_xy[i], sched.params.trot.stance_duration,
+                                      tw[:3], tw[:3])
+            np.testing.assert_allclose(cmd.foothold[i, :2], expect, atol=1e-9)
+            checked += 1
+    assert checked >= 4
