@@ -6,17 +6,21 @@ perception system would report it; the springs, damping and latch stay unknown t
 controller. The phases of the plan are executed one at a time as ``cmd/keypoints`` commands (times relative to
 the moment the previous phase's condition held), and each phase ends on a condition on the measured state:
 
-=============  ==================================================================  ===========================
-phase          done when                                                           on failure
-=============  ==================================================================  ===========================
-approach       base within 5 cm / 5 deg of the stance                              fail (timeout)
-grasp          the ``grasp`` weld engaged after closing (fingers around the lever)  re-approach, re-grasp (x2)
-turn_handle    handle within 0.1 rad of the planned turn, grasp still engaged       re-approach, re-grasp (x2)
-push_open      door angle >= planned angle - 5 deg, grasp still engaged             fail
-rotate_base    base yaw within 6 deg of the plan, door still open                   fail (timeout)
-release        weld released, gripper backed off                                    fail
-walk_through   base past the door plane by the planned distance (or timeout)        fail
-=============  ==================================================================  ===========================
+=============  ===================================================================  ==========================
+phase          done when                                                            on failure
+=============  ===================================================================  ==========================
+approach       base within 5 cm / 5 deg of the stance                               fail (timeout)
+grasp          the ``grasp`` weld engaged after closing (fingers around the lever)   re-approach, re-grasp (x2)
+turn_handle    handle within ``TURN_TOLERANCE`` of the planned turn, grasp engaged   re-approach, re-grasp (x2)
+push_open      1) the hand alone cracks the door open to ``CRACK_OPEN`` (base        fail ("did not open":
+               standing; the door must reach half of it: the latch let go); 2) the    still latched / no push)
+               plan's walking push from there: door >= planned - 5 deg, grasp held
+rotate_base    base yaw within 6 deg of the plan, door still >= 70 deg               fail (timeout)
+release        handle turned back up, gripper open, weld released                    fail
+walk_through   base past the door plane by the planned distance                      fail (timeout)
+=============  ===================================================================  ==========================
+
+After the turn, the push keeps the lever at the handle angle measured then (the hand lags the handle spring).
 
 Each phase has a timeout of its planned duration + :attr:`DoorMission.grace` seconds of sim time.
 
