@@ -602,9 +602,12 @@ class GaitScheduler:
     extrapolated from the measured pose with the desired twist (position only, orientation held).
 
     Leg state machine (walking gaits): a stance leg lifts off at the start of its scheduled swing window
-    (at most ``late_liftoff_tolerance`` of the swing late, else it waits a cycle); a swing leg touches down when
-    its measured contact turns true after ``touchdown_min_phase`` of the swing (early touchdown), or at the
-    scheduled end regardless (timing fallback, flagged late when no contact was measured).
+    (at most ``late_liftoff_tolerance`` of the swing late, else it waits a cycle), but only while no other leg
+    swings and at least ``load_ramp`` after the last touchdown of the others (so that they carry its load); a late
+    lift-off keeps the full swing duration, its touchdown time moving by the same delay. A swing leg touches down
+    when its measured contact turns true after ``touchdown_min_phase`` of the swing (early touchdown), or, with no
+    contact, ``touchdown_search`` of the swing after the scheduled end (timing fallback, flagged late), having
+    kept descending at ``touchdown_speed`` meanwhile.
 
     Crawl: in slot m the centre of mass target c_m is latched as the projection of the planned COM at mid-swing
     onto the stance triangle inset by ``crawl_margin``; during the slot's shift phase
@@ -825,14 +828,13 @@ class GaitScheduler:
             self._hold = feet.copy()
             self._initialised = True
         self._X_now, self._twist_now = X_now, tw_des
-        self._cache_t = math.nan
+        self._cache_t = math.nan  # base_at may have been replanned since the last tick
         if self._base_at is not None:  # tracking error of the base xy (measured - planned, crawl shift included)
             e = X_now[:2, 3] - (self._base(t)[0][:2, 3] + self._last_shift)
             n = float(np.hypot(e[0], e[1]))
             self._err_xy = e if n <= p.max_position_error else e * (p.max_position_error / n)
         else:
             self._err_xy = np.zeros(2)
-        self._cache_t = math.nan  # base_at may have been replanned since the last tick
         self._t_last = t
 
         # --- gait choice and transitions

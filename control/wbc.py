@@ -61,7 +61,7 @@ import pinocchio as pin
 import models
 from control import hqp
 from control.description import RobotDescription, Workspace
-from control.gait import GaitCommand, GaitParams, GaitScheduler
+from control.gait import GaitCommand, GaitParams, GaitScheduler, _cross
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
@@ -127,8 +127,8 @@ def compose_relative(base: tuple[np.ndarray, np.ndarray, np.ndarray], X_rel: np.
     X = Xb @ X_rel
     r = X[:3, 3] - Xb[:3, 3]
     w, alpha = tb[3:], ab[3:]
-    twist = np.concatenate([tb[:3] + np.cross(w, r), w])
-    accel = np.concatenate([ab[:3] + np.cross(alpha, r) + np.cross(w, np.cross(w, r)), alpha])
+    twist = np.concatenate([tb[:3] + _cross(w, r), w])
+    accel = np.concatenate([ab[:3] + _cross(alpha, r) + _cross(w, _cross(w, r)), alpha])
     return X, twist, accel
 
 
@@ -237,9 +237,9 @@ class WholeBodyController:
         X, tw, acc = self.base_trajectory.sample(t)
         return X, tw, acc
 
-    def gripper_target(self, t: float):
-        """(X, twist, accel) of the gripper in the world at time t."""
-        base = self.base_target(t)
+    def gripper_target(self, t: float, base=None):
+        """(X, twist, accel) of the gripper in the world at time t (``base``: base_target(t) if known)."""
+        base = self.base_target(t) if base is None else base
         if self.gripper_trajectory is None:
             return compose_relative(base, self.gripper_hold) if self.gripper_in_base else (
                 self.gripper_hold, np.zeros(6), np.zeros(6))
@@ -284,7 +284,8 @@ class WholeBodyController:
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
             status.ok, status.message = False, "state contains NaN or inf"
             return np.zeros(self.robot.nu), status
-        Xb, tb, ab = self.base_target(t)
+        planned = self.base_target(t)
+        Xb, tb, ab = planned
         if stance is None and self.walking:
             self.ws.update(q, v, self.stance, t)
             Xm = self.ws.frame_pose(self.robot.base_frame)
@@ -309,11 +310,14 @@ class WholeBodyController:
         else:
             self.tasks["friction_cone"].load = np.ones(4)
             self.tasks["force_regularization"].load = np.ones(4)
-        self.ws.update(q, v, self.stance, t)
+        if stance is None and self.walking:
+            self.ws.stance = self.stance  # the Pinocchio terms of this state are already in ws
+        else:
+            self.ws.update(q, v, self.stance, t)
         base, grip = self.tasks["base"], self.tasks["gripper"]
         base.set_target(Xb, tb, ab)
         self.tasks["base_xy"].set_target(Xb, tb, ab)
-        Xg, tg, ag = self.gripper_target(t)
+        Xg, tg, ag = self.gripper_target(t, planned)
         grip.set_target(Xg, tg, ag)
         self.tasks["gripper_orientation"].set_target(Xg, tg, ag)
         levels = self.levels()

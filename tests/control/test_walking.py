@@ -138,6 +138,8 @@ def assert_walked_well(c, out) -> None:
     assert out["clipped"] == 0
     assert "trot" in out["gaits"] or "crawl" in out["gaits"]
     assert c.last_gait.gait == "stand" and c.stance.all()
+    if c.gripper_in_base and c.gripper_trajectory is None:  # the gripper rode along with the base target
+        assert max(e for _, e in out["gripper_error"]) <= 0.02
 
 
 def test_straight_two_metres_at_0_3_m_s():
@@ -195,6 +197,17 @@ def test_sideways_push_during_a_trot_does_not_fell_the_robot():
     assert out["gait_at_push"] == "trot"
     dist, dyaw = final_error(d, goal)
     assert dist <= 0.10 and dyaw <= math.radians(10)
+    assert out["min_z"] > 0.3 and out["max_tilt"] < math.radians(20)
+    assert out["max_slip"] <= 0.01, out["max_slip"]
+    assert out["clipped"] == 0
+
+
+def test_forced_crawl_walks_without_falling():
+    """The operator forces the static crawl: 0.6 m in 6 s, one leg at a time, the base shifting over each triangle."""
+    m, d, c, out = walk([0.0, 6.0], [pose(), pose(x=0.6)], force_gait="crawl")
+    assert out["gaits"] == {"crawl"}
+    shift = c.last_gait.base_shift  # the crawl keeps its last base shift while forced
+    assert abs(d.qpos[0] - shift[0] - pose(x=0.6)[0, 3]) <= 0.03 and abs(d.qpos[1] - shift[1]) <= 0.03
     assert out["min_z"] > 0.3 and out["max_tilt"] < math.radians(20)
     assert out["max_slip"] <= 0.01, out["max_slip"]
     assert out["clipped"] == 0
