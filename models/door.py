@@ -286,8 +286,6 @@ def grasp_check(model, data) -> dict:
     ``GRASP_CLOSED_SLACK`` of the lever's radius), "reason"}. ok = axis_distance <= GRASP_AXIS_TOLERANCE and
     (both pads touch the lever or both fingers are closed on its radius).
     """
-    import mujoco
-
     from models import figures as F
 
     lever = model.geom("handle_lever")
@@ -313,7 +311,6 @@ def grasp_check(model, data) -> dict:
     reason = "" if ok else ("gripper site %.1f mm from the lever axis (max %.0f)" % (dist * 1e3, GRASP_AXIS_TOLERANCE * 1e3)
                             if not near else f"fingers not closed on the lever ({len(touching)} pad contacts, "
                             f"finger travel {fq[0]:.4f}/{fq[1]:.4f} m)")
-    del mujoco
     return {"ok": ok, "axis_distance": dist, "pad_contacts": len(touching), "fingers_closed": closed, "reason": reason}
 
 

@@ -44,7 +44,7 @@ import os
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -205,8 +205,7 @@ def _yaw(quat: list[float]) -> float:
 
 
 def metrics_from_states(states: list[bus.State], door: models.DoorParams, release_t: float | None,
-                        fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0,
-                        start_yaw: float = 0.0) -> dict[str, Any]:
+                        fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0) -> dict[str, Any]:
     """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go).
 
     - door/handle max: max over states of ``door_angle``/``handle_angle``;
@@ -344,7 +343,7 @@ class DoorMission:
         self.release_t: float | None = None
         geo = models.door_geometry(self.door)  # geometry only: what perception would give
         st = self.states[0]
-        base0 = self.core._level(_matrix(st.base)) if hasattr(self.core, "_level") else _level(_matrix(st.base))
+        base0 = _level(_matrix(st.base))
         kwargs = {"handle_angle": HANDLE_TURN, **(plan_kwargs or {})}
         self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
         self._t_wall0 = time.perf_counter()
@@ -446,7 +445,6 @@ class DoorMission:
     def run_phases(self) -> None:
         """Every phase in order (raises :class:`MissionFailed` at the first that fails)."""
         P = self.plan
-        ph_names = [p.name for p in P.phases]
         T = {p.name: (p.t_start, p.t_end) for p in P.phases}
         (t_close, _), (t_open, _) = P.gripper_events[0], P.gripper_events[1]
         geo = P.geometry
@@ -575,7 +573,6 @@ class DoorMission:
         st = self.states[-1]
         self._end(ph, ok, f"base {st.base.position[0] - self.door.distance:.2f} m past the door plane "
                   f"(plan {beyond:.2f})")
-        del ph_names
 
     def _retarget_handle(self, handle: float) -> None:
         """Hold the lever where it is: the gripper keypoints of the push and of the base rotation become
@@ -650,8 +647,7 @@ class DoorMission:
         wall = time.perf_counter() - wall0
         if self.progress:
             sys.stderr.write("\n")
-        report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall,
-                                     start_yaw=self.start[2])
+        report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall)
         complete = failure is None and self.stop_after is None and self.standing_push is None
         report["success"] = bool(report["success"] and complete)
         report.update({

@@ -4,7 +4,6 @@ snapshots, the sweep's door draw, and the full mission (expected to fail until w
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import mujoco
@@ -13,12 +12,18 @@ import pytest
 
 import models
 from server import bus
-from server.door_mission import (SWEEP_RANGES, DoorMission, DoorSimulation, metrics_from_states, random_door,
-                                 random_start, render_snapshots)
+from planner.door import door_plan
+from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, metrics_from_states, random_door,
+                                 random_start)
 
 pytestmark = pytest.mark.e2e
 
-STANCE = (0.42, -0.295, 0.0)  # the plan's stance for the default door: no walking needed to reach the lever
+# the plan's stance for the default door (start there: no walking needed to reach the lever)
+STANCE = (*(float(v) for v in door_plan(models.DoorParams()).base.poses[1][:2, 3]), 0.0)
+
+
+def test_stance_constant_is_the_plans_stance():
+    assert STANCE_DEFAULT == pytest.approx(STANCE, abs=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------- the weld
