@@ -231,3 +231,23 @@ def test_bad_options_are_refused():
 def test_full_mission_default_door_succeeds(tmp_path):
     rep = DoorMission(record=str(tmp_path / "door.mcap")).run()
     assert rep["success"], rep["failure"]
+
+
+STIFF_NARROW = models.DoorParams(width=0.8, hinge_stiffness=12.0, hinge_preload=5.0, handle_preload=0.45,
+                                 handle_stiffness=1.8)
+SOFT_WIDE = models.DoorParams(width=1.0, hinge_stiffness=5.0, hinge_preload=2.0, handle_preload=0.21,
+                              handle_stiffness=0.84)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("door", [
+    pytest.param(STIFF_NARROW, id="stiff-narrow", marks=pytest.mark.xfail(strict=True, reason=(
+        "measured 2026-12-13: turn_handle fails: with the handle spring x1.5 the position-controlled hand lags it "
+        "and the handle reaches only 0.53 rad (< unlatch 0.6) in each of 3 attempts (re-grasps work)"))),
+    pytest.param(SOFT_WIDE, id="soft-wide", marks=pytest.mark.xfail(strict=True, reason=(
+        "measured 2026-12-13: the walking push fails as for the default door: the grasp slips at 80 N once the "
+        "base steps, the robot falls and the soft door swings on to 115 deg"))),
+])
+def test_full_mission_other_doors_succeed(door):
+    rep = DoorMission(door).run()
+    assert rep["success"], rep["failure"]
