@@ -66,15 +66,15 @@ STATE_HZ = 100.0
 # gripper's roll runs away. The mission's robot has frictionless arm joints until that is fixed in models/control.
 MISSION_ROBOT = models.RobotParams(arm_friction=0.0)
 # The handle turn the plan asks for (rad): the planner's largest (handle_max - 0.05 of the default door). The
-# position-controlled hand lags the handle spring by ~0.3 rad (measured: 0.65 rad reached for 0.95 asked), so
-# asking for the largest turn is what gets the lever past the latch. (Raising the gripper task's integral limit
-# instead gets 0.8 rad, but then the hand pulls the door shut when the push begins: measured -7 N m at the hinge.)
+# position-controlled hand lags the handle spring (measured: 0.66 rad reached for 0.95 asked with the default
+# integral authority, 0.86 with TURN_INTEGRAL_LIMIT), so asking for the largest turn gets the lever past the latch.
 HANDLE_TURN = 0.95
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
 # mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the
 # door shut when the push begins (measured -7 N m at the hinge, the weld slips at 80 N); 8 pushes it open.
 GRIPPER_INTEGRAL_LIMIT = 8.0
+TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_LIMIT when the push begins)
 # push_open starts with the hand alone cracking the door open this far (rad), base standing, before the plan's
 # walking push: measured, stepping at once made the trunk sway 7 cm sideways while the hand was on a still
 # latched door (the handle sagging to the unlatch angle lets the latch catch again below 0.6 deg).
@@ -489,6 +489,7 @@ class DoorMission:
                 return
             ph = self._begin("turn_handle")
             ph.attempts = attempts
+            self._integral_limit(TURN_INTEGRAL_LIMIT)
             target = P.handle_angle - self.turn_tolerance
             ok = self._follow(*T["turn_handle"], cond=lambda s: s.handle_angle >= target and self.core.grasped)
             st = self.states[-1]
@@ -512,6 +513,7 @@ class DoorMission:
 
         # push open: the door angle reached
         ph = self._begin("push_open")
+        self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
         if self.crack_open > 0:
@@ -589,6 +591,12 @@ class DoorMission:
         self.plan = dataclasses.replace(P, gripper=dataclasses.replace(g, poses=poses))
         self.held_handle = float(handle)
 
+    def _integral_limit(self, limit: float) -> None:
+        """Set the gripper position task's integral authority (m/s^2), if the controller has one."""
+        task = getattr(self.core.controller, "tasks", {}).get("gripper")
+        if task is not None and hasattr(task, "integral_limit"):
+            task.integral_limit = float(limit)
+
     def _crack(self, angle: float) -> None:
         """The hand alone pushes the door to ``angle`` (rad) along the handle's circle (screw, eq 3), base still."""
         P = self.plan
@@ -604,6 +612,7 @@ class DoorMission:
         about the hinge (one screw segment, eq 3), for the arm-reach part of the push; condition: door angle
         within 3 deg of ``angle`` with the grasp held."""
         ph = self._begin("push_open")
+        self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
         self._crack(angle)
         goal = angle - math.radians(3.0)
         ok = self.advance(lambda s: s.door_angle >= goal and self.core.grasped, self.grace)

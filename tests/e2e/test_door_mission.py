@@ -224,9 +224,9 @@ def test_bad_options_are_refused():
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured 2026-12-13, default door from the origin: approach (walking "
                    "0.5 m, 2.3 cm from the stance), grasp (weld at 0.1 mm), turn_handle (0.66 rad, unlatched) and "
-                   "the standing crack-open to 12 deg succeed; the walking push fails: 0.3 s after the base starts "
-                   "stepping the weld force reaches 81 N (> GRASP_BREAK_N: the grasp slips) and the robot falls "
-                   "(trunk on the floor 0.2 s later; door max 45 deg). Needs the base to step while the hand is "
+                   "the standing crack-open to 12 deg succeed; the walking push fails: within 0.3-0.8 s of the base "
+                   "starting to step the weld force reaches 80 N (GRASP_BREAK_N: the grasp slips) and the robot falls "
+                   "(door max 42-45 deg, pushed by the falling robot). Needs the base to step while the hand is "
                    "held by the door (control/, walking in progress).")
 def test_full_mission_default_door_succeeds(tmp_path):
     rep = DoorMission(record=str(tmp_path / "door.mcap")).run()
@@ -242,8 +242,9 @@ SOFT_WIDE = models.DoorParams(width=1.0, hinge_stiffness=5.0, hinge_preload=2.0,
 @pytest.mark.slow
 @pytest.mark.parametrize("door", [
     pytest.param(STIFF_NARROW, id="stiff-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-13: turn_handle fails: with the handle spring x1.5 the position-controlled hand lags it "
-        "and the handle reaches only 0.53 rad (< unlatch 0.6) in each of 3 attempts (re-grasps work)"))),
+        "measured 2026-12-13: approach, grasp, turn_handle (0.78 rad with the handle spring x1.5) and the crack-open "
+        "succeed; the walking push fails as for the default door (the grasp slips at 80 N once the base steps, "
+        "the robot falls)"))),
     pytest.param(SOFT_WIDE, id="soft-wide", marks=pytest.mark.xfail(strict=True, reason=(
         "measured 2026-12-13: the walking push fails as for the default door: the grasp slips at 80 N once the "
         "base steps, the robot falls and the soft door swings on to 115 deg"))),
