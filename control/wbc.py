@@ -61,7 +61,7 @@ import pinocchio as pin
 import models
 from control import hqp
 from control.description import RobotDescription, Workspace
-from control.gait import GaitCommand, GaitParams, GaitScheduler, _cross
+from control.gait import GaitCommand, GaitParams, GaitScheduler, _cross, trot_schedule
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
@@ -96,6 +96,8 @@ class WbcConfig:
     touchdown_speed: float = 0.3  # m/s: a swing foot meets the ground moving down (see GaitParams)
     touchdown_search: float = 0.3  # of T_swing: a late foot keeps descending this long before the fallback
     load_ramp: float = 0.03  # s: a foot's normal-force cap ramps up after touchdown and down before lift-off
+    trot_period: float = 0.45  # s; with duty 0.62 each diagonal pair swings 0.17 s, all four feet down 0.054 s twice a cycle
+    trot_duty: float = 0.62
     stand_yaw_tol: float = math.radians(20.0)  # a base yaw within this of the feet's needs no steps
     contact_height: float = 0.003  # m: kinematic touch detection when compute() gets no foot_contact
     late_liftoff_tolerance: float = 0.6  # of T_swing: a lift-off delayed by late touchdowns still happens
@@ -198,7 +200,8 @@ class WholeBodyController:
         self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1])),
                                              touchdown_speed=c.touchdown_speed, touchdown_search=c.touchdown_search,
                                              load_ramp=c.load_ramp, late_liftoff_tolerance=c.late_liftoff_tolerance,
-                                             stand_yaw_tol=c.stand_yaw_tol))
+                                             stand_yaw_tol=c.stand_yaw_tol,
+                                             trot=trot_schedule(c.trot_period, c.trot_duty)))
         self.last_gait = None
         self.stance = np.ones(4, dtype=bool)
 
