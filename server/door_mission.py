@@ -76,8 +76,8 @@ TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this
 GRIPPER_INTEGRAL_LIMIT = 8.0
 TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_LIMIT when the push begins)
 # push_open starts with the hand alone cracking the door open this far (rad), base standing, before the plan's
-# walking push: measured, stepping at once made the trunk sway 7 cm sideways while the hand was on a still
-# latched door (the handle sagging to the unlatch angle lets the latch catch again below 0.6 deg).
+# walking push: measured, stepping at once (the plan also shifts the trunk 0.12 m sideways into the doorway lane)
+# made the handle sag to the unlatch angle while the door was still below 0.6 deg, so the latch caught again.
 CRACK_OPEN = math.radians(12.0)
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
