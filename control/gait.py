@@ -498,9 +498,10 @@ class GaitParams:
             raise ValueError("GaitParams.trot and .crawl must be GaitSchedule objects")
         if not self.crawl.is_static:
             raise ValueError("GaitParams.crawl must be a crawl schedule (see crawl_schedule)")
-        positive = ("stand_height", "hip_x", "hip_y", "reach_radius", "lookahead", "choice_interval", "max_position_error",
-                    "shift_return_time", "crawl_max_speed")
-        nonneg = ("trot_clearance", "crawl_clearance", "foot_radius", "min_foot_separation", "capture_gain", "position_gain",
+        positive = ("stand_height", "hip_x", "hip_y", "reach_radius", "lookahead", "choice_interval",
+                    "max_position_error", "shift_return_time", "crawl_max_speed")
+        nonneg = ("trot_clearance", "crawl_clearance", "foot_radius", "min_foot_separation", "capture_gain",
+                  "position_gain",
                   "touchdown_speed", "touchdown_search", "load_ramp",
                   "crawl_margin", "stand_position_tol", "stand_yaw_tol", "stop_speed", "square_tol")
         unit = ("touchdown_min_phase", "late_liftoff_tolerance", "foothold_freeze_phase", "hysteresis")

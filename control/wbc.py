@@ -96,7 +96,7 @@ class WbcConfig:
     touchdown_speed: float = 0.3  # m/s: a swing foot meets the ground moving down (see GaitParams)
     touchdown_search: float = 0.3  # of T_swing: a late foot keeps descending this long before the fallback
     load_ramp: float = 0.03  # s: a foot's normal-force cap ramps up after touchdown and down before lift-off
-    trot_period: float = 0.45  # s; with duty 0.62 each diagonal pair swings 0.17 s, all four feet down 0.054 s twice a cycle
+    trot_period: float = 0.45  # s; with duty 0.62 a diagonal pair swings 0.17 s, four feet down 0.054 s twice a cycle
     trot_duty: float = 0.62
     stand_yaw_tol: float = math.radians(20.0)  # a base yaw within this of the feet's needs no steps
     contact_height: float = 0.003  # m: kinematic touch detection when compute() gets no foot_contact

@@ -647,3 +647,13 @@ def test_footholds_step_about_the_measured_base_not_the_planned_one() -> None:
             np.testing.assert_allclose(cmd.foothold[i, :2], expect, atol=1e-9)
             checked += 1
     assert checked >= 4
+
+
+@pytest.mark.parametrize("name", ["touchdown_speed", "touchdown_search", "load_ramp", "position_gain"])
+def test_bad_contact_switching_params_raise(name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        GaitParams(**{name: -0.1})
+    with pytest.raises(ValueError, match=name):
+        GaitParams(**{name: math.nan})
+    with pytest.raises(ValueError, match="max_position_error"):
+        GaitParams(max_position_error=0.0)
