@@ -17,7 +17,6 @@ import models
 from models import figures as F
 
 WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-FRICTION_SMOOTHING = 0.05  # rad/s
 
 
 @dataclass(frozen=True)
@@ -107,9 +106,11 @@ class Workspace:
         pin.computeAllTerms(model, data, q, v)
         M = data.M
         self.M = np.triu(M) + np.triu(M, 1).T
-        # h(q, v) = C(q, v) v + g(q) + D v + F tanh(v / v_f): the joint damping and dry friction the model
-        # declares are part of the known dynamics (v_f smooths the friction's sign through zero velocity)
-        self.h = data.nle + model.damping * v + model.friction * np.tanh(v / FRICTION_SMOOTHING)
+        # h(q, v) = C(q, v) v + g(q) + D v: the joint damping the model declares is part of the known dynamics.
+        # The joints' dry friction is not: it sticks at zero speed, so no feed-forward can invert it, and a
+        # smoothed one (F tanh(v / v_f)) acts as a negative damping that drives the light wrist into a
+        # stick-slip limit cycle. It stays an unknown, dissipative disturbance for the feedback to reject.
+        self.h = data.nle + model.damping * v
         pin.forwardKinematics(model, data, q, v, np.zeros(model.nv))
         pin.updateFramePlacements(model, data)
         n = self.robot.ncontact

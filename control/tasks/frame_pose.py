@@ -41,7 +41,7 @@ class FramePose(Task):
     directions: tuple[int, ...] = ALL_DIRECTIONS
     weight: float = 1.0
     ki: tuple[float, float] = (0.0, 0.0)
-    integral_limit: float = 30.0  # m/s^2 (rad/s^2) of the integral term at most
+    integral_limit: float = 60.0  # m/s^2 (rad/s^2) of the integral term at most
     target: np.ndarray = field(default_factory=lambda: np.eye(4))
     twist: np.ndarray = field(default_factory=lambda: np.zeros(6))
     accel: np.ndarray = field(default_factory=lambda: np.zeros(6))

@@ -92,10 +92,9 @@ def test_constant_gripper_force_error_settles():
         data.xfrc_applied[gid, :3] = [0.0, 0.0, -20.0]
 
     out = run(m, d, c, 3.0, disturb=push)
-    at_one = [e for t, e in zip(out.t, out.gripper_error) if 0.9 < t < 1.1]
-    late = [e for t, e in zip(out.t, out.gripper_error) if t > 2.5]
+    late = [e for t, e in zip(out.t, out.gripper_error) if t > 2.0]
     assert max(late) < 0.015  # the integral term works the unknown load off
-    assert max(late) < min(at_one)  # settling, not drifting
+    assert max(late) - min(late) < 0.002  # settled: neither drifting nor oscillating
     assert out.min_trunk_z > 0.3 and out.max_torque_ratio <= 1.0
 
 
@@ -173,3 +172,12 @@ def test_nan_state_gives_zero_torque_and_error_status():
     tau, st = c.compute(0.0, qpos, d.qvel)
     assert not st.ok and "NaN" in st.message
     assert np.all(tau == 0.0)
+
+
+def test_light_wrist_stays_still_with_its_published_dry_friction():
+    """The arm's 0.1 N m joint friction is an unknown disturbance: no limit cycle of the 1e-4 kg m^2 wrist."""
+    m, d, c = setup()
+    assert m.dof_frictionloss[m.joint("wrist_rotate").dofadr[0]] == pytest.approx(0.1)
+    run(m, d, c, 3.0)
+    assert abs(d.qvel[m.joint("wrist_rotate").dofadr[0]]) < 0.05
+    assert np.linalg.norm(c.tasks["gripper_orientation"].last_error[3:]) < math.radians(2)

@@ -27,7 +27,7 @@ def test_floating_base_rows_are_the_unactuated_equations_of_motion(ws):
     x = random_x(ws)
     vdot, f = split(ws, x)
     tau = pin.rnea(ws.robot.model, ws.robot.model.createData(), ws.q, ws.v, vdot)
-    tau = tau + ws.robot.model.damping * ws.v + ws.robot.model.friction * np.tanh(ws.v / 0.05)
+    tau = tau + ws.robot.model.damping * ws.v
     for i in range(4):
         tau -= ws.foot_jacobians[i].T @ f[i]
     np.testing.assert_allclose(rows.A @ x - rows.b, tau[:6], atol=1e-8)
@@ -39,7 +39,7 @@ def test_eq5_torque_map_matches_inverse_dynamics(ws):
     vdot, f = split(ws, x)
     data = ws.robot.model.createData()
     tau = pin.rnea(ws.robot.model, data, ws.q, ws.v, vdot)
-    tau = tau + ws.robot.model.damping * ws.v + ws.robot.model.friction * np.tanh(ws.v / 0.05)
+    tau = tau + ws.robot.model.damping * ws.v
     for i in range(4):
         tau -= ws.foot_jacobians[i].T @ f[i]
     np.testing.assert_allclose(T @ x + t0, tau[6:], atol=1e-8)
