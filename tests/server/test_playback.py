@@ -239,7 +239,9 @@ def test_bus_recording_across_a_reset_verifies(tmp_path):
                 s2.put(bus.key_cmd_keypoints(), bus.encode(first))
                 wait(lambda: sim.t >= 0.15)
                 s2.put(bus.key_cmd_sim(), b'{"action": "reset"}')
-                wait(lambda: sim.resets >= 1 and sim.t >= 0.05)
+                # after the reset the clock restarts: wait until it is past 0.05 s again (and below the
+                # pre-reset 0.15 s, so a not-yet-rewound clock does not satisfy it)
+                wait(lambda: sim.resets >= 1 and 0.05 <= sim.t < 0.15)
                 s2.put(bus.key_cmd_keypoints(), bus.encode(second))
                 wait(lambda: sim.resets >= 1 and sim.plan_id >= 2 and sim.t >= 0.2)
             finally:
