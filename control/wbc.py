@@ -62,6 +62,7 @@ import models
 from control import hqp
 from control.description import RobotDescription, Workspace
 from control.gait import GaitCommand, GaitParams, GaitScheduler, _cross, trot_schedule
+from planner.se3 import level_pose
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
@@ -189,7 +190,7 @@ class WholeBodyController:
         self.ws.update(q, v, self.stance)
         Xb = self.ws.frame_pose(self.robot.base_frame)
         Xg = self.ws.frame_pose(self.robot.gripper_frame)
-        self.base_hold = self._level(Xb)
+        self.base_hold = level_pose(Xb)
         self.gripper_hold = np.linalg.inv(self.base_hold) @ Xg
         self.gripper_in_base = True
         self.base_trajectory = self.gripper_trajectory = None
@@ -204,15 +205,6 @@ class WholeBodyController:
                                              trot=trot_schedule(c.trot_period, c.trot_duty)))
         self.last_gait = None
         self.stance = np.ones(4, dtype=bool)
-
-    @staticmethod
-    def _level(X: np.ndarray) -> np.ndarray:
-        """The pose with its roll and pitch removed (yaw kept): what 'hold the base' means."""
-        yaw = math.atan2(X[1, 0], X[0, 0])
-        out = np.eye(4)
-        out[:3, :3] = pin.utils.rpyToMatrix(0.0, 0.0, yaw)
-        out[:3, 3] = X[:3, 3]
-        return out
 
     def set_targets(self, base=None, gripper=None, gripper_in_base: bool = True) -> None:
         """Base and gripper trajectories (planner.Trajectory or None to hold).

@@ -201,3 +201,16 @@ def interpolate_rates(X0: np.ndarray, X1: np.ndarray, s: float | np.ndarray, sdo
     if scalar:
         return X[0], V[0], A[0]
     return X, V, A
+
+
+def level_pose(X: np.ndarray) -> np.ndarray:
+    """The pose with its roll and pitch removed: R = Rz(yaw), yaw = atan2(R[1,0], R[0,0]); position kept.
+
+    What "hold the base where it is" means for a legged robot: level, at its current heading.
+    """
+    X = np.asarray(X, dtype=float)
+    yaw = float(np.arctan2(X[1, 0], X[0, 0]))
+    out = np.eye(4)
+    out[:3, :3] = pin.utils.rpyToMatrix(0.0, 0.0, yaw)
+    out[:3, 3] = X[:3, 3]
+    return out

@@ -53,6 +53,7 @@ import numpy as np
 
 import models
 from planner import door as door_planner
+from planner.se3 import level_pose
 from server import bus
 from server.mission import register
 from server.sim_node import Simulation
@@ -343,7 +344,7 @@ class DoorMission:
         self.release_t: float | None = None
         geo = models.door_geometry(self.door)  # geometry only: what perception would give
         st = self.states[0]
-        base0 = _level(_matrix(st.base))
+        base0 = level_pose(_matrix(st.base))
         kwargs = {"handle_angle": HANDLE_TURN, **(plan_kwargs or {})}
         self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
         self._t_wall0 = time.perf_counter()
@@ -708,14 +709,6 @@ class DoorMission:
         if not self.snapshots:
             return []
         return render_snapshots(self.door, self.start, self.snapshot_states, self.snapshots, robot=self.robot)
-
-
-def _level(X: np.ndarray) -> np.ndarray:
-    yaw = math.atan2(X[1, 0], X[0, 0])
-    out = np.eye(4)
-    out[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
-    out[:3, 3] = X[:3, 3]
-    return out
 
 
 # ==============================================================================================================

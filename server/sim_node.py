@@ -37,6 +37,7 @@ import mujoco
 import numpy as np
 
 import models
+from planner.se3 import level_pose
 from server import bus
 
 log = logging.getLogger("quadmanip.sim")
@@ -72,15 +73,6 @@ def _homogeneous(pos: np.ndarray, R: np.ndarray) -> np.ndarray:
     X[:3, :3] = np.asarray(R, dtype=float).reshape(3, 3)
     X[:3, 3] = pos
     return X
-
-
-def _level(X: np.ndarray) -> np.ndarray:
-    """The pose with roll and pitch removed: R = Rz(yaw), yaw = atan2(R[1,0], R[0,0]); position kept."""
-    yaw = math.atan2(X[1, 0], X[0, 0])
-    out = np.eye(4)
-    out[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
-    out[:3, 3] = X[:3, 3]
-    return out
 
 
 class HoldTrajectory:
@@ -488,7 +480,7 @@ class Simulation:
 
     def _hold_here(self) -> None:
         """Replace the plan by a hold of the current measured base pose, the gripper fixed relative to it."""
-        Xb = _level(self.base_matrix())
+        Xb = level_pose(self.base_matrix())
         self.base_traj = HoldTrajectory(Xb)
         self.gripper_traj = HoldTrajectory(np.linalg.inv(Xb) @ self.gripper_matrix())
         self.gripper_in_base = True

@@ -9,6 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import expm, logm
 
+import pinocchio as pin
+
 from planner.se3 import Segment, check_pose, interpolate, interpolate_rates
 from planner.timescaling import cubic
 
@@ -174,3 +176,15 @@ def test_bad_input_raises() -> None:
         interpolate(np.eye(3), X, 0.5)
     with pytest.raises(ValueError, match="unknown interpolation mode 'linear'"):
         interpolate(X, X, 0.5, "linear")
+
+
+def test_level_pose_keeps_position_and_heading_drops_roll_and_pitch():
+    from planner.se3 import level_pose
+
+    for _ in range(20):
+        X = pin.SE3.Random().homogeneous
+        L = level_pose(X)
+        np.testing.assert_allclose(L[:3, 3], X[:3, 3])
+        np.testing.assert_allclose(L[:3, 2], [0.0, 0.0, 1.0], atol=1e-12)  # level
+        heading = X[:2, 0] / np.linalg.norm(X[:2, 0])
+        np.testing.assert_allclose(L[:2, 0], heading, atol=1e-12)  # same heading
