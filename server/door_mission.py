@@ -61,11 +61,8 @@ from server.sim_node import Simulation
 GRASP_SETTLE = 0.3  # s after the close command before the weld may engage (fingers closing)
 GRASP_BREAK_N = 80.0  # N: a weld force above this means the grasp slipped: the weld lets go
 STATE_HZ = 100.0
-# Workaround (reported to the lead): with the published 0.1 N m dry friction on the arm joints, the controller's
-# friction compensation (h += F tanh(v / 0.05)) exceeds what MuJoCo's soft frictionloss constraint resists on the
-# light wrist_rotate (2e-4 kg m^2): the wrist coasts at ~0.9 rad/s against a -200 rad/s^2 command and the
-# gripper's roll runs away. The mission's robot has frictionless arm joints until that is fixed in models/control.
-MISSION_ROBOT = models.RobotParams(arm_friction=0.0)
+# The mission's robot: the published one (arm joints with their 0.1 N m dry friction).
+MISSION_ROBOT = models.RobotParams()
 # The handle turn the plan asks for (rad): the planner's largest (handle_max - 0.05 of the default door). The
 # position-controlled hand lags the handle spring (measured: 0.66 rad reached for 0.95 asked with the default
 # integral authority, 0.86 with TURN_INTEGRAL_LIMIT), so asking for the largest turn gets the lever past the latch.
