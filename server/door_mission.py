@@ -475,10 +475,7 @@ class DoorMission:
             engaged = self.advance(lambda s: self.core.grasped, GRASP_SETTLE + 0.6 + P.phase("grasp").t_end - t_close)
             if not engaged:
                 why = self.core.grasp_log[-1][2] if self.core.grasp_log else "no grasp"
-                if attempts <= self.retries:
-                    ph.t_end, ph.detail = self.core.t, f"not engaged ({why}); re-grasp"
-                    self.core.event("warning", "phase", f"grasp attempt {attempts} missed: {why}; re-approaching")
-                    self._regrasp()
+                if self._retry(ph, attempts, f"not engaged ({why})", f"grasp attempt {attempts} missed: {why}"):
                     continue
                 self._end(ph, False, f"not engaged after {attempts} attempts: {why}")
             self.wait(0.2)
@@ -495,10 +492,7 @@ class DoorMission:
                 self._end(ph, True, f"handle at {st.handle_angle:.2f} rad (plan {P.handle_angle:.2f})")
                 break
             why = "grasp slipped" if not self.core.grasped else f"handle only at {st.handle_angle:.2f} rad"
-            if attempts <= self.retries:
-                ph.t_end, ph.detail = self.core.t, f"{why}; re-grasp"
-                self.core.event("warning", "phase", f"turn attempt {attempts}: {why}; re-approaching")
-                self._regrasp()
+            if self._retry(ph, attempts, why, f"turn attempt {attempts}: {why}"):
                 continue
             self._end(ph, False, f"{why} after {attempts} attempts")
         self._retarget_handle(self.states[-1].handle_angle)
@@ -588,6 +582,15 @@ class DoorMission:
                 poses[i] = door_planner.gripper_on_handle(P.geometry, P.door_angle, handle, P.grasp_along)
         self.plan = dataclasses.replace(P, gripper=dataclasses.replace(g, poses=poses))
         self.held_handle = float(handle)
+
+    def _retry(self, ph, attempts: int, detail: str, warning: str) -> bool:
+        """If retries are left: close the phase record, warn, re-approach for a new grasp, and return True."""
+        if attempts > self.retries:
+            return False
+        ph.t_end, ph.detail = self.core.t, f"{detail}; re-grasp"
+        self.core.event("warning", "phase", f"{warning}; re-approaching")
+        self._regrasp()
+        return True
 
     def _integral_limit(self, limit: float) -> None:
         """Set the gripper position task's integral authority (m/s^2), if the controller has one."""
