@@ -93,13 +93,19 @@ class Workspace:
     foot_velocities: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     stance: np.ndarray = field(default_factory=lambda: np.ones(4, dtype=bool))
     t: float = 0.0
+    # measured external generalized force (nv,), e.g. J_g^T w of a wrench sensed at the hand; None: none
+    external_force: np.ndarray | None = None
 
     @classmethod
     def create(cls, robot: RobotDescription) -> "Workspace":
         return cls(robot=robot, data=robot.model.createData())
 
     def update(self, q: np.ndarray, v: np.ndarray, stance: np.ndarray, t: float = 0.0) -> None:
-        """Pinocchio terms for this tick: M, h = C v + g, frame placements, Jacobians and drifts."""
+        """Pinocchio terms for this tick: M, h = C v + g + D v - tau_ext, frame placements, Jacobians, drifts.
+
+        ``tau_ext`` is :attr:`external_force` (a measured external generalized force, zero when None): moving
+        it into h makes both the floating-base rows and eq (5) account for it, M vdot + h = S tau + J_c^T lambda.
+        """
         model, data = self.robot.model, self.data
         self.q, self.v, self.t = q, v, t
         self.stance = np.asarray(stance, dtype=bool)
@@ -111,6 +117,8 @@ class Workspace:
         # smoothed one (F tanh(v / v_f)) acts as a negative damping that drives the light wrist into a
         # stick-slip limit cycle. It stays an unknown, dissipative disturbance for the feedback to reject.
         self.h = data.nle + model.damping * v
+        if self.external_force is not None:
+            self.h = self.h - self.external_force
         pin.forwardKinematics(model, data, q, v, np.zeros(model.nv))
         pin.updateFramePlacements(model, data)
         n = self.robot.ncontact

@@ -194,6 +194,7 @@ class WholeBodyController:
         self.gripper_hold = np.linalg.inv(self.base_hold) @ Xg
         self.gripper_in_base = True
         self.base_trajectory = self.gripper_trajectory = None
+        self.ws.external_force = None
         self.solver = hqp.HierarchicalQP()
         com = pin.centerOfMass(self.robot.model, self.ws.data, q)
         com_b = Xb[:3, :3].T @ (com - Xb[:3, 3])
@@ -216,6 +217,20 @@ class WholeBodyController:
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
         self.gait.set_base_trajectory(base.sample if base is not None else None)
+
+    def set_external_force(self, tau_ext: np.ndarray | None) -> None:
+        """A measured external generalized force (Pinocchio's v order, (nv,)), e.g. J_g^T w for a wrench w
+        sensed at the hand, or None for none. It enters the dynamics as M vdot + h - tau_ext = S tau + J_c^T
+        lambda: the QP balances the body against it and eq (5) holds the arm against it. What produces the
+        force (a door's springs, a payload) stays unknown; only its current value is used."""
+        if tau_ext is None:
+            self.ws.external_force = None
+            return
+        f = np.asarray(tau_ext, dtype=float).reshape(-1)
+        if f.shape != (self.robot.nv,) or not np.all(np.isfinite(f)):
+            raise ValueError(f"external force must be {self.robot.nv} finite numbers (Pinocchio's v order), "
+                             f"got shape {np.shape(tau_ext)}")
+        self.ws.external_force = f
 
     def set_gripper(self, width: float) -> None:
         """Finger opening (distance between the finger pads, m), clamped to the finger travel."""

@@ -250,10 +250,11 @@ def update_latch(model, data, door: DoorParams | None = None) -> None:
 GRASP_WELD = "grasp"
 GRASP_AXIS_TOLERANCE = 0.015  # m: gripper site to the lever's axis, for the weld to engage
 GRASP_CLOSED_SLACK = 0.004  # m: finger travel beyond the lever's radius that still counts as "closed on it"
-# The weld's torquescale: 0 makes it a point constraint at the grasp point (forces only, no torque). Two narrow
-# finger pads around a round lever resist little torque; a rigid weld would load the 1 N m wrist_rotate with the
-# whole handle-spring torque (1.3 N m at 0.85 rad) and stall the turn at ~0.6 rad.
-GRASP_TORQUE_SCALE = 0.0
+# The weld's torquescale: 1 makes it a full weld (position and orientation), the lever held firmly between the
+# finger pads. Measured with 0 (a point constraint, orientation free): the lever yawed 25-40 deg between the pads
+# while the handle turned, pressed on the palm (gripper_bar, 27-49 N) as the door cracked open and the weld
+# slipped at 80 N; with 1 the turn reaches 0.88 rad and the crack-open needs 14-18 N.
+GRASP_TORQUE_SCALE = 1.0
 
 
 def add_grasp_weld(spec) -> None:

@@ -233,7 +233,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
               handle_angle: float = 0.85, grasp_along: float = 0.085, start_pose: np.ndarray | None = None,
               gripper_start: np.ndarray | None = None, stance_distance: float = 0.5, push_reach: float = 0.45,
               pregrasp: float = 0.10, retract: float = 0.12, lane_margin: float | None = None,
-              push_lag: float = 0.15, lane_shift: float = 3.0,
+              push_lag: float = 0.15, lane_shift: float = 3.0, turn_base: bool = True,
               durations: PhaseDurations | None = None, push_keypoints: int = 8) -> DoorPlan:
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
 
@@ -249,7 +249,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
       ``push_lag``: extra distance the trunk stays back mid-push (added as push_lag * sin(pi * phi / door_angle));
       ``lane_margin``: clearance between the footprint and the free-edge jamb in the lane through the doorway
       (default 40 % of the slack (width - footprint width) / 2, at most 0.12 m);
-      ``lane_shift``: the trunk reaches the lane when phi = door_angle / lane_shift.
+      ``lane_shift``: the trunk reaches the lane when phi = door_angle / lane_shift;
+      ``turn_base``: whether ``rotate_base`` turns the trunk (False: it holds its heading, the phase only waits).
     Raises ValueError for parameters outside these ranges.
     """
     if isinstance(door, DoorGeometry):
@@ -354,7 +355,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
         b_poses.append(B_k)
         b_modes.append("smooth")
     B_pushed = B_k
-    yaw_r = yaw0 + min(0.0, max(-math.radians(45.0), door_angle - math.pi / 2))
+    yaw_r = yaw0 + (min(0.0, max(-math.radians(45.0), door_angle - math.pi / 2)) if turn_base else 0.0)
     B_rot = base_pose(B_pushed[0, 3], B_pushed[1, 3], yaw_r)
     b_times += [T_rotated, T_retracted]
     b_poses += [B_rot, B_rot]

@@ -77,6 +77,9 @@ TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_
 # walking push: measured, stepping at once (the plan also shifts the trunk 0.12 m sideways into the doorway lane)
 # made the handle sag to the unlatch angle while the door was still below 0.6 deg, so the latch caught again.
 CRACK_OPEN = math.radians(12.0)
+HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
+FEED_HAND_FORCE = float(os.environ.get('QM_FEED', '0'))  # fraction of the sensed hand force fed to the controller (0: an unmeasured disturbance)
+PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
 CLOSE_WINDOW = 10.0  # s after release within which the door must close
@@ -111,6 +114,8 @@ class DoorSimulation(Simulation):
         self.grasp_log: list[tuple[float, str, str]] = []
         self._closed_since: float | None = None
         self._checked_fail = False
+        self.hand_force = np.zeros(models.NV)
+        self.feed_hand_force = FEED_HAND_FORCE
         if "controller" not in kw:
             from control.wbc import WholeBodyController
 
@@ -127,6 +132,33 @@ class DoorSimulation(Simulation):
         super().reset()
         self._closed_since = None
         self._checked_fail = False
+        self.hand_force = np.zeros(models.NV)
+
+    def _sense_tick(self) -> None:
+        """The hand's interaction force, as a wrist force sensor would report it, for the controller.
+
+        tau_w = J_w^T f_w, the weld's constraint force (MuJoCo's efc_force on the weld rows, mapped by efc_J^T)
+        on the robot's degrees of freedom, in Pinocchio's v order (free joint: linear part R^T f), low-passed
+        with time constant ``HAND_FORCE_TAU``, goes to ``controller.set_external_force``. It carries no model of
+        the door: only the force the hand feels now.
+        """
+        m, d = self.model, self.data
+        raw = np.zeros(models.NV)
+        if d.eq_active[self._weld] and d.nefc:
+            rows = (d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id[:d.nefc] == self._weld)
+            vec = np.where(rows, d.efc_force[:d.nefc], 0.0)
+            full = np.zeros(m.nv)
+            mujoco.mj_mulJacTVec(m, d, full, vec)
+            raw = full[:models.NV].copy()
+            q = d.qpos[3:7]
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, q)
+            raw[:3] = R.reshape(3, 3).T @ raw[:3]
+        dt = self.control_every / self.physics_hz
+        self.hand_force += (raw - self.hand_force) * (dt / (HAND_FORCE_TAU + dt))
+        setter = getattr(self.controller, "set_external_force", None)
+        if setter is not None and self.feed_hand_force:
+            setter(self.feed_hand_force * self.hand_force if np.any(self.hand_force) else None)
 
     def _grasp_tick(self) -> None:
         m, d = self.model, self.data
@@ -180,6 +212,7 @@ class DoorSimulation(Simulation):
             if self.steps % self.control_every == 0:
                 self._grasp_tick()
                 self._fall_tick()
+                self._sense_tick()
             super().step(1)
 
     def _contact_forces(self) -> tuple[list[float], float]:
@@ -386,16 +419,19 @@ class DoorMission:
                          f"handle {st.handle_angle:4.2f} rad base x {st.base.position[0]:5.2f} m")
         sys.stderr.flush()
 
-    def keypoints(self, t0: float, t1: float, base: bool = True, gripper: bool = True) -> float:
-        """Send the plan's keypoints with plan times in (t0, t1] (relative to now); returns the sim time at
-        which they end. A frame without keypoints there holds (base: its world pose; gripper: world pose
-        when the base moves is not what the plan means, so the gripper's current reference is repeated)."""
+    def keypoints(self, t0: float, t1: float, base: bool = True, gripper: bool = True,
+                  min_lead: float = 0.0) -> float:
+        """Send the plan's keypoints with plan times in (t0 + min_lead, t1] (relative to now); returns the sim
+        time at which they end. A frame without keypoints there holds (base: its world pose; gripper: world pose
+        when the base moves is not what the plan means, so the gripper's current reference is repeated).
+        ``min_lead`` drops keypoints too soon after t0 when the plan is resumed mid-phase from a state that is
+        not the plan's at t0 (a keypoint 20 ms ahead and 10 cm away would ask for 5 m/s)."""
         out: dict[str, list[bus.Keypoint]] = {"base": [], "gripper": []}
         for name, path, use in (("base", self.plan.base, base), ("gripper", self.plan.gripper, gripper)):
             if not use:
                 continue
             for i, tk in enumerate(path.times):
-                if t0 + 1e-9 < tk <= t1 + 1e-9:
+                if t0 + min_lead + 1e-9 < tk <= t1 + 1e-9:
                     p = bus.pose_from_matrix(path.poses[i])
                     out[name].append(bus.Keypoint(t=float(tk - t0), position=p.position, quaternion=p.quaternion,
                                                   mode=path.modes[i - 1]))
@@ -523,7 +559,7 @@ class DoorMission:
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if float(P.planned_door_angle(mid)) / P.door_angle < frac else (lo, mid)
             t0 = lo
-        end = self.keypoints(t0, t1)
+        end = self.keypoints(t0, t1, min_lead=PUSH_MIN_LEAD if self.crack_open > 0 else 0.0)
         moved = self.advance(lambda s: s.door_angle >= math.radians(1.0) or not self.core.grasped, 0.4 * (t1 - t0))
         if not moved or not self.core.grasped:
             st = self.states[-1]
@@ -541,8 +577,16 @@ class DoorMission:
         # rotate base, holding the door
         ph = self._begin("rotate_base")
         yaw_goal = math.atan2(P.base.poses[-2][1, 0], P.base.poses[-2][0, 0])
-        ok = self._follow(*T["rotate_base"], cond=lambda s: abs(math.remainder(_yaw(s.base.quaternion) - yaw_goal,
-                                                                              2 * math.pi)) < math.radians(6))
+        yaw_push = math.atan2(P.base.poses[-3][1, 0], P.base.poses[-3][0, 0])
+        if abs(math.remainder(yaw_goal - yaw_push, 2 * math.pi)) < 1e-6:
+            # no turn planned: stand where the push ended (the door pulls the hand; steps to square the feet
+            # would cost balance, measured: a crawl step there tipped the robot with the door held)
+            self._stand_here()
+            self.wait(T["rotate_base"][1] - T["rotate_base"][0])
+            ok = True
+        else:
+            ok = self._follow(*T["rotate_base"], cond=lambda s: abs(math.remainder(
+                _yaw(s.base.quaternion) - yaw_goal, 2 * math.pi)) < math.radians(6))
         st = self.states[-1]
         self._end(ph, ok and math.degrees(st.door_angle) >= SUCCESS["door_deg"] - 5,
                   f"yaw {math.degrees(_yaw(st.base.quaternion)):.1f} deg (plan {math.degrees(yaw_goal):.1f}), "
@@ -562,11 +606,27 @@ class DoorMission:
 
         # walk through
         ph = self._begin("walk_through")
+        self._gait(None)
         beyond = float(P.base.poses[-1][0, 3] - geo.hinge_point[0])
         ok = self._follow(*T["walk_through"], cond=lambda s: s.base.position[0] - self.door.distance >= beyond - 0.1)
         st = self.states[-1]
         self._end(ph, ok, f"base {st.base.position[0] - self.door.distance:.2f} m past the door plane "
                   f"(plan {beyond:.2f})")
+
+    def _gait(self, name: str | None) -> None:
+        """Force the controller's gait (None: the scheduler chooses), if it has a gait scheduler."""
+        gait = getattr(self.core.controller, "gait", None)
+        if gait is not None and hasattr(gait, "force_gait"):
+            gait.force_gait = name
+
+    def _stand_here(self) -> None:
+        """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""
+        X = level_pose(_matrix(self.states[-1].base))
+        p = bus.pose_from_matrix(X)
+        g = bus.pose_from_matrix(self.core._reference("gripper"))
+        self.send("keypoints", bus.KeypointsCmd(base=[bus.Keypoint(t=0.3, position=p.position, quaternion=p.quaternion)],
+                                                gripper=[bus.Keypoint(t=0.3, position=g.position, quaternion=g.quaternion)]))
+        self._gait("stand")
 
     def _retarget_handle(self, handle: float) -> None:
         """Hold the lever where it is: the gripper keypoints of the push and of the base rotation become
