@@ -15,10 +15,14 @@ Phases (paper, section V), base and gripper planned together:
    (smooth spline through keypoints that keep the arm mount behind the handle, about ``push_reach`` back along
    the approach; the trunk moves into the lane by door_angle / ``lane_shift`` and, once wholly past the wall,
    drifts back to that mount line so the arm stays in reach).
-5. ``rotate_base``: holding the door, the trunk turns in place to yaw ``door_angle - 90 deg`` (clamped to
-   [-45 deg, 0]), so its side is parallel to the open leaf and its heading points out of the door's sweep.
+5. ``rotate_base``: holding the door, the trunk turns in place (``turn_base``, the default) to yaw
+   ``door_angle - 90 deg`` (clamped to [-45 deg, 0]), its side parallel to the open leaf; or it holds its
+   heading. Measured in the mission: turning in place (crawl steps) with the door pulling the hand tipped the
+   robot over, holding the heading on four feet does not; for an 80 deg door the turn would be 10 deg.
 6. ``release``: the gripper turns the handle back up (screw about the open leaf's handle axis), so the lever
-   does not spring against the fingers, then opens and backs off along the approach.
+   does not spring against the fingers, opens, and the arm folds onto the trunk (the gripper's home pose) in
+   ``retract`` s, before the swinging leaf reaches it. The leaf then comes to rest on the trunk's side, as
+   in the paper, and slides along it during the walk-through.
 7. ``walk_through``: the trunk walks along its heading until it is more than max(0.9, width) beyond the door
    plane and its footprint is clear of the circle of radius ``width`` about the hinge (the door closes
    behind it); the gripper returns to its folded pose on the trunk.
@@ -90,8 +94,8 @@ class PhaseDurations:
     push_open: float = 6.0  # for 80 deg; scaled with the door angle (at least 3 s)
     rotate_base: float = 2.0
     return_handle: float = 1.0
-    open: float = 0.5
-    retract: float = 1.0
+    open: float = 0.15  # fingers open; the door starts to swing back at once
+    retract: float = 0.6  # the arm folds onto the trunk before the swinging leaf reaches it
     walk_through: float = 3.0
     walk_speed: float = 0.25  # m/s, sets approach/walk_through durations for longer walks
 
@@ -232,7 +236,7 @@ def _yaw_of(v: np.ndarray) -> float:
 def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: float = math.radians(80.0),
               handle_angle: float = 0.85, grasp_along: float = 0.085, start_pose: np.ndarray | None = None,
               gripper_start: np.ndarray | None = None, stance_distance: float = 0.5, push_reach: float = 0.45,
-              pregrasp: float = 0.10, retract: float = 0.12, lane_margin: float | None = None,
+              pregrasp: float = 0.10, lane_margin: float | None = None,
               push_lag: float = 0.15, lane_shift: float = 3.0, turn_base: bool = True,
               durations: PhaseDurations | None = None, push_keypoints: int = 8) -> DoorPlan:
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
@@ -250,7 +254,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
       ``lane_margin``: clearance between the footprint and the free-edge jamb in the lane through the doorway
       (default 40 % of the slack (width - footprint width) / 2, at most 0.12 m);
       ``lane_shift``: the trunk reaches the lane when phi = door_angle / lane_shift;
-      ``turn_base``: whether ``rotate_base`` turns the trunk (False: it holds its heading, the phase only waits).
+      ``turn_base``: whether ``rotate_base`` turns the trunk (False: it holds its heading, see above; the door
+      mission passes False for its 80 deg opening, where the turn would be 10 deg).
     Raises ValueError for parameters outside these ranges.
     """
     if isinstance(door, DoorGeometry):
@@ -274,7 +279,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     if lane_margin is None:  # 40 % of the slack between a centred footprint and a jamb, at most 0.12 m
         lane_margin = min(0.12, 0.4 * (geo.width - FOOTPRINT[1]) / 2)
     for name, value in (("stance_distance", stance_distance), ("push_reach", push_reach), ("pregrasp", pregrasp),
-                        ("retract", retract), ("lane_margin", lane_margin)):
+                        ("lane_margin", lane_margin)):
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be positive, got {value!r}")
     if push_keypoints < 2:
@@ -320,10 +325,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     X_turned = gripper_on_handle(geo, 0.0, handle_angle, grasp_along)
     X_open = gripper_on_handle(geo, door_angle, handle_angle, grasp_along)
     X_up = gripper_on_handle(geo, door_angle, 0.0, grasp_along)  # handle returned before letting go
-    X_back = X_up.copy()
-    X_back[:3, 3] -= retract * X_up[:3, 0]
     g_times = [0.0, T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_returned, T_opened, T_retracted]
-    g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_up, X_up, X_back]
+    g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_up, X_up, None]  # folds: see below
     g_modes = ["decoupled", "decoupled", "decoupled", "screw", "screw", "decoupled", "screw", "decoupled",
                "decoupled"]
 
@@ -357,6 +360,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     B_pushed = B_k
     yaw_r = yaw0 + (min(0.0, max(-math.radians(45.0), door_angle - math.pi / 2)) if turn_base else 0.0)
     B_rot = base_pose(B_pushed[0, 3], B_pushed[1, 3], yaw_r)
+    g_poses[-1] = B_rot @ home  # the arm folded onto the trunk
     b_times += [T_rotated, T_retracted]
     b_poses += [B_rot, B_rot]
     b_modes += ["decoupled", "decoupled"]

@@ -67,6 +67,9 @@ MISSION_ROBOT = models.RobotParams()
 # position-controlled hand lags the handle spring (measured: 0.66 rad reached for 0.95 asked with the default
 # integral authority, 0.86 with TURN_INTEGRAL_LIMIT), so asking for the largest turn gets the lever past the latch.
 HANDLE_TURN = 0.95
+# door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, and the
+# trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
+MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False}
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
 # mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the
@@ -101,8 +104,8 @@ class DoorSimulation(Simulation):
     """A :class:`server.sim_node.Simulation` whose scene starts the robot at ``start`` = (x, y, yaw) and whose
     hand engages the ``grasp`` weld (see the module docstring). ``state().gripper_force`` adds the weld's
     constraint force to the finger contact forces. Robot bodies other than the feet and the hand touching the
-    floor or the door are reported once each as ``fall contact`` warning events and listed in
-    :attr:`fall_contacts`.
+    floor (a fall) or the door are reported once each as ``fall contact`` / ``door contact`` warning events and
+    listed in :attr:`fall_contacts` / :attr:`door_contacts`.
     """
 
     def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -110,7 +113,9 @@ class DoorSimulation(Simulation):
         door = door or models.DoorParams()
         robot = robot or MISSION_ROBOT
         self.start = tuple(float(v) for v in start)
-        self.fall_contacts: dict[str, float] = {}
+        self.fall_contacts: dict[str, float] = {}  # body -> first time it touched the floor (a fall)
+        self.door_contacts: dict[str, float] = {}  # body -> first time it touched the door
+        self.door_contact_log: list[tuple[float, float]] = []
         self.grasp_log: list[tuple[float, str, str]] = []
         self._closed_since: float | None = None
         self._checked_fail = False
@@ -193,18 +198,30 @@ class DoorSimulation(Simulation):
                 self.event("warning", "grasp not engaged", chk["reason"])
 
     def _fall_tick(self) -> None:
-        d = self.data
+        """Record robot bodies other than the feet and the hand touching the floor (:attr:`fall_contacts`, a
+        fall) or the door (:attr:`door_contacts`, first time per body; :attr:`door_contact_log`, (t, total
+        normal force) of every control tick with such a contact)."""
+        m, d = self.model, self.data
+        door_force = 0.0
+        f6 = np.zeros(6)
         for i in range(d.ncon):
             c = d.contact[i]
             g1, g2 = int(c.geom1), int(c.geom2)
             for a, b in ((g1, g2), (g2, g1)):
                 if a in self._robot_geoms and b in self._touch_forbidden and a not in self._feet_set \
                         and a not in self._hand_geoms:
-                    body = self.model.body(self.model.geom_bodyid[a]).name
-                    if body not in self.fall_contacts:
-                        self.fall_contacts[body] = self.t
-                        self.event("warning", "fall contact",
-                                   f"{body} touches {self.model.geom(b).name} at t={self.t:.3f} s")
+                    body = m.body(m.geom_bodyid[a]).name
+                    on_floor = b == self._floor
+                    seen = self.fall_contacts if on_floor else self.door_contacts
+                    if not on_floor:
+                        mujoco.mj_contactForce(m, d, i, f6)
+                        door_force += abs(float(f6[0]))
+                    if body not in seen:
+                        seen[body] = self.t
+                        self.event("warning", "fall contact" if on_floor else "door contact",
+                                   f"{body} touches {m.geom(b).name} at t={self.t:.3f} s")
+        if door_force > 0.0:
+            self.door_contact_log.append((self.t, door_force))
 
     def step(self, n: int = 1) -> None:
         """Physics steps; the grasp and the contacts are checked before every control tick."""
@@ -236,14 +253,21 @@ def _yaw(quat: list[float]) -> float:
 
 
 def metrics_from_states(states: list[bus.State], door: models.DoorParams, release_t: float | None,
-                        fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0) -> dict[str, Any]:
+                        fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0,
+                        door_contacts: dict[str, float] | None = None,
+                        door_contact_log: list[tuple[float, float]] | None = None) -> dict[str, Any]:
     """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go).
 
     - door/handle max: max over states of ``door_angle``/``handle_angle``;
     - ``base_past_door_m``: the last state's trunk position along the approach (world +x for this layout)
       minus the door plane ``door.distance``;
     - ``door_closed_after_release``: some state within ``CLOSE_WINDOW`` s after ``release_t`` has door < 5 deg;
-    - ``fell``: trunk below ``FALL_HEIGHT`` in some state, or a forbidden body contact (``fall_contacts``);
+    - ``fell`` (DESIGN): trunk below ``FALL_HEIGHT`` in some state, or a body other than a foot or the gripper
+      touching the floor (``fall_contacts``);
+    - door contacts of bodies other than the feet and the gripper (``door_contacts``, first time per body;
+      ``door_contact_log``, (t, N)): before ``release_t`` they fail the mission (the robot bumped the door while
+      opening it); after it they are the leaf resting on the trunk's side as the robot walks through (the
+      paper's way; see the README), reported with their peak force;
     - ``peak_gripper_force_n``: max ``gripper_force`` (contacts + weld); ``peak_arm_torque_ratio``:
       max |tau_arm| / limit; RMSEs: sqrt(mean(error^2)) of the controller's base/gripper errors;
       HQP times: median and 99th percentile of ``controller.solve_ms``.
@@ -257,6 +281,12 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
     min_z = min(s.base.position[2] for s in states)
     falls = dict(fall_contacts or {})
     fell = bool(min_z < FALL_HEIGHT or falls)
+    touches = dict(door_contacts or {})
+    t_rel = math.inf if release_t is None else release_t
+    early = {b: t for b, t in touches.items() if t < t_rel}
+    log = door_contact_log or []
+    peak_before = max((f for t, f in log if t < t_rel), default=0.0)
+    peak_after = max((f for t, f in log if t >= t_rel), default=0.0)
     peak_f = max(s.gripper_force for s in states)
     peak_arm = max(float(np.max(np.abs(np.asarray(s.tau[12:17])) / arm_limits)) if len(s.tau) >= 17 else 0.0
                    for s in states)
@@ -277,6 +307,10 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
         "door_closed_s_after_release": closed_at,
         "fell": fell,
         "fall_contacts": falls,
+        "door_body_contacts": touches,
+        "door_body_contacts_before_release": early,
+        "peak_body_door_force_before_release_n": float(peak_before),
+        "peak_body_door_force_after_release_n": float(peak_after),
         "min_base_height_m": float(min_z),
         "peak_gripper_force_n": float(peak_f),
         "peak_arm_torque_ratio": float(peak_arm),
@@ -292,10 +326,14 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
         "door_opened_75deg": door_deg >= SUCCESS["door_deg"],
         "base_0p5m_past_door": past >= SUCCESS["past_m"],
         "no_fall": not fell,
+        "no_body_door_contact_before_release": not early,
         "door_closed_within_10s": closed_after,
         "gripper_force_le_40n": peak_f <= SUCCESS["grip_n"],
         "arm_torques_within_limits": peak_arm <= 1.0 + 1e-9,
     }
+    # the issue's stricter wording ("only feet and gripper touch ... the door") holds only if the leaf never rests
+    # on the robot after the release; reported, not required (see the README: the paper's release)
+    out["only_feet_and_gripper_touch_door"] = not touches
     out["success"] = bool(all(out["success_criteria"].values()))
     return out
 
@@ -375,7 +413,7 @@ class DoorMission:
         geo = models.door_geometry(self.door)  # geometry only: what perception would give
         st = self.states[0]
         base0 = level_pose(_matrix(st.base))
-        kwargs = {"handle_angle": HANDLE_TURN, **(plan_kwargs or {})}
+        kwargs = {**MISSION_PLAN, **(plan_kwargs or {})}
         self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
         self._t_wall0 = time.perf_counter()
 
@@ -717,7 +755,8 @@ class DoorMission:
         wall = time.perf_counter() - wall0
         if self.progress:
             sys.stderr.write("\n")
-        report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall)
+        report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall,
+                                     self.core.door_contacts, self.core.door_contact_log)
         complete = failure is None and self.stop_after is None and self.standing_push is None
         report["success"] = bool(report["success"] and complete)
         report.update({

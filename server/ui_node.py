@@ -394,14 +394,15 @@ class KeypointEditor:
         """Replace the lists by the door mission's key poses (``planner.door.door_plan``), planned from the
         robot's current base and gripper poses when ``start`` has them (else from the default start)."""
         from planner import door as door_planner
+        from server.door_mission import MISSION_PLAN
 
-        kw: dict[str, Any] = {}
+        kw: dict[str, Any] = dict(MISSION_PLAN)  # the headless mission's options: the same keypoints
         if start and "base" in start and "gripper" in start:
-            kw = {"start_pose": start["base"], "gripper_start": start["gripper"]}
+            kw.update(start_pose=start["base"], gripper_start=start["gripper"])
         try:
             plan = door_planner.door_plan(door, **kw)
         except ValueError:
-            plan = door_planner.door_plan(door)
+            plan = door_planner.door_plan(door, **MISSION_PLAN)
         self.load_command(_door_plan_to_command(plan))
 
 
