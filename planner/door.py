@@ -20,8 +20,9 @@ Phases (paper, section V), base and gripper planned together:
    heading. Measured in the mission: turning in place (crawl steps) with the door pulling the hand tipped the
    robot over, holding the heading on four feet does not; for an 80 deg door the turn would be 10 deg.
 6. ``release``: the gripper turns the handle back up (screw about the open leaf's handle axis), so the lever
-   does not spring against the fingers, opens, and the arm folds onto the trunk (the gripper's home pose) in
-   ``retract`` s, before the swinging leaf reaches it. The leaf then comes to rest on the trunk's side, as
+   does not spring against the fingers, opens, backs straight off the lever by ``pregrasp`` (a third of
+   ``retract``) and folds onto the trunk (the gripper's home pose), ``retract`` s in all, before the swinging
+   leaf reaches it. The leaf then comes to rest on the trunk's side, as
    in the paper, and slides along it during the walk-through.
 7. ``walk_through``: the trunk walks along its heading until it is more than max(0.9, width) beyond the door
    plane and its footprint is clear of the circle of radius ``width`` about the hinge (the door closes
@@ -325,10 +326,13 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     X_turned = gripper_on_handle(geo, 0.0, handle_angle, grasp_along)
     X_open = gripper_on_handle(geo, door_angle, handle_angle, grasp_along)
     X_up = gripper_on_handle(geo, door_angle, 0.0, grasp_along)  # handle returned before letting go
-    g_times = [0.0, T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_returned, T_opened, T_retracted]
-    g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_up, X_up, None]  # folds: see below
+    X_back = X_up.copy()  # straight back off the lever first: folding at once dragged it along in the fingers
+    X_back[:3, 3] -= pregrasp * X_up[:3, 0]
+    T_back = T_opened + dur.retract / 3.0
+    g_times = [0.0, T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_returned, T_opened, T_back, T_retracted]
+    g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_up, X_up, X_back, None]  # fold: below
     g_modes = ["decoupled", "decoupled", "decoupled", "screw", "screw", "decoupled", "screw", "decoupled",
-               "decoupled"]
+               "decoupled", "decoupled"]
 
     # ---- base keypoints ---------------------------------------------------------------------------------
     b_times = [0.0, T_app, T_turned]
