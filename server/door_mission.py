@@ -81,7 +81,8 @@ TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_
 # made the handle sag to the unlatch angle while the door was still below 0.6 deg, so the latch caught again.
 CRACK_OPEN = math.radians(12.0)
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
-FEED_HAND_FORCE = float(os.environ.get('QM_FEED', '0'))  # fraction of the sensed hand force fed to the controller (0: an unmeasured disturbance)
+FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
+# rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
 PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
@@ -944,7 +945,8 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
                      "door_max_angle_deg": round(float(r.get("door_max_angle_deg", 0.0)), 2),
                      "base_past_door_m": round(float(r.get("base_past_door_m", 0.0)), 3),
                      "peak_gripper_force_n": round(float(r.get("peak_gripper_force_n", 0.0)), 1),
-                     "fell": bool(r.get("fell", False)), "failure": r.get("failure") or ""})
+                     "fell": bool(r.get("fell", False)), "failure": r.get("failure") or "",
+                     "failed_criteria": " ".join(k for k, ok in (r.get("success_criteria") or {}).items() if not ok)})
     summary = {"n": n, "seed": seed, "succeeded": sum(r["success"] for r in rows),
                "success_rate": sum(r["success"] for r in rows) / n, "wall_s": wall, "rows": rows}
     cols = list(rows[0].keys())

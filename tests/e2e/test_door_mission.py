@@ -1,5 +1,6 @@
 """The door mission: the grasp weld, the phases that work while standing, the metrics against the recording,
-snapshots, the sweep's door draw, and the full mission (expected to fail until walking with a load is robust).
+snapshots, the sweep's door draw, and the full mission on the default door and two others (a third, the stiffest
+and narrowest, is a strict xfail with its measured cause).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import pytest
 
 import models
 from server import bus
-from planner.door import door_plan
+from planner.door import PHASES, door_plan
 from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, metrics_from_states, random_door,
                                  random_start)
 
@@ -113,10 +114,8 @@ def test_handle_turned_past_unlatch_and_door_pushed_open_standing(standing_push)
     assert rep["success"] is False  # a partial run is never a success
 
 
-@pytest.mark.xfail(strict=True, reason="measured: peak gripper force 150 N in the standing push (median 28 N): "
-                   "the palm (gripper_bar) hits the door leaf (38-53 N) and presses the lever (24 N) while the weld "
-                   "carries 58 N, about 1.5 s into the push at 6 deg")
 def test_standing_push_gripper_force_within_40n(standing_push):
+    """With the full weld the lever cannot yaw onto the palm (it did with a point weld: 150 N peaks)."""
     _, rep, _ = standing_push
     assert rep["peak_gripper_force_n"] <= 40.0
 
@@ -135,7 +134,8 @@ def test_report_agrees_with_the_recording(standing_push):
     assert math.degrees(max(s.handle_angle for s in states)) == pytest.approx(rep["handle_max_angle_deg"], abs=1e-9)
     assert max(s.gripper_force for s in states) == pytest.approx(rep["peak_gripper_force_n"], abs=1e-9)
     assert states[-1].base.position[0] - mission.door.distance == pytest.approx(rep["base_past_door_m"], abs=1e-9)
-    again = metrics_from_states(states, mission.door, rep["release_t"], rep["fall_contacts"], rep["wall_s"])
+    again = metrics_from_states(states, mission.door, rep["release_t"], rep["fall_contacts"], rep["wall_s"],
+                                rep["door_body_contacts"])
     for k in ("door_max_angle_deg", "peak_arm_torque_ratio", "gripper_rmse_m", "base_rmse_m", "hqp_ms_median",
               "fell", "min_base_height_m"):
         assert again[k] == pytest.approx(rep[k], rel=1e-6, abs=1e-9), k
@@ -194,6 +194,13 @@ def test_metrics_success_rules():
     assert not metrics_from_states(heavy, d, 1.0)["success_criteria"]["gripper_force_le_40n"]
     short = [ok[0], _state(1.0, door=math.radians(74), x=1.6), ok[2]]
     assert not metrics_from_states(short, d, 1.0)["success"]
+    # a body touching the door before the release fails; after it (the leaf on the trunk's side) it is reported
+    bump = metrics_from_states(ok, d, 1.0, door_contacts={"FL_calf": 0.5}, door_contact_log=[(0.5, 12.0)])
+    assert not bump["success"] and bump["door_body_contacts_before_release"] == {"FL_calf": 0.5}
+    assert bump["peak_body_door_force_before_release_n"] == 12.0
+    rest = metrics_from_states(ok, d, 1.0, door_contacts={"trunk": 1.5}, door_contact_log=[(1.5, 30.0)])
+    assert rest["success"] and not rest["only_feet_and_gripper_touch_door"]
+    assert rest["peak_body_door_force_after_release_n"] == 30.0 and not rest["fell"]
     with pytest.raises(ValueError):
         metrics_from_states([], d, None)
 
@@ -221,34 +228,66 @@ def test_bad_options_are_refused():
 # ---------------------------------------------------------------------------------------------- end to end
 
 
+def _contacts_from_events(events: list, what: str) -> dict[str, float]:
+    """{body: first time} from the recorded "fall contact" / "door contact" warnings ("BODY touches GEOM at t=...")."""
+    out: dict[str, float] = {}
+    for e in events:
+        if e.what == what:
+            body = e.detail.split(" touches ")[0]
+            out.setdefault(body, e.t)
+    return out
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-13, default door from the origin: approach (walking "
-                   "0.5 m, 2.3 cm from the stance), grasp (weld at 0.1 mm), turn_handle (0.66 rad, unlatched) and "
-                   "the standing crack-open to 12 deg succeed; the walking push fails: within 0.3-0.8 s of the base "
-                   "starting to step the weld force reaches 80 N (GRASP_BREAK_N: the grasp slips) and the robot falls "
-                   "(door max 42-45 deg, pushed by the falling robot). Needs the base to step while the hand is "
-                   "held by the door (control/, walking in progress).")
 def test_full_mission_default_door_succeeds(tmp_path):
-    rep = DoorMission(record=str(tmp_path / "door.mcap")).run()
-    assert rep["success"], rep["failure"]
+    """The default door from the DESIGN start (1 m in front of the closed, latched door), headless, recorded;
+    the report's figures recomputed from the recorded states and events."""
+    from server.recorder import read_recording
+
+    path = tmp_path / "door.mcap"
+    mission = DoorMission(record=str(path))
+    rep = mission.run()
+    assert rep["success"], (rep["failure"], rep["success_criteria"])
+    assert rep["completed_phases"] == list(PHASES)
+    assert rep["door_max_angle_deg"] >= 75.0 and rep["base_past_door_m"] >= 0.5
+    assert rep["door_closed_after_release"] and rep["door_closed_s_after_release"] <= 10.0
+    assert not rep["fell"] and rep["min_base_height_m"] > 0.3 and rep["fall_contacts"] == {}
+    assert rep["door_body_contacts_before_release"] == {}
+    assert rep["peak_gripper_force_n"] <= 40.0 and rep["peak_arm_torque_ratio"] <= 1.0
+    res = read_recording(path)
+    assert res.complete
+    states = [bus.decode(msg.data, bus.State) for msg in res.topic("state")]
+    events = [bus.decode(msg.data, bus.Event) for msg in res.topic("events")]
+    falls, touches = _contacts_from_events(events, "fall contact"), _contacts_from_events(events, "door contact")
+    assert falls == {} and touches.keys() == rep["door_body_contacts"].keys()
+    again = metrics_from_states(states, mission.door, rep["release_t"], falls, rep["wall_s"], touches)
+    for k in ("door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m", "door_closed_s_after_release",
+              "peak_gripper_force_n", "peak_arm_torque_ratio", "min_base_height_m", "gripper_rmse_m", "base_rmse_m"):
+        assert again[k] == pytest.approx(rep[k], rel=1e-6, abs=1e-6), k
+    assert again["success_criteria"] == rep["success_criteria"]
+    # the door's own joint in the recorded q, independently of the reported door_angle
+    assert math.degrees(max(s.q[-2] for s in states)) == pytest.approx(rep["door_max_angle_deg"], abs=1e-9)
+    assert math.degrees(states[-1].q[-2]) < 5.0  # closed behind the robot at the end
 
 
 STIFF_NARROW = models.DoorParams(width=0.8, hinge_stiffness=12.0, hinge_preload=5.0, handle_preload=0.45,
                                  handle_stiffness=1.8)
 SOFT_WIDE = models.DoorParams(width=1.0, hinge_stiffness=5.0, hinge_preload=2.0, handle_preload=0.21,
                               handle_stiffness=0.84)
+MODERATE_NARROW = models.DoorParams(width=0.85, hinge_stiffness=10.0, hinge_preload=4.0, hinge_damping=3.0,
+                                    mass=30.0, handle_preload=0.45, handle_stiffness=1.8)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("door", [
+    pytest.param(SOFT_WIDE, id="soft-wide"),
+    pytest.param(MODERATE_NARROW, id="moderate-narrow"),
     pytest.param(STIFF_NARROW, id="stiff-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-13: approach, grasp, turn_handle (0.78 rad with the handle spring x1.5) and the crack-open "
-        "succeed; the walking push fails as for the default door (the grasp slips at 80 N once the base steps, "
-        "the robot falls)"))),
-    pytest.param(SOFT_WIDE, id="soft-wide", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-13: the walking push fails as for the default door: the grasp slips at 80 N once the "
-        "base steps, the robot falls and the soft door swings on to 115 deg"))),
+        "measured 2026-12-13: approach, grasp, turn (0.82 rad), the walking push (79.4 deg) and the hold succeed, "
+        "but the trunk ends the push 17 cm behind its plan; when the fingers open, the 22 N m door (5 + 12 x 1.4) "
+        "springs back and the robot, leaning against it, lurches and falls (hind calves on the floor 0.9 s after "
+        "the release)"))),
 ])
 def test_full_mission_other_doors_succeed(door):
     rep = DoorMission(door).run()
-    assert rep["success"], rep["failure"]
+    assert rep["success"], (rep["failure"], rep["success_criteria"])
