@@ -45,7 +45,7 @@ def main() -> int:
     if a.sweep > 0:
         s = run_sweep(a.sweep, a.seed, None, progress=False)
         out["sweep"] = {"n": s["n"], "succeeded": s["succeeded"], "success_rate": s["success_rate"], "wall_s": s["wall_s"],
-                        "failures": [r["failure"] for r in s["rows"] if not r["success"]]}
+                        "failures": [r["failure"] or r["failed_criteria"] for r in s["rows"] if not r["success"]]}
     out["bench_total_s"] = time.perf_counter() - t0
     print(json.dumps(out))
     return 0
