@@ -173,10 +173,11 @@ def test_preview_per_segment_modes_screw_leaves_the_straight_line():
 
 def test_preview_without_keypoints_is_empty_and_door_preset_keeps_the_mission_times():
     from planner.door import door_plan
+    from server.door_mission import MISSION_PLAN
 
     e = KeypointEditor()
     assert e.preview({"base": pose(), "gripper": pose((0.5, 0, 0.6))}).poses == {}
-    plan = door_plan()
+    plan = door_plan(**MISSION_PLAN)
     cmd = _door_plan_to_command(plan)
     np.testing.assert_allclose([k.t for k in cmd.base], plan.base.times[1:])
     np.testing.assert_allclose([k.t for k in cmd.gripper], plan.gripper.times[1:])
