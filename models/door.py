@@ -359,14 +359,19 @@ def release_grasp(model, data) -> None:
 def weld_force(model, data) -> float:
     """|f| (N) of the ``grasp`` weld's translational constraint force: the first three of its equality rows
     in data.efc_force (0 when the weld is off)."""
+    rows = weld_rows(model, data)
+    return float(np.linalg.norm(data.efc_force[rows[:3]])) if len(rows) else 0.0
+
+
+def weld_rows(model, data) -> np.ndarray:
+    """Indices of the ``grasp`` weld's rows in data.efc_* (empty when the weld is off): 3 force, 3 torque."""
     import mujoco
 
     eq = model.equality(GRASP_WELD).id
     if not data.eq_active[eq] or not data.nefc:
-        return 0.0
-    rows = np.nonzero((data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+        return np.zeros(0, dtype=int)
+    return np.nonzero((data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
                       & (data.efc_id[:data.nefc] == eq))[0]
-    return float(np.linalg.norm(data.efc_force[rows[:3]])) if len(rows) else 0.0
 
 
 def grasp_force(model, data) -> float:

@@ -148,23 +148,21 @@ class DoorSimulation(Simulation):
         with time constant ``HAND_FORCE_TAU``, goes to ``controller.set_external_force``. It carries no model of
         the door: only the force the hand feels now.
         """
+        setter = getattr(self.controller, "set_external_force", None)
+        if setter is None or not self.feed_hand_force:
+            return  # off (the default): nothing to sense on the control path
         m, d = self.model, self.data
         raw = np.zeros(models.NV)
-        if d.eq_active[self._weld] and d.nefc:
-            rows = (d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id[:d.nefc] == self._weld)
-            vec = np.where(rows, d.efc_force[:d.nefc], 0.0)
+        rows = models.door.weld_rows(m, d)
+        if len(rows):
+            vec = np.zeros(d.nefc)
+            vec[rows] = d.efc_force[rows]
             full = np.zeros(m.nv)
             mujoco.mj_mulJacTVec(m, d, full, vec)
-            raw = full[:models.NV].copy()
-            q = d.qpos[3:7]
-            R = np.zeros(9)
-            mujoco.mju_quat2Mat(R, q)
-            raw[:3] = R.reshape(3, 3).T @ raw[:3]
+            _, raw = models.to_pinocchio(m, d.qpos, full)  # a generalized force maps like a velocity here
         dt = self.control_every / self.physics_hz
         self.hand_force += (raw - self.hand_force) * (dt / (HAND_FORCE_TAU + dt))
-        setter = getattr(self.controller, "set_external_force", None)
-        if setter is not None and self.feed_hand_force:
-            setter(self.feed_hand_force * self.hand_force if np.any(self.hand_force) else None)
+        setter(self.feed_hand_force * self.hand_force if np.any(self.hand_force) else None)
 
     def _grasp_tick(self) -> None:
         m, d = self.model, self.data
@@ -198,7 +196,7 @@ class DoorSimulation(Simulation):
                 self.grasp_log.append((self.t, "missed", chk["reason"]))
                 self.event("warning", "grasp not engaged", chk["reason"])
 
-    def _fall_tick(self) -> None:
+    def _contact_tick(self) -> None:
         """Record robot bodies other than the feet and the hand touching the floor (:attr:`fall_contacts`, a
         fall) or the door (:attr:`door_contacts`, first time per body; :attr:`door_contact_log`, (t, total
         normal force) of every control tick with such a contact)."""
@@ -229,7 +227,7 @@ class DoorSimulation(Simulation):
         for _ in range(n):
             if self.steps % self.control_every == 0:
                 self._grasp_tick()
-                self._fall_tick()
+                self._contact_tick()
                 self._sense_tick()
             super().step(1)
 
