@@ -625,6 +625,7 @@ class GaitScheduler:
         self.set_base_trajectory(base_at)
         self._force: str | None = None
         self._precise = bool(self.params.precise)
+        self._square_up = bool(self.params.square_up)
         self.reset()
 
     # ------------------------------------------------------------------ configuration
@@ -648,6 +649,19 @@ class GaitScheduler:
             raise ValueError(f"force_gait must be one of {GAITS} or None, got {name!r}")
         self._force = name
         self._choice_t = -math.inf
+
+    @property
+    def square_up(self) -> bool:
+        """Whether a stop first steps the feet back to their nominal square (``GaitParams.square_up`` at first).
+        False stops as soon as the legs in swing are down (e.g. holding a door open, where each step costs
+        balance); set during a stop, the squaring steps not yet begun are dropped."""
+        return self._square_up
+
+    @square_up.setter
+    def square_up(self, value: bool) -> None:
+        self._square_up = bool(value)
+        if self._stopping and not self._square_up:
+            self._done |= ~self._in_swing
 
     @property
     def precise(self) -> bool:
@@ -782,7 +796,7 @@ class GaitScheduler:
 
     def _begin_stop(self, t: float) -> None:
         self._stopping = True
-        if self.params.square_up and not self._feet_square(t):
+        if self._square_up and not self._feet_square(t):
             self._done[:] = False
         else:
             self._done[:] = ~self._in_swing

@@ -72,6 +72,8 @@ DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
     ("base_xy", "gripper_orientation"),
     ("posture", "force_regularization"),
 )
+ARM_POSE_TASKS = ("gripper", "gripper_orientation")
+"""The tasks that :meth:`WholeBodyController.stow_arm` switches off."""
 
 
 @dataclass
@@ -181,6 +183,7 @@ class WholeBodyController:
         self.last_x = np.zeros(r.nx)
         self.gait = GaitScheduler()
         self.walking = True  # base keypoints beyond the legs' reach make the robot step
+        self.arm_stowed = False  # see stow_arm
         self.last_gait: GaitCommand | None = None
 
     # ---- targets ---------------------------------------------------------------------------------
@@ -194,6 +197,7 @@ class WholeBodyController:
         self.gripper_hold = np.linalg.inv(self.base_hold) @ Xg
         self.gripper_in_base = True
         self.base_trajectory = self.gripper_trajectory = None
+        self.arm_stowed = False
         self.ws.external_force = None
         self.solver = hqp.HierarchicalQP()
         com = pin.centerOfMass(self.robot.model, self.ws.data, q)
@@ -216,7 +220,21 @@ class WholeBodyController:
         self.base_trajectory = base
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
+        if gripper is not None:
+            self.arm_stowed = False  # a gripper trajectory is a pose to track again
         self.gait.set_base_trajectory(base.sample if base is not None else None)
+
+    def stow_arm(self) -> None:
+        """Stop tracking a gripper pose: the gripper's position and orientation tasks add no rows, and the arm
+        follows the posture task (level 3) to its stand angles, in joint space, until the next gripper
+        trajectory (:meth:`set_targets`). For a free arm that only has to get out of the way while the base
+        walks: a Cartesian fold between two reachable poses passes through orientations a 5-DoF arm cannot
+        reach, and at level 1 the gripper's position then drags the base (measured after a door release:
+        1.2 rad of orientation error and the base 0.3 m off its plan)."""
+        self.arm_stowed = True
+        reset = getattr(self.tasks["gripper"], "reset_integral", None)
+        if reset is not None:
+            reset()
 
     def set_external_force(self, tau_ext: np.ndarray | None) -> None:
         """A measured external generalized force (Pinocchio's v order, (nv,)), e.g. J_g^T w for a wrench w
@@ -265,6 +283,8 @@ class WholeBodyController:
         for names in self.config.priorities:
             As, bs, Cs, ds = [], [], [], []
             for name in names:
+                if self.arm_stowed and name in ARM_POSE_TASKS:
+                    continue
                 task = self.tasks[name]
                 rows = task.compute(self.ws)
                 if rows.A is not None:
@@ -353,6 +373,6 @@ class WholeBodyController:
         base_err = self.tasks["base"].last_error
         xy_err = self.tasks["base_xy"].last_error
         status.base_error = float(np.linalg.norm([xy_err[0], xy_err[1], base_err[2]]))
-        status.gripper_error = grip.error()
+        status.gripper_error = 0.0 if self.arm_stowed else grip.error()
         status.tick_ms = (time.perf_counter() - start) * 1e3
         return tau, status

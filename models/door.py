@@ -255,6 +255,14 @@ GRASP_CLOSED_SLACK = 0.004  # m: finger travel beyond the lever's radius that st
 # while the handle turned, pressed on the palm (gripper_bar, 27-49 N) as the door cracked open and the weld
 # slipped at 80 N; with 1 the turn reaches 0.88 rad and the crack-open needs 14-18 N.
 GRASP_TORQUE_SCALE = 1.0
+# While the weld holds, the lever touches only the finger pads (which squeeze it, and stop there): its
+# geom_conaffinity goes from 1 (every robot geom, contype 1) to GRASP_PAD_BIT, a contype bit that only the pads
+# carry; :func:`release_grasp` restores it. Measured with all contacts on: the soft weld let the lever sink into
+# the palm (gripper_bar) during the walking push, and weld and palm squeezed it between them with up to 50 N each
+# (peaks of 90-120 N "gripper force" on doors where the weld alone carried 20-38 N).
+LEVER_CONAFFINITY = 1
+GRASP_PAD_BIT = 2
+GRASP_PADS = ("left_finger_pad", "right_finger_pad")
 
 
 def add_grasp_weld(spec) -> None:
@@ -270,6 +278,9 @@ def add_grasp_weld(spec) -> None:
     eq.objtype = mujoco.mjtObj.mjOBJ_BODY
     eq.active = False
     eq.solref = [0.01, 1.0]
+    for name in GRASP_PADS:  # the pads also carry the bit the welded lever keeps (see GRASP_PAD_BIT)
+        g = spec.geom(name)
+        g.contype = int(g.contype) | GRASP_PAD_BIT
 
 
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
@@ -326,7 +337,8 @@ def engage_grasp(model, data) -> bool:
     With the gripper site at p_s (body1 = gripper_link at (p1, R1, q1), body2 = door_handle at (p2, R2, q2)):
     eq_data anchor = R2^T (p_s - p2) (the grasp point on the lever), relpose position = R1^T (p_s - p1) (the
     same point in the hand), relpose quaternion = q1^-1 q2, torquescale ``GRASP_TORQUE_SCALE``. So the weld's
-    residual is zero when engaged. Returns whether it is engaged.
+    residual is zero when engaged. While engaged the lever touches only the finger pads (``GRASP_PAD_BIT``).
+    Returns whether it is engaged.
     """
     import mujoco
 
@@ -348,12 +360,14 @@ def engage_grasp(model, data) -> bool:
     model.eq_data[eq, 6:10] = rel
     model.eq_data[eq, 10] = GRASP_TORQUE_SCALE
     data.eq_active[eq] = 1
+    model.geom_conaffinity[model.geom("handle_lever").id] = GRASP_PAD_BIT  # welded: only the pads touch it
     return True
 
 
 def release_grasp(model, data) -> None:
-    """Deactivate the ``grasp`` weld."""
+    """Deactivate the ``grasp`` weld and give the lever back its contacts with every robot geom."""
     data.eq_active[model.equality(GRASP_WELD).id] = 0
+    model.geom_conaffinity[model.geom("handle_lever").id] = LEVER_CONAFFINITY
 
 
 def weld_force(model, data) -> float:

@@ -230,6 +230,42 @@ def gripper_on_handle(geo: DoorGeometry, door_angle: float, handle_angle: float,
     return _pose(R, geo.handle_point(door_angle, handle_angle, along))
 
 
+def leaf_contact_angle(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray, gap: float = 0.0,
+                       below: float | None = None) -> float | None:
+    """The door angle at which the closing leaf's near face comes within ``gap`` of the first of the spheres
+    (``points`` (N, 3) world, ``radii`` (N,)), or None if it would close without meeting any.
+
+    Per sphere, horizontally about the hinge point h: r = |p - h|, its angular position
+    psi = atan2(d . d_1, d . d_0), d = p - h, d_0 = hinge_axis x closed_normal the closed leaf's direction
+    from the hinge to its free edge and d_1 = hinge_axis x d_0 (the leaf at angle theta points along
+    cos(theta) d_0 + sin(theta) d_1). The near
+    face (towards decreasing theta, where the lever is) lies thickness/2 from the leaf's midplane, so it meets
+    the sphere grown by ``gap`` at theta_c = psi + asin(min(1, (thickness/2 + rho + gap) / r)). Only spheres
+    the leaf reaches count: r - rho <= width, psi < ``below`` (the current angle; default +inf) and
+    theta_c > 0. The answer is the largest theta_c.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    rho = np.asarray(radii, dtype=float).reshape(-1)
+    if len(rho) != len(pts):
+        raise ValueError(f"need one radius per point, got {len(rho)} radii for {len(pts)} points")
+    if gap < 0 or not np.all(np.isfinite(pts)) or not np.all(np.isfinite(rho)) or np.any(rho < 0):
+        raise ValueError("points must be finite, radii and gap non-negative")
+    d0 = np.cross(geo.hinge_axis, geo.closed_normal)  # closed leaf: hinge -> free edge
+    d0 = d0 / np.linalg.norm(d0)
+    d1 = np.cross(geo.hinge_axis, d0)  # direction of increasing angle
+    rel = pts - geo.hinge_point
+    x, y = rel @ d0, rel @ d1
+    r = np.hypot(x, y)
+    psi = np.arctan2(y, x)
+    lim = math.inf if below is None else float(below)
+    ok = (r - rho <= geo.width) & (r > 1e-6) & (psi < lim)
+    if not np.any(ok):
+        return None
+    theta = psi[ok] + np.arcsin(np.minimum(1.0, (geo.thickness / 2 + rho[ok] + gap) / r[ok]))
+    theta = theta[theta > 0]
+    return float(theta.max()) if len(theta) else None
+
+
 def _yaw_of(v: np.ndarray) -> float:
     return math.atan2(v[1], v[0])
 

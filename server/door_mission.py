@@ -50,6 +50,7 @@ from typing import Any, Callable
 
 import mujoco
 import numpy as np
+import pinocchio as pin
 
 import models
 from planner import door as door_planner
@@ -83,6 +84,10 @@ CRACK_OPEN = math.radians(12.0)
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
 FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
+HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
+LEAN_GAP = 0.03  # m: the held leaf stops this far from the robot's trunk or legs before the release
+GUIDED_CLOSE_SPEED = 0.3  # rad/s of the leaf while the hand lets it swing back
+GUIDED_CLOSE_MIN = 0.6  # s
 PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
@@ -132,13 +137,23 @@ class DoorSimulation(Simulation):
         self._weld = m.equality(models.GRASP_WELD).id
         self._feet_set = set(self._feet)
         self._touch_forbidden = {m.geom(n).id for n in ("floor", "door_leaf", "handle_rose", "handle_lever")}
+        self._arm_geoms = set(self._subtree_geoms(m.body("arm_base_link").id))
 
     def reset(self) -> None:
-        """:meth:`Simulation.reset`; the weld is off (its ``eq_active0``)."""
+        """:meth:`Simulation.reset`; the weld is off (its ``eq_active0``) and the lever has its contacts."""
         super().reset()
+        models.release_grasp(self.model, self.data)
         self._closed_since = None
         self._checked_fail = False
         self.hand_force = np.zeros(models.NV)
+
+    def set_full_state(self, state: np.ndarray, *, reset_controller: bool = True) -> None:
+        """:meth:`Simulation.set_full_state`; the lever's contacts follow the restored weld activation (only the
+        finger pads while welded, see :func:`models.engage_grasp`)."""
+        super().set_full_state(state, reset_controller=reset_controller)
+        lever = self.model.geom("handle_lever").id
+        welded = bool(self.data.eq_active[self._weld])
+        self.model.geom_conaffinity[lever] = models.door.GRASP_PAD_BIT if welded else models.door.LEVER_CONAFFINITY
 
     def _sense_tick(self) -> None:
         """The hand's interaction force, as a wrist force sensor would report it, for the controller.
@@ -230,6 +245,33 @@ class DoorSimulation(Simulation):
                 self._contact_tick()
                 self._sense_tick()
             super().step(1)
+
+    def body_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """The robot's trunk and legs as spheres (centres (N, 3), radii (N,)) from its link geometry now
+        (forward kinematics of the measured state): boxes by their 8 corners (radius 0), capsules and
+        cylinders by the two end centres of their axis with their radius, spheres as they are. The arm
+        (``arm_base_link`` and below) is left out."""
+        m, d = self.model, self.data
+        pts, rad = [], []
+        for g in sorted(self._robot_geoms - self._arm_geoms):
+            c, R, size, kind = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3), m.geom_size[g], int(m.geom_type[g])
+            if kind == mujoco.mjtGeom.mjGEOM_BOX:
+                for sx in (-1, 1):
+                    for sy in (-1, 1):
+                        for sz in (-1, 1):
+                            pts.append(c + R @ (size * np.array([sx, sy, sz])))
+                            rad.append(0.0)
+            elif kind in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER):
+                for sz in (-1, 1):
+                    pts.append(c + R[:, 2] * size[1] * sz)
+                    rad.append(float(size[0]))
+            elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                pts.append(c.copy())
+                rad.append(float(size[0]))
+            else:
+                pts.append(c.copy())
+                rad.append(float(m.geom_rbound[g]))
+        return np.array(pts).reshape(-1, 3), np.array(rad)
 
     def _contact_forces(self) -> tuple[list[float], float]:
         feet, grip = super()._contact_forces()
@@ -474,7 +516,7 @@ class DoorMission:
                                                   mode=path.modes[i - 1]))
         if not out["base"] and not out["gripper"]:
             return self.core.t
-        if out["base"] and not out["gripper"]:
+        if out["base"] and not out["gripper"] and not self.arm_stowed:
             # keep the gripper where it is in the world (it holds a lever, or waits in front of it)
             Xg = self.core._reference("gripper")
             p = bus.pose_from_matrix(Xg)
@@ -579,6 +621,7 @@ class DoorMission:
         # push open: the door angle reached
         ph = self._begin("push_open")
         self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
+        self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
         if self.crack_open > 0:
@@ -618,16 +661,26 @@ class DoorMission:
         if abs(math.remainder(yaw_goal - yaw_push, 2 * math.pi)) < 1e-6:
             # no turn planned: stand where the push ended (the door pulls the hand; steps to square the feet
             # would cost balance, measured: a crawl step there tipped the robot with the door held)
+            t_rot0, t_rot1 = T["rotate_base"]
             self._stand_here()
-            self.wait(T["rotate_base"][1] - T["rotate_base"][0])
-            ok = True
+            self.wait(HOLD_SETTLE)
+            hold = self._lean_door()
+            t_left = t_rot1 - t_rot0 - HOLD_SETTLE
+            if hold is not None:
+                dur = max(GUIDED_CLOSE_MIN, (self.states[-1].door_angle - hold) / GUIDED_CLOSE_SPEED)
+                self._follow(t_rot1 - dur, t_rot1, base=False)
+                t_left -= dur
+            self.wait(max(0.3, t_left))
+            st = self.states[-1]
+            want = P.door_angle if hold is None else hold
+            ok = abs(st.door_angle - want) < math.radians(5) and self.core.grasped
         else:
             ok = self._follow(*T["rotate_base"], cond=lambda s: abs(math.remainder(
                 _yaw(s.base.quaternion) - yaw_goal, 2 * math.pi)) < math.radians(6))
-        st = self.states[-1]
-        self._end(ph, ok and math.degrees(st.door_angle) >= SUCCESS["door_deg"] - 5,
-                  f"yaw {math.degrees(_yaw(st.base.quaternion)):.1f} deg (plan {math.degrees(yaw_goal):.1f}), "
-                  f"door {math.degrees(st.door_angle):.1f} deg")
+            st = self.states[-1]
+            ok = ok and math.degrees(st.door_angle) >= SUCCESS["door_deg"] - 5
+        self._end(ph, ok, f"yaw {math.degrees(_yaw(st.base.quaternion)):.1f} deg (plan {math.degrees(yaw_goal):.1f}), "
+                  f"door {math.degrees(st.door_angle):.1f} deg, grasp {'held' if self.core.grasped else 'lost'}")
         if self.stop_after == "rotate_base":
             return
 
@@ -636,7 +689,12 @@ class DoorMission:
         self._follow(T["release"][0], t_open)
         self.gripper("open")
         self.release_t = self.core.t
-        self._follow(t_open, T["release"][1])
+        # back straight off the lever (the plan's Cartesian keypoints), then stow the arm in joint space instead
+        # of the plan's Cartesian fold (see WholeBodyController.stow_arm); walk_through leaves it stowed
+        t_back = max(tk for tk in P.gripper.times if tk < T["release"][1] - 1e-9)
+        self._follow(t_open, t_back)
+        self._stow_arm()
+        self.wait(T["release"][1] - t_back)
         self._end(ph, not self.core.grasped, "gripper open, weld released" if not self.core.grasped else "still welded")
         if self.stop_after == "release":
             return
@@ -650,11 +708,25 @@ class DoorMission:
         self._end(ph, ok, f"base {st.base.position[0] - self.door.distance:.2f} m past the door plane "
                   f"(plan {beyond:.2f})")
 
-    def _gait(self, name: str | None) -> None:
-        """Force the controller's gait (None: the scheduler chooses), if it has a gait scheduler."""
+    def _gait(self, name: str | None, square_up: bool = True) -> None:
+        """Force the controller's gait (None: the scheduler chooses), if it has a gait scheduler; ``square_up``
+        False stops without the steps that square the feet (see ``GaitScheduler.square_up``)."""
         gait = getattr(self.core.controller, "gait", None)
         if gait is not None and hasattr(gait, "force_gait"):
             gait.force_gait = name
+            gait.square_up = square_up
+
+    @property
+    def arm_stowed(self) -> bool:
+        """Whether the controller has the arm stowed (no gripper pose tracked)."""
+        return bool(getattr(self.core.controller, "arm_stowed", False))
+
+    def _stow_arm(self) -> None:
+        """Stow the arm (``WholeBodyController.stow_arm``), if the controller can."""
+        stow = getattr(self.core.controller, "stow_arm", None)
+        if stow is not None:
+            stow()
+            self.core.event("info", "arm stowed", "the arm folds in joint space; the gripper tracks no pose")
 
     def _stand_here(self) -> None:
         """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""
@@ -663,7 +735,49 @@ class DoorMission:
         g = bus.pose_from_matrix(self.core._reference("gripper"))
         self.send("keypoints", bus.KeypointsCmd(base=[bus.Keypoint(t=0.3, position=p.position, quaternion=p.quaternion)],
                                                 gripper=[bus.Keypoint(t=0.3, position=g.position, quaternion=g.quaternion)]))
-        self._gait("stand")
+        self._gait("stand", square_up=False)  # measured: squaring steps (a trot) with the door held tipped it over
+
+    def _lean_door(self) -> float | None:
+        """Let the held door swing back until its leaf is ``LEAN_GAP`` from the robot's trunk or legs, so that
+        after the release it comes to rest on the body without a run-up (measured: released at 80 deg, the leaf
+        swung 20-25 deg onto the front leg and the folding arm, 300-600 N single-tick impacts, the hand hit at
+        50-190 N). Returns the hold angle (rad), or None when the leaf is already that close.
+
+        The angle is :func:`planner.door.leaf_contact_angle` of the door's geometry and the robot's own link
+        geometry now (:meth:`DoorSimulation.body_spheres`, the arm left out: it lets go and stows). The
+        release keypoints of the plan (the hold, handle up, open, back off) turn about the hinge by the change
+        of angle (:meth:`_rotate_release`), so that the hand brings the door there along the handle's circle
+        (one screw segment) and lets go there.
+        """
+        st = self.states[-1]
+        pts, rad = self.core.body_spheres()
+        hold = door_planner.leaf_contact_angle(self.plan.geometry, pts, rad, gap=LEAN_GAP, below=st.door_angle)
+        if hold is None or hold > st.door_angle - math.radians(2.0):
+            return None
+        hold = max(hold, math.radians(SUCCESS["door_deg"]) * 0.5)
+        self._rotate_release(hold - self.plan.door_angle)
+        self.core.event("info", "lean door", f"the leaf closes to {math.degrees(hold):.1f} deg, "
+                        f"{LEAN_GAP * 100:.0f} cm from the robot, before the release")
+        return hold
+
+    def _rotate_release(self, delta: float) -> None:
+        """Turn the plan's gripper keypoints from the end of the push to the back-off about the hinge axis by
+        ``delta`` (rad): X' = [R, h - R h] X with R = exp(hinge_axis delta), h the hinge point; the segment into
+        the hold becomes a screw (the arc about the hinge)."""
+        P = self.plan
+        g = P.gripper
+        geo = P.geometry
+        R = pin.exp3(geo.hinge_axis * delta)
+        T_rot = np.eye(4)
+        T_rot[:3, :3], T_rot[:3, 3] = R, geo.hinge_point - R @ geo.hinge_point
+        t_push, t_rel1 = P.phase("push_open").t_end, P.phase("release").t_end
+        poses, modes = g.poses.copy(), list(g.modes)
+        for i, tk in enumerate(g.times):
+            if t_push + 1e-9 < tk < t_rel1 - 1e-9:
+                poses[i] = T_rot @ poses[i]
+                if i >= 1 and abs(g.times[i - 1] - t_push) < 1e-9:
+                    modes[i - 1] = "screw"
+        self.plan = dataclasses.replace(P, gripper=dataclasses.replace(g, poses=poses, modes=modes))
 
     def _retarget_handle(self, handle: float) -> None:
         """Hold the lever where it is: the gripper keypoints of the push and of the base rotation become
