@@ -87,6 +87,8 @@ class WbcConfig:
     gripper_kp: tuple[float, float] = (900.0, 300.0)
     gripper_kd: tuple[float, float] = (60.0, 35.0)
     gripper_ki: float = 4000.0  # integral gain of the gripper position (unknown constant loads, e.g. a door)
+    arm_stow_kp: float = 100.0  # stow_arm: joint-space PD of the arm to its stand angles
+    arm_stow_kd: float = 20.0
     posture_kp: float = 20.0
     posture_kd: float = 6.0
     finger_kp: float = 400.0
@@ -167,6 +169,10 @@ class WholeBodyController:
                                kd=c.posture_kd, weight=0.1),
             "force_regularization": ForceRegularization(),
         }
+        # stow_arm's replacement for the gripper's pose tasks (not in the priority list: it takes the gripper's
+        # place at the gripper's level while the arm is stowed)
+        self.arm_stow = Posture(r.arm_dofs, stand[[d + 1 for d in r.arm_dofs]], name="arm_stow",
+                                kp=c.arm_stow_kp, kd=c.arm_stow_kd)
         names = [n for level in c.priorities for n in level]
         unknown = sorted(set(names) - set(self.tasks))
         if unknown:
@@ -225,9 +231,10 @@ class WholeBodyController:
         self.gait.set_base_trajectory(base.sample if base is not None else None)
 
     def stow_arm(self) -> None:
-        """Stop tracking a gripper pose: the gripper's position and orientation tasks add no rows, and the arm
-        follows the posture task (level 3) to its stand angles, in joint space, until the next gripper
-        trajectory (:meth:`set_targets`). For a free arm that only has to get out of the way while the base
+        """Stop tracking a gripper pose: the gripper's position and orientation tasks add no rows; in their
+        place (the gripper position's level) the arm's joints follow a PD to their stand angles,
+        vdot_arm = kp (q_stand - q) - kd v (``WbcConfig.arm_stow_kp/kd``), until the next gripper trajectory
+        (:meth:`set_targets`). For a free arm that only has to get out of the way while the base
         walks: a Cartesian fold between two reachable poses passes through orientations a 5-DoF arm cannot
         reach, and at level 1 the gripper's position then drags the base (measured after a door release:
         1.2 rad of orientation error and the base 0.3 m off its plan)."""
@@ -284,8 +291,11 @@ class WholeBodyController:
             As, bs, Cs, ds = [], [], [], []
             for name in names:
                 if self.arm_stowed and name in ARM_POSE_TASKS:
-                    continue
-                task = self.tasks[name]
+                    if name != "gripper":
+                        continue
+                    task = self.arm_stow  # the stowing arm in joint space, where the gripper's position was
+                else:
+                    task = self.tasks[name]
                 rows = task.compute(self.ws)
                 if rows.A is not None:
                     w = math.sqrt(task.weight)

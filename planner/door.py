@@ -20,7 +20,7 @@ Phases (paper, section V), base and gripper planned together:
    heading. Measured in the mission: turning in place (crawl steps) with the door pulling the hand tipped the
    robot over, holding the heading on four feet does not; for an 80 deg door the turn would be 10 deg.
 6. ``release``: the gripper turns the handle back up (screw about the open leaf's handle axis), so the lever
-   does not spring against the fingers, opens, backs straight off the lever by ``pregrasp`` (a third of
+   does not spring against the fingers, opens, backs straight off the lever by ``backoff`` (a third of
    ``retract``) and folds onto the trunk (the gripper's home pose), ``retract`` s in all, before the swinging
    leaf reaches it. The leaf then comes to rest on the trunk's side, as
    in the paper, and slides along it during the walk-through.
@@ -273,7 +273,7 @@ def _yaw_of(v: np.ndarray) -> float:
 def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: float = math.radians(80.0),
               handle_angle: float = 0.85, grasp_along: float = 0.085, start_pose: np.ndarray | None = None,
               gripper_start: np.ndarray | None = None, stance_distance: float = 0.5, push_reach: float = 0.45,
-              pregrasp: float = 0.10, lane_margin: float | None = None,
+              pregrasp: float = 0.10, backoff: float | None = None, lane_margin: float | None = None,
               push_lag: float = 0.15, lane_shift: float = 3.0, turn_base: bool = True,
               durations: PhaseDurations | None = None, push_keypoints: int = 8) -> DoorPlan:
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
@@ -286,6 +286,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     - ``start_pose``: trunk pose at t = 0 (default: origin, facing +x, height 0.38).
     - ``gripper_start``: gripper pose at t = 0 (default: the folded arm on the start trunk pose).
     - ``stance_distance``: horizontal distance trunk centre -> grasp point at the stance;
+      ``backoff``: how far the open hand backs straight off the lever at the release (default ``pregrasp``);
       ``push_reach``: horizontal distance arm mount -> handle, behind it along the approach, at the end of the push;
       ``push_lag``: extra distance the trunk stays back mid-push (added as push_lag * sin(pi * phi / door_angle));
       ``lane_margin``: clearance between the footprint and the free-edge jamb in the lane through the doorway
@@ -316,7 +317,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     if lane_margin is None:  # 40 % of the slack between a centred footprint and a jamb, at most 0.12 m
         lane_margin = min(0.12, 0.4 * (geo.width - FOOTPRINT[1]) / 2)
     for name, value in (("stance_distance", stance_distance), ("push_reach", push_reach), ("pregrasp", pregrasp),
-                        ("lane_margin", lane_margin)):
+                        ("lane_margin", lane_margin), ("backoff", pregrasp if backoff is None else backoff)):
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be positive, got {value!r}")
     if push_keypoints < 2:
@@ -363,7 +364,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     X_open = gripper_on_handle(geo, door_angle, handle_angle, grasp_along)
     X_up = gripper_on_handle(geo, door_angle, 0.0, grasp_along)  # handle returned before letting go
     X_back = X_up.copy()  # straight back off the lever first: folding at once dragged it along in the fingers
-    X_back[:3, 3] -= pregrasp * X_up[:3, 0]
+    X_back[:3, 3] -= (pregrasp if backoff is None else backoff) * X_up[:3, 0]
     T_back = T_opened + dur.retract / 3.0
     g_times = [0.0, T_app, T_in, T_closed, T_turned, T_pushed, T_rotated, T_returned, T_opened, T_back, T_retracted]
     g_poses = [grip0, X_pre, X_grasp, X_grasp, X_turned, X_open, X_open, X_up, X_up, X_back, None]  # fold: below

@@ -524,7 +524,9 @@ MAX_PAYLOAD = 1_000_000  # bytes
 MAX_KEYPOINTS = 1000  # base + gripper
 MAX_COORD = 100.0  # m: no position further than this from the origin
 BASE_Z_RANGE = (0.2, 0.6)  # m: base (trunk centre) height
-GRIPPER_REACH = 0.9  # m: the gripper no further than this from the base centre
+GRIPPER_REACH = 0.95  # m: the gripper no further than this from the base centre (the ViperX chain from the
+# shoulder is about 0.78 m to the gripper site, the shoulder 0.24 m from the trunk centre: 1.0 m at full stretch;
+# 0.9 refused the door mission's own hold commands when the trunk lagged its plan by a few cm)
 MAX_DURATION = 3600.0  # s: the last keypoint of a command
 MAX_STEP_N = 1_000_000
 SPEED_RANGE = (0.01, 100.0)

@@ -68,9 +68,11 @@ MISSION_ROBOT = models.RobotParams()
 # position-controlled hand lags the handle spring (measured: 0.66 rad reached for 0.95 asked with the default
 # integral authority, 0.86 with TURN_INTEGRAL_LIMIT), so asking for the largest turn gets the lever past the latch.
 HANDLE_TURN = 0.95
-# door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, and the
+RELEASE_BACKOFF = 0.15  # m: the open hand backs off the lever this far (clear of the leaf as it settles on the body)
+# door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
 # trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
-MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False}
+# and the release's back-off
+MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False, "backoff": RELEASE_BACKOFF}
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
 # mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the
@@ -85,9 +87,13 @@ HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the control
 FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
-LEAN_GAP = 0.03  # m: the held leaf stops this far from the robot's trunk or legs before the release
+LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
 GUIDED_CLOSE_SPEED = 0.3  # rad/s of the leaf while the hand lets it swing back
 GUIDED_CLOSE_MIN = 0.6  # s
+# After backing off the lever: "hold" keeps the hand where it is relative to the trunk through the walk-through;
+# "stow" folds the arm in joint space (WholeBodyController.stow_arm). Measured on 6 sweep doors: hold 4/6
+# succeed, stow 0/6 (the folding wrist swung into the leaf resting on the front leg, 150-560 N).
+RELEASE_ARM = "hold"
 PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
@@ -426,6 +432,7 @@ class DoorMission:
         self.turn_tolerance = TURN_TOLERANCE
         self.crack_open = CRACK_OPEN
         self.held_handle = 0.0  # rad: the measured handle angle at the end of turn_handle
+        self.arm_in_base = False  # after the release: the gripper holds its pose relative to the trunk
         self.robot = robot or MISSION_ROBOT
         self.start = tuple(float(v) for v in start)
         if stop_after is not None and stop_after not in door_planner.PHASES:
@@ -516,7 +523,7 @@ class DoorMission:
                                                   mode=path.modes[i - 1]))
         if not out["base"] and not out["gripper"]:
             return self.core.t
-        if out["base"] and not out["gripper"] and not self.arm_stowed:
+        if out["base"] and not out["gripper"] and not (self.arm_stowed or self.arm_in_base):
             # keep the gripper where it is in the world (it holds a lever, or waits in front of it)
             Xg = self.core._reference("gripper")
             p = bus.pose_from_matrix(Xg)
@@ -620,25 +627,31 @@ class DoorMission:
 
         # push open: the door angle reached
         ph = self._begin("push_open")
-        self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
         self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
         if self.crack_open > 0:
             # stage 1: the hand alone cracks the door open (base standing), past where the latch could catch
-            # again; stage 2: the plan's walking push from the plan time at which it expects that angle
+            # again, still with the turn's integral authority (measured: with the push's, a handle spring x1.8
+            # lifted the lever from 0.77 back to 0.58 rad, below an unlatch angle of 0.68, and the hand pushed
+            # 70 N against the latch); stage 2: the plan's walking push from the plan time at which it expects
+            # that angle
             self._crack(self.crack_open)
             st = self.states[-1]
             if st.door_angle < 0.5 * self.crack_open or not self.core.grasped:
                 self._end(ph, False, f"the door did not open ({math.degrees(st.door_angle):.1f} deg after "
                           f"{st.t - ph.t_start:.1f} s; still latched, or the hand does not push), grasp "
                           f"{'held' if self.core.grasped else 'lost'}")
+            self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
+            st = self.states[-1]
             frac = min(st.door_angle / P.door_angle, 0.95)  # cubic s(t) = frac -> t (bisection)
             lo, hi = t0, t1
             for _ in range(40):
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if float(P.planned_door_angle(mid)) / P.door_angle < frac else (lo, mid)
             t0 = lo
+        else:
+            self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
         end = self.keypoints(t0, t1, min_lead=PUSH_MIN_LEAD if self.crack_open > 0 else 0.0)
         moved = self.advance(lambda s: s.door_angle >= math.radians(1.0) or not self.core.grasped, 0.4 * (t1 - t0))
         if not moved or not self.core.grasped:
@@ -693,7 +706,11 @@ class DoorMission:
         # of the plan's Cartesian fold (see WholeBodyController.stow_arm); walk_through leaves it stowed
         t_back = max(tk for tk in P.gripper.times if tk < T["release"][1] - 1e-9)
         self._follow(t_open, t_back)
-        self._stow_arm()
+        if RELEASE_ARM == "stow":
+            self._stow_arm()
+        else:  # the hand stays where it backed off to, relative to the trunk
+            self.arm_in_base = True
+            self.send("keypoints", bus.KeypointsCmd())
         self.wait(T["release"][1] - t_back)
         self._end(ph, not self.core.grasped, "gripper open, weld released" if not self.core.grasped else "still welded")
         if self.stop_after == "release":

@@ -84,6 +84,39 @@ def test_gripper_tracks_a_circle_with_the_base_still():
     assert out.max_torque_ratio <= 1.0
 
 
+def test_stowed_arm_goes_to_its_posture_without_moving_the_base():
+    """stow_arm: the gripper's pose tasks add no rows, the arm folds to its stand angles in joint space
+    even with a gripper target it could not reach, the base stays; a gripper trajectory un-stows it."""
+    m, d, c = setup()
+    Xg = c.ws.frame_pose(c.robot.gripper_frame).copy()
+    far = Xg.copy()
+    far[:3, 3] += [0.6, 0.4, 0.5]  # out of reach
+    c.set_targets(base=None, gripper=Trajectory.from_keypoints([0.0, 0.5], [Xg, far]), gripper_in_base=False)
+    def rows() -> list[int]:
+        return [0 if lv.A is None else lv.A.shape[0] for lv in c.levels()]
+
+    before = rows()
+    c.stow_arm()
+    assert c.arm_stowed
+    after = rows()
+    # gripper position (3 rows) -> the arm's 5 joints; no gripper orientation
+    assert after[1] - before[1] == 5 - 3 and before[2] - after[2] == 3
+    assert after[0] == before[0] and after[3] == before[3]
+    arm = [models.ROBOT_JOINTS.index(j) for j in models.ARM_JOINTS]
+    q_ref = c.arm_stow.reference
+    d.qpos[7 + np.array(arm)] += 0.3  # start away from the posture
+    mujoco.mj_forward(m, d)
+    out = run(m, d, c, 2.0)
+    # waist, shoulder, elbow reach their stand angles; the light wrist joints stop short by their dry friction
+    # (published, see test_light_wrist_stays_still...: the controller does not model friction)
+    np.testing.assert_allclose(d.qpos[7 + np.array(arm[:3])], q_ref[:3], atol=0.05)
+    assert max(out.base_error) < 0.02 and out.gripper_error[-1] == 0.0
+    c.set_targets(base=None, gripper=None)
+    assert c.arm_stowed  # holding is not a new gripper trajectory
+    c.set_targets(base=None, gripper=Circle(Xg, radius=0.05, freq=0.5), gripper_in_base=False)
+    assert not c.arm_stowed
+
+
 def test_constant_gripper_force_error_settles():
     m, d, c = setup()
     gid = m.body("gripper_link").id

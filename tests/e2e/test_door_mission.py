@@ -14,7 +14,7 @@ import pytest
 import models
 from server import bus
 from planner.door import PHASES, door_plan
-from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, metrics_from_states, random_door,
+from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, metrics_from_states, random_door,
                                  random_start)
 
 pytestmark = pytest.mark.e2e
@@ -82,8 +82,17 @@ def test_weld_engages_with_zero_residual_and_holds_the_grasp_point():
     assert np.linalg.norm(anchor - d.site_xpos[m.site("gripper").id]) < 3e-3
     # its force counts as gripper force: the state's gripper force includes it
     assert sim.state().gripper_force >= models.weld_force(m, d) - 1e-9 > 0.0
+    # welded, the lever touches only the finger pads (no palm squeeze against the weld); released, every geom
+    lever = m.geom("handle_lever").id
+    palm, pad = m.geom("gripper_bar").id, m.geom("left_finger_pad").id
+
+    def touches(a: int, b: int) -> bool:
+        return bool((m.geom_contype[a] & m.geom_conaffinity[b]) or (m.geom_contype[b] & m.geom_conaffinity[a]))
+
+    assert touches(lever, pad) and not touches(lever, palm)
     models.release_grasp(m, d)
     assert not models.grasp_engaged(m, d)
+    assert touches(lever, pad) and touches(lever, palm)
 
 
 # ---------------------------------------------------------------------------------------------- standing phases
@@ -318,3 +327,44 @@ def test_full_mission_sweep_door_succeeds():
 def test_full_mission_other_doors_succeed(door):
     rep = DoorMission(door).run()
     assert rep["success"], (rep["failure"], rep["success_criteria"])
+
+
+def test_body_spheres_cover_trunk_and_legs_not_the_arm():
+    """The robot's trunk box by its 8 corners and each leg segment by its end spheres; no arm geom."""
+    sim = DoorSimulation(start=STANCE)
+    m, d = sim.model, sim.data
+    pts, rad = sim.body_spheres()
+    assert pts.shape == (len(rad), 3) and np.all(rad >= 0)
+    trunk = m.geom("trunk").id
+    R, c, half = d.geom_xmat[trunk].reshape(3, 3), d.geom_xpos[trunk], m.geom_size[trunk]
+    corner = c + R @ half
+    assert np.min(np.linalg.norm(pts - corner, axis=1)) < 1e-9
+    foot = d.geom_xpos[m.geom("FL_foot").id]
+    assert np.min(np.linalg.norm(pts - foot, axis=1)) < 1e-9
+    hand = d.site_xpos[m.site("gripper").id]
+    assert np.min(np.linalg.norm(pts - hand, axis=1)) > 0.05  # the arm is left out
+
+
+def test_release_keypoints_turn_about_the_hinge():
+    """_rotate_release turns the hold/handle-up/open/back-off keypoints rigidly about the hinge axis and leaves
+    the others; the segment into the hold becomes a screw."""
+    mission = DoorMission(start=STANCE)
+    P = mission.plan
+    before = P.gripper.poses.copy()
+    mission._rotate_release(-0.3)
+    after = mission.plan.gripper.poses
+    geo = P.geometry
+    t_push, t_rel = P.phase("push_open").t_end, P.phase("release").t_end
+    moved = [i for i, tk in enumerate(P.gripper.times) if t_push + 1e-9 < tk < t_rel - 1e-9]
+    assert len(moved) >= 3
+    c, s_ = math.cos(-0.3), math.sin(-0.3)
+    Rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    for i in range(len(before)):
+        if i in moved:
+            np.testing.assert_allclose(after[i][:3, 3], geo.hinge_point + Rz @ (before[i][:3, 3] - geo.hinge_point),
+                                       atol=1e-12)
+            np.testing.assert_allclose(after[i][:3, :3], Rz @ before[i][:3, :3], atol=1e-12)
+        else:
+            np.testing.assert_array_equal(after[i], before[i])
+    assert mission.plan.gripper.modes[moved[0] - 1] == "screw"
+

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from models.door import DoorParams, door_geometry
-from planner.door import PHASES, DoorPlan, door_plan
+from planner.door import PHASES, DoorPlan, door_plan, leaf_contact_angle
 
 FOOT_L, FOOT_W = 0.65, 0.30
 SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
@@ -226,3 +226,36 @@ def test_accepts_geometry_and_start_pose() -> None:
     base, _ = plan.trajectories()
     assert np.allclose(base.sample(0.0)[0], start)
     assert np.allclose(plan.base.poses[1], b.base.poses[1])  # same stance
+
+
+def test_leaf_contact_angle_against_the_circle_geometry() -> None:
+    """A point at radius r and angular position psi about the hinge meets the near face of the closing leaf
+    (half thickness t/2) at psi + asin((t/2 + rho + gap) / r)."""
+    geo = door_geometry(DoorParams())
+    h = geo.hinge_point
+    psi, r = math.radians(40.0), 0.6
+    p = h + r * np.array([math.sin(psi), -math.cos(psi), 0.0]) + np.array([0.0, 0.0, 0.4])
+    got = leaf_contact_angle(geo, [p], [0.05], gap=0.02)
+    assert got == pytest.approx(psi + math.asin((geo.thickness / 2 + 0.07) / r), abs=1e-12)
+    # the largest of several; points the leaf cannot reach (beyond its width, or past the current angle) ignored
+    far = h + (geo.width + 0.2) * np.array([math.sin(1.2), -math.cos(1.2), 0.0])
+    assert leaf_contact_angle(geo, [p, far], [0.05, 0.0], gap=0.02) == pytest.approx(got, abs=1e-12)
+    assert leaf_contact_angle(geo, [p], [0.0], below=math.radians(30.0)) is None
+    with pytest.raises(ValueError, match="one radius per point"):
+        leaf_contact_angle(geo, [p, p], [0.0])
+    with pytest.raises(ValueError, match="non-negative"):
+        leaf_contact_angle(geo, [p], [-0.1])
+
+
+def test_release_backoff_distance() -> None:
+    """The open hand backs straight off along its approach axis by ``backoff`` (``pregrasp`` by default)."""
+    for kw, dist in (({}, 0.10), ({"backoff": 0.15}, 0.15)):
+        P = door_plan(**kw)
+        g = P.gripper
+        t_open = P.gripper_events[1][0]
+        i_up = [i for i, tk in enumerate(g.times) if abs(tk - t_open) < 1e-9][0]
+        X_up, X_back = g.poses[i_up + 1], g.poses[i_up + 2]
+        np.testing.assert_allclose(X_back[:3, 3], X_up[:3, 3] - dist * X_up[:3, 0], atol=1e-12)
+    with pytest.raises(ValueError, match="backoff"):
+        door_plan(backoff=0.0)
+

@@ -111,7 +111,7 @@ malformed = st.one_of(
     st.builds(lambda x: ("keypoints", kp_bytes(base=[K(pos=(x, 0, 0.4))])), st.floats(100.001, 1e6) | st.floats(-1e6, -100.001)),
     # gripper out of reach of the base
     st.builds(lambda d, a: ("keypoints", kp_bytes(gripper=[K(pos=(d * math.cos(a), d * math.sin(a), 0.38))])),
-              st.floats(0.95, 50), st.floats(0, 2 * math.pi)),
+              st.floats(0.96, 50), st.floats(0, 2 * math.pi)),
     # wrong types in each field
     st.builds(lambda f, v: ("keypoints", kp_bytes(base=[{**K(), f: v}])),
               st.sampled_from(["t", "position", "quaternion"]),
