@@ -230,19 +230,22 @@ def gripper_on_handle(geo: DoorGeometry, door_angle: float, handle_angle: float,
     return _pose(R, geo.handle_point(door_angle, handle_angle, along))
 
 
+LEAF_ANGLE_STEP = 0.002  # rad: the grid of leaf_contact_angle
+
+
 def leaf_contact_angle(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray, gap: float = 0.0,
                        below: float | None = None) -> float | None:
-    """The door angle at which the closing leaf's near face comes within ``gap`` of the first of the spheres
-    (``points`` (N, 3) world, ``radii`` (N,)), or None if it would close without meeting any.
+    """The largest door angle below ``below`` (default pi) at which the closing leaf comes within ``gap`` of one
+    of the spheres (``points`` (N, 3) world, ``radii`` (N,)), or None if it would close without meeting any.
 
-    Per sphere, horizontally about the hinge point h: r = |p - h|, its angular position
-    psi = atan2(d . d_1, d . d_0), d = p - h, d_0 = hinge_axis x closed_normal the closed leaf's direction
-    from the hinge to its free edge and d_1 = hinge_axis x d_0 (the leaf at angle theta points along
-    cos(theta) d_0 + sin(theta) d_1). The near
-    face (towards decreasing theta, where the lever is) lies thickness/2 from the leaf's midplane, so it meets
-    the sphere grown by ``gap`` at theta_c = psi + asin(min(1, (thickness/2 + rho + gap) / r)). Only spheres
-    the leaf reaches count: r - rho <= width, psi < ``below`` (the current angle; default +inf) and
-    theta_c > 0. The answer is the largest theta_c.
+    In the horizontal plane about the hinge point h, with d_0 = hinge_axis x closed_normal (the closed leaf's
+    direction from the hinge to its free edge) and d_1 = hinge_axis x d_0 (the direction of opening), a point at
+    polar coordinates (r, psi) (psi = atan2(d . d_1, d . d_0), d = p - h) sits at along = r cos(psi - theta),
+    across = r sin(psi - theta) in the frame of the leaf at angle theta, whose section is the rectangle
+    [0, width] x [-thickness/2, thickness/2]. It touches the leaf when its distance to the rectangle,
+    hypot(max(-along, 0, along - width), max(|across| - thickness/2, 0)), is at most rho + gap (this covers the
+    face and the free edge's end). The angle is searched on a grid of ``LEAF_ANGLE_STEP`` from ``below`` down
+    to 0, so it is the true one to within a step. Only spheres on the closing side count (psi < ``below``).
     """
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     rho = np.asarray(radii, dtype=float).reshape(-1)
@@ -257,13 +260,17 @@ def leaf_contact_angle(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray,
     x, y = rel @ d0, rel @ d1
     r = np.hypot(x, y)
     psi = np.arctan2(y, x)
-    lim = math.inf if below is None else float(below)
-    ok = (r - rho <= geo.width) & (r > 1e-6) & (psi < lim)
-    if not np.any(ok):
+    lim = math.pi if below is None else float(below)
+    ok = (psi < lim) & (r - rho - gap <= math.hypot(geo.width, geo.thickness / 2))
+    if not np.any(ok) or lim <= 0:
         return None
-    theta = psi[ok] + np.arcsin(np.minimum(1.0, (geo.thickness / 2 + rho[ok] + gap) / r[ok]))
-    theta = theta[theta > 0]
-    return float(theta.max()) if len(theta) else None
+    r, psi, reach = r[ok], psi[ok], rho[ok] + gap
+    thetas = np.arange(lim, 0.0, -LEAF_ANGLE_STEP)[:, None]  # (K, 1), from the current angle down
+    along, across = r * np.cos(psi - thetas), r * np.sin(psi - thetas)
+    dist = np.hypot(np.maximum(np.maximum(-along, along - geo.width), 0.0),
+                    np.maximum(np.abs(across) - geo.thickness / 2, 0.0))
+    hit = np.any(dist <= reach, axis=1)
+    return float(thetas[np.argmax(hit), 0]) if np.any(hit) else None
 
 
 def _yaw_of(v: np.ndarray) -> float:

@@ -680,9 +680,9 @@ class DoorMission:
             hold = self._lean_door()
             t_left = t_rot1 - t_rot0 - HOLD_SETTLE
             if hold is not None:
-                dur = max(GUIDED_CLOSE_MIN, (self.states[-1].door_angle - hold) / GUIDED_CLOSE_SPEED)
-                self._follow(t_rot1 - dur, t_rot1, base=False)
-                t_left -= dur
+                t_lean = self.core.t
+                hold = self._lean_to(hold, t_rot1)
+                t_left -= self.core.t - t_lean
             self.wait(max(0.3, t_left))
             st = self.states[-1]
             want = P.door_angle if hold is None else hold
@@ -775,6 +775,36 @@ class DoorMission:
         self._rotate_release(hold - self.plan.door_angle)
         self.core.event("info", "lean door", f"the leaf closes to {math.degrees(hold):.1f} deg, "
                         f"{LEAN_GAP * 100:.0f} cm from the robot, before the release")
+        return hold
+
+    def _lean_to(self, hold: float, t_rot1: float) -> float:
+        """Lean the held door to ``hold`` (the plan's keypoint at plan time ``t_rot1``, see :meth:`_lean_door`),
+        watching the gap: if the leaf comes within ``LEAN_GAP`` of the body sooner (the trunk sways as the hand
+        pulls, the hand lags its reference by 1-2 cm), it stops there: the hand holds the measured angle and the
+        release keypoints turn to it. Returns the angle the door is held at."""
+        P = self.plan
+        geo = P.geometry
+        dur = max(GUIDED_CLOSE_MIN, (self.states[-1].door_angle - hold) / GUIDED_CLOSE_SPEED)
+        end = self.keypoints(t_rot1 - dur, t_rot1, base=False)
+
+        def too_close(st: bus.State) -> bool:
+            pts, rad = self.core.body_spheres()
+            c = door_planner.leaf_contact_angle(geo, pts, rad, gap=LEAN_GAP, below=st.door_angle)
+            return c is not None and st.door_angle <= c
+
+        self.advance(lambda st: st.t >= end - 1e-9 or too_close(st), dur + 0.5)
+        st = self.states[-1]
+        if st.t < end - 1e-9:  # stopped early: hold the measured angle
+            now = float(st.door_angle)
+            X = door_planner.gripper_on_handle(geo, now, self.held_handle, P.grasp_along)
+            p = bus.pose_from_matrix(X)
+            self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=0.2, position=p.position,
+                                                                          quaternion=p.quaternion)]))
+            self._rotate_release(now - hold)
+            self.core.event("info", "lean door", f"stopped at {math.degrees(now):.1f} deg: the leaf is "
+                            f"{LEAN_GAP * 100:.1f} cm from the robot")
+            self.wait(0.2)
+            return now
         return hold
 
     def _rotate_release(self, delta: float) -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from models.door import DoorParams, door_geometry
-from planner.door import PHASES, DoorPlan, door_plan, leaf_contact_angle
+from planner.door import LEAF_ANGLE_STEP, PHASES, DoorPlan, door_plan, leaf_contact_angle
 
 FOOT_L, FOOT_W = 0.65, 0.30
 SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
@@ -236,10 +236,26 @@ def test_leaf_contact_angle_against_the_circle_geometry() -> None:
     psi, r = math.radians(40.0), 0.6
     p = h + r * np.array([math.sin(psi), -math.cos(psi), 0.0]) + np.array([0.0, 0.0, 0.4])
     got = leaf_contact_angle(geo, [p], [0.05], gap=0.02)
-    assert got == pytest.approx(psi + math.asin((geo.thickness / 2 + 0.07) / r), abs=1e-12)
+    step = LEAF_ANGLE_STEP
+    assert got == pytest.approx(psi + math.asin((geo.thickness / 2 + 0.07) / r), abs=step)
     # the largest of several; points the leaf cannot reach (beyond its width, or past the current angle) ignored
     far = h + (geo.width + 0.2) * np.array([math.sin(1.2), -math.cos(1.2), 0.0])
     assert leaf_contact_angle(geo, [p, far], [0.05, 0.0], gap=0.02) == pytest.approx(got, abs=1e-12)
+    # just beyond the free edge (r = width + 2 cm, radius 3 cm): the leaf's end meets it, the corner
+    # (width, -t/2) of the near face at distance 3 cm; solved here by bisection on that distance
+    r2, psi2 = geo.width + 0.02, math.radians(50.0)
+    q = h + r2 * np.array([math.sin(psi2), -math.cos(psi2), 0.0])
+
+    def corner_gap(theta: float) -> float:
+        along, across = r2 * math.cos(psi2 - theta), r2 * math.sin(psi2 - theta)
+        return math.hypot(max(along - geo.width, 0.0), max(abs(across) - geo.thickness / 2, 0.0)) - 0.03
+
+    lo, hi = psi2, psi2 + 0.5  # touching at psi2, clear half a radian later
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if corner_gap(mid) <= 0 else (lo, mid)
+    edge = leaf_contact_angle(geo, [q], [0.03])
+    assert edge == pytest.approx(lo, abs=step)
     assert leaf_contact_angle(geo, [p], [0.0], below=math.radians(30.0)) is None
     with pytest.raises(ValueError, match="one radius per point"):
         leaf_contact_angle(geo, [p, p], [0.0])
