@@ -315,14 +315,13 @@ def test_full_mission_sweep_door_succeeds():
 @pytest.mark.parametrize("door", [
     pytest.param(SOFT_WIDE, id="soft-wide"),
     pytest.param(MODERATE_NARROW, id="moderate-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-13: every phase completes and every other criterion holds (door 80 deg, the door closes "
-        "after the release, no fall), but the gripper force peaks at 82 N for 0.4 s mid-push (door at 22 deg, "
-        "trotting): above the 40 N limit"))),
+        "measured 2026-12-13 (session 3): every phase completes (door 79.5 deg, leant to 60.6 deg, released, the "
+        "base 1.19 m past the plane), but the robot falls in the walk-through 2.1 s after the release (front "
+        "thighs on the floor) and the hand is hit at 130 N"))),
     pytest.param(STIFF_NARROW, id="stiff-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-13: approach, grasp, turn (0.82 rad), the walking push (79.4 deg) and the hold succeed, "
-        "but the trunk ends the push 17 cm behind its plan; when the fingers open, the 22 N m door (5 + 12 x 1.4) "
-        "springs back and the robot, leaning against it, lurches and falls (hind calves on the floor 0.9 s after "
-        "the release)"))),
+        "measured 2026-12-13 (session 3): approach, grasp, turn (0.82 rad), the walking push (79.4 deg), the hold "
+        "and the lean (to 49 deg, the trunk turned -4.5 deg) and the release succeed; the robot falls 2.7 s "
+        "into the walk-through (all calves on the floor), the leaf of this 22 N m door pressing on its side"))),
 ])
 def test_full_mission_other_doors_succeed(door):
     rep = DoorMission(door).run()
