@@ -496,6 +496,32 @@ def test_return_to_stand_without_square_up_only_finishes_current_swings() -> Non
     assert np.max(np.linalg.norm(ticks[-1].feet[:, :2] - feet_under(X)[:, :2], axis=1)) > 0.01
 
 
+class _SquareUpOffAtStop(GaitScheduler):
+    """Turns ``square_up`` off the first tick a stop is under way (as the door mission does while it holds)."""
+
+    flipped_at = math.inf
+
+    def update(self, t, *args, **kw):  # type: ignore[override]
+        cmd = super().update(t, *args, **kw)
+        if cmd.stopping and self.square_up:
+            self.square_up = False
+            self.flipped_at = t
+        return cmd
+
+
+def test_square_up_turned_off_during_a_stop_drops_the_squaring_steps() -> None:
+    base_at = constant_velocity(0.3, t_end=2.0)
+    squared = walk(GaitScheduler(base_at=base_at), base_at, 4.0)
+    k0 = next(k for k, tk in enumerate(squared) if tk.cmd.stopping)
+    assert any(tk.cmd.liftoff.any() for tk in squared[k0 + 1:])  # with square_up the stop takes more steps
+    sched = _SquareUpOffAtStop(base_at=base_at)
+    ticks = walk(sched, base_at, 4.0)
+    assert math.isfinite(sched.flipped_at)
+    after = [tk for tk in ticks if tk.t > sched.flipped_at]
+    assert not any(tk.cmd.liftoff.any() for tk in after)  # only the legs already in swing finish
+    assert after[-1].cmd.gait == "stand" and after[-1].cmd.contact.all()
+
+
 def test_design_keypoints_walk_ends_in_stand_at_goal() -> None:
     """DESIGN's bus example: base 1 m ahead in 5 s, then a quarter turn by 9 s (planner trajectory)."""
     from planner import Trajectory
