@@ -21,7 +21,8 @@ Phases (paper, section V), base and gripper planned together:
    robot over, holding the heading on four feet does not; for an 80 deg door the turn would be 10 deg.
 6. ``release``: the gripper turns the handle back up (screw about the open leaf's handle axis), so the lever
    does not spring against the fingers, opens, backs straight off the lever by ``backoff`` (a third of
-   ``retract``) and folds onto the trunk (the gripper's home pose), ``retract`` s in all, before the swinging
+   ``retract``) and folds onto the trunk (the gripper's home pose; the door mission keeps the backed-off pose
+   instead, see server.door_mission.RELEASE_ARM), ``retract`` s in all, before the swinging
    leaf reaches it. The leaf then comes to rest on the trunk's side, as
    in the paper, and slides along it during the walk-through.
 7. ``walk_through``: the trunk walks along its heading until it is more than max(0.9, width) beyond the door

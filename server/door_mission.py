@@ -15,8 +15,10 @@ turn_handle    handle within ``TURN_TOLERANCE`` of the planned turn, grasp engag
 push_open      1) the hand alone cracks the door open to ``CRACK_OPEN`` (base        fail ("did not open":
                standing; the door must reach half of it: the latch let go); 2) the    still latched / no push)
                plan's walking push from there: door >= planned - 5 deg, grasp held
-rotate_base    base yaw within 6 deg of the plan, door still >= 70 deg               fail (timeout)
-release        handle turned back up, gripper open, weld released                    fail
+rotate_base    turn planned: base yaw within 6 deg of it, door still >= 70 deg;       fail (timeout)
+               none (the mission's plan): standing still, the door leant back to
+               ``LEAN_GAP`` from the body, within 5 deg of that angle, grasp held
+release        handle turned back up, gripper open, weld released, backed off       fail
 walk_through   base past the door plane by the planned distance                      fail (timeout)
 =============  ===================================================================  ==========================
 
@@ -702,8 +704,9 @@ class DoorMission:
         self._follow(T["release"][0], t_open)
         self.gripper("open")
         self.release_t = self.core.t
-        # back straight off the lever (the plan's Cartesian keypoints), then stow the arm in joint space instead
-        # of the plan's Cartesian fold (see WholeBodyController.stow_arm); walk_through leaves it stowed
+        # back straight off the lever (the plan's Cartesian keypoints); then, instead of the plan's Cartesian fold
+        # (orientations the 5-DoF arm cannot reach on the way), RELEASE_ARM: hold that pose relative to the trunk,
+        # or stow the arm in joint space (WholeBodyController.stow_arm)
         t_back = max(tk for tk in P.gripper.times if tk < T["release"][1] - 1e-9)
         self._follow(t_open, t_back)
         if RELEASE_ARM == "stow":
