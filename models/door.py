@@ -360,14 +360,21 @@ def engage_grasp(model, data) -> bool:
     model.eq_data[eq, 6:10] = rel
     model.eq_data[eq, 10] = GRASP_TORQUE_SCALE
     data.eq_active[eq] = 1
-    model.geom_conaffinity[model.geom("handle_lever").id] = GRASP_PAD_BIT  # welded: only the pads touch it
+    sync_lever_contacts(model, data)
     return True
 
 
 def release_grasp(model, data) -> None:
     """Deactivate the ``grasp`` weld and give the lever back its contacts with every robot geom."""
     data.eq_active[model.equality(GRASP_WELD).id] = 0
-    model.geom_conaffinity[model.geom("handle_lever").id] = LEVER_CONAFFINITY
+    sync_lever_contacts(model, data)
+
+
+def sync_lever_contacts(model, data) -> None:
+    """The lever's contacts for the weld's activation: only the finger pads while welded (``GRASP_PAD_BIT``),
+    every robot geom otherwise (``LEVER_CONAFFINITY``). Call after restoring a state that sets eq_active."""
+    welded = bool(data.eq_active[model.equality(GRASP_WELD).id])
+    model.geom_conaffinity[model.geom("handle_lever").id] = GRASP_PAD_BIT if welded else LEVER_CONAFFINITY
 
 
 def weld_force(model, data) -> float:

@@ -22,7 +22,7 @@ Phases (paper, section V), base and gripper planned together:
 6. ``release``: the gripper turns the handle back up (screw about the open leaf's handle axis), so the lever
    does not spring against the fingers, opens, backs straight off the lever by ``backoff`` (a third of
    ``retract``) and folds onto the trunk (the gripper's home pose; the door mission keeps the backed-off pose
-   instead, see server.door_mission.RELEASE_ARM), ``retract`` s in all, before the swinging
+   instead: see its release phase), ``retract`` s in all, before the swinging
    leaf reaches it. The leaf then comes to rest on the trunk's side, as
    in the paper, and slides along it during the walk-through.
 7. ``walk_through``: the trunk walks along its heading until it is more than max(0.9, width) beyond the door
@@ -234,6 +234,30 @@ def gripper_on_handle(geo: DoorGeometry, door_angle: float, handle_angle: float,
 LEAF_ANGLE_STEP = 0.002  # rad: the grid of leaf_contact_angle
 
 
+def _leaf_polar(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray, gap: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked spheres in polar coordinates about the hinge: (r, psi, rho), see :func:`leaf_contact_angle`."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    rho = np.asarray(radii, dtype=float).reshape(-1)
+    if len(rho) != len(pts):
+        raise ValueError(f"need one radius per point, got {len(rho)} radii for {len(pts)} points")
+    if gap < 0 or not np.all(np.isfinite(pts)) or not np.all(np.isfinite(rho)) or np.any(rho < 0):
+        raise ValueError("points must be finite, radii and gap non-negative")
+    d0 = np.cross(geo.hinge_axis, geo.closed_normal)  # closed leaf: hinge -> free edge
+    d0 = d0 / np.linalg.norm(d0)
+    d1 = np.cross(geo.hinge_axis, d0)  # direction of increasing angle
+    rel = pts - geo.hinge_point
+    x, y = rel @ d0, rel @ d1
+    return np.hypot(x, y), np.arctan2(y, x), rho
+
+
+def _leaf_distance(geo: DoorGeometry, r: np.ndarray, psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Distance of the points (r, psi) to the leaf's section rectangle at angle(s) ``theta`` (broadcast)."""
+    along, across = r * np.cos(psi - theta), r * np.sin(psi - theta)
+    return np.hypot(np.maximum(np.maximum(-along, along - geo.width), 0.0),
+                    np.maximum(np.abs(across) - geo.thickness / 2, 0.0))
+
+
 def leaf_contact_angle(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray, gap: float = 0.0,
                        below: float | None = None) -> float | None:
     """The largest door angle below ``below`` (default pi) at which the closing leaf comes within ``gap`` of one
@@ -248,30 +272,27 @@ def leaf_contact_angle(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray,
     face and the free edge's end). The angle is searched on a grid of ``LEAF_ANGLE_STEP`` from ``below`` down
     to 0, so it is the true one to within a step. Only spheres on the closing side count (psi < ``below``).
     """
-    pts = np.asarray(points, dtype=float).reshape(-1, 3)
-    rho = np.asarray(radii, dtype=float).reshape(-1)
-    if len(rho) != len(pts):
-        raise ValueError(f"need one radius per point, got {len(rho)} radii for {len(pts)} points")
-    if gap < 0 or not np.all(np.isfinite(pts)) or not np.all(np.isfinite(rho)) or np.any(rho < 0):
-        raise ValueError("points must be finite, radii and gap non-negative")
-    d0 = np.cross(geo.hinge_axis, geo.closed_normal)  # closed leaf: hinge -> free edge
-    d0 = d0 / np.linalg.norm(d0)
-    d1 = np.cross(geo.hinge_axis, d0)  # direction of increasing angle
-    rel = pts - geo.hinge_point
-    x, y = rel @ d0, rel @ d1
-    r = np.hypot(x, y)
-    psi = np.arctan2(y, x)
+    r, psi, rho = _leaf_polar(geo, points, radii, gap)
     lim = math.pi if below is None else float(below)
     ok = (psi < lim) & (r - rho - gap <= math.hypot(geo.width, geo.thickness / 2))
     if not np.any(ok) or lim <= 0:
         return None
     r, psi, reach = r[ok], psi[ok], rho[ok] + gap
     thetas = np.arange(lim, 0.0, -LEAF_ANGLE_STEP)[:, None]  # (K, 1), from the current angle down
-    along, across = r * np.cos(psi - thetas), r * np.sin(psi - thetas)
-    dist = np.hypot(np.maximum(np.maximum(-along, along - geo.width), 0.0),
-                    np.maximum(np.abs(across) - geo.thickness / 2, 0.0))
-    hit = np.any(dist <= reach, axis=1)
+    hit = np.any(_leaf_distance(geo, r, psi, thetas) <= reach, axis=1)
     return float(thetas[np.argmax(hit), 0]) if np.any(hit) else None
+
+
+def leaf_clearance(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray, angle: float) -> float:
+    """The smallest gap (m) between the leaf at ``angle`` and the spheres on its closing side (psi < angle),
+    min(distance to the leaf's section rectangle - rho) as in :func:`leaf_contact_angle`; inf if there are
+    none. ``leaf_clearance(...) <= gap`` exactly when ``leaf_contact_angle(..., gap, below=angle)`` is
+    ``angle`` itself (the leaf is within ``gap`` now)."""
+    r, psi, rho = _leaf_polar(geo, points, radii, 0.0)
+    ok = psi < angle
+    if not np.any(ok):
+        return math.inf
+    return float(np.min(_leaf_distance(geo, r[ok], psi[ok], float(angle)) - rho[ok]))
 
 
 def _yaw_of(v: np.ndarray) -> float:

@@ -92,10 +92,6 @@ HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant bac
 LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
 GUIDED_CLOSE_SPEED = 0.3  # rad/s of the leaf while the hand lets it swing back
 GUIDED_CLOSE_MIN = 0.6  # s
-# After backing off the lever: "hold" keeps the hand where it is relative to the trunk through the walk-through;
-# "stow" folds the arm in joint space (WholeBodyController.stow_arm). Measured on 6 sweep doors: hold 4/6
-# succeed, stow 0/6 (the folding wrist swung into the leaf resting on the front leg, 150-560 N).
-RELEASE_ARM = "hold"
 PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
 CLOSED_DEG = 5.0  # door "closed" below this angle
@@ -145,7 +141,7 @@ class DoorSimulation(Simulation):
         self._weld = m.equality(models.GRASP_WELD).id
         self._feet_set = set(self._feet)
         self._touch_forbidden = {m.geom(n).id for n in ("floor", "door_leaf", "handle_rose", "handle_lever")}
-        self._arm_geoms = set(self._subtree_geoms(m.body("arm_base_link").id))
+        self._body_geoms = sorted(self._robot_geoms - self._subtree_geoms(m.body("arm_base_link").id))
 
     def reset(self) -> None:
         """:meth:`Simulation.reset`; the weld is off (its ``eq_active0``) and the lever has its contacts."""
@@ -159,9 +155,7 @@ class DoorSimulation(Simulation):
         """:meth:`Simulation.set_full_state`; the lever's contacts follow the restored weld activation (only the
         finger pads while welded, see :func:`models.engage_grasp`)."""
         super().set_full_state(state, reset_controller=reset_controller)
-        lever = self.model.geom("handle_lever").id
-        welded = bool(self.data.eq_active[self._weld])
-        self.model.geom_conaffinity[lever] = models.door.GRASP_PAD_BIT if welded else models.door.LEVER_CONAFFINITY
+        models.door.sync_lever_contacts(self.model, self.data)
 
     def _sense_tick(self) -> None:
         """The hand's interaction force, as a wrist force sensor would report it, for the controller.
@@ -261,7 +255,7 @@ class DoorSimulation(Simulation):
         (``arm_base_link`` and below) is left out."""
         m, d = self.model, self.data
         pts, rad = [], []
-        for g in sorted(self._robot_geoms - self._arm_geoms):
+        for g in self._body_geoms:
             c, R, size, kind = d.geom_xpos[g], d.geom_xmat[g].reshape(3, 3), m.geom_size[g], int(m.geom_type[g])
             if kind == mujoco.mjtGeom.mjGEOM_BOX:
                 for sx in (-1, 1):
@@ -525,7 +519,7 @@ class DoorMission:
                                                   mode=path.modes[i - 1]))
         if not out["base"] and not out["gripper"]:
             return self.core.t
-        if out["base"] and not out["gripper"] and not (self.arm_stowed or self.arm_in_base):
+        if out["base"] and not out["gripper"] and not self.arm_in_base:
             # keep the gripper where it is in the world (it holds a lever, or waits in front of it)
             Xg = self.core._reference("gripper")
             p = bus.pose_from_matrix(Xg)
@@ -533,6 +527,13 @@ class DoorMission:
         cmd = bus.KeypointsCmd(base=out["base"], gripper=out["gripper"], mode="decoupled")
         self.send("keypoints", cmd)
         return self.core.t + max(k.t for k in out["base"] + out["gripper"])
+
+    def _send_gripper(self, X: np.ndarray, t: float, mode: str | None = None) -> None:
+        """One gripper keypoint: world pose ``X`` in ``t`` s (segment ``mode``, default the command's); the base
+        holds its pose."""
+        p = bus.pose_from_matrix(X)
+        self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=t, position=p.position,
+                                                                      quaternion=p.quaternion, mode=mode)]))
 
     def gripper(self, action: str) -> None:
         """Open or close the gripper."""
@@ -644,16 +645,13 @@ class DoorMission:
                 self._end(ph, False, f"the door did not open ({math.degrees(st.door_angle):.1f} deg after "
                           f"{st.t - ph.t_start:.1f} s; still latched, or the hand does not push), grasp "
                           f"{'held' if self.core.grasped else 'lost'}")
-            self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
-            st = self.states[-1]
             frac = min(st.door_angle / P.door_angle, 0.95)  # cubic s(t) = frac -> t (bisection)
             lo, hi = t0, t1
             for _ in range(40):
                 mid = 0.5 * (lo + hi)
                 lo, hi = (mid, hi) if float(P.planned_door_angle(mid)) / P.door_angle < frac else (lo, mid)
             t0 = lo
-        else:
-            self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
+        self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
         end = self.keypoints(t0, t1, min_lead=PUSH_MIN_LEAD if self.crack_open > 0 else 0.0)
         moved = self.advance(lambda s: s.door_angle >= math.radians(1.0) or not self.core.grasped, 0.4 * (t1 - t0))
         if not moved or not self.core.grasped:
@@ -705,15 +703,13 @@ class DoorMission:
         self.gripper("open")
         self.release_t = self.core.t
         # back straight off the lever (the plan's Cartesian keypoints); then, instead of the plan's Cartesian fold
-        # (orientations the 5-DoF arm cannot reach on the way), RELEASE_ARM: hold that pose relative to the trunk,
-        # or stow the arm in joint space (WholeBodyController.stow_arm)
+        # (orientations the 5-DoF arm cannot reach on the way), hold that pose relative to the trunk. Measured on
+        # 6 sweep doors: holding 4/6 succeed; folding in joint space (WholeBodyController.stow_arm) 0/6, the
+        # wrist swung into the leaf resting on the front leg (150-560 N)
         t_back = max(tk for tk in P.gripper.times if tk < T["release"][1] - 1e-9)
         self._follow(t_open, t_back)
-        if RELEASE_ARM == "stow":
-            self._stow_arm()
-        else:  # the hand stays where it backed off to, relative to the trunk
-            self.arm_in_base = True
-            self.send("keypoints", bus.KeypointsCmd())
+        self.arm_in_base = True
+        self.send("keypoints", bus.KeypointsCmd())
         self.wait(T["release"][1] - t_back)
         self._end(ph, not self.core.grasped, "gripper open, weld released" if not self.core.grasped else "still welded")
         if self.stop_after == "release":
@@ -736,18 +732,6 @@ class DoorMission:
             gait.force_gait = name
             gait.square_up = square_up
 
-    @property
-    def arm_stowed(self) -> bool:
-        """Whether the controller has the arm stowed (no gripper pose tracked)."""
-        return bool(getattr(self.core.controller, "arm_stowed", False))
-
-    def _stow_arm(self) -> None:
-        """Stow the arm (``WholeBodyController.stow_arm``), if the controller can."""
-        stow = getattr(self.core.controller, "stow_arm", None)
-        if stow is not None:
-            stow()
-            self.core.event("info", "arm stowed", "the arm folds in joint space; the gripper tracks no pose")
-
     def _stand_here(self) -> None:
         """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""
         X = level_pose(_matrix(self.states[-1].base))
@@ -764,7 +748,7 @@ class DoorMission:
         50-190 N). Returns the hold angle (rad), or None when the leaf is already that close.
 
         The angle is :func:`planner.door.leaf_contact_angle` of the door's geometry and the robot's own link
-        geometry now (:meth:`DoorSimulation.body_spheres`, the arm left out: it lets go and stows). The
+        geometry now (:meth:`DoorSimulation.body_spheres`, the arm left out: it lets go and backs off). The
         release keypoints of the plan (the hold, handle up, open, back off) turn about the hinge by the change
         of angle (:meth:`_rotate_release`), so that the hand brings the door there along the handle's circle
         (one screw segment) and lets go there.
@@ -792,17 +776,13 @@ class DoorMission:
 
         def too_close(st: bus.State) -> bool:
             pts, rad = self.core.body_spheres()
-            c = door_planner.leaf_contact_angle(geo, pts, rad, gap=LEAN_GAP, below=st.door_angle)
-            return c is not None and st.door_angle <= c
+            return door_planner.leaf_clearance(geo, pts, rad, st.door_angle) <= LEAN_GAP
 
         self.advance(lambda st: st.t >= end - 1e-9 or too_close(st), dur + 0.5)
         st = self.states[-1]
         if st.t < end - 1e-9:  # stopped early: hold the measured angle
             now = float(st.door_angle)
-            X = door_planner.gripper_on_handle(geo, now, self.held_handle, P.grasp_along)
-            p = bus.pose_from_matrix(X)
-            self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=0.2, position=p.position,
-                                                                          quaternion=p.quaternion)]))
+            self._send_gripper(door_planner.gripper_on_handle(geo, now, self.held_handle, P.grasp_along), 0.2)
             self._rotate_release(now - hold)
             self.core.event("info", "lean door", f"stopped at {math.degrees(now):.1f} deg: the leaf is "
                             f"{LEAN_GAP * 100:.1f} cm from the robot")
@@ -864,9 +844,7 @@ class DoorMission:
         P = self.plan
         X = door_planner.gripper_on_handle(P.geometry, angle, self.held_handle, P.grasp_along)
         dur = max(3.0, (P.phase("push_open").t_end - P.phase("push_open").t_start) * angle / P.door_angle)
-        p = bus.pose_from_matrix(X)
-        self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=dur, position=p.position,
-                                                                      quaternion=p.quaternion, mode="screw")]))
+        self._send_gripper(X, dur, mode="screw")
         self.wait(dur)
 
     def _push_standing(self, angle: float) -> None:
@@ -887,10 +865,7 @@ class DoorMission:
         P = self.plan
         self.gripper("open")
         self.wait(0.4)
-        X_pre = P.gripper.poses[1]
-        p = bus.pose_from_matrix(X_pre)
-        self.send("keypoints", bus.KeypointsCmd(gripper=[bus.Keypoint(t=1.5, position=p.position,
-                                                                      quaternion=p.quaternion)]))
+        self._send_gripper(P.gripper.poses[1], 1.5)  # the pre-grasp pose
         self.wait(1.6)
 
     def finish(self) -> None:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from models.door import DoorParams, door_geometry
-from planner.door import LEAF_ANGLE_STEP, PHASES, DoorPlan, door_plan, leaf_contact_angle
+from planner.door import LEAF_ANGLE_STEP, PHASES, DoorPlan, door_plan, leaf_clearance, leaf_contact_angle
 
 FOOT_L, FOOT_W = 0.65, 0.30
 SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
@@ -274,4 +274,22 @@ def test_release_backoff_distance() -> None:
         np.testing.assert_allclose(X_back[:3, 3], X_up[:3, 3] - dist * X_up[:3, 0], atol=1e-12)
     with pytest.raises(ValueError, match="backoff"):
         door_plan(backoff=0.0)
+
+
+def test_leaf_clearance_is_the_face_gap_and_agrees_with_the_contact_angle() -> None:
+    """A point at radius r, angular position psi, sphere radius rho: the leaf at theta > psi (near face towards
+    it) leaves r sin(theta - psi) - t/2 - rho; within ``gap`` exactly when the contact angle is theta itself."""
+    geo = door_geometry(DoorParams())
+    h = geo.hinge_point
+    psi, r, rho = math.radians(40.0), 0.6, 0.05
+    p = h + r * np.array([math.sin(psi), -math.cos(psi), 0.0]) + np.array([0.0, 0.0, 0.4])
+    for deg in (45.0, 50.0, 60.0):
+        theta = math.radians(deg)
+        gap = leaf_clearance(geo, [p], [rho], theta)
+        assert gap == pytest.approx(r * math.sin(theta - psi) - geo.thickness / 2 - rho, abs=1e-12)
+        for g in (gap - 1e-4, gap + 1e-4):
+            g = max(g, 0.0)
+            now = leaf_contact_angle(geo, [p], [rho], gap=g, below=theta) == pytest.approx(theta, abs=1e-12)
+            assert now == (gap <= g)
+    assert leaf_clearance(geo, [p], [rho], math.radians(30.0)) == math.inf  # behind the leaf: not on its way
 
