@@ -23,6 +23,7 @@ So neither pose nor velocity jump at t_now.
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Sequence
 from typing import Protocol
 
@@ -142,6 +143,37 @@ class _SO3Hermite:
         return P, omega, alpha
 
 
+def _jexp3_rate_term(r: np.ndarray, rd: np.ndarray) -> np.ndarray:
+    """(d/dt Jexp3(r)) r_dot for one rotation vector r and its rate r_dot, in scalar arithmetic.
+
+    With Jexp3(r) = I - k1 [r]x + k2 [r]x^2 (k1 = (1 - cos a)/a^2, k2 = (a - sin a)/a^3, a = |r|),
+    differentiating and applying to r_dot gives
+    (r . r_dot) (c1 (r x r_dot) + c2 r x (r x r_dot)) + k2 r_dot x (r x r_dot) with
+    c1 = (2 (1 - cos a) - a sin a)/a^4 and c2 = (3 sin a - 2 a - a cos a)/a^5 (series below 1e-4 rad);
+    the same quantity as scipy's ``_angular_acceleration_nonlinear_term``, without its per-call array cost.
+    """
+    rx, ry, rz = float(r[0]), float(r[1]), float(r[2])
+    dx, dy, dz = float(rd[0]), float(rd[1]), float(rd[2])
+    a2 = rx * rx + ry * ry + rz * rz
+    a = math.sqrt(a2)
+    if a > 1e-4:
+        s, c = math.sin(a), math.cos(a)
+        c1 = (2.0 * (1.0 - c) - a * s) / (a2 * a2)
+        c2 = (3.0 * s - 2.0 * a - a * c) / (a2 * a2 * a)
+        k2 = (a - s) / (a2 * a)
+    else:
+        c1 = 1.0 / 12.0 - a2 / 180.0
+        c2 = -1.0 / 60.0 + a2 / 1260.0
+        k2 = 1.0 / 6.0 - a2 / 120.0
+    dp = rx * dx + ry * dy + rz * dz
+    cx, cy, cz = ry * dz - rz * dy, rz * dx - rx * dz, rx * dy - ry * dx  # r x r_dot
+    ccx, ccy, ccz = ry * cz - rz * cy, rz * cx - rx * cz, rx * cy - ry * cx  # r x (r x r_dot)
+    dcx, dcy, dcz = dy * cz - dz * cy, dz * cx - dx * cz, dx * cy - dy * cx  # r_dot x (r x r_dot)
+    return np.array([dp * (c1 * cx + c2 * ccx) + k2 * dcx,
+                     dp * (c1 * cy + c2 * ccy) + k2 * dcy,
+                     dp * (c1 * cz + c2 * ccz) + k2 * dcz])
+
+
 class _SplinePiece:
     """A smooth run through keypoints (times, poses) with prescribed world twists at both ends.
 
@@ -180,16 +212,20 @@ class _SplinePiece:
         else:
             r, rd, rdd, i = _ppoly_eval(self._rc, self._rx, t)
             E = np.empty((n, 3, 3))
-            if n <= _FEW and np.linalg.norm(r, axis=1).min() > _HLOG3_MIN_ANGLE:
+            if n <= _FEW:
                 # body rate w_b = Jexp3(r) r_dot; with d/dt Jlog3(exp r) = Hlog3(exp r, w_b) and Jlog3 = Jexp3^-1:
-                # w_b_dot = Jexp3(r) (r_ddot - Hlog3(exp r, w_b) w_b). (Hlog3 loses accuracy near r = 0.)
+                # w_b_dot = Jexp3(r) (r_ddot - Hlog3(exp r, w_b) w_b). Hlog3 loses accuracy near r = 0: there
+                # w_b_dot = Jexp3(r) r_ddot + (d/dt Jexp3(r)) r_dot, the second term by _jexp3_rate_term.
                 w_b = np.empty((n, 3))
                 a_b = np.empty((n, 3))
                 for k in range(n):
                     E[k] = pin.exp3(r[k])
                     J = pin.Jexp3(r[k])
                     w_b[k] = J @ rd[k]
-                    a_b[k] = J @ (rdd[k] - pin.Hlog3(E[k], w_b[k]) @ w_b[k])
+                    if np.linalg.norm(r[k]) > _HLOG3_MIN_ANGLE:
+                        a_b[k] = J @ (rdd[k] - pin.Hlog3(E[k], w_b[k]) @ w_b[k])
+                    else:
+                        a_b[k] = J @ rdd[k] + _jexp3_rate_term(r[k], rd[k])
             else:  # scipy's own vectorised formulas for the same quantities
                 for k in range(n):
                     E[k] = pin.exp3(r[k])
@@ -278,6 +314,7 @@ class Trajectory:
                 i += 1
         self._starts = np.array([p.t0 for p in self._pieces])
         self._start_list = self._starts.tolist()
+        self._last: tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None  # last scalar sample
 
     @classmethod
     def from_keypoints(cls, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
@@ -328,16 +365,14 @@ class Trajectory:
         if not np.all(np.isfinite(ta)):
             raise ValueError("sample times contain NaN or infinity")
         scalar = ta.ndim == 0
-        if scalar:  # fast path for control loops
+        if scalar:  # fast path for control loops (which sample the same t several times per tick)
             tf = float(ta)
-            tc = min(max(tf, self.t0), self.t_end)
-            k = min(max(bisect.bisect_right(self._start_list, tc) - 1, 0), len(self._pieces) - 1)
-            Xs, Vs, As = self._pieces[k].evaluate(np.array([tc]))
-            if tf <= self.t0 or tf >= self.t_end:
-                Xs = (self.poses[0] if tf <= self.t0 else self.poses[-1]).copy()[None]
-                if tf < self.t0 or tf > self.t_end:
-                    return Xs[0], np.zeros(6), np.zeros(6)
-            return Xs[0], Vs[0], As[0]
+            if self._last is not None and self._last[0] == tf:
+                X0, V0, A0 = self._last[1]
+                return X0.copy(), V0.copy(), A0.copy()
+            out = self._sample_one(tf)
+            self._last = (tf, out)
+            return out[0].copy(), out[1].copy(), out[2].copy()
         ta = np.atleast_1d(ta)
         n = len(ta)
         X = np.empty((n, 4, 4))
@@ -356,6 +391,17 @@ class Trajectory:
         V[outside] = 0.0
         A[outside] = 0.0
         return X, V, A
+
+    def _sample_one(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X, twist, accel) at one finite time tf (end poses held outside [t0, t_end])."""
+        tc = min(max(tf, self.t0), self.t_end)
+        k = min(max(bisect.bisect_right(self._start_list, tc) - 1, 0), len(self._pieces) - 1)
+        Xs, Vs, As = self._pieces[k].evaluate(np.array([tc]))
+        if tf <= self.t0 or tf >= self.t_end:
+            Xs = (self.poses[0] if tf <= self.t0 else self.poses[-1]).copy()[None]
+            if tf < self.t0 or tf > self.t_end:
+                return Xs[0], np.zeros(6), np.zeros(6)
+        return Xs[0], Vs[0], As[0]
 
     def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> "Trajectory":

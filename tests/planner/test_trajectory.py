@@ -233,3 +233,33 @@ def test_scalar_sample_rates_equal_finite_differences(kp, frac) -> None:
         Xs, Vs, As = traj.sample(float(tk))
         assert np.allclose(Xs, Xv[k], atol=1e-12) and np.allclose(Vs, Vv[k], atol=1e-10)
         assert np.allclose(As, Av[k], atol=1e-8 * scale)
+
+
+@pytest.mark.parametrize("angle", [0.0, 3e-5, 2e-4, 5e-3, 0.3, 2.5])
+def test_jexp3_rate_term_is_the_time_derivative_of_jexp3(angle: float) -> None:
+    """(d/dt Jexp3(r)) r_dot against a central difference of Pinocchio's Jexp3 along r_dot, both branches."""
+    import pinocchio as pin
+
+    from planner.trajectory import _jexp3_rate_term
+
+    rng = np.random.default_rng(7)
+    r = rng.normal(size=3)
+    r *= angle / np.linalg.norm(r)
+    rd = rng.normal(size=3)
+    h = 1e-6
+    fd = (pin.Jexp3(r + h * rd) - pin.Jexp3(r - h * rd)) / (2 * h) @ rd
+    assert np.allclose(_jexp3_rate_term(r, rd), fd, atol=1e-8)
+
+
+def test_repeated_scalar_samples_are_equal_and_independent_copies() -> None:
+    """A control loop samples the same t several times per tick: same values, and mutating one is harmless."""
+    poses = [np.eye(4), np.eye(4), np.eye(4)]
+    poses[1][:3, 3] = [0.3, 0.1, 0.0]
+    poses[2][:3, 3] = [0.6, 0.0, 0.2]
+    traj = Trajectory.from_keypoints([0.0, 1.0, 2.0], poses, mode="smooth")
+    X1, V1, A1 = traj.sample(0.7)
+    X1[0, 3] = 99.0
+    V1[:] = 0.0
+    X2, V2, A2 = traj.sample(0.7)
+    assert X2[0, 3] != 99.0 and np.any(V2 != 0.0)
+    assert np.array_equal(A1, A2)
