@@ -61,7 +61,7 @@ import pinocchio as pin
 import models
 from control import hqp
 from control.description import RobotDescription, Workspace
-from control.gait import GaitCommand, GaitParams, GaitScheduler, _cross, trot_schedule
+from control.gait import HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, trot_schedule
 from planner.se3 import level_pose
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
@@ -84,6 +84,10 @@ class WbcConfig:
     mu: float = models.figures.CONTROLLER_FRICTION
     base_kp: tuple[float, float] = (150.0, 150.0)
     base_kd: tuple[float, float] = (25.0, 25.0)
+    # integral gain of the base orientation (1/s^3; 0: off) and its authority (rad/s^2): an unknown constant moment
+    # on the trunk (a held door pulling the hand) otherwise leaves a static tilt of kp e = the moment's acceleration
+    base_orientation_ki: float = 0.0
+    base_orientation_integral_limit: float = 150.0
     gripper_kp: tuple[float, float] = (900.0, 300.0)
     gripper_kd: tuple[float, float] = (60.0, 35.0)
     gripper_ki: float = 4000.0  # integral gain of the gripper position (unknown constant loads, e.g. a door)
@@ -106,6 +110,7 @@ class WbcConfig:
     stand_yaw_tol: float = math.radians(20.0)  # a base yaw within this of the feet's needs no steps
     contact_height: float = 0.003  # m: kinematic touch detection when compute() gets no foot_contact
     late_liftoff_tolerance: float = 0.6  # of T_swing: a lift-off delayed by late touchdowns still happens
+    stance_half_width: float = HIP_Y + HIP_OFFSET  # m: the gait's nominal foot offset from the trunk's centre line
 
 
 @dataclass
@@ -154,7 +159,8 @@ class WholeBodyController:
             "friction_cone": FrictionCone(mu=c.mu),
             "torque_limits": TorqueLimits(margin=c.torque_margin),
             "joint_limits": JointLimits(),
-            "base": FramePose(r.base_frame, name="base", kp=c.base_kp, kd=c.base_kd, directions=(2, 3, 4, 5)),
+            "base": FramePose(r.base_frame, name="base", kp=c.base_kp, kd=c.base_kd, directions=(2, 3, 4, 5),
+                              ki=(0.0, c.base_orientation_ki), integral_limit=c.base_orientation_integral_limit),
             "base_xy": FramePose(r.base_frame, name="base_xy", kp=c.base_kp, kd=c.base_kd, directions=(0, 1),
                                  weight=c.base_xy_weight),
             "gripper": FramePose(r.gripper_frame, name="gripper", kp=c.gripper_kp, kd=c.gripper_kd,
@@ -212,7 +218,7 @@ class WholeBodyController:
         self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1])),
                                              touchdown_speed=c.touchdown_speed, touchdown_search=c.touchdown_search,
                                              load_ramp=c.load_ramp, late_liftoff_tolerance=c.late_liftoff_tolerance,
-                                             stand_yaw_tol=c.stand_yaw_tol,
+                                             stand_yaw_tol=c.stand_yaw_tol, hip_y=c.stance_half_width,
                                              trot=trot_schedule(c.trot_period, c.trot_duty)))
         self.last_gait = None
         self.stance = np.ones(4, dtype=bool)

@@ -88,9 +88,21 @@ CRACK_OPEN = math.radians(12.0)
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
 FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
+# m: the feet's nominal offset from the trunk's centre line for the whole mission (control.gait's default, the
+# hips' 0.134, is for open ground). The held door pulls the hand sideways with 25-30 N at 0.9 m height; on the
+# hips' width the robot stood on its right feet only, left feet at the 5 N minimum, and tipped over (measured,
+# sweep doors 0, 7, 9, 12 of seed 1: 1 of 4 completed; at 0.19 m 3 of 4, at 0.22 m 4 of 4)
+STANCE_HALF_WIDTH = 0.22
+# m/s: a swing foot meets the ground this fast in the mission (the controller's 0.3 is for open ground). The foot's
+# impact jolts trunk, arm and the held door: measured, single-step spikes of 55-58 N in the weld at touchdowns
+# during the push at 0.3 m/s (sweep doors 0, 1 of seed 1), 28-31 N at 0.1 m/s
+TOUCHDOWN_SPEED = 0.1
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
 LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
-GUIDED_CLOSE_SPEED = 0.3  # rad/s of the leaf while the hand lets it swing back
+# rad/s of the leaf while the hand lets it swing back (the mean of a cubic time scaling: 1.5x at its middle, and a
+# step of deceleration at its end that the hand must put into the door's inertia): measured 0.3 rad/s, the hand
+# stopped a 36 kg leaf with 55-60 N (sweep doors 0, 6 of seed 1); 0.15 rad/s: 32-33 N
+GUIDED_CLOSE_SPEED = 0.15
 GUIDED_CLOSE_MIN = 0.6  # s
 PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
 FALL_HEIGHT = 0.2  # m: trunk below this is a fall
@@ -132,9 +144,10 @@ class DoorSimulation(Simulation):
         self.hand_force = np.zeros(models.NV)
         self.feed_hand_force = FEED_HAND_FORCE
         if "controller" not in kw:
-            from control.wbc import WholeBodyController
+            from control.wbc import WbcConfig, WholeBodyController
 
-            kw["controller"] = WholeBodyController(robot)
+            kw["controller"] = WholeBodyController(robot, WbcConfig(stance_half_width=STANCE_HALF_WIDTH,
+                                                                       touchdown_speed=TOUCHDOWN_SPEED))
             kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
         m = self.model

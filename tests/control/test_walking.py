@@ -13,10 +13,11 @@ import math
 
 import mujoco
 import numpy as np
+import pytest
 import pinocchio as pin
 
 import models
-from control.wbc import WholeBodyController
+from control.wbc import WbcConfig, WholeBodyController
 from planner import Trajectory
 
 START = (-3.0, 0.0)  # world xy of the robot's start; the door is at x = 1.0
@@ -39,14 +40,14 @@ def pose(x=0.0, y=0.0, yaw=0.0) -> np.ndarray:
     return X
 
 
-def setup():
-    """Scene with the robot at START, the arm ready, a controller holding that pose."""
+def setup(config: WbcConfig | None = None):
+    """Scene with the robot at START, the arm ready, a controller (``config``) holding that pose."""
     m = models.build_scene(start=(START[0], START[1], 0.0))
     d = mujoco.MjData(m)
     models.reset_to_stand(m, d)
     d.qpos[19:24] = models.robot.READY_ARM
     mujoco.mj_forward(m, d)
-    c = WholeBodyController()
+    c = WholeBodyController(config=config)
     c.reset(d.qpos, d.qvel)
     return m, d, c
 
@@ -86,9 +87,9 @@ class SlipMeter:
         self.acc[~pressed] = 0.0
 
 
-def walk(times, keys, settle=2.0, gripper=None, gripper_in_base=True, disturb=None, force_gait=None):
+def walk(times, keys, settle=2.0, gripper=None, gripper_in_base=True, disturb=None, force_gait=None, config=None):
     """Close the loop (1 kHz physics, 500 Hz control) over the keypoints plus ``settle`` seconds."""
-    m, d, c = setup()
+    m, d, c = setup(config)
     c.set_targets(base=Trajectory.from_keypoints(times, keys), gripper=gripper, gripper_in_base=gripper_in_base)
     if force_gait is not None:
         c.gait.force_gait = force_gait
@@ -211,3 +212,40 @@ def test_forced_crawl_walks_without_falling():
     assert out["min_z"] > 0.3 and out["max_tilt"] < math.radians(20)
     assert out["max_slip"] <= 0.01, out["max_slip"]
     assert out["clipped"] == 0
+
+
+@pytest.mark.parametrize("half_width, ki, stands", [(0.134, 0.0, False), (0.22, 0.0, True), (0.22, 300.0, True)],
+                         ids=["hips-wide", "wide", "wide-orientation-integral"])
+def test_stance_width_against_a_sideways_pull_at_handle_height(half_width: float, ki: float, stands: bool):
+    """A held door's closing force on an unknowing controller: 40 N to the robot's right at 0.9 m height (on the
+    trunk, with the equivalent moment) after a 0.3 m walk that sets the feet ``WbcConfig.stance_half_width``
+    from the centre line. On the hips' width (0.134 m) the left feet unload and the robot tips over; on the door
+    mission's 0.22 m it stands with every foot pressed. Without an integral on the base orientation it stands
+    rolled by about 27 deg (the PD's static error under an unknown 21 N m); with ``base_orientation_ki`` the
+    roll returns below 2 deg."""
+    forces = []
+    geo = models.build_scene(start=(START[0], START[1], 0.0))  # the same scene: ids for the foot forces
+    trunk = geo.body("trunk").id
+
+    def pull(t, data):
+        if t >= 3.0:
+            f = np.array([0.0, -40.0, 0.0])
+            at = np.array([data.xpos[trunk][0], data.xpos[trunk][1], 0.9])
+            data.xfrc_applied[trunk, :3] = f
+            data.xfrc_applied[trunk, 3:] = np.cross(at - data.xipos[trunk], f)
+            forces.append(models.foot_contact_forces(geo, data).copy())
+
+    m, d, c, out = walk([0.0, 2.0], [pose(), pose(x=0.3)], settle=4.0, disturb=pull,
+                        config=WbcConfig(stance_half_width=half_width, base_orientation_ki=ki))
+    assert c.gait.params.hip_y == half_width
+    left = np.array(forces)[len(forces) // 2:, [0, 2]]  # FL, RL over the last 1.5 s of the pull
+    roll = math.acos(min(1.0, trunk_rotation(d)[2, 2]))
+    if not stands:
+        assert out["min_z"] < 0.2
+        return
+    assert out["min_z"] > 0.3 and out["max_tilt"] < math.radians(35)
+    assert left.min() > 10.0, left.min()
+    if ki > 0:
+        assert roll < math.radians(2.0), math.degrees(roll)
+    else:
+        assert roll > math.radians(15.0), math.degrees(roll)
