@@ -76,6 +76,11 @@ ARM_POSE_TASKS = ("gripper", "gripper_orientation")
 """The tasks that :meth:`WholeBodyController.stow_arm` switches off."""
 
 
+CRITICAL_LEVELS = 2
+"""The first levels of the priority list (physics, then the priority-1 tasks) that must be solved for a tick to be
+ok; the levels below may be degraded (:attr:`WbcStatus.degraded`)."""
+
+
 @dataclass
 class WbcConfig:
     """Gains, friction and the priority list of the whole-body controller."""
@@ -120,6 +125,7 @@ class WbcStatus:
     ok: bool = True
     level_costs: list[float] = field(default_factory=list)
     relaxed: list[str] = field(default_factory=list)
+    degraded: list[str] = field(default_factory=list)  # levels piqp left inaccurate or at u = 0 this tick
     solve_ms: float = 0.0
     tick_ms: float = 0.0
     message: str = ""
@@ -381,8 +387,15 @@ class WholeBodyController:
         if np.any(np.abs(tau) > limit * 1.001):
             status.message = "torque clipped to the limits"
         tau = np.clip(tau, -limit, limit)
-        status.ok = bool(qp_status.ok)
-        if not qp_status.ok and not status.message:
+        # Only a failed solve of the physics level or of the priority-1 tasks fails the tick: a level below them
+        # that piqp left inaccurate (or at u = 0) still keeps every higher level's rows, so the torques are
+        # physically consistent and only that level's tracking is degraded for one tick (measured: three such
+        # ticks on base_xy + gripper_orientation, with the lever pressed at its stop, put the robot into damping
+        # mode and it fell)
+        failed = [i for i, lev in enumerate(qp_status.levels) if lev.method in ("fallback", "piqp_inaccurate")]
+        status.degraded = [qp_status.levels[i].name for i in failed]
+        status.ok = not any(i < CRITICAL_LEVELS for i in failed)
+        if failed and not status.message:
             status.message = qp_status.message
         status.vdot = x[:self.robot.nv]
         status.forces = x[self.robot.nv:].reshape(-1, 3)

@@ -277,6 +277,9 @@ def add_grasp_weld(spec) -> None:
     eq = spec.add_equality(name=GRASP_WELD, type=mujoco.mjtEq.mjEQ_WELD, name1="gripper_link", name2="door_handle")
     eq.objtype = mujoco.mjtObj.mjOBJ_BODY
     eq.active = False
+    # time constant 0.01 s, critically damped. Measured with MuJoCo's default 0.02 s: the touchdown spikes in the
+    # weld while pushing drop (60-73 N -> 21-28 N on sweep doors 8, 28 of seed 1), but the softer grasp lets the
+    # lever lag, and the seed-1 sweep went from 31 to 28 of 40 doors
     eq.solref = [0.01, 1.0]
     for name in GRASP_PADS:  # the pads also carry the bit the welded lever keeps (see GRASP_PAD_BIT)
         g = spec.geom(name)

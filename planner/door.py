@@ -180,18 +180,18 @@ def shoulder_position(base: np.ndarray) -> np.ndarray:
     return base[:3, :3] @ SHOULDER + base[:3, 3]
 
 
-def footprint_corners(base: np.ndarray) -> np.ndarray:
-    """(4, 2) world xy corners of the trunk footprint (FOOTPRINT, centred on the trunk, along its heading)."""
-    hl, hw = FOOTPRINT[0] / 2, FOOTPRINT[1] / 2
+def footprint_corners(base: np.ndarray, footprint: tuple[float, float] = FOOTPRINT) -> np.ndarray:
+    """(4, 2) world xy corners of the robot's footprint (length x width, centred on the trunk, along its heading)."""
+    hl, hw = footprint[0] / 2, footprint[1] / 2
     local = np.array([[hl, hw, 0], [hl, -hw, 0], [-hl, -hw, 0], [-hl, hw, 0]])
     return (local @ base[:3, :3].T + base[:3, 3])[:, :2]
 
 
-def footprint_distance(base: np.ndarray, point_xy: np.ndarray) -> float:
-    """Distance from a world xy point to the trunk footprint rectangle (0 inside)."""
+def footprint_distance(base: np.ndarray, point_xy: np.ndarray, footprint: tuple[float, float] = FOOTPRINT) -> float:
+    """Distance from a world xy point to the robot's footprint rectangle (0 inside)."""
     R = base[:2, :2]
     local = R.T @ (np.asarray(point_xy, dtype=float) - base[:2, 3])
-    half = np.array(FOOTPRINT) / 2
+    half = np.array(footprint) / 2
     return float(np.linalg.norm(np.maximum(np.abs(local) - half, 0.0)))
 
 
@@ -304,7 +304,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
               gripper_start: np.ndarray | None = None, stance_distance: float = 0.5, push_reach: float = 0.45,
               pregrasp: float = 0.10, backoff: float | None = None, lane_margin: float | None = None,
               push_lag: float = 0.15, lane_shift: float = 3.0, turn_base: bool = True,
-              durations: PhaseDurations | None = None, push_keypoints: int = 8) -> DoorPlan:
+              durations: PhaseDurations | None = None, push_keypoints: int = 8,
+              footprint: tuple[float, float] = FOOTPRINT) -> DoorPlan:
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
 
     - ``door_angle``: target opening (rad), within [55, 105] deg (the range the key poses are checked for) and
@@ -323,6 +324,9 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
       ``lane_shift``: the trunk reaches the lane when phi = door_angle / lane_shift;
       ``turn_base``: whether ``rotate_base`` turns the trunk (False: it holds its heading, see above; the door
       mission passes False for its 80 deg opening, where the turn would be 10 deg).
+    - ``footprint``: (length, width) of the robot's outline on the floor, centred on the trunk (default
+      ``FOOTPRINT``, the hips-wide stance); the lane keeps it ``lane_margin`` from the free-edge jamb and the
+      walk-through end clear of the door's sweep.
     Raises ValueError for parameters outside these ranges.
     """
     if isinstance(door, DoorGeometry):
@@ -343,8 +347,13 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     handle_angle = min(max(handle_angle, lo), hi)
     if not (math.isfinite(grasp_along) and 0.0 < grasp_along <= geo.handle_length):
         raise ValueError(f"grasp_along must be in (0, {geo.handle_length}] m, got {grasp_along!r}")
+    footprint = (float(footprint[0]), float(footprint[1]))
+    if not all(math.isfinite(v) and v > 0 for v in footprint):
+        raise ValueError(f"footprint must be two positive lengths (m), got {footprint!r}")
+    if footprint[1] >= geo.width:
+        raise ValueError(f"footprint width {footprint[1]:.3f} m does not fit the {geo.width:.3f} m doorway")
     if lane_margin is None:  # 40 % of the slack between a centred footprint and a jamb, at most 0.12 m
-        lane_margin = min(0.12, 0.4 * (geo.width - FOOTPRINT[1]) / 2)
+        lane_margin = min(0.12, 0.4 * (geo.width - footprint[1]) / 2)
     for name, value in (("stance_distance", stance_distance), ("push_reach", push_reach), ("pregrasp", pregrasp),
                         ("lane_margin", lane_margin), ("backoff", pregrasp if backoff is None else backoff)):
         if not (math.isfinite(value) and value > 0):
@@ -370,7 +379,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     # lane through the doorway: near the free-edge jamb, footprint inside the opening with lane_margin
     free_edge = geo.hinge_point + (-geo.width) * np.cross(geo.hinge_axis, -geo.closed_normal)  # closed free edge
     side = np.cross(geo.hinge_axis, approach)[:2]  # unit, from the free edge towards the hinge (+y)
-    lane_offset = float(free_edge[:2] @ side) + FOOTPRINT[1] / 2 + lane_margin
+    lane_offset = float(free_edge[:2] @ side) + footprint[1] / 2 + lane_margin
 
     # ---- timeline ---------------------------------------------------------------------------------------
     walk = np.linalg.norm(B_stance[:2, 3] - start[:2, 3])
@@ -419,7 +428,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
         xy = mount - mount_x * approach[:2]
         lateral = stance_side + (lane_offset - stance_side) * min(1.0, lane_shift * frac)
         # once the whole trunk is past the wall, drift back to the mount line (arm aligned, in reach)
-        past = (float(xy @ approach[:2]) - FOOTPRINT[0] / 2) - (plane + geo.thickness + 0.05)
+        past = (float(xy @ approach[:2]) - footprint[0] / 2) - (plane + geo.thickness + 0.05)
         blend = min(max(past / 0.3, 0.0), 1.0)
         lateral += blend * (float(xy @ side) - lateral)
         xy = xy + (lateral - float(xy @ side)) * side
@@ -443,7 +452,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     while True:
         xy = B_rot[:2, 3] + step * heading[:2]
         B_end = base_pose(xy[0], xy[1], yaw_r)
-        if float(B_end[:3, 3] @ approach) - plane >= beyond and footprint_distance(B_end, geo.hinge_point[:2]) >= clear:
+        if float(B_end[:3, 3] @ approach) - plane >= beyond and footprint_distance(B_end, geo.hinge_point[:2], footprint) >= clear:
             break
         step += 0.02
         if step > 10.0:  # pragma: no cover - geometry guarantees an exit long before this

@@ -74,6 +74,15 @@ RELEASE_BACKOFF = 0.15  # m: the open hand backs off the lever this far (clear o
 # door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
 # trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
 # and the release's back-off
+# m: the feet's nominal offset from the trunk's centre line for the whole mission (control.gait's default, the
+# hips' 0.134, is for open ground). The held door pulls the hand sideways with 25-30 N at 0.9 m height; on the
+# hips' width the robot stood on its right feet only, left feet at the 5 N minimum, and tipped over (measured,
+# sweep doors 0, 7, 9, 12 of seed 1: 1 of 4 completed; at 0.19 m 3 of 4, at 0.22 m 4 of 4)
+STANCE_HALF_WIDTH = 0.22
+# The plan keeps planner.door's hips-wide footprint (0.30 m) for the lane, so on 0.80-0.82 m doors the wide
+# stance's right feet, thigh and trunk touch the free-edge jamb during the push (380-640 N). Planned with the
+# stance's own outline (door_plan(footprint=(0.65, 0.493))) the lane moves towards the hinge, and the seed-1
+# sweep got worse: 19 of 40 with the planner's lane margin, 27 with 4 cm (with the 0.02 s weld), against 31.
 MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False, "backoff": RELEASE_BACKOFF}
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
@@ -88,11 +97,6 @@ CRACK_OPEN = math.radians(12.0)
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
 FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
-# m: the feet's nominal offset from the trunk's centre line for the whole mission (control.gait's default, the
-# hips' 0.134, is for open ground). The held door pulls the hand sideways with 25-30 N at 0.9 m height; on the
-# hips' width the robot stood on its right feet only, left feet at the 5 N minimum, and tipped over (measured,
-# sweep doors 0, 7, 9, 12 of seed 1: 1 of 4 completed; at 0.19 m 3 of 4, at 0.22 m 4 of 4)
-STANCE_HALF_WIDTH = 0.22
 # m/s: a swing foot meets the ground this fast in the mission (the controller's 0.3 is for open ground). The foot's
 # impact jolts trunk, arm and the held door: measured, single-step spikes of 55-58 N in the weld at touchdowns
 # during the push at 0.3 m/s (sweep doors 0, 1 of seed 1), 28-31 N at 0.1 m/s

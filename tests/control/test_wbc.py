@@ -214,3 +214,23 @@ def test_light_wrist_stays_still_with_its_published_dry_friction():
     run(m, d, c, 3.0)
     assert abs(d.qvel[m.joint("wrist_rotate").dofadr[0]]) < 0.05
     assert np.linalg.norm(c.tasks["gripper_orientation"].last_error[3:]) < math.radians(2)
+
+
+@pytest.mark.parametrize("level, ok", [(1, False), (2, True), (3, True)])
+def test_only_physics_and_priority_one_failures_fail_the_tick(level: int, ok: bool):
+    """A level that piqp leaves inaccurate still keeps every higher level's rows: below the priority-1 tasks it
+    only degrades that level's tracking (``WbcStatus.degraded``), so the tick stays ok; at priority 1 it fails."""
+    m, d, c = setup()
+    solve = c.solver.solve
+
+    def inaccurate_at(levels):
+        x, status = solve(levels)
+        status.levels[level].method = "piqp_inaccurate"
+        status.ok = False
+        return x, status
+
+    c.solver.solve = inaccurate_at
+    tau, st = c.compute(0.0, d.qpos, d.qvel)
+    assert st.ok is ok
+    assert st.degraded == ["+".join(DEFAULT_PRIORITIES[level])]
+    assert "piqp failed on" in st.message and np.all(np.isfinite(tau))

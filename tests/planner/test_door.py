@@ -27,10 +27,10 @@ def yaw_of(X: np.ndarray) -> float:
     return math.atan2(X[1, 0], X[0, 0])
 
 
-def trunk_polygon(X: np.ndarray) -> np.ndarray:
+def trunk_polygon(X: np.ndarray, width: float = FOOT_W) -> np.ndarray:
     c, s = math.cos(yaw_of(X)), math.sin(yaw_of(X))
-    local = np.array([[FOOT_L / 2, FOOT_W / 2], [FOOT_L / 2, -FOOT_W / 2], [-FOOT_L / 2, -FOOT_W / 2],
-                      [-FOOT_L / 2, FOOT_W / 2]])
+    local = np.array([[FOOT_L / 2, width / 2], [FOOT_L / 2, -width / 2], [-FOOT_L / 2, -width / 2],
+                      [-FOOT_L / 2, width / 2]])
     return local @ np.array([[c, -s], [s, c]]).T + X[:2, 3]
 
 
@@ -293,3 +293,29 @@ def test_leaf_clearance_is_the_face_gap_and_agrees_with_the_contact_angle() -> N
             assert now == (gap <= g)
     assert leaf_clearance(geo, [p], [rho], math.radians(30.0)) == math.inf  # behind the leaf: not on its way
 
+
+
+@pytest.mark.parametrize("width", [0.8, 0.9])
+def test_a_wider_footprint_keeps_its_outline_off_the_jambs(width: float) -> None:
+    """The door mission's wide stance (feet 0.22 m from the centre line, outline 0.493 m wide): with the
+    hips-wide default footprint its outline would come within 2 cm of the free-edge jamb on a 0.8 m door; given
+    as ``footprint`` the lane keeps it 4 cm or more from both walls throughout the base plan."""
+    door = DoorParams(width=width)
+    wide = 0.493
+    walls = wall_polygons(door)
+
+    def closest(plan: DoorPlan) -> float:
+        base, _ = plan.trajectories()
+        B = base.sample(np.linspace(0.0, plan.duration, 600))[0]
+        return min(separation(trunk_polygon(X, wide), w) for X in B for w in walls)
+
+    assert closest(door_plan(door, footprint=(FOOT_L, wide))) > 0.04
+    if width == 0.8:
+        assert closest(door_plan(door)) < 0.02
+
+
+def test_footprint_wider_than_the_doorway_refused() -> None:
+    with pytest.raises(ValueError, match="does not fit"):
+        door_plan(DoorParams(width=0.8), footprint=(0.65, 0.85))
+    with pytest.raises(ValueError, match="footprint"):
+        door_plan(DoorParams(), footprint=(0.65, -0.1))
