@@ -232,6 +232,11 @@ class LevelStatus:
         """``residual + slack``."""
         return self.residual + self.slack
 
+    @property
+    def failed(self) -> bool:
+        """piqp stopped inaccurate (``piqp_inaccurate``) or failed (``fallback``) on this level."""
+        return self.method in ("fallback", "piqp_inaccurate")
+
 
 @dataclass
 class HQPStatus:
@@ -275,7 +280,7 @@ class HQPStatus:
     def message(self) -> str:
         """A one-line summary."""
         bad = [f"{lev.name or i} ({lev.method}: {lev.solver_status})" for i, lev in enumerate(self.levels)
-               if lev.method in ("fallback", "piqp_inaccurate")]
+               if lev.failed]
         if bad:
             return "piqp failed on " + ", ".join(bad)
         if self.relaxed_names:

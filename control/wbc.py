@@ -392,7 +392,7 @@ class WholeBodyController:
         # physically consistent and only that level's tracking is degraded for one tick (measured: three such
         # ticks on base_xy + gripper_orientation, with the lever pressed at its stop, put the robot into damping
         # mode and it fell)
-        failed = [i for i, lev in enumerate(qp_status.levels) if lev.method in ("fallback", "piqp_inaccurate")]
+        failed = [i for i, lev in enumerate(qp_status.levels) if lev.failed]
         status.degraded = [qp_status.levels[i].name for i in failed]
         status.ok = not any(i < CRITICAL_LEVELS for i in failed)
         if failed and not status.message:

@@ -71,9 +71,6 @@ MISSION_ROBOT = models.RobotParams()
 # integral authority, 0.86 with TURN_INTEGRAL_LIMIT), so asking for the largest turn gets the lever past the latch.
 HANDLE_TURN = 0.95
 RELEASE_BACKOFF = 0.15  # m: the open hand backs off the lever this far (clear of the leaf as it settles on the body)
-# door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
-# trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
-# and the release's back-off
 # m: the feet's nominal offset from the trunk's centre line for the whole mission (control.gait's default, the
 # hips' 0.134, is for open ground). The held door pulls the hand sideways with 25-30 N at 0.9 m height; on the
 # hips' width the robot stood on its right feet only, left feet at the 5 N minimum, and tipped over (measured,
@@ -83,6 +80,9 @@ STANCE_HALF_WIDTH = 0.22
 # stance's right feet, thigh and trunk touch the free-edge jamb during the push (380-640 N). Planned with the
 # stance's own outline (door_plan(footprint=(0.65, 0.493))) the lane moves towards the hinge, and the seed-1
 # sweep got worse: 19 of 40 with the planner's lane margin, 27 with 4 cm (with the 0.02 s weld), against 31.
+# door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
+# trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
+# and the release's back-off
 MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False, "backoff": RELEASE_BACKOFF}
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the

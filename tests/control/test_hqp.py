@@ -332,7 +332,7 @@ def test_piqp_failure_falls_back_and_is_flagged() -> None:
     x, st_ = solver.solve(levels)
     assert np.isfinite(x).all()
     assert not st_.ok
-    assert st_.levels[1].method in ("fallback", "piqp_inaccurate")
+    assert st_.levels[1].failed
     assert "piqp failed" in st_.message
     if st_.levels[1].method == "fallback":  # the level kept the solution of the levels above it
         np.testing.assert_allclose(x, solve(levels[:1], n=n), atol=1e-9)
