@@ -11,6 +11,7 @@ channels carry. Key expressions are functions of the robot name ``r`` (default `
 ``quadmanip/{r}/cmd/gripper``       subscriber   :class:`GripperCmd`
 ``quadmanip/{r}/cmd/sim``           subscriber   :class:`SimCmd`
 ``quadmanip/{r}/cmd/estop``         subscriber   :class:`EstopCmd`
+``quadmanip/{r}/cmd/controller``    subscriber   :class:`ControllerCmd` (beyond DESIGN's table: gait, integral)
 ``quadmanip/{r}/events``            publisher    :class:`Event`
 ``quadmanip/{r}/applied``           publisher    :class:`AppliedCmd` (every command applied or refused)
 ``quadmanip/{r}/fullstate``         publisher    :class:`FullState`, every 0.1 s of sim time
@@ -69,7 +70,7 @@ def key_plan(r: str = DEFAULT_ROBOT) -> str:
 
 
 def key_cmd(r: str = DEFAULT_ROBOT, what: str = "keypoints") -> str:
-    """``quadmanip/{r}/cmd/{what}`` with what in keypoints, gripper, sim, estop."""
+    """``quadmanip/{r}/cmd/{what}`` with what in keypoints, gripper, sim, estop, controller."""
     if what not in COMMAND_TYPES:
         raise ValueError(f"unknown command kind {what!r}; expected one of {sorted(COMMAND_TYPES)}")
     return f"{PREFIX}/{_check_robot(r)}/cmd/{what}"
@@ -93,6 +94,11 @@ def key_cmd_sim(r: str = DEFAULT_ROBOT) -> str:
 def key_cmd_estop(r: str = DEFAULT_ROBOT) -> str:
     """``quadmanip/{r}/cmd/estop``: :class:`EstopCmd`."""
     return key_cmd(r, "estop")
+
+
+def key_cmd_controller(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/cmd/controller``: :class:`ControllerCmd`."""
+    return key_cmd(r, "controller")
 
 
 def key_cmd_all(r: str = DEFAULT_ROBOT) -> str:
@@ -231,6 +237,20 @@ class SimCmd(msgspec.Struct, forbid_unknown_fields=True):
     speed: float = 1.0
 
 
+class ControllerCmd(msgspec.Struct, forbid_unknown_fields=True):
+    """``cmd/controller``: controller settings changed while it runs; a field left out (None) keeps its value.
+
+    ``gait``: force a gait (``"auto"``: the scheduler chooses from the base plan); ``square_up``: whether a stop
+    ends with the steps that square the feet; ``gripper_integral_limit``: the authority (m/s^2) of the gripper
+    position task's integral term, 0..:data:`MAX_INTEGRAL_LIMIT`. A mission sets these as commands, not on
+    the controller object, so that a recording holds them and a re-simulation applies them at the same tick.
+    """
+
+    gait: Literal["auto", "stand", "crawl", "trot"] | None = None
+    square_up: bool | None = None
+    gripper_integral_limit: float | None = None
+
+
 class EstopCmd(msgspec.Struct, forbid_unknown_fields=True):
     """``cmd/estop``: ``engage`` damps every joint and refuses motion commands until ``clear``."""
 
@@ -238,7 +258,7 @@ class EstopCmd(msgspec.Struct, forbid_unknown_fields=True):
     source: str = ""
 
 
-Command = Union[KeypointsCmd, GripperCmd, SimCmd, EstopCmd]
+Command = Union[KeypointsCmd, GripperCmd, SimCmd, EstopCmd, ControllerCmd]
 
 
 class Event(msgspec.Struct):
@@ -447,10 +467,11 @@ class PlaybackStatus(msgspec.Struct):
 
 MESSAGE_TYPES: dict[str, type] = {
     "state": State, "plan": Plan, "keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd,
-    "estop": EstopCmd, "events": Event, "status": Status, "model": ModelDescription, "fullstate": FullState,
+    "estop": EstopCmd, "controller": ControllerCmd, "events": Event, "status": Status, "model": ModelDescription, "fullstate": FullState,
     "applied": AppliedCmd, "playback": PlaybackStatus, "cmd_playback": PlaybackCmd,
 }
-COMMAND_TYPES: dict[str, type] = {"keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd, "estop": EstopCmd}
+COMMAND_TYPES: dict[str, type] = {"keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd, "estop": EstopCmd,
+                                  "controller": ControllerCmd}
 
 # --------------------------------------------------------------------------------------------------------------
 # Encoding
@@ -531,6 +552,7 @@ MAX_DURATION = 3600.0  # s: the last keypoint of a command
 MAX_STEP_N = 1_000_000
 SPEED_RANGE = (0.01, 100.0)
 WIDTH_RANGE = (0.0, 0.2)
+MAX_INTEGRAL_LIMIT = 200.0  # m/s^2: the gripper position integral's authority at most (cmd/controller)
 
 
 class CommandError(ValueError):
@@ -654,6 +676,18 @@ def validate_sim(cmd: SimCmd) -> SimCmd:
     return cmd
 
 
+def validate_controller(cmd: ControllerCmd) -> ControllerCmd:
+    """``gripper_integral_limit`` finite within 0..:data:`MAX_INTEGRAL_LIMIT`; at least one field set."""
+    if cmd.gait is None and cmd.square_up is None and cmd.gripper_integral_limit is None:
+        raise CommandError("controller command sets nothing: give gait, square_up or gripper_integral_limit")
+    if cmd.gripper_integral_limit is not None:
+        _finite(cmd.gripper_integral_limit, "gripper_integral_limit")
+        if not 0.0 <= cmd.gripper_integral_limit <= MAX_INTEGRAL_LIMIT:
+            raise CommandError(f"gripper_integral_limit {cmd.gripper_integral_limit} is out of range "
+                               f"(0..{MAX_INTEGRAL_LIMIT} m/s^2)")
+    return cmd
+
+
 def parse_command(kind: str, data: bytes | bytearray | memoryview | str,
                   base_position: np.ndarray | None = None, now: float | None = None) -> Command:
     """Bytes from ``cmd/{kind}`` -> a validated typed command, or :class:`CommandError` naming the problem."""
@@ -679,6 +713,8 @@ def parse_command(kind: str, data: bytes | bytearray | memoryview | str,
         return validate_gripper(cmd)
     if isinstance(cmd, SimCmd):
         return validate_sim(cmd)
+    if isinstance(cmd, ControllerCmd):
+        return validate_controller(cmd)
     return cmd
 
 

@@ -742,12 +742,11 @@ class DoorMission:
                   f"(plan {beyond:.2f})")
 
     def _gait(self, name: str | None, square_up: bool = True) -> None:
-        """Force the controller's gait (None: the scheduler chooses), if it has a gait scheduler; ``square_up``
-        False stops without the steps that square the feet (see ``GaitScheduler.square_up``)."""
-        gait = getattr(self.core.controller, "gait", None)
-        if gait is not None and hasattr(gait, "force_gait"):
-            gait.force_gait = name
-            gait.square_up = square_up
+        """Force the controller's gait (None: the scheduler chooses); ``square_up`` False stops without the steps
+        that square the feet (see ``GaitScheduler.square_up``). A ``cmd/controller`` command (recorded, so that
+        a re-simulation of the recording does the same); nothing when the controller has no gait scheduler."""
+        if hasattr(getattr(self.core.controller, "gait", None), "force_gait"):
+            self.send("controller", bus.ControllerCmd(gait=name or "auto", square_up=square_up))
 
     def _stand_here(self) -> None:
         """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""
@@ -851,10 +850,11 @@ class DoorMission:
         return True
 
     def _integral_limit(self, limit: float) -> None:
-        """Set the gripper position task's integral authority (m/s^2), if the controller has one."""
+        """Set the gripper position task's integral authority (m/s^2) by a ``cmd/controller`` command, if the
+        controller has one."""
         task = getattr(self.core.controller, "tasks", {}).get("gripper")
         if task is not None and hasattr(task, "integral_limit"):
-            task.integral_limit = float(limit)
+            self.send("controller", bus.ControllerCmd(gripper_integral_limit=float(limit)))
 
     def _crack(self, angle: float) -> None:
         """The hand alone pushes the door to ``angle`` (rad) along the handle's circle (screw, eq 3), base still."""

@@ -142,8 +142,9 @@ class Recording:
 
 def make_simulation(recording: Recording) -> Any:
     """A fresh ``server.sim_node.Simulation`` configured as the recorded one: from the ``simulation`` entry of
-    the ``quadmanip`` metadata (door and robot parameters, rates, controller class), else from the recorded
-    ``q/model`` (door parameters, rates) and ``q/status`` with default robot parameters."""
+    the ``quadmanip`` metadata (its class, e.g. the door mission's ``DoorSimulation`` with its grasp weld and
+    its controller options, and start; door and robot parameters, rates, controller class), else from the
+    recorded ``q/model`` (door parameters, rates) and ``q/status`` with default robot parameters."""
     import dataclasses
     import importlib
 
@@ -155,16 +156,24 @@ def make_simulation(recording: Recording) -> Any:
         rp = {k: tuple(v) if isinstance(v, list) else v for k, v in meta.get("robot", {}).items()}
         robot = models.RobotParams(**rp) if rp else None
         door = models.DoorParams(**meta["door"]) if meta.get("door") else None
-        controller = None
+        cls: Any = Simulation
+        name = str(meta.get("class", ""))
+        if name and name != "server.sim_node:Simulation":
+            mod, _, qual = name.partition(":")
+            if not mod.startswith("server."):
+                raise ValueError(f"{recording.path}: simulation class {name!r} is not one of quadmanip's")
+            cls = getattr(importlib.import_module(mod), qual)
+        kw: dict[str, Any] = {}
+        if "start" in meta:
+            kw["start"] = tuple(float(v) for v in meta["start"])
         path = str(meta.get("controller", ""))
         if path and not path.startswith("control.wbc:"):
-            mod, _, name = path.partition(":")
-            cls = getattr(importlib.import_module(mod), name)
-            controller = cls(robot)
-        return Simulation(door=door, robot=robot, controller=controller, physics_hz=float(meta.get("physics_hz", 1000.0)),
-                          control_every=int(meta.get("control_every", 2)), robot_name=meta.get("robot_name"),
-                          max_failed_ticks=int(meta.get("max_failed_ticks", 3)),
-                          hold_on_operator_loss=bool(meta.get("hold_on_operator_loss", True)))
+            mod, _, qual = path.partition(":")
+            kw["controller"] = getattr(importlib.import_module(mod), qual)(robot)
+        return cls(door=door, robot=robot, physics_hz=float(meta.get("physics_hz", 1000.0)),
+                   control_every=int(meta.get("control_every", 2)), robot_name=meta.get("robot_name"),
+                   max_failed_ticks=int(meta.get("max_failed_ticks", 3)),
+                   hold_on_operator_loss=bool(meta.get("hold_on_operator_loss", True)), **kw)
     m = recording.model
     if m is None:
         raise ValueError(f"{recording.path}: neither simulation metadata nor a q/model message: cannot rebuild the simulation")

@@ -745,15 +745,20 @@ def sim_time(sim: Any) -> float:
 
 def simulation_metadata(sim: Any) -> dict[str, Any]:
     """What it takes to rebuild a ``server.sim_node.Simulation`` like ``sim`` (the ``simulation`` entry of the
-    ``quadmanip`` metadata record): door and robot parameters, rates, robot name, safety settings and the
-    controller's class."""
+    ``quadmanip`` metadata record): the simulation's class (``class``: a subclass such as
+    ``server.door_mission:DoorSimulation`` builds its own scene and controller), its ``start`` (x, y, yaw) when
+    it has one, door and robot parameters, rates, robot name, safety settings and the controller's class."""
     import dataclasses
 
     def params(p: Any) -> dict[str, Any]:
         return {f.name: getattr(p, f.name) for f in dataclasses.fields(p)} if dataclasses.is_dataclass(p) else {}
 
     ctrl = type(getattr(sim, "controller", None))
-    return {
+    out: dict[str, Any] = {"class": f"{type(sim).__module__}:{type(sim).__qualname__}"}
+    start = getattr(sim, "start", None)
+    if isinstance(start, (tuple, list)):
+        out["start"] = [float(v) for v in start]
+    return out | {
         "door": params(getattr(sim, "door", None)),
         "robot": params(getattr(sim, "robot", None)),
         "robot_name": getattr(sim, "robot_name", bus.DEFAULT_ROBOT),

@@ -448,8 +448,32 @@ class Simulation:
         elif isinstance(cmd, bus.KeypointsCmd):
             self._refuse_if_stopped("keypoints")
             self._apply_keypoints(cmd)
+        elif isinstance(cmd, bus.ControllerCmd):
+            self._apply_controller(cmd)
         else:
             raise bus.CommandError(f"unknown command type {type(cmd).__name__}")
+
+    def _apply_controller(self, cmd: bus.ControllerCmd) -> None:
+        """Controller settings (:class:`server.bus.ControllerCmd`); refused, changing nothing, when the controller
+        lacks what a field sets (e.g. the joint-hold controller has no gait)."""
+        c = self.controller
+        gait = getattr(c, "gait", None)
+        if (cmd.gait is not None or cmd.square_up is not None) and not hasattr(gait, "force_gait"):
+            raise bus.CommandError(f"controller refused: {type(c).__name__} has no gait scheduler")
+        task = getattr(c, "tasks", {}).get("gripper") if isinstance(getattr(c, "tasks", None), dict) else None
+        if cmd.gripper_integral_limit is not None and not hasattr(task, "integral_limit"):
+            raise bus.CommandError(f"controller refused: {type(c).__name__} has no gripper position integral")
+        done = []
+        if cmd.gait is not None:
+            gait.force_gait = None if cmd.gait == "auto" else cmd.gait
+            done.append(f"gait {cmd.gait}")
+        if cmd.square_up is not None:
+            gait.square_up = bool(cmd.square_up)
+            done.append(f"square_up {cmd.square_up}")
+        if cmd.gripper_integral_limit is not None:
+            task.integral_limit = float(cmd.gripper_integral_limit)
+            done.append(f"gripper integral limit {cmd.gripper_integral_limit:g} m/s^2")
+        self.event("info", "controller", ", ".join(done))
 
     def _refuse_if_stopped(self, kind: str) -> None:
         if self.estop:

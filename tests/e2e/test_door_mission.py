@@ -152,6 +152,22 @@ def test_report_agrees_with_the_recording(standing_push):
     assert any(e.what == "grasp engaged" for e in events)
 
 
+def test_the_recording_re_simulates_bit_exact(standing_push):
+    """``quadmanip play --verify``: the recording rebuilds the mission's DoorSimulation (grasp weld, stance and
+    touchdown options) and replays every command, the mission's controller settings included (cmd/controller:
+    the turn's gripper integral authority, the push's gait), to the same states bit for bit."""
+    from server import playback
+
+    _, _, path = standing_push
+    rec = playback.Recording.load(path)
+    applied = [e.obj for e in rec.of("applied")]
+    assert any(a.kind == "controller" and b"gripper_integral_limit" in bytes(a.cmd) for a in applied)
+    assert rec.metadata["simulation"]["class"] == "server.door_mission:DoorSimulation"
+    rep = playback.verify(rec)
+    assert rep.ok and rep.max_divergence == 0.0, rep
+    assert rep.states_compared > 900
+
+
 def test_plot_of_planned_and_tracked(standing_push, tmp_path):
     mission, _, _ = standing_push
     tr = mission.tracked()

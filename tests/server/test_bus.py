@@ -26,6 +26,7 @@ def test_key_expressions_follow_design():
     assert bus.key_cmd_gripper(r) == "quadmanip/aliengo/cmd/gripper"
     assert bus.key_cmd_sim(r) == "quadmanip/aliengo/cmd/sim"
     assert bus.key_cmd_estop(r) == "quadmanip/aliengo/cmd/estop"
+    assert bus.key_cmd_controller(r) == "quadmanip/aliengo/cmd/controller"
     assert bus.key_events(r) == "quadmanip/aliengo/events"
     assert bus.key_q_status(r) == "quadmanip/aliengo/q/status"
     assert bus.key_q_model(r) == "quadmanip/aliengo/q/model"
@@ -149,6 +150,12 @@ REFUSALS = [
     ("sim", b'{"action": "step", "n": 1.5}', "wrong field"),
     ("estop", b'{"action": "maybe"}', "wrong field"),
     ("estop", b'{"action": true}', "wrong field"),
+    ("controller", b'{}', "sets nothing"),
+    ("controller", b'{"gait": "gallop"}', "wrong field"),
+    ("controller", b'{"gripper_integral_limit": -1}', "out of range"),
+    ("controller", b'{"gripper_integral_limit": 1e6}', "out of range"),
+    ("controller", b'{"gripper_integral_limit": NaN}', "not valid JSON"),
+    ("controller", b'{"square_up": "yes"}', "wrong field"),
 ]
 
 

@@ -169,6 +169,28 @@ def test_valid_commands_are_accepted_and_logged(sim):
     assert sim.mode == "stand"
 
 
+def test_controller_command_sets_the_gait_and_the_gripper_integral_and_is_logged():
+    """cmd/controller reaches the whole-body controller's gait scheduler and gripper task; a field left out keeps
+    its value; the joint-hold controller (no gait, no gripper task) refuses it and nothing changes."""
+    s = Simulation()
+    c = s.controller
+    assert c.gait.force_gait is None and c.gait.square_up
+    assert s.submit("controller", b'{"gait": "stand", "square_up": false}')
+    assert c.gait.force_gait == "stand" and not c.gait.square_up
+    assert s.submit("controller", b'{"gripper_integral_limit": 30}')
+    assert c.tasks["gripper"].integral_limit == 30.0
+    assert c.gait.force_gait == "stand" and not c.gait.square_up  # untouched by a command without them
+    assert s.submit("controller", b'{"gait": "auto"}')
+    assert c.gait.force_gait is None
+    assert "gait auto" in s.pop_events()[-1].detail
+    assert [a.kind for a in s.pop_applied()] == ["controller"] * 3
+    hold = Simulation(controller=JointHoldController())
+    assert not hold.submit("controller", b'{"gait": "trot"}')
+    assert "has no gait scheduler" in hold.pop_events()[-1].detail
+    assert not hold.submit("controller", b'{"gripper_integral_limit": 10}')
+    assert "no gripper position integral" in hold.pop_events()[-1].detail
+
+
 # ---- e-stop -----------------------------------------------------------------------------------------------------
 
 
