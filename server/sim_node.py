@@ -1097,12 +1097,18 @@ class SimNode:
 
 
 def build_simulation(args: Any) -> Simulation:
-    """A :class:`Simulation` from CLI arguments (``--door FILE.toml``, ``--robot NAME``, ``--no-hold``,
-    ``--controller wbc|joint-hold``)."""
+    """The node's simulation from CLI arguments (``--door FILE.toml``, ``--robot NAME``, ``--no-hold``,
+    ``--controller wbc|joint-hold``): the door mission's world, :class:`server.door_mission.DoorSimulation`, so
+    that an operator running the door preset from the browser gets what ``quadmanip mission door`` gets: the
+    grasp weld that engages when the closed fingers are around the lever, the mission's controller options
+    (wide stance, gentle touchdowns) and the fall / door-contact warnings. The robot starts at the DESIGN
+    start, 1 m in front of the door."""
+    from server.door_mission import DoorSimulation
+
     door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else None
-    controller = JointHoldController() if getattr(args, "controller", "wbc") == "joint-hold" else None
-    return Simulation(door=door, robot_name=getattr(args, "robot", None) or bus.DEFAULT_ROBOT,
-                      hold_on_operator_loss=not getattr(args, "no_hold", False), controller=controller)
+    kw: dict[str, Any] = {"controller": JointHoldController()} if getattr(args, "controller", "wbc") == "joint-hold" else {}
+    return DoorSimulation(door, robot_name=getattr(args, "robot", None) or bus.DEFAULT_ROBOT,
+                          hold_on_operator_loss=not getattr(args, "no_hold", False), **kw)
 
 
 def main(args: Any) -> int:

@@ -753,6 +753,19 @@ def test_node_publishes_in_causal_order_and_states_resume_at_once_after_a_reset(
     assert sim.refused == n and not sim.pop_events()
 
 
+def test_the_node_runs_the_door_missions_world():
+    """``quadmanip sim``'s simulation is the door mission's: the grasp weld (inactive until the closed fingers are
+    around the lever) and the mission's controller options, so the browser's door preset runs as the mission."""
+    from server import cli, door_mission, sim_node
+
+    sim = sim_node.build_simulation(cli.build_parser().parse_args(["sim", "--headless"]))
+    assert isinstance(sim, door_mission.DoorSimulation) and not sim.grasped
+    assert sim.controller.config.stance_half_width == door_mission.STANCE_HALF_WIDTH
+    assert sim.controller.config.touchdown_speed == door_mission.TOUCHDOWN_SPEED
+    assert sim.data.qpos[:2] == pytest.approx([0.0, 0.0])  # the DESIGN start, 1 m in front of the door
+    assert sim.door.distance == pytest.approx(1.0)
+
+
 def test_sim_main_records_the_simulation_parameters(tmp_path):
     """``quadmanip sim --record`` (sim_node.main) writes the simulation entry that verify rebuilds from."""
     from server import cli, sim_node
@@ -765,6 +778,8 @@ def test_sim_main_records_the_simulation_parameters(tmp_path):
     r = P.Recording.load(out)
     meta = r.metadata["simulation"]
     assert meta["controller"] == "server.sim_node:JointHoldController"
+    assert meta["class"] == "server.door_mission:DoorSimulation" and meta["start"] == [0.0, 0.0, 0.0]
+    assert P.verify(r).ok
     assert meta["robot"] == json.loads(json.dumps({f: getattr(models.RobotParams(), f)
                                                    for f in meta["robot"]}, default=list))
     assert meta["door"]["width"] == models.DoorParams().width
