@@ -477,6 +477,7 @@ class GaitParams:
     touchdown_search: float = 0.0
     load_ramp: float = 0.0
     late_liftoff_tolerance: float = 0.25
+    phase_slip: bool = False
     foothold_freeze_phase: float = 0.5
     crawl_margin: float = 0.03
     com_offset_b: tuple[float, float] = (0.0, 0.0)
@@ -603,7 +604,9 @@ class GaitScheduler:
     extrapolated from the measured pose with the desired twist (position only, orientation held).
 
     Leg state machine (walking gaits): a stance leg lifts off at the start of its scheduled swing window
-    (at most ``late_liftoff_tolerance`` of the swing late, else it waits a cycle), but only while no other leg
+    (at most ``late_liftoff_tolerance`` of the swing late, else it waits a cycle; with ``GaitParams.phase_slip``
+    a trot's late lift-off instead moves the schedule's phase by the delay, t0 <- t0 + delay, so that delays do
+    not add up over cycles into a skipped step while the base keeps moving), but only while no other leg
     swings and at least ``load_ramp`` after the last touchdown of the others (so that they carry its load); a late
     lift-off keeps the full swing duration, its touchdown time moving by the same delay. A swing leg touches down
     when its measured contact turns true after ``touchdown_min_phase`` of the swing (early touchdown), or, with no
@@ -626,6 +629,7 @@ class GaitScheduler:
         self._force: str | None = None
         self._precise = bool(self.params.precise)
         self._square_up = bool(self.params.square_up)
+        self._phase_slip = bool(self.params.phase_slip)
         self.reset()
 
     # ------------------------------------------------------------------ configuration
@@ -662,6 +666,18 @@ class GaitScheduler:
         self._square_up = bool(value)
         if self._stopping and not self._square_up:
             self._done |= ~self._in_swing
+
+    @property
+    def phase_slip(self) -> bool:
+        """Whether a trot's late lift-off moves the schedule's phase by its delay (``GaitParams.phase_slip`` at
+        first): t0 <- t0 + delay, so that late touchdowns slow the cadence instead of adding up, over cycles,
+        into a skipped step of a pair (measured in the door mission's walk-through: the rear pair skipped a
+        window, the base walked on, the rear left foot was left 0.46 m behind its hip and the robot fell)."""
+        return self._phase_slip
+
+    @phase_slip.setter
+    def phase_slip(self, value: bool) -> None:
+        self._phase_slip = bool(value)
 
     @property
     def precise(self) -> bool:
@@ -899,6 +915,7 @@ class GaitScheduler:
                     self._new_slot(m, t)
                 slot_ready = m == self._slot
             others_swinging = bool(np.any(self._in_swing))  # a leg lifts only once the others are down
+            slip = 0.0
             for i in range(4):
                 if self._in_swing[i] or (self._stopping and self._done[i]) or not slot_ready or others_swinging:
                     continue
@@ -913,10 +930,13 @@ class GaitScheduler:
                 self._swing_cycle[i] = n
                 self._in_swing[i] = True
                 delay = t - t_lo  # a late lift-off keeps the full swing duration (touchdown shifted too)
+                slip = max(slip, delay)
                 self._t_lo[i], self._t_td[i] = t_lo + delay, t_td + delay
                 self._lo_pos[i] = feet[i]
                 self._early[i] = self._late[i] = False
                 liftoff[i] = True
+            if self._phase_slip and slip > 0.0 and not sched.is_static:
+                self._t0 += slip  # the late pair's window now starts when it lifted: later windows follow it
             # footholds of swing legs
             stale = liftoff.copy()
             for i in range(4):

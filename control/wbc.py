@@ -115,6 +115,7 @@ class WbcConfig:
     stand_yaw_tol: float = math.radians(20.0)  # a base yaw within this of the feet's needs no steps
     contact_height: float = 0.003  # m: kinematic touch detection when compute() gets no foot_contact
     late_liftoff_tolerance: float = 0.6  # of T_swing: a lift-off delayed by late touchdowns still happens
+    gait_phase_slip: bool = False  # a trot's late lift-off moves the gait's phase (see GaitParams.phase_slip)
     stance_half_width: float = HIP_Y + HIP_OFFSET  # m: the gait's nominal foot offset from the trunk's centre line
 
 
@@ -224,6 +225,7 @@ class WholeBodyController:
         self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1])),
                                              touchdown_speed=c.touchdown_speed, touchdown_search=c.touchdown_search,
                                              load_ramp=c.load_ramp, late_liftoff_tolerance=c.late_liftoff_tolerance,
+                                             phase_slip=c.gait_phase_slip,
                                              stand_yaw_tol=c.stand_yaw_tol, hip_y=c.stance_half_width,
                                              trot=trot_schedule(c.trot_period, c.trot_duty)))
         self.last_gait = None

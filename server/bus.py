@@ -241,13 +241,15 @@ class ControllerCmd(msgspec.Struct, forbid_unknown_fields=True):
     """``cmd/controller``: controller settings changed while it runs; a field left out (None) keeps its value.
 
     ``gait``: force a gait (``"auto"``: the scheduler chooses from the base plan); ``square_up``: whether a stop
-    ends with the steps that square the feet; ``gripper_integral_limit``: the authority (m/s^2) of the gripper
-    position task's integral term, 0..:data:`MAX_INTEGRAL_LIMIT`. A mission sets these as commands, not on
+    ends with the steps that square the feet; ``phase_slip``: whether a trot's late lift-off moves the gait's
+    phase (see ``control.gait.GaitScheduler.phase_slip``); ``gripper_integral_limit``: the authority (m/s^2) of
+    the gripper position task's integral term, 0..:data:`MAX_INTEGRAL_LIMIT`. A mission sets these as commands, not on
     the controller object, so that a recording holds them and a re-simulation applies them at the same tick.
     """
 
     gait: Literal["auto", "stand", "crawl", "trot"] | None = None
     square_up: bool | None = None
+    phase_slip: bool | None = None
     gripper_integral_limit: float | None = None
 
 
@@ -678,8 +680,9 @@ def validate_sim(cmd: SimCmd) -> SimCmd:
 
 def validate_controller(cmd: ControllerCmd) -> ControllerCmd:
     """``gripper_integral_limit`` finite within 0..:data:`MAX_INTEGRAL_LIMIT`; at least one field set."""
-    if cmd.gait is None and cmd.square_up is None and cmd.gripper_integral_limit is None:
-        raise CommandError("controller command sets nothing: give gait, square_up or gripper_integral_limit")
+    if cmd.gait is None and cmd.square_up is None and cmd.phase_slip is None and cmd.gripper_integral_limit is None:
+        raise CommandError("controller command sets nothing: give gait, square_up, phase_slip or "
+                           "gripper_integral_limit")
     if cmd.gripper_integral_limit is not None:
         _finite(cmd.gripper_integral_limit, "gripper_integral_limit")
         if not 0.0 <= cmd.gripper_integral_limit <= MAX_INTEGRAL_LIMIT:

@@ -101,6 +101,7 @@ FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller
 # impact jolts trunk, arm and the held door: measured, single-step spikes of 55-58 N in the weld at touchdowns
 # during the push at 0.3 m/s (sweep doors 0, 1 of seed 1), 28-31 N at 0.1 m/s
 TOUCHDOWN_SPEED = 0.1
+WALK_THROUGH_PHASE_SLIP = True  # see GaitScheduler.phase_slip: only in the walk-through (measured below)
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
 LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
 # rad/s of the leaf while the hand lets it swing back (the mean of a cubic time scaling: 1.5x at its middle, and a
@@ -734,19 +735,20 @@ class DoorMission:
 
         # walk through
         ph = self._begin("walk_through")
-        self._gait(None)
+        self._gait(None, phase_slip=WALK_THROUGH_PHASE_SLIP)
         beyond = float(P.base.poses[-1][0, 3] - geo.hinge_point[0])
         ok = self._follow(*T["walk_through"], cond=lambda s: s.base.position[0] - self.door.distance >= beyond - 0.1)
         st = self.states[-1]
         self._end(ph, ok, f"base {st.base.position[0] - self.door.distance:.2f} m past the door plane "
                   f"(plan {beyond:.2f})")
 
-    def _gait(self, name: str | None, square_up: bool = True) -> None:
+    def _gait(self, name: str | None, square_up: bool = True, phase_slip: bool | None = None) -> None:
         """Force the controller's gait (None: the scheduler chooses); ``square_up`` False stops without the steps
-        that square the feet (see ``GaitScheduler.square_up``). A ``cmd/controller`` command (recorded, so that
-        a re-simulation of the recording does the same); nothing when the controller has no gait scheduler."""
+        that square the feet (see ``GaitScheduler.square_up``); ``phase_slip`` (None: unchanged) see
+        ``GaitScheduler.phase_slip``. A ``cmd/controller`` command (recorded, so that a re-simulation of the
+        recording does the same); nothing when the controller has no gait scheduler."""
         if hasattr(getattr(self.core.controller, "gait", None), "force_gait"):
-            self.send("controller", bus.ControllerCmd(gait=name or "auto", square_up=square_up))
+            self.send("controller", bus.ControllerCmd(gait=name or "auto", square_up=square_up, phase_slip=phase_slip))
 
     def _stand_here(self) -> None:
         """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""

@@ -458,7 +458,8 @@ class Simulation:
         lacks what a field sets (e.g. the joint-hold controller has no gait)."""
         c = self.controller
         gait = getattr(c, "gait", None)
-        if (cmd.gait is not None or cmd.square_up is not None) and not hasattr(gait, "force_gait"):
+        if (cmd.gait is not None or cmd.square_up is not None or cmd.phase_slip is not None) and not hasattr(
+                gait, "force_gait"):
             raise bus.CommandError(f"controller refused: {type(c).__name__} has no gait scheduler")
         task = getattr(c, "tasks", {}).get("gripper") if isinstance(getattr(c, "tasks", None), dict) else None
         if cmd.gripper_integral_limit is not None and not hasattr(task, "integral_limit"):
@@ -470,6 +471,9 @@ class Simulation:
         if cmd.square_up is not None:
             gait.square_up = bool(cmd.square_up)
             done.append(f"square_up {cmd.square_up}")
+        if cmd.phase_slip is not None:
+            gait.phase_slip = bool(cmd.phase_slip)
+            done.append(f"phase_slip {cmd.phase_slip}")
         if cmd.gripper_integral_limit is not None:
             task.integral_limit = float(cmd.gripper_integral_limit)
             done.append(f"gripper integral limit {cmd.gripper_integral_limit:g} m/s^2")

@@ -683,3 +683,34 @@ def test_bad_contact_switching_params_raise(name: str) -> None:
         GaitParams(**{name: math.nan})
     with pytest.raises(ValueError, match="max_position_error"):
         GaitParams(max_position_error=0.0)
+
+
+@pytest.mark.parametrize("slip", [False, True])
+def test_phase_slip_keeps_every_trot_step_when_touchdowns_are_late(slip: bool) -> None:
+    """Every touchdown late (no contact measured: the timing fallback, touchdown_search of the swing after the
+    scheduled end, longer than the trot's four-feet-down gap). Without phase slip each pair lifts later than
+    the last (the delay grows by search + load ramp - gap per swing) until a window passes beyond
+    late_liftoff_tolerance and that pair skips a step; with it the schedule's phase follows the late lift-offs
+    and no leg goes a whole extra period without a step."""
+    params = GaitParams(touchdown_speed=0.3, touchdown_search=0.3, load_ramp=0.03, late_liftoff_tolerance=0.6,
+                        phase_slip=slip)
+    sched = GaitScheduler(params, base_at=constant_velocity(0.3))
+    sched.force_gait = "trot"
+    assert sched.phase_slip is slip
+    feet = feet_under(pose())
+    dt, period = 0.002, params.trot.period
+    lifts: list[list[float]] = [[] for _ in range(4)]
+    in_swing = np.zeros(4, dtype=bool)
+    for k in range(int(4.0 / dt)):
+        t = k * dt
+        cmd = sched.update(t, constant_velocity(0.3)(t)[0], np.array([0.3, 0, 0, 0, 0, 0]), feet, ~in_swing)
+        in_swing = ~cmd.contact
+        feet = cmd.foot_pos.copy()
+        for i in np.flatnonzero(cmd.liftoff):
+            lifts[i].append(t)
+    gaps = [max(np.diff(ts)) for ts in lifts]
+    assert all(len(ts) >= 4 for ts in lifts)
+    if slip:
+        assert max(gaps) < 1.5 * period, gaps  # a step every cycle, the cycle only stretched by the lateness
+    else:
+        assert max(gaps) > 1.5 * period, gaps  # the fixed schedule drops a step

@@ -175,11 +175,12 @@ def test_controller_command_sets_the_gait_and_the_gripper_integral_and_is_logged
     s = Simulation()
     c = s.controller
     assert c.gait.force_gait is None and c.gait.square_up
-    assert s.submit("controller", b'{"gait": "stand", "square_up": false}')
-    assert c.gait.force_gait == "stand" and not c.gait.square_up
+    assert not c.gait.phase_slip
+    assert s.submit("controller", b'{"gait": "stand", "square_up": false, "phase_slip": true}')
+    assert c.gait.force_gait == "stand" and not c.gait.square_up and c.gait.phase_slip
     assert s.submit("controller", b'{"gripper_integral_limit": 30}')
     assert c.tasks["gripper"].integral_limit == 30.0
-    assert c.gait.force_gait == "stand" and not c.gait.square_up  # untouched by a command without them
+    assert c.gait.force_gait == "stand" and not c.gait.square_up and c.gait.phase_slip  # untouched
     assert s.submit("controller", b'{"gait": "auto"}')
     assert c.gait.force_gait is None
     assert "gait auto" in s.pop_events()[-1].detail
