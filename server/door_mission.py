@@ -313,89 +313,179 @@ def _yaw(quat: list[float]) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def success_criteria(door_deg: float, past: float, fell: bool, early_contacts: dict[str, float],
+                     closed_after: bool, peak_gripper_n: float, peak_arm_ratio: float) -> dict[str, bool]:
+    """The issue's success criteria, each by name (all must hold)."""
+    return {
+        "door_opened_75deg": door_deg >= SUCCESS["door_deg"],
+        "base_0p5m_past_door": past >= SUCCESS["past_m"],
+        "no_fall": not fell,
+        "no_body_door_contact_before_release": not early_contacts,
+        "door_closed_within_10s": closed_after,
+        "gripper_force_le_40n": peak_gripper_n <= SUCCESS["grip_n"],
+        "arm_torques_within_limits": peak_arm_ratio <= 1.0 + 1e-9,
+    }
+
+
+class LiveMetrics:
+    """DESIGN's mission metrics kept up to date from a stream of states (and events): what the browser shows
+    while an operator runs the door preset, and what :func:`metrics_from_states` computes a report from (one
+    definition of each figure).
+
+    Per state: running maxima of ``door_angle``, ``handle_angle``, ``gripper_force`` and max |tau_arm|/limit,
+    the minimum trunk height, the last base position past the door plane (``door_distance``), and once the
+    gripper has let go (``release_t``) the first state within ``CLOSE_WINDOW`` s of it with the door below
+    ``CLOSED_DEG``. From events (:meth:`add_event`, the ones :class:`DoorSimulation` publishes): the release at
+    "grasp released", fall and door contacts at "fall contact" / "door contact" ("BODY touches GEOM ...").
+    """
+
+    def __init__(self, door_distance: float = models.DoorParams().distance) -> None:
+        self.door_distance = float(door_distance)
+        self._arm_limits = models.effort_limits()[12:17]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (a new run)."""
+        self.states = 0
+        self.t_first = self.t_last = math.nan
+        self.door_max = self.handle_max = -math.inf
+        self.min_z = math.inf
+        self.past = -math.inf
+        self.peak_gripper = self.peak_arm = 0.0
+        self.release_t: float | None = None
+        self.closed_at: float | None = None
+        self.fall_contacts: dict[str, float] = {}
+        self.door_contacts: dict[str, float] = {}
+
+    def add_state(self, s: bus.State) -> None:
+        """One state (in time order)."""
+        if self.states == 0:
+            self.t_first = s.t
+        self.states += 1
+        self.t_last = s.t
+        self.door_max = max(self.door_max, s.door_angle)
+        self.handle_max = max(self.handle_max, s.handle_angle)
+        self.min_z = min(self.min_z, s.base.position[2])
+        self.past = float(s.base.position[0] - self.door_distance)
+        self.peak_gripper = max(self.peak_gripper, s.gripper_force)
+        if len(s.tau) >= 17:
+            self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(s.tau[12:17])) / self._arm_limits)))
+        r = self.release_t
+        if (r is not None and self.closed_at is None and r <= s.t <= r + CLOSE_WINDOW
+                and math.degrees(s.door_angle) < CLOSED_DEG):
+            self.closed_at = s.t - r
+
+    def add_event(self, e: bus.Event) -> None:
+        """A sim event: the release, or a body touching the floor or the door (first time per body)."""
+        if e.what == "grasp released":
+            self.release_t, self.closed_at = float(e.t), None
+        elif e.what in ("fall contact", "door contact") and " touches " in e.detail:
+            body = e.detail.split(" touches ")[0]
+            (self.fall_contacts if e.what == "fall contact" else self.door_contacts).setdefault(body, float(e.t))
+
+    @property
+    def fell(self) -> bool:
+        """DESIGN's fall: trunk below ``FALL_HEIGHT``, or a body other than a foot or the gripper on the floor."""
+        return bool(self.min_z < FALL_HEIGHT or self.fall_contacts)
+
+    def early_contacts(self) -> dict[str, float]:
+        """Door contacts of the body before the release (they fail the mission)."""
+        t_rel = math.inf if self.release_t is None else self.release_t
+        return {b: t for b, t in self.door_contacts.items() if t < t_rel}
+
+    def summary(self) -> dict[str, Any]:
+        """The figures so far (degrees, metres, newtons) and the success criteria."""
+        if not self.states:
+            raise ValueError("no states to compute metrics from")
+        door_deg, handle_deg = math.degrees(self.door_max), math.degrees(self.handle_max)
+        out: dict[str, Any] = {
+            "door_max_angle_deg": door_deg,
+            "handle_max_angle_deg": handle_deg,
+            "base_past_door_m": self.past,
+            "door_closed_after_release": self.closed_at is not None,
+            "door_closed_s_after_release": self.closed_at,
+            "fell": self.fell,
+            "min_base_height_m": float(self.min_z),
+            "peak_gripper_force_n": float(self.peak_gripper),
+            "peak_arm_torque_ratio": float(self.peak_arm),
+            "duration_s": float(self.t_last - self.t_first),
+        }
+        out["success_criteria"] = success_criteria(door_deg, self.past, self.fell, self.early_contacts(),
+                                                   self.closed_at is not None, self.peak_gripper, self.peak_arm)
+        out["success"] = bool(all(out["success_criteria"].values()))
+        return out
+
+    def markdown(self) -> str:
+        """The summary as the browser's readout (a line per figure, the criteria ticked or crossed)."""
+        if not self.states:
+            return "no states yet"
+        m = self.summary()
+        c = m["success_criteria"]
+
+        def mark(key: str) -> str:
+            return "✅" if c[key] else "❌"
+
+        closed = (f"{m['door_closed_s_after_release']:.1f} s after the release" if m["door_closed_after_release"]
+                  else ("not yet" if self.release_t is not None else "not released"))
+        return (f"**door max:** {m['door_max_angle_deg']:.1f}° {mark('door_opened_75deg')}  \n"
+                f"**handle max:** {m['handle_max_angle_deg']:.1f}°  \n"
+                f"**base past the door plane:** {m['base_past_door_m']:.2f} m {mark('base_0p5m_past_door')}  \n"
+                f"**fell:** {'yes' if m['fell'] else 'no'} (trunk min {m['min_base_height_m']:.2f} m) "
+                f"{mark('no_fall')}  \n"
+                f"**body on the door before release:** {', '.join(self.early_contacts()) or 'none'} "
+                f"{mark('no_body_door_contact_before_release')}  \n"
+                f"**door closed:** {closed} {mark('door_closed_within_10s')}  \n"
+                f"**peak gripper force:** {m['peak_gripper_force_n']:.1f} N {mark('gripper_force_le_40n')}  \n"
+                f"**peak arm torque:** {100 * m['peak_arm_torque_ratio']:.0f} % of its limit "
+                f"{mark('arm_torques_within_limits')}  \n"
+                f"**success so far:** {'yes' if m['success'] else 'no'} ({m['duration_s']:.1f} s)")
+
+
 def metrics_from_states(states: list[bus.State], door: models.DoorParams, release_t: float | None,
                         fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0,
                         door_contacts: dict[str, float] | None = None,
                         door_contact_log: list[tuple[float, float]] | None = None) -> dict[str, Any]:
-    """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go).
+    """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go), through
+    :class:`LiveMetrics` (maxima, last position, the close after the release, the criteria), plus:
 
-    - door/handle max: max over states of ``door_angle``/``handle_angle``;
-    - ``base_past_door_m``: the last state's trunk position along the approach (world +x for this layout)
-      minus the door plane ``door.distance``;
-    - ``door_closed_after_release``: some state within ``CLOSE_WINDOW`` s after ``release_t`` has door < 5 deg;
     - ``fell`` (DESIGN): trunk below ``FALL_HEIGHT`` in some state, or a body other than a foot or the gripper
       touching the floor (``fall_contacts``);
     - door contacts of bodies other than the feet and the gripper (``door_contacts``, first time per body;
       ``door_contact_log``, (t, N)): before ``release_t`` they fail the mission (the robot bumped the door while
       opening it); after it they are the leaf resting on the trunk's side as the robot walks through (the
       paper's way; see the README), reported with their peak force;
-    - ``peak_gripper_force_n``: max ``gripper_force`` (contacts + weld); ``peak_arm_torque_ratio``:
-      max |tau_arm| / limit; RMSEs: sqrt(mean(error^2)) of the controller's base/gripper errors;
-      HQP times: median and 99th percentile of ``controller.solve_ms``.
+    - RMSEs: sqrt(mean(error^2)) of the controller's base/gripper errors; HQP times: median and 99th
+      percentile of ``controller.solve_ms``.
     """
     if not states:
         raise ValueError("no states to compute metrics from")
-    arm_limits = models.effort_limits()[12:17]
-    door_deg = math.degrees(max(s.door_angle for s in states))
-    handle_deg = math.degrees(max(s.handle_angle for s in states))
-    past = float(states[-1].base.position[0] - door.distance)
-    min_z = min(s.base.position[2] for s in states)
-    falls = dict(fall_contacts or {})
-    fell = bool(min_z < FALL_HEIGHT or falls)
-    touches = dict(door_contacts or {})
+    live = LiveMetrics(door.distance)
+    live.release_t = release_t
+    live.fall_contacts = dict(fall_contacts or {})
+    live.door_contacts = dict(door_contacts or {})
+    for s in states:
+        live.add_state(s)
+    out = live.summary()
     t_rel = math.inf if release_t is None else release_t
-    early = {b: t for b, t in touches.items() if t < t_rel}
     log = door_contact_log or []
-    peak_before = max((f for t, f in log if t < t_rel), default=0.0)
-    peak_after = max((f for t, f in log if t >= t_rel), default=0.0)
-    peak_f = max(s.gripper_force for s in states)
-    peak_arm = max(float(np.max(np.abs(np.asarray(s.tau[12:17])) / arm_limits)) if len(s.tau) >= 17 else 0.0
-                   for s in states)
-    closed_after = False
-    closed_at = None
-    if release_t is not None:
-        for s in states:
-            if release_t <= s.t <= release_t + CLOSE_WINDOW and math.degrees(s.door_angle) < CLOSED_DEG:
-                closed_after, closed_at = True, s.t - release_t
-                break
     ms = np.array([s.controller.solve_ms for s in states if s.controller.solve_ms > 0] or [0.0])
-    dur = states[-1].t - states[0].t
-    out = {
-        "door_max_angle_deg": door_deg,
-        "handle_max_angle_deg": handle_deg,
-        "base_past_door_m": past,
-        "door_closed_after_release": closed_after,
-        "door_closed_s_after_release": closed_at,
-        "fell": fell,
-        "fall_contacts": falls,
-        "door_body_contacts": touches,
-        "door_body_contacts_before_release": early,
-        "peak_body_door_force_before_release_n": float(peak_before),
-        "peak_body_door_force_after_release_n": float(peak_after),
-        "min_base_height_m": float(min_z),
-        "peak_gripper_force_n": float(peak_f),
-        "peak_arm_torque_ratio": float(peak_arm),
+    dur = out["duration_s"]
+    out.update({
+        "fall_contacts": dict(live.fall_contacts),
+        "door_body_contacts": dict(live.door_contacts),
+        "door_body_contacts_before_release": live.early_contacts(),
+        "peak_body_door_force_before_release_n": float(max((f for t, f in log if t < t_rel), default=0.0)),
+        "peak_body_door_force_after_release_n": float(max((f for t, f in log if t >= t_rel), default=0.0)),
         "gripper_rmse_m": float(math.sqrt(np.mean([s.gripper_error ** 2 for s in states]))),
         "base_rmse_m": float(math.sqrt(np.mean([s.base_error ** 2 for s in states]))),
-        "duration_s": float(dur),
         "wall_s": float(wall_s),
         "realtime_factor": float(dur / wall_s) if wall_s > 0 else 0.0,
         "hqp_ms_median": float(np.median(ms)),
         "hqp_ms_p99": float(np.percentile(ms, 99)),
-    }
-    out["success_criteria"] = {
-        "door_opened_75deg": door_deg >= SUCCESS["door_deg"],
-        "base_0p5m_past_door": past >= SUCCESS["past_m"],
-        "no_fall": not fell,
-        "no_body_door_contact_before_release": not early,
-        "door_closed_within_10s": closed_after,
-        "gripper_force_le_40n": peak_f <= SUCCESS["grip_n"],
-        "arm_torques_within_limits": peak_arm <= 1.0 + 1e-9,
-    }
+    })
     # the issue's stricter wording ("only feet and gripper touch ... the door") holds only if the leaf never rests
     # on the robot after the release; reported, not required (see the README: the paper's release)
-    out["only_feet_and_gripper_touch_door"] = not touches
-    out["success"] = bool(all(out["success_criteria"].values()))
+    out["only_feet_and_gripper_touch_door"] = not live.door_contacts
     return out
 
 

@@ -572,6 +572,10 @@ class UiNode:
         self._plan_seq = 0
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=6)
         self._events_seq = 0
+        from server.door_mission import LiveMetrics
+
+        self.metrics = LiveMetrics()  # the door mission's figures over the states seen since the last reset
+        self._metrics_lock = threading.Lock()
         self._plot: collections.deque[tuple] = collections.deque(maxlen=int(PLOT_WINDOW_S * PLOT_HZ))
         self._last_plot_t = -1e9
         self._ops: dict[int, _Operator] = {}
@@ -703,6 +707,10 @@ class UiNode:
             return
         self._state = st
         self._state_seq += 1
+        with self._metrics_lock:
+            if st.t < self.metrics.t_last:  # reset or playback seek: a new run for the metrics
+                self.metrics.reset()
+            self.metrics.add_state(st)
         if st.t < self._last_plot_t:  # reset or playback seek: restart the plots
             self._plot.clear()
         if st.t - self._last_plot_t >= 1.0 / PLOT_HZ or st.t < self._last_plot_t:
@@ -727,10 +735,13 @@ class UiNode:
 
     def _on_event_sample(self, sample: Any) -> None:
         try:
-            self._events.append(bus.decode(sample.payload.to_bytes(), bus.Event))
-            self._events_seq += 1
+            ev = bus.decode(sample.payload.to_bytes(), bus.Event)
         except (msgspec.ValidationError, msgspec.DecodeError):
-            pass
+            return
+        self._events.append(ev)
+        self._events_seq += 1
+        with self._metrics_lock:
+            self.metrics.add_event(ev)
 
     # ---------------------------------------------------------------------------------------------- bus out
     def publish(self, cmd: Any) -> None:
@@ -1108,6 +1119,11 @@ class UiNode:
                                                                          source=f"operator{e.client_id}")))
             self._readout = g.add_markdown("waiting for the sim node...", order=2)
             self._events_md = g.add_markdown("", order=3)
+        with safety.add_tab("Mission"):
+            # the door mission's metrics (DESIGN's report) over the states since the last reset, live
+            self._metrics_md = g.add_markdown("no states yet", order=0)
+            self._metrics_reset = g.add_button("Reset metrics", color="gray", order=1)
+            self._metrics_reset.on_click(lambda e: self.reset_metrics())
         safety.float(x=15, y=-15, width=320)
         # hotkeys (also in the command palette); the help page lists them
         def toggle_pause() -> None:
@@ -1446,6 +1462,8 @@ class UiNode:
                         model = bus.query_one(self.session, bus.key_q_model(self.robot), bus.ModelDescription,
                                               timeout=1.0)
                         self.model = model
+                        with self._metrics_lock:
+                            self.metrics.door_distance = float(model.door.get("distance", self.metrics.door_distance))
                         self._build_model_scene(model)
                     except TimeoutError:
                         pass
@@ -1481,6 +1499,7 @@ class UiNode:
                 if t0 >= next_readout:
                     next_readout = t0 + 1.0 / READOUT_HZ
                     self._update_readouts()
+                    self._update_metrics()
                     self._update_timeline()
                     self._update_plots()
                     if self._events_seq != seen_events:
@@ -1524,6 +1543,17 @@ class UiNode:
                     + (f", {len(stat.operators)} on the bus" if stat is not None else ""))
         if self._readout.content != text:
             self._readout.content = text
+
+    def reset_metrics(self) -> None:
+        """Start the live mission metrics afresh (e.g. before running the door preset)."""
+        with self._metrics_lock:
+            self.metrics.reset()
+
+    def _update_metrics(self) -> None:
+        with self._metrics_lock:
+            text = self.metrics.markdown()
+        if self._metrics_md.content != text:
+            self._metrics_md.content = text
 
     def _update_events(self) -> None:
         lines = [f"- `{e.t:.2f}` **{e.level}** {e.what}: {e.detail}"[:160] for e in list(self._events)[-4:]]

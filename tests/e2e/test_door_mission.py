@@ -14,7 +14,7 @@ import pytest
 import models
 from server import bus
 from planner.door import PHASES, door_plan
-from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, metrics_from_states, random_door,
+from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, metrics_from_states, random_door,
                                  random_start)
 
 pytestmark = pytest.mark.e2e
@@ -203,6 +203,35 @@ def _state(t, door=0.0, z=0.38, x=0.0, force=0.0, tau_arm=0.0):
                      tau=[0.0] * 12 + [tau_arm] + [0.0] * 6)
 
 
+def test_live_metrics_follow_the_events_of_the_stream():
+    """LiveMetrics (the browser's Mission tab) takes the release and the contacts from the sim's events: the
+    close counts from "grasp released", a "fall contact" is a fall, a "door contact" before the release fails
+    and after it does not; reset forgets everything."""
+    live = LiveMetrics(1.0)
+    with pytest.raises(ValueError, match="no states"):
+        live.summary()
+
+    def ev(t, what, detail=""):
+        return bus.Event(t=t, level="info", what=what, detail=detail)
+
+    live.add_state(_state(0.0))
+    live.add_event(ev(0.5, "door contact", "FL_calf touches door_leaf at t=0.500 s"))
+    live.add_state(_state(1.0, door=math.radians(80), x=1.6, force=30.0))
+    assert live.summary()["success_criteria"]["no_body_door_contact_before_release"] is False
+    live.reset()
+    live.add_state(_state(0.0))
+    live.add_state(_state(1.0, door=math.radians(80), x=1.6, force=30.0))
+    live.add_state(_state(2.0, door=math.radians(3), x=1.6))  # closed, but not released yet: does not count
+    assert not live.summary()["door_closed_after_release"] and "not released" in live.markdown()
+    live.add_event(ev(2.5, "grasp released", "gripper opened"))
+    live.add_event(ev(3.0, "door contact", "trunk touches door_leaf at t=3.000 s"))  # the leaf on the body
+    live.add_state(_state(4.0, door=math.radians(3), x=1.6))
+    m = live.summary()
+    assert m["success"] and m["door_closed_s_after_release"] == pytest.approx(1.5) and "❌" not in live.markdown()
+    live.add_event(ev(4.5, "fall contact", "trunk touches floor at t=4.500 s"))
+    assert live.summary()["fell"] and not live.summary()["success"] and "❌" in live.markdown()
+
+
 def test_metrics_success_rules():
     d = models.DoorParams()
     ok = [_state(0.0), _state(1.0, door=math.radians(80), x=1.6, force=30.0, tau_arm=9.0),
@@ -290,6 +319,20 @@ def test_full_mission_default_door_succeeds(tmp_path):
               "peak_gripper_force_n", "peak_arm_torque_ratio", "min_base_height_m", "gripper_rmse_m", "base_rmse_m"):
         assert again[k] == pytest.approx(rep[k], rel=1e-6, abs=1e-6), k
     assert again["success_criteria"] == rep["success_criteria"]
+    # the browser's live figures: the recorded bus stream (states and events in file order) through LiveMetrics
+    live = LiveMetrics(mission.door.distance)
+    for msg in res.messages:
+        if msg.topic.endswith("/state"):
+            live.add_state(bus.decode(msg.data, bus.State))
+        elif msg.topic.endswith("/events"):
+            live.add_event(bus.decode(msg.data, bus.Event))
+    shown = live.summary()
+    assert shown["success"] and shown["success_criteria"] == rep["success_criteria"]
+    for k in ("door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m", "peak_gripper_force_n",
+              "peak_arm_torque_ratio", "min_base_height_m"):
+        assert shown[k] == pytest.approx(rep[k], abs=1e-9), k
+    assert abs(live.release_t - rep["release_t"]) < 0.05  # the weld lets go at the next tick after "open"
+    assert "❌" not in live.markdown()
     # the door's own joint in the recorded q, independently of the reported door_angle
     assert math.degrees(max(s.q[-2] for s in states)) == pytest.approx(rep["door_max_angle_deg"], abs=1e-9)
     assert math.degrees(states[-1].q[-2]) < 5.0  # closed behind the robot at the end

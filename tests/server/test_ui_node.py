@@ -393,6 +393,15 @@ def test_door_preset_is_planned_from_the_robot_and_accepted_by_the_sim():
         plan = wait(lambda: next((p for p in plans if p.source_id == cmd.id), None), what="the door plan on the bus")
         assert len(plan.base) == len(ref.base.times) - 1 and plan.duration == pytest.approx(ref.duration, abs=0.02)
         sub.undeclare()
+        # the Mission tab: DESIGN's metrics over the states seen, live (the robot stands 1 m before the door)
+        wait(lambda: ui.metrics.states > 5 and ui.metrics.door_distance == 1.0, what="live metrics")
+        m = ui.metrics.summary()
+        assert m["door_max_angle_deg"] == pytest.approx(0.0, abs=1.0) and m["base_past_door_m"] == pytest.approx(-1.0, abs=0.05)
+        assert not m["fell"] and not m["success"] and not m["success_criteria"]["door_opened_75deg"]
+        ui._update_metrics()
+        assert "**base past the door plane:** -1.0" in ui._metrics_md.content and "not released" in ui._metrics_md.content
+        ui.reset_metrics()
+        assert ui.metrics.states < 5
 
 
 def test_timeline_follows_a_playback_and_seeks_it():
