@@ -80,6 +80,18 @@ STANCE_HALF_WIDTH = 0.22
 # stance's right feet, thigh and trunk touch the free-edge jamb during the push (380-640 N). Planned with the
 # stance's own outline (door_plan(footprint=(0.65, 0.493))) the lane moves towards the hinge, and the seed-1
 # sweep got worse: 19 of 40 with the planner's lane margin, 27 with 4 cm (with the 0.02 s weld), against 31.
+# Instead, in a doorway narrower than NARROW_DOORWAY the stance narrows to NARROW_STANCE_HALF_WIDTH (the right
+# feet then clear the jamb by about 6 cm). Measured on the six seed-1 doors below 0.85 m: 3 of 6 succeed at
+# 0.22 m, 4 at 0.19 m, 5 at 0.17 m (chosen on those doors; the held-out seed-2 sweep is in the README).
+NARROW_DOORWAY = 0.85
+NARROW_STANCE_HALF_WIDTH = 0.17
+
+
+def mission_stance_half_width(doorway_width: float) -> float:
+    """The mission's nominal foot offset from the trunk's centre line (m) for a doorway of this width (the door's
+    geometry, as perception gives it): ``STANCE_HALF_WIDTH``, or ``NARROW_STANCE_HALF_WIDTH`` below
+    ``NARROW_DOORWAY``."""
+    return NARROW_STANCE_HALF_WIDTH if doorway_width < NARROW_DOORWAY else STANCE_HALF_WIDTH
 # door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
 # trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
 # and the release's back-off
@@ -129,7 +141,9 @@ SWEEP_RANGES = {
 
 class DoorSimulation(Simulation):
     """A :class:`server.sim_node.Simulation` whose scene starts the robot at ``start`` = (x, y, yaw) and whose
-    hand engages the ``grasp`` weld (see the module docstring). ``state().gripper_force`` adds the weld's
+    hand engages the ``grasp`` weld (see the module docstring), and whose controller has the mission's options
+    (the stance of :func:`mission_stance_half_width` for the doorway, ``TOUCHDOWN_SPEED``, the gripper
+    integral authority ``GRIPPER_INTEGRAL_LIMIT``). ``state().gripper_force`` adds the weld's
     constraint force to the finger contact forces. Robot bodies other than the feet and the hand touching the
     floor (a fall) or the door are reported once each as ``fall contact`` / ``door contact`` warning events and
     listed in :attr:`fall_contacts` / :attr:`door_contacts`.
@@ -151,7 +165,8 @@ class DoorSimulation(Simulation):
         if "controller" not in kw:
             from control.wbc import WbcConfig, WholeBodyController
 
-            kw["controller"] = WholeBodyController(robot, WbcConfig(stance_half_width=STANCE_HALF_WIDTH,
+            stance = mission_stance_half_width(models.door_geometry(door).width)
+            kw["controller"] = WholeBodyController(robot, WbcConfig(stance_half_width=stance,
                                                                        touchdown_speed=TOUCHDOWN_SPEED))
             kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)

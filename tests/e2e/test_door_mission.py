@@ -365,8 +365,8 @@ def test_sweep_draw_is_the_sweeps():
 def test_full_mission_sweep_door_succeeds():
     """Door 24 of ``--sweep 40 --seed 1`` (0.87 m wide, 12.3 N m/rad, 1.3 N m preload, handle spring x1.94,
     unlatch 0.59 rad, start 7.5 cm to the left and yawed -1.6 deg): a narrower, stiffer door with a strong handle
-    from a perturbed start. (Door 1, used before the wide stance, now falls in the walk-through after passing
-    the door plane: see the README's sweep figures.)"""
+    from a perturbed start. (Door 1, used before the wide stance, fell in the walk-through on it; it succeeds
+    again with the walk-through's phase slip and the narrow doorway's stance: see the README's sweep figures.)"""
     door, start = _sweep_draw(1, 24)
     assert door.width == pytest.approx(0.8676, abs=1e-4) and door.hinge_stiffness == pytest.approx(12.2622, abs=1e-4)
     rep = DoorMission(door, start).run()
@@ -377,12 +377,12 @@ def test_full_mission_sweep_door_succeeds():
 @pytest.mark.parametrize("door", [
     pytest.param(SOFT_WIDE, id="soft-wide"),
     pytest.param(MODERATE_NARROW, id="moderate-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-14 (session 4, wide stance): every phase completes (door 79.6 deg, leant to 53.8 deg, "
-        "released), but the robot falls in the walk-through 2 s after the release, 0.57 m past the plane"))),
+        "measured 2026-12-14 (session 5; 0.85 m is not below the narrow-doorway threshold, so the 0.22 m stance): "
+        "every phase completes to the release (door 79.6 deg, leant to 53.8 deg), then the robot falls in the "
+        "walk-through, 0.45 m past the plane"))),
     pytest.param(STIFF_NARROW, id="stiff-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-14 (session 4, wide stance): approach, grasp, turn (0.82 rad), the walking push "
-        "(79.0 deg), the hold and the lean (to 54.4 deg) and the release succeed; the robot falls 2.2 s into "
-        "the walk-through, 0.33 m past the plane"))),
+        "measured 2026-12-14 (session 5, the narrow doorway's 0.17 m stance): every phase completes, the robot "
+        "walks 1.15 m past the plane and the door closes, but the peak gripper force is 41.5 N (limit 40)"))),
 ])
 def test_full_mission_other_doors_succeed(door):
     rep = DoorMission(door).run()

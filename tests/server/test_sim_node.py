@@ -761,7 +761,9 @@ def test_the_node_runs_the_door_missions_world():
 
     sim = sim_node.build_simulation(cli.build_parser().parse_args(["sim", "--headless"]))
     assert isinstance(sim, door_mission.DoorSimulation) and not sim.grasped
-    assert sim.controller.config.stance_half_width == door_mission.STANCE_HALF_WIDTH
+    assert sim.controller.config.stance_half_width == door_mission.STANCE_HALF_WIDTH  # the 0.9 m default doorway
+    narrow = door_mission.DoorSimulation(models.DoorParams(width=0.8))
+    assert narrow.controller.config.stance_half_width == door_mission.NARROW_STANCE_HALF_WIDTH
     assert sim.controller.config.touchdown_speed == door_mission.TOUCHDOWN_SPEED
     assert sim.data.qpos[:2] == pytest.approx([0.0, 0.0])  # the DESIGN start, 1 m in front of the door
     assert sim.door.distance == pytest.approx(1.0)
