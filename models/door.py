@@ -279,7 +279,9 @@ def add_grasp_weld(spec) -> None:
     eq.active = False
     # time constant 0.01 s, critically damped. Measured with MuJoCo's default 0.02 s: the touchdown spikes in the
     # weld while pushing drop (60-73 N -> 21-28 N on sweep doors 8, 28 of seed 1), but the softer grasp lets the
-    # lever lag, and the seed-1 sweep went from 31 to 28 of 40 doors
+    # lever lag, and the seed-1 sweep went from 31 to 28 of 40 doors. Re-measured with the walk-through's phase
+    # slip and the narrow doorway's stance at 0.014 s: seed 1 35 -> 33, seed 2 33 -> 37 of 40 (70 of 80
+    # against 68: small changes flip single doors either way), so 0.01 stays
     eq.solref = [0.01, 1.0]
     for name in GRASP_PADS:  # the pads also carry the bit the welded lever keeps (see GRASP_PAD_BIT)
         g = spec.geom(name)
