@@ -111,7 +111,8 @@ FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
 # m/s: a swing foot meets the ground this fast in the mission (the controller's 0.3 is for open ground). The foot's
 # impact jolts trunk, arm and the held door: measured, single-step spikes of 55-58 N in the weld at touchdowns
-# during the push at 0.3 m/s (sweep doors 0, 1 of seed 1), 28-31 N at 0.1 m/s
+# during the push at 0.3 m/s (sweep doors 0, 1 of seed 1), 28-31 N at 0.1 m/s. Slower is not better: at 0.06 m/s
+# the seed-1 sweep went from 35 to 31 of 40 (new 46-57 N peaks at the hand on three doors)
 TOUCHDOWN_SPEED = 0.1
 WALK_THROUGH_PHASE_SLIP = True  # see GaitScheduler.phase_slip: only in the walk-through (measured below)
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
