@@ -160,7 +160,7 @@ def make_simulation(recording: Recording) -> Any:
         name = str(meta.get("class", ""))
         if name and name != "server.sim_node:Simulation":
             mod, _, qual = name.partition(":")
-            if not mod.startswith("server."):
+            if not mod.startswith("server."):  # a recording is data: import only quadmanip's code
                 raise ValueError(f"{recording.path}: simulation class {name!r} is not one of quadmanip's")
             cls = getattr(importlib.import_module(mod), qual)
         kw: dict[str, Any] = {}
@@ -169,6 +169,8 @@ def make_simulation(recording: Recording) -> Any:
         path = str(meta.get("controller", ""))
         if path and not path.startswith("control.wbc:"):
             mod, _, qual = path.partition(":")
+            if not mod.startswith(("server.", "control.")):  # a recording is data: import only quadmanip's code
+                raise ValueError(f"{recording.path}: controller class {path!r} is not one of quadmanip's")
             kw["controller"] = getattr(importlib.import_module(mod), qual)(robot)
         return cls(door=door, robot=robot, physics_hz=float(meta.get("physics_hz", 1000.0)),
                    control_every=int(meta.get("control_every", 2)), robot_name=meta.get("robot_name"),

@@ -461,7 +461,8 @@ class Simulation:
         if (cmd.gait is not None or cmd.square_up is not None or cmd.phase_slip is not None) and not hasattr(
                 gait, "force_gait"):
             raise bus.CommandError(f"controller refused: {type(c).__name__} has no gait scheduler")
-        task = getattr(c, "tasks", {}).get("gripper") if isinstance(getattr(c, "tasks", None), dict) else None
+        tasks = getattr(c, "tasks", None)
+        task = tasks.get("gripper") if isinstance(tasks, dict) else None
         if cmd.gripper_integral_limit is not None and not hasattr(task, "integral_limit"):
             raise bus.CommandError(f"controller refused: {type(c).__name__} has no gripper position integral")
         done = []

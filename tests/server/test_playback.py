@@ -475,3 +475,13 @@ def test_playback_marks_states_and_status_as_playback(session_file):
     assert marked.source == "playback" and marked.q == bus.decode(raw, bus.State).q
     player = P.Player(None, r)
     assert player._playback_node_status().source == "playback" and player._status().source == "playback"
+
+
+@pytest.mark.parametrize("entry,what", [({"class": "os:system"}, "simulation class"),
+                                        ({"controller": "subprocess:Popen"}, "controller class")])
+def test_a_recording_naming_code_outside_quadmanip_is_refused(entry, what):
+    """A recording is data: make_simulation imports only quadmanip's own simulation and controller classes."""
+    rec = P.Recording(path="x.mcap", robot="aliengo", metadata={"simulation": entry}, initial=None, entries=[],
+                      model=None, status=None, complete=True, stopped_by="")
+    with pytest.raises(ValueError, match=f"{what} .* is not one of quadmanip's"):
+        P.make_simulation(rec)
