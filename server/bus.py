@@ -469,8 +469,8 @@ class PlaybackStatus(msgspec.Struct):
 
 MESSAGE_TYPES: dict[str, type] = {
     "state": State, "plan": Plan, "keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd,
-    "estop": EstopCmd, "controller": ControllerCmd, "events": Event, "status": Status, "model": ModelDescription, "fullstate": FullState,
-    "applied": AppliedCmd, "playback": PlaybackStatus, "cmd_playback": PlaybackCmd,
+    "estop": EstopCmd, "controller": ControllerCmd, "events": Event, "status": Status, "model": ModelDescription,
+    "fullstate": FullState, "applied": AppliedCmd, "playback": PlaybackStatus, "cmd_playback": PlaybackCmd,
 }
 COMMAND_TYPES: dict[str, type] = {"keypoints": KeypointsCmd, "gripper": GripperCmd, "sim": SimCmd, "estop": EstopCmd,
                                   "controller": ControllerCmd}

@@ -86,12 +86,6 @@ STANCE_HALF_WIDTH = 0.22
 NARROW_DOORWAY = 0.85
 NARROW_STANCE_HALF_WIDTH = 0.17
 
-
-def mission_stance_half_width(doorway_width: float) -> float:
-    """The mission's nominal foot offset from the trunk's centre line (m) for a doorway of this width (the door's
-    geometry, as perception gives it): ``STANCE_HALF_WIDTH``, or ``NARROW_STANCE_HALF_WIDTH`` below
-    ``NARROW_DOORWAY``."""
-    return NARROW_STANCE_HALF_WIDTH if doorway_width < NARROW_DOORWAY else STANCE_HALF_WIDTH
 # door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
 # trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
 # and the release's back-off
@@ -138,6 +132,13 @@ SWEEP_RANGES = {
 # ==============================================================================================================
 # The simulation with the grasp weld
 # ==============================================================================================================
+
+
+def mission_stance_half_width(doorway_width: float) -> float:
+    """The mission's nominal foot offset from the trunk's centre line (m) for a doorway of this width (the door's
+    geometry, as perception gives it): ``STANCE_HALF_WIDTH``, or ``NARROW_STANCE_HALF_WIDTH`` below
+    ``NARROW_DOORWAY``."""
+    return NARROW_STANCE_HALF_WIDTH if doorway_width < NARROW_DOORWAY else STANCE_HALF_WIDTH
 
 
 class DoorSimulation(Simulation):
@@ -852,9 +853,8 @@ class DoorMission:
         """Force the controller's gait (None: the scheduler chooses); ``square_up`` False stops without the steps
         that square the feet (see ``GaitScheduler.square_up``); ``phase_slip`` (None: unchanged) see
         ``GaitScheduler.phase_slip``. A ``cmd/controller`` command (recorded, so that a re-simulation of the
-        recording does the same); nothing when the controller has no gait scheduler."""
-        if hasattr(getattr(self.core.controller, "gait", None), "force_gait"):
-            self.send("controller", bus.ControllerCmd(gait=name or "auto", square_up=square_up, phase_slip=phase_slip))
+        recording does the same)."""
+        self.send("controller", bus.ControllerCmd(gait=name or "auto", square_up=square_up, phase_slip=phase_slip))
 
     def _stand_here(self) -> None:
         """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""
@@ -958,11 +958,8 @@ class DoorMission:
         return True
 
     def _integral_limit(self, limit: float) -> None:
-        """Set the gripper position task's integral authority (m/s^2) by a ``cmd/controller`` command, if the
-        controller has one."""
-        task = getattr(self.core.controller, "tasks", {}).get("gripper")
-        if task is not None and hasattr(task, "integral_limit"):
-            self.send("controller", bus.ControllerCmd(gripper_integral_limit=float(limit)))
+        """Set the gripper position task's integral authority (m/s^2) by a ``cmd/controller`` command."""
+        self.send("controller", bus.ControllerCmd(gripper_integral_limit=float(limit)))
 
     def _crack(self, angle: float) -> None:
         """The hand alone pushes the door to ``angle`` (rad) along the handle's circle (screw, eq 3), base still."""

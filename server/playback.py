@@ -156,22 +156,23 @@ def make_simulation(recording: Recording) -> Any:
         rp = {k: tuple(v) if isinstance(v, list) else v for k, v in meta.get("robot", {}).items()}
         robot = models.RobotParams(**rp) if rp else None
         door = models.DoorParams(**meta["door"]) if meta.get("door") else None
+        def named_class(what: str, name: str, packages: tuple[str, ...]) -> Any:
+            """The class ``module:qualname`` a recording names; a recording is data: only quadmanip's code."""
+            mod, _, qual = name.partition(":")
+            if not mod.startswith(packages):
+                raise ValueError(f"{recording.path}: {what} class {name!r} is not one of quadmanip's")
+            return getattr(importlib.import_module(mod), qual)
+
         cls: Any = Simulation
         name = str(meta.get("class", ""))
         if name and name != "server.sim_node:Simulation":
-            mod, _, qual = name.partition(":")
-            if not mod.startswith("server."):  # a recording is data: import only quadmanip's code
-                raise ValueError(f"{recording.path}: simulation class {name!r} is not one of quadmanip's")
-            cls = getattr(importlib.import_module(mod), qual)
+            cls = named_class("simulation", name, ("server.",))
         kw: dict[str, Any] = {}
         if "start" in meta:
             kw["start"] = tuple(float(v) for v in meta["start"])
         path = str(meta.get("controller", ""))
         if path and not path.startswith("control.wbc:"):
-            mod, _, qual = path.partition(":")
-            if not mod.startswith(("server.", "control.")):  # a recording is data: import only quadmanip's code
-                raise ValueError(f"{recording.path}: controller class {path!r} is not one of quadmanip's")
-            kw["controller"] = getattr(importlib.import_module(mod), qual)(robot)
+            kw["controller"] = named_class("controller", path, ("server.", "control."))(robot)
         return cls(door=door, robot=robot, physics_hz=float(meta.get("physics_hz", 1000.0)),
                    control_every=int(meta.get("control_every", 2)), robot_name=meta.get("robot_name"),
                    max_failed_ticks=int(meta.get("max_failed_ticks", 3)),

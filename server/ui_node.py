@@ -572,9 +572,9 @@ class UiNode:
         self._plan_seq = 0
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=6)
         self._events_seq = 0
-        from server.door_mission import LiveMetrics
-
-        self.metrics = LiveMetrics()  # the door mission's figures over the states seen since the last reset
+        # the door mission's figures over the states seen since the last reset: a server.door_mission.LiveMetrics
+        # made when the model (the door's place) arrives, so that start-up imports no simulation code
+        self.metrics: Any = None
         self._metrics_lock = threading.Lock()
         self._plot: collections.deque[tuple] = collections.deque(maxlen=int(PLOT_WINDOW_S * PLOT_HZ))
         self._last_plot_t = -1e9
@@ -708,9 +708,10 @@ class UiNode:
         self._state = st
         self._state_seq += 1
         with self._metrics_lock:
-            if st.t < self.metrics.t_last:  # reset or playback seek: a new run for the metrics
-                self.metrics.reset()
-            self.metrics.add_state(st)
+            if self.metrics is not None:
+                if st.t < self.metrics.t_last:  # reset or playback seek: a new run for the metrics
+                    self.metrics.reset()
+                self.metrics.add_state(st)
         if st.t < self._last_plot_t:  # reset or playback seek: restart the plots
             self._plot.clear()
         if st.t - self._last_plot_t >= 1.0 / PLOT_HZ or st.t < self._last_plot_t:
@@ -741,7 +742,8 @@ class UiNode:
         self._events.append(ev)
         self._events_seq += 1
         with self._metrics_lock:
-            self.metrics.add_event(ev)
+            if self.metrics is not None:
+                self.metrics.add_event(ev)
 
     # ---------------------------------------------------------------------------------------------- bus out
     def publish(self, cmd: Any) -> None:
@@ -1462,8 +1464,11 @@ class UiNode:
                         model = bus.query_one(self.session, bus.key_q_model(self.robot), bus.ModelDescription,
                                               timeout=1.0)
                         self.model = model
+                        from server.door_mission import LiveMetrics
+
+                        d = model.door.get("distance")
                         with self._metrics_lock:
-                            self.metrics.door_distance = float(model.door.get("distance", self.metrics.door_distance))
+                            self.metrics = LiveMetrics() if d is None else LiveMetrics(float(d))
                         self._build_model_scene(model)
                     except TimeoutError:
                         pass
@@ -1547,11 +1552,12 @@ class UiNode:
     def reset_metrics(self) -> None:
         """Start the live mission metrics afresh (e.g. before running the door preset)."""
         with self._metrics_lock:
-            self.metrics.reset()
+            if self.metrics is not None:
+                self.metrics.reset()
 
     def _update_metrics(self) -> None:
         with self._metrics_lock:
-            text = self.metrics.markdown()
+            text = self.metrics.markdown() if self.metrics is not None else "waiting for the sim node..."
         if self._metrics_md.content != text:
             self._metrics_md.content = text
 

@@ -394,7 +394,8 @@ def test_door_preset_is_planned_from_the_robot_and_accepted_by_the_sim():
         assert len(plan.base) == len(ref.base.times) - 1 and plan.duration == pytest.approx(ref.duration, abs=0.02)
         sub.undeclare()
         # the Mission tab: DESIGN's metrics over the states seen, live (the robot stands 1 m before the door)
-        wait(lambda: ui.metrics.states > 5 and ui.metrics.door_distance == 1.0, what="live metrics")
+        wait(lambda: ui.metrics is not None and ui.metrics.states > 5, what="live metrics")
+        assert ui.metrics.door_distance == 1.0  # the door's place, from the model
         m = ui.metrics.summary()
         assert m["door_max_angle_deg"] == pytest.approx(0.0, abs=1.0) and m["base_past_door_m"] == pytest.approx(-1.0, abs=0.05)
         assert not m["fell"] and not m["success"] and not m["success_criteria"]["door_opened_75deg"]
