@@ -139,6 +139,7 @@ def door_geometry(door: DoorParams | None = None) -> DoorGeometry:
 WALL_RGBA = (0.82, 0.8, 0.76, 1.0)
 LEAF_RGBA = (0.55, 0.36, 0.2, 1.0)
 HANDLE_RGBA = (0.75, 0.75, 0.78, 1.0)
+FRAME_GEOMS = ("wall_left", "wall_right", "wall_top")  # the door frame: the walls beside and above the opening
 
 
 def _world_geom(body, kind, size, pos, rgba, name=None, quat=None):
@@ -171,9 +172,10 @@ def add_door(spec, door: DoorParams) -> None:
     for side, y0, y1 in (("left", door.width / 2 + 0.005, door.width / 2 + wall_half),
                          ("right", -door.width / 2 - wall_half, -door.width / 2 - 0.005)):
         _world_geom(world, G.mjGEOM_BOX, [t, (y1 - y0) / 2, (frame_top + 0.3) / 2],
-                    [door.distance, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA, name=f"wall_{side}")
+                    [door.distance, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA,
+                    name=FRAME_GEOMS[0 if side == "left" else 1])
     _world_geom(world, G.mjGEOM_BOX, [t, door.width / 2 + 0.005, 0.15], [door.distance, 0, frame_top + 0.15],
-                WALL_RGBA, name="wall_top")
+                WALL_RGBA, name=FRAME_GEOMS[2])
 
     hinge = geo.hinge_point
     leaf = world.add_body(name="door_leaf", pos=hinge.tolist())

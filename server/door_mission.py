@@ -148,7 +148,9 @@ class DoorSimulation(Simulation):
     integral authority ``GRIPPER_INTEGRAL_LIMIT``). ``state().gripper_force`` adds the weld's
     constraint force to the finger contact forces. Robot bodies other than the feet and the hand touching the
     floor (a fall) or the door are reported once each as ``fall contact`` / ``door contact`` warning events and
-    listed in :attr:`fall_contacts` / :attr:`door_contacts`.
+    listed in :attr:`fall_contacts` / :attr:`door_contacts`; any robot body (feet and hand included) touching the
+    door frame (the walls beside and above the opening: not a failure in itself, but the usual cause of one in a
+    narrow doorway) as ``frame contact`` events and in :attr:`frame_contacts`.
     """
 
     def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -158,6 +160,7 @@ class DoorSimulation(Simulation):
         self.start = tuple(float(v) for v in start)
         self.fall_contacts: dict[str, float] = {}  # body -> first time it touched the floor (a fall)
         self.door_contacts: dict[str, float] = {}  # body -> first time it touched the door
+        self.frame_contacts: dict[str, float] = {}  # body -> first time it touched the door frame
         self.door_contact_log: list[tuple[float, float]] = []
         self.grasp_log: list[tuple[float, str, str]] = []
         self._closed_since: float | None = None
@@ -176,6 +179,7 @@ class DoorSimulation(Simulation):
         self._weld = m.equality(models.GRASP_WELD).id
         self._feet_set = set(self._feet)
         self._touch_forbidden = {m.geom(n).id for n in ("floor", "door_leaf", "handle_rose", "handle_lever")}
+        self._frame_geoms = {m.geom(n).id for n in models.FRAME_GEOMS}
         self._body_geoms = sorted(self._robot_geoms - self._subtree_geoms(m.body("arm_base_link").id))
 
     def reset(self) -> None:
@@ -251,7 +255,8 @@ class DoorSimulation(Simulation):
     def _contact_tick(self) -> None:
         """Record robot bodies other than the feet and the hand touching the floor (:attr:`fall_contacts`, a
         fall) or the door (:attr:`door_contacts`, first time per body; :attr:`door_contact_log`, (t, total
-        normal force) of every control tick with such a contact)."""
+        normal force) of every control tick with such a contact), and any robot body touching the door frame
+        (:attr:`frame_contacts`, first time per body)."""
         m, d = self.model, self.data
         door_force = 0.0
         f6 = np.zeros(6)
@@ -259,6 +264,11 @@ class DoorSimulation(Simulation):
             c = d.contact[i]
             g1, g2 = int(c.geom1), int(c.geom2)
             for a, b in ((g1, g2), (g2, g1)):
+                if a in self._robot_geoms and b in self._frame_geoms:
+                    body = m.body(m.geom_bodyid[a]).name
+                    if body not in self.frame_contacts:
+                        self.frame_contacts[body] = self.t
+                        self.event("warning", "frame contact", f"{body} touches {m.geom(b).name} at t={self.t:.3f} s")
                 if a in self._robot_geoms and b in self._touch_forbidden and a not in self._feet_set \
                         and a not in self._hand_geoms:
                     body = m.body(m.geom_bodyid[a]).name
@@ -353,7 +363,8 @@ class LiveMetrics:
     the minimum trunk height, the last base position past the door plane (``door_distance``), and once the
     gripper has let go (``release_t``) the first state within ``CLOSE_WINDOW`` s of it with the door below
     ``CLOSED_DEG``. From events (:meth:`add_event`, the ones :class:`DoorSimulation` publishes): the release at
-    "grasp released", fall and door contacts at "fall contact" / "door contact" ("BODY touches GEOM ...").
+    "grasp released", fall, door and door-frame contacts at "fall contact" / "door contact" / "frame contact"
+    ("BODY touches GEOM ...").
     """
 
     def __init__(self, door_distance: float = models.DoorParams().distance) -> None:
@@ -373,6 +384,7 @@ class LiveMetrics:
         self.closed_at: float | None = None
         self.fall_contacts: dict[str, float] = {}
         self.door_contacts: dict[str, float] = {}
+        self.frame_contacts: dict[str, float] = {}
 
     def add_state(self, s: bus.State) -> None:
         """One state (in time order)."""
@@ -393,12 +405,13 @@ class LiveMetrics:
             self.closed_at = s.t - r
 
     def add_event(self, e: bus.Event) -> None:
-        """A sim event: the release, or a body touching the floor or the door (first time per body)."""
+        """A sim event: the release, or a body touching the floor, the door or its frame (first time per body)."""
+        seen = {"fall contact": self.fall_contacts, "door contact": self.door_contacts,
+                "frame contact": self.frame_contacts}
         if e.what == "grasp released":
             self.release_t, self.closed_at = float(e.t), None
-        elif e.what in ("fall contact", "door contact") and " touches " in e.detail:
-            body = e.detail.split(" touches ")[0]
-            (self.fall_contacts if e.what == "fall contact" else self.door_contacts).setdefault(body, float(e.t))
+        elif e.what in seen and " touches " in e.detail:
+            seen[e.what].setdefault(e.detail.split(" touches ")[0], float(e.t))
 
     @property
     def fell(self) -> bool:
@@ -451,6 +464,7 @@ class LiveMetrics:
                 f"{mark('no_fall')}  \n"
                 f"**body on the door before release:** {', '.join(self.early_contacts()) or 'none'} "
                 f"{mark('no_body_door_contact_before_release')}  \n"
+                f"**door frame touched by:** {', '.join(self.frame_contacts) or 'none'}  \n"
                 f"**door closed:** {closed} {mark('door_closed_within_10s')}  \n"
                 f"**peak gripper force:** {m['peak_gripper_force_n']:.1f} N {mark('gripper_force_le_40n')}  \n"
                 f"**peak arm torque:** {100 * m['peak_arm_torque_ratio']:.0f} % of its limit "
@@ -461,7 +475,8 @@ class LiveMetrics:
 def metrics_from_states(states: list[bus.State], door: models.DoorParams, release_t: float | None,
                         fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0,
                         door_contacts: dict[str, float] | None = None,
-                        door_contact_log: list[tuple[float, float]] | None = None) -> dict[str, Any]:
+                        door_contact_log: list[tuple[float, float]] | None = None,
+                        frame_contacts: dict[str, float] | None = None) -> dict[str, Any]:
     """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go), through
     :class:`LiveMetrics` (maxima, last position, the close after the release, the criteria), plus:
 
@@ -471,6 +486,9 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
       ``door_contact_log``, (t, N)): before ``release_t`` they fail the mission (the robot bumped the door while
       opening it); after it they are the leaf resting on the trunk's side as the robot walks through (the
       paper's way; see the README), reported with their peak force;
+    - ``frame_contacts``: robot bodies (feet and hand included) that touched the door frame, first time per body
+      (no criterion of its own: a leg caught on a jamb is what makes a narrow doorway fail, by a fall or by not
+      getting through);
     - RMSEs: sqrt(mean(error^2)) of the controller's base/gripper errors; HQP times: median and 99th
       percentile of ``controller.solve_ms``.
     """
@@ -480,6 +498,7 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
     live.release_t = release_t
     live.fall_contacts = dict(fall_contacts or {})
     live.door_contacts = dict(door_contacts or {})
+    live.frame_contacts = dict(frame_contacts or {})
     for s in states:
         live.add_state(s)
     out = live.summary()
@@ -491,6 +510,7 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
         "fall_contacts": dict(live.fall_contacts),
         "door_body_contacts": dict(live.door_contacts),
         "door_body_contacts_before_release": live.early_contacts(),
+        "frame_contacts": dict(live.frame_contacts),
         "peak_body_door_force_before_release_n": float(max((f for t, f in log if t < t_rel), default=0.0)),
         "peak_body_door_force_after_release_n": float(max((f for t, f in log if t >= t_rel), default=0.0)),
         "gripper_rmse_m": float(math.sqrt(np.mean([s.gripper_error ** 2 for s in states]))),
@@ -1016,7 +1036,7 @@ class DoorMission:
         if self.progress:
             sys.stderr.write("\n")
         report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall,
-                                     self.core.door_contacts, self.core.door_contact_log)
+                                     self.core.door_contacts, self.core.door_contact_log, self.core.frame_contacts)
         complete = failure is None and self.stop_after is None and self.standing_push is None
         report["success"] = bool(report["success"] and complete)
         report.update({
@@ -1204,7 +1224,8 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
                      "door_max_angle_deg": round(float(r.get("door_max_angle_deg", 0.0)), 2),
                      "base_past_door_m": round(float(r.get("base_past_door_m", 0.0)), 3),
                      "peak_gripper_force_n": round(float(r.get("peak_gripper_force_n", 0.0)), 1),
-                     "fell": bool(r.get("fell", False)), "failure": r.get("failure") or "",
+                     "fell": bool(r.get("fell", False)), "first_contacts": first_contacts(r),
+                     "failure": r.get("failure") or "",
                      "failed_criteria": " ".join(k for k, ok in (r.get("success_criteria") or {}).items() if not ok)})
     summary = {"n": n, "seed": seed, "succeeded": sum(r["success"] for r in rows),
                "success_rate": sum(r["success"] for r in rows) / n, "wall_s": wall, "rows": rows}
@@ -1221,13 +1242,28 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
     return summary
 
 
+def first_contacts(report: dict[str, Any]) -> str:
+    """The first robot body, with its sim time, to touch each of the door frame, the door (a body other than a
+    foot or the hand) and the floor (a fall), from a mission report: e.g. "frame RR_hip 13.44; floor FR_calf
+    22.77" ("" when none did)."""
+    out = []
+    for what, key in (("frame", "frame_contacts"), ("door", "door_body_contacts"), ("floor", "fall_contacts")):
+        seen = report.get(key) or {}
+        if seen:
+            body = min(seen, key=seen.get)
+            out.append(f"{what} {body} {seen[body]:.2f}")
+    return "; ".join(out)
+
+
 def print_table(rows: list[dict], cols: list[str], stream: Any = None) -> None:
-    """A fixed-width table of the sweep's rows."""
+    """A fixed-width table of the sweep's rows (the free-text columns, failure and first contacts, last)."""
     stream = stream or sys.stderr
-    short = [c for c in cols if c != "failure"]
-    stream.write(" ".join(f"{c[:11]:>11}" for c in short) + "  failure\n")
+    text = [c for c in ("failure", "first_contacts") if c in cols]
+    short = [c for c in cols if c not in text]
+    stream.write(" ".join(f"{c[:11]:>11}" for c in short) + "  " + " | ".join(text) + "\n")
     for r in rows:
-        stream.write(" ".join(f"{str(r[c])[:11]:>11}" for c in short) + f"  {r['failure'][:70]}\n")
+        stream.write(" ".join(f"{str(r[c])[:11]:>11}" for c in short) + "  " +
+                     " | ".join(str(r[c])[:70] for c in text) + "\n")
 
 
 def plot_sweep(rows: list[dict], path: str) -> None:

@@ -14,8 +14,8 @@ import pytest
 import models
 from server import bus
 from planner.door import PHASES, door_plan
-from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, metrics_from_states, random_door,
-                                 random_start)
+from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, first_contacts,
+                                 metrics_from_states, print_table, random_door, random_start)
 
 pytestmark = pytest.mark.e2e
 
@@ -230,6 +230,58 @@ def test_live_metrics_follow_the_events_of_the_stream():
     assert m["success"] and m["door_closed_s_after_release"] == pytest.approx(1.5) and "❌" not in live.markdown()
     live.add_event(ev(4.5, "fall contact", "trunk touches floor at t=4.500 s"))
     assert live.summary()["fell"] and not live.summary()["success"] and "❌" in live.markdown()
+    # a leg on the door frame is reported (the usual cause of a narrow doorway's failure), not a criterion
+    live.reset()
+    states = ok_states()
+    for st in states[:2]:
+        live.add_state(st)
+    live.add_event(ev(1.2, "frame contact", "RR_hip touches wall_right at t=1.200 s"))
+    live.add_state(states[2])
+    live.add_event(ev(2.5, "grasp released", "gripper opened"))
+    live.add_state(states[3])
+    assert live.frame_contacts == {"RR_hip": 1.2} and live.summary()["success"]
+    assert "**door frame touched by:** RR_hip" in live.markdown()
+
+
+def ok_states() -> list[bus.State]:
+    """A successful run in four states: door opened to 80 deg, released at 2.5 s, closed at 4 s, base past it."""
+    return [_state(0.0), _state(1.0, door=math.radians(80), x=1.6, force=30.0), _state(2.0, door=math.radians(80), x=1.6),
+            _state(4.0, door=math.radians(3), x=1.6)]
+
+
+def test_first_contacts_names_the_earliest_body_of_each_kind():
+    rep = {"frame_contacts": {"RR_thigh": 13.6, "RR_hip": 13.44}, "door_body_contacts": {},
+           "fall_contacts": {"FR_calf": 22.77, "trunk": 23.7}}
+    assert first_contacts(rep) == "frame RR_hip 13.44; floor FR_calf 22.77"
+    assert first_contacts({}) == ""
+
+
+def test_sweep_table_ends_with_the_failure_and_the_first_contacts():
+    import io
+
+    rows = [{"width": 0.8219, "success": False, "failure": "walk_through: base 0.25 m past the door plane",
+             "first_contacts": "frame RR_hip 13.44; floor FR_calf 22.77"}]
+    out = io.StringIO()
+    print_table(rows, list(rows[0]), out)
+    head, line = out.getvalue().splitlines()
+    assert head.split()[-3:] == ["failure", "|", "first_contacts"]
+    assert line.endswith("walk_through: base 0.25 m past the door plane | frame RR_hip 13.44; floor FR_calf 22.77")
+    assert line.split()[:2] == ["0.8219", "False"]
+
+
+def test_a_leg_against_the_jamb_is_a_frame_contact():
+    """Standing in the doorway with the centre line 0.14 m from the right jamb, the robot's right side touches the
+    frame: reported once per body as a warning event; standing in the open, nothing."""
+    door = models.DoorParams()
+    clear = DoorSimulation(door=door, start=STANCE)
+    clear.step(200)
+    assert clear.frame_contacts == {}
+    y = -door.width / 2 + 0.13 + 0.01
+    sim = DoorSimulation(door=door, start=(door.distance, y, 0.0))
+    sim.step(200)
+    assert sim.frame_contacts
+    events = [e for e in sim.pop_events() if e.what == "frame contact"]
+    assert len(events) == len(sim.frame_contacts) and all("wall_right" in e.detail for e in events)
 
 
 def test_metrics_success_rules():
