@@ -344,6 +344,27 @@ def constrain_foothold(p_xy: np.ndarray, center_xy: np.ndarray, reach: float, ot
     return grid[np.argmax(dmin)], True
 
 
+def keep_out_of(p_xy: np.ndarray, boxes: np.ndarray, margin: float) -> tuple[np.ndarray, bool]:
+    """Move a foothold out of keep-out boxes on the floor (world xy, rows (x_min, x_max, y_min, y_max), e.g. the
+    walls beside a doorway) grown by ``margin``: a point inside a grown box goes to its nearest face, p_k <- the
+    bound of the smallest of (p_x - x_min, x_max - p_x, p_y - y_min, y_max - p_y). A few rounds, for boxes that
+    touch. Returns (foothold xy, whether it was moved)."""
+    p = np.asarray(p_xy, dtype=float).copy()
+    q = p.copy()
+    for _ in range(4):
+        inside = False
+        for x0, x1, y0, y1 in np.asarray(boxes, dtype=float).reshape(-1, 4):
+            x0, x1, y0, y1 = x0 - margin, x1 + margin, y0 - margin, y1 + margin
+            if x0 < q[0] < x1 and y0 < q[1] < y1:
+                inside = True
+                gaps = (q[0] - x0, x1 - q[0], q[1] - y0, y1 - q[1])
+                k = int(np.argmin(gaps))
+                q[k // 2] = (x0, x1, y0, y1)[k]
+        if not inside:
+            break
+    return q, bool(np.linalg.norm(q - p) > 1e-12)
+
+
 # ------------------------------------------------------------------------------------- polygons, support
 def support_pose(foot_positions: np.ndarray, nominal_xy: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Base xy and yaw that the four feet support: a 2-D Procrustes fit of the nominal foot pattern.
@@ -456,6 +477,10 @@ class GaitParams:
     before the timing fallback puts it in stance. ``load_ramp`` (s) is the time over which a stance foot's load
     factor (:attr:`GaitCommand.load`) rises after touchdown and falls before lift-off. The defaults (all zero)
     give the plain schedule: zero touchdown speed, fallback at the scheduled end, no ramps.
+
+    Footholds: ``keep_out`` holds boxes on the floor (world x_min, x_max, y_min, y_max: obstacles such as the
+    walls beside a doorway, known from perception) that no foothold may come within ``keep_out_margin`` of
+    (see :func:`keep_out_of`; applied after the reach and separation limits).
     """
 
     trot: GaitSchedule = field(default_factory=trot_schedule)
@@ -493,6 +518,8 @@ class GaitParams:
     square_tol: float = 0.03
     shift_return_time: float = 0.3
     precise: bool = False
+    keep_out: tuple[tuple[float, float, float, float], ...] = ()
+    keep_out_margin: float = 0.05
 
     def __post_init__(self) -> None:
         if not isinstance(self.trot, GaitSchedule) or not isinstance(self.crawl, GaitSchedule):
@@ -504,7 +531,8 @@ class GaitParams:
         nonneg = ("trot_clearance", "crawl_clearance", "foot_radius", "min_foot_separation", "capture_gain",
                   "position_gain",
                   "touchdown_speed", "touchdown_search", "load_ramp",
-                  "crawl_margin", "stand_position_tol", "stand_yaw_tol", "stop_speed", "square_tol")
+                  "crawl_margin", "stand_position_tol", "stand_yaw_tol", "stop_speed", "square_tol",
+                  "keep_out_margin")
         unit = ("touchdown_min_phase", "late_liftoff_tolerance", "foothold_freeze_phase", "hysteresis")
         for name in positive + nonneg + unit + ("ground_z",):
             v = _scalar(f"GaitParams.{name}", getattr(self, name))
@@ -515,6 +543,11 @@ class GaitParams:
             if name in unit and not 0.0 <= v <= 1.0:
                 raise ValueError(f"GaitParams.{name} must lie in [0, 1], got {v!r}")
         _array("GaitParams.com_offset_b", self.com_offset_b, (2,))
+        for k, box in enumerate(self.keep_out):
+            b = _array(f"GaitParams.keep_out[{k}]", box, (4,))
+            if not (b[0] < b[1] and b[2] < b[3]):
+                raise ValueError(f"GaitParams.keep_out[{k}] must be (x_min, x_max, y_min, y_max) with min < max, "
+                                 f"got {tuple(box)!r}")
         if int(self.lookahead_samples) < 1:
             raise ValueError(f"GaitParams.lookahead_samples must be >= 1, got {self.lookahead_samples!r}")
 
@@ -1040,6 +1073,8 @@ class GaitScheduler:
                   for j in range(4) if j != i and not (self._in_swing[j] and stale[j])]
         xy, _ = constrain_foothold(xy, center, p.reach_radius, np.array(others).reshape(-1, 2),
                                    p.min_foot_separation)
+        if p.keep_out:
+            xy, _ = keep_out_of(xy, np.asarray(p.keep_out), p.keep_out_margin)
         return np.array([xy[0], xy[1], p.foot_z])
 
     def _support_feet(self) -> np.ndarray:

@@ -117,6 +117,11 @@ class WbcConfig:
     late_liftoff_tolerance: float = 0.6  # of T_swing: a lift-off delayed by late touchdowns still happens
     gait_phase_slip: bool = False  # a trot's late lift-off moves the gait's phase (see GaitParams.phase_slip)
     stance_half_width: float = HIP_Y + HIP_OFFSET  # m: the gait's nominal foot offset from the trunk's centre line
+    # floor boxes (world x_min, x_max, y_min, y_max) that footholds keep foothold_margin away from (GaitParams.keep_out)
+    foothold_keep_out: tuple[tuple[float, float, float, float], ...] = ()
+    foothold_margin: float = 0.05
+    # 1/s: footholds correct the base's position error, v_des - K e in the capture-point term (GaitParams.position_gain)
+    foothold_position_gain: float = 0.0
 
 
 @dataclass
@@ -200,10 +205,23 @@ class WholeBodyController:
         self.gripper_hold = np.eye(4)  # world pose, or relative to the base when gripper_in_base
         self.stance = np.ones(4, dtype=bool)
         self.last_x = np.zeros(r.nx)
-        self.gait = GaitScheduler()
+        self.gait = self._gait_scheduler((0.0, 0.0))  # reset() centres its foot pattern on the COM
         self.walking = True  # base keypoints beyond the legs' reach make the robot step
         self.arm_stowed = False  # see stow_arm
         self.last_gait: GaitCommand | None = None
+
+    def _gait_scheduler(self, com_offset_b: tuple[float, float]) -> GaitScheduler:
+        """A gait scheduler with this controller's options, its foot pattern centred ``com_offset_b`` (trunk xy)
+        from the trunk origin."""
+        c = self.config
+        return GaitScheduler(GaitParams(com_offset_b=com_offset_b,
+                                        touchdown_speed=c.touchdown_speed, touchdown_search=c.touchdown_search,
+                                        load_ramp=c.load_ramp, late_liftoff_tolerance=c.late_liftoff_tolerance,
+                                        phase_slip=c.gait_phase_slip,
+                                        stand_yaw_tol=c.stand_yaw_tol, hip_y=c.stance_half_width,
+                                        keep_out=tuple(c.foothold_keep_out), keep_out_margin=c.foothold_margin,
+                                        position_gain=c.foothold_position_gain,
+                                        trot=trot_schedule(c.trot_period, c.trot_duty)))
 
     # ---- targets ---------------------------------------------------------------------------------
     def reset(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
@@ -221,13 +239,7 @@ class WholeBodyController:
         self.solver = hqp.HierarchicalQP()
         com = pin.centerOfMass(self.robot.model, self.ws.data, q)
         com_b = Xb[:3, :3].T @ (com - Xb[:3, 3])
-        c = self.config
-        self.gait = GaitScheduler(GaitParams(com_offset_b=(float(com_b[0]), float(com_b[1])),
-                                             touchdown_speed=c.touchdown_speed, touchdown_search=c.touchdown_search,
-                                             load_ramp=c.load_ramp, late_liftoff_tolerance=c.late_liftoff_tolerance,
-                                             phase_slip=c.gait_phase_slip,
-                                             stand_yaw_tol=c.stand_yaw_tol, hip_y=c.stance_half_width,
-                                             trot=trot_schedule(c.trot_period, c.trot_duty)))
+        self.gait = self._gait_scheduler((float(com_b[0]), float(com_b[1])))
         self.last_gait = None
         self.stance = np.ones(4, dtype=bool)
 

@@ -140,6 +140,7 @@ WALL_RGBA = (0.82, 0.8, 0.76, 1.0)
 LEAF_RGBA = (0.55, 0.36, 0.2, 1.0)
 HANDLE_RGBA = (0.75, 0.75, 0.78, 1.0)
 FRAME_GEOMS = ("wall_left", "wall_right", "wall_top")  # the door frame: the walls beside and above the opening
+FRAME_WALL_HALF = 1.2  # m: the wall extends this far beyond each side of the opening
 
 
 def _world_geom(body, kind, size, pos, rgba, name=None, quat=None):
@@ -154,6 +155,17 @@ def _world_geom(body, kind, size, pos, rgba, name=None, quat=None):
     return g
 
 
+def frame_boxes(door: DoorParams | None = None) -> tuple[tuple[float, float, float, float], ...]:
+    """The floor footprints of the walls beside the opening (``wall_left``, ``wall_right``), world (x_min, x_max,
+    y_min, y_max): from ``distance - thickness`` to ``distance + thickness`` along x, from 5 mm beyond the leaf's
+    edges out to ``FRAME_WALL_HALF`` m from them along y. The scene is built from these; a planner or a gait can
+    keep the feet off them (the door's geometry, as perception would report it)."""
+    door = door or DoorParams()
+    x0, x1 = door.distance - door.thickness, door.distance + door.thickness
+    inner, outer = door.width / 2 + 0.005, door.width / 2 + FRAME_WALL_HALF
+    return ((x0, x1, inner, outer), (x0, x1, -outer, -inner))
+
+
 def add_door(spec, door: DoorParams) -> None:
     """Add the wall with its door frame, the leaf on ``door_hinge``, the lever on ``door_handle`` and the latch.
 
@@ -166,14 +178,11 @@ def add_door(spec, door: DoorParams) -> None:
     G = mujoco.mjtGeom
     geo = door_geometry(door)
     world = spec.worldbody
-    wall_half = 1.2  # wall extends this far beyond each side of the opening
     t = door.thickness
     frame_top = door.height + 0.02
-    for side, y0, y1 in (("left", door.width / 2 + 0.005, door.width / 2 + wall_half),
-                         ("right", -door.width / 2 - wall_half, -door.width / 2 - 0.005)):
-        _world_geom(world, G.mjGEOM_BOX, [t, (y1 - y0) / 2, (frame_top + 0.3) / 2],
-                    [door.distance, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA,
-                    name=FRAME_GEOMS[0 if side == "left" else 1])
+    for name, (x0, x1, y0, y1) in zip(FRAME_GEOMS, frame_boxes(door)):
+        _world_geom(world, G.mjGEOM_BOX, [(x1 - x0) / 2, (y1 - y0) / 2, (frame_top + 0.3) / 2],
+                    [(x0 + x1) / 2, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA, name=name)
     _world_geom(world, G.mjGEOM_BOX, [t, door.width / 2 + 0.005, 0.15], [door.distance, 0, frame_top + 0.15],
                 WALL_RGBA, name=FRAME_GEOMS[2])
 

@@ -108,6 +108,12 @@ FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller
 # during the push at 0.3 m/s (sweep doors 0, 1 of seed 1), 28-31 N at 0.1 m/s. Slower is not better: at 0.06 m/s
 # the seed-1 sweep went from 35 to 31 of 40 (new 46-57 N peaks at the hand on three doors)
 TOUCHDOWN_SPEED = 0.1
+# Footholds off the door frame (WbcConfig.foothold_keep_out = models.frame_boxes(door), 5 cm margin): measured
+# worse, the seed-1 sweep went from 35 to 31 of 40 (on 17 of 40 doors the right legs touch the free-edge jamb late
+# in the push, but it is the thigh or calf of a leg under a trunk swaying 10-12 cm to the right, not a foothold
+# inside the jamb). Footholds correcting the base's position error (WbcConfig.foothold_position_gain 1.5 1/s):
+# 30 of 40. Both stay off.
+FOOTHOLD_KEEP_OUT = False
 WALK_THROUGH_PHASE_SLIP = True  # see GaitScheduler.phase_slip: only in the walk-through (measured below)
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
 LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
@@ -171,8 +177,10 @@ class DoorSimulation(Simulation):
             from control.wbc import WbcConfig, WholeBodyController
 
             stance = mission_stance_half_width(models.door_geometry(door).width)
+            keep_out = models.frame_boxes(door) if FOOTHOLD_KEEP_OUT else ()
             kw["controller"] = WholeBodyController(robot, WbcConfig(stance_half_width=stance,
-                                                                       touchdown_speed=TOUCHDOWN_SPEED))
+                                                                       touchdown_speed=TOUCHDOWN_SPEED,
+                                                                       foothold_keep_out=keep_out))
             kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
         m = self.model

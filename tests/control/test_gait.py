@@ -27,6 +27,7 @@ from control.gait import (
     GaitScheduler,
     constrain_foothold,
     crawl_schedule,
+    keep_out_of,
     raibert_foothold,
     swing_trajectory,
     trot_schedule,
@@ -299,6 +300,59 @@ def test_foothold_never_under_another_foot() -> None:
     assert cmd is not None and not cmd.contact[FR]
     assert np.linalg.norm(cmd.foothold[FR, :2] - feet[FL, :2]) >= 0.1 - 1e-9
     assert np.linalg.norm(cmd.foothold[FR, :2] - NOMINAL[FR]) <= 0.18 + 1e-9
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.floats(0.7, 1.3), st.floats(-0.6, 0.0))
+def test_keep_out_of_a_wall_moves_a_foothold_to_the_nearest_face(x: float, y: float) -> None:
+    """A jamb x 0.96..1.04, y below -0.416, grown by 5 cm: a point inside goes to the nearest grown face (by an
+    independent count of the four distances); outside, it stays."""
+    box = np.array([[0.96, 1.04, -1.6, -0.416]])
+    q, moved = keep_out_of(np.array([x, y]), box, 0.05)
+    x0, x1, y0, y1 = 0.91, 1.09, -1.65, -0.366
+    inside = x0 < x < x1 and y0 < y < y1
+    assert moved == inside
+    if not inside:
+        assert np.allclose(q, [x, y])
+        return
+    gaps = {"x0": x - x0, "x1": x1 - x, "y1": y1 - y}
+    face = min(gaps, key=gaps.get)
+    expected = {"x0": [x0, y], "x1": [x1, y], "y1": [x, y1]}[face]
+    np.testing.assert_allclose(q, expected, atol=1e-12)
+    assert not (x0 < q[0] < x1 and y0 < q[1] < y1)
+
+
+@pytest.mark.parametrize("box, what", [((1.0, 0.0, 0.0, 1.0), "min < max"), ((0.0, 1.0, 0.0), "shape"),
+                                        ((0.0, math.nan, 0.0, 1.0), "NaN")])
+def test_bad_keep_out_box_raises(box: tuple, what: str) -> None:
+    with pytest.raises(ValueError, match=r"keep_out\[0\]") as e:
+        GaitParams(keep_out=(box,))
+    assert what in str(e.value)
+
+
+def test_keep_out_of_two_touching_boxes_leaves_both() -> None:
+    boxes = np.array([[0.0, 1.0, 0.0, 1.0], [1.0, 2.0, 0.0, 0.5]])
+    q, moved = keep_out_of(np.array([0.97, 0.3]), boxes, 0.0)  # nearest face of the first lies in the second
+    assert moved and not any(b[0] < q[0] < b[1] and b[2] < q[1] < b[3] for b in boxes)
+
+
+def test_footholds_keep_off_a_wall_beside_the_feet() -> None:
+    """Trotting in place with a wall 3 cm outside the right feet (nominal y -0.134, wall face at -0.19): with the
+    wall as a keep-out box (5 cm margin) every right foothold lands at y >= -0.14; without, the Raibert term of a
+    measured drift to the right (0.2 m/s) puts them beyond -0.16, into the margin."""
+    base_at = constant_velocity(0.0)
+    wall = (-0.5, 0.5, -1.0, -0.19)
+
+    def right_footholds(keep_out: tuple) -> list[float]:
+        sched = GaitScheduler(GaitParams(keep_out=keep_out), base_at=base_at)
+        sched.force_gait = "trot"
+        ticks = walk(sched, base_at, 1.0, twist_measured=np.array([0.0, -0.2, 0.0, 0.0, 0.0, 0.0]))
+        return [float(tk.cmd.foothold[i, 1]) for tk in ticks for i in (FR, RR) if not tk.cmd.contact[i]]
+
+    free, kept = right_footholds(()), right_footholds((wall,))
+    assert free and kept
+    assert min(free) < -0.16
+    assert min(kept) >= -0.14 - 1e-9
 
 
 # ------------------------------------------------------------------------------- walks: schedules, crawl

@@ -198,6 +198,18 @@ def test_bad_configuration_refused():
         WholeBodyController(config=WbcConfig(priorities=DEFAULT_PRIORITIES + (("posture",),)))
 
 
+def test_foothold_options_reach_the_gait():
+    import models
+
+    boxes = models.frame_boxes(models.DoorParams())
+    c = WholeBodyController(config=WbcConfig(foothold_keep_out=boxes, foothold_margin=0.04,
+                                             foothold_position_gain=1.5))
+    p = c.gait.params
+    assert p.keep_out == boxes and p.keep_out_margin == 0.04 and p.position_gain == 1.5
+    with pytest.raises(ValueError, match="keep_out"):
+        WholeBodyController(config=WbcConfig(foothold_keep_out=((1.0, 0.0, 0.0, 1.0),)))
+
+
 def test_nan_state_gives_zero_torque_and_error_status():
     m, d, c = setup()
     qpos = d.qpos.copy()
