@@ -180,9 +180,9 @@ def add_door(spec, door: DoorParams) -> None:
     world = spec.worldbody
     t = door.thickness
     frame_top = door.height + 0.02
-    for name, (x0, x1, y0, y1) in zip(FRAME_GEOMS, frame_boxes(door)):
-        _world_geom(world, G.mjGEOM_BOX, [(x1 - x0) / 2, (y1 - y0) / 2, (frame_top + 0.3) / 2],
-                    [(x0 + x1) / 2, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA, name=name)
+    for name, (_, _, y0, y1) in zip(FRAME_GEOMS, frame_boxes(door)):  # x: distance +- t, as frame_boxes
+        _world_geom(world, G.mjGEOM_BOX, [t, (y1 - y0) / 2, (frame_top + 0.3) / 2],
+                    [door.distance, (y0 + y1) / 2, (frame_top + 0.3) / 2], WALL_RGBA, name=name)
     _world_geom(world, G.mjGEOM_BOX, [t, door.width / 2 + 0.005, 0.15], [door.distance, 0, frame_top + 0.15],
                 WALL_RGBA, name=FRAME_GEOMS[2])
 
