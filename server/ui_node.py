@@ -581,6 +581,9 @@ class UiNode:
         self._ops: dict[int, _Operator] = {}
         self._ops_lock = threading.RLock()
         self._scene_lock = threading.RLock()
+        # one replan at a time, computed and drawn under it: the readout thread's refresh and the viser loop's
+        # drags both replan, and a slower one finishing last would otherwise draw the older keypoints
+        self._replan_lock = threading.Lock()
         self._body_handles: dict[str, Any] = {}
         self._sent: dict[str, np.ndarray] = {}  # last pose sent per scene node
         self._feet: list[tuple[int, np.ndarray]] | None = None
@@ -899,7 +902,12 @@ class UiNode:
         return {"base": pose_matrix(st.base), "gripper": pose_matrix(st.gripper)}
 
     def replan(self) -> Preview:
-        """Run the planner on the edited keypoints from the robot's current poses and redraw the preview."""
+        """Run the planner on the edited keypoints from the robot's current poses and redraw the preview (one
+        replan at a time: the last one to start is the last one drawn)."""
+        with self._replan_lock:
+            return self._replan()
+
+    def _replan(self) -> Preview:
         t0 = time.perf_counter()
         start = self._current_start()
         if not start:
