@@ -1123,10 +1123,10 @@ class UiNode:
         safety = g.add_panel()
         with safety.add_tab("Safety"):
             self._estop_btn = g.add_button("E-STOP", color="red", icon=None, order=0)
-            self._estop_btn.on_click(lambda e: self.estop(source=f"operator{e.client_id}"))
+            self._estop_btn.on_click(self._ordered(lambda e: self.estop(source=f"operator{e.client_id}")))
             self._clear_btn = g.add_button("Clear e-stop", color="gray", order=1)
-            self._clear_btn.on_click(lambda e: self.publish(bus.EstopCmd(action="clear",
-                                                                         source=f"operator{e.client_id}")))
+            self._clear_btn.on_click(self._ordered(
+                lambda e: self.publish(bus.EstopCmd(action="clear", source=f"operator{e.client_id}"))))
             self._readout = g.add_markdown("waiting for the sim node...", order=2)
             self._events_md = g.add_markdown("", order=3)
         with safety.add_tab("Mission"):
@@ -1214,6 +1214,17 @@ class UiNode:
         if op is not None:
             op.client.add_notification(title, body, auto_close_seconds=4.0, color="yellow")
 
+    @staticmethod
+    def _ordered(cb: Callable[[Any], Any]) -> Callable[[Any], Any]:
+        """``cb`` as an async callback: viser awaits those on its loop in the order the browser's messages
+        arrived, while plain functions run in its thread pool in any order (measured under load: an Execute
+        clicked before Stop ran after it, and the robot moved again after the Stop). For buttons only: the
+        value widgets' callbacks stay plain, because the panel's refresh mutes the echoes of its own writes
+        while it writes them (``_Operator.refreshing``), which a callback deferred to the loop would miss."""
+        async def run(event: Any) -> None:
+            cb(event)
+        return run
+
     def _build_operator_gui(self, op: _Operator) -> None:
         g = op.client.gui
         h = op.h
@@ -1221,23 +1232,24 @@ class UiNode:
         g.add_markdown(f"Operator **{op.ident}** · [Help]({self.help_url})")
         with g.add_folder("Simulation"):
             h["play"] = g.add_button_group("Sim", ("Play", "Pause", "Step", "Reset"))
-            h["play"].on_click(lambda e: self._sim_button(e.target.value))
+            h["play"].on_click(self._ordered(lambda e: self._sim_button(e.target.value)))
             h["speed"] = g.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=1.0)
             h["speed"].on_update(lambda e: self.publish(bus.SimCmd(action="speed", speed=float(e.target.value))))
             h["follow"] = g.add_checkbox("Camera follows", initial_value=self.follow)
             h["follow"].on_update(lambda e: self._set_follow(bool(e.target.value)))
             h["grip"] = g.add_button_group("Gripper", ("Open", "Close"))
-            h["grip"].on_click(lambda e: self.publish(bus.GripperCmd(action=e.target.value.lower())))
+            h["grip"].on_click(self._ordered(
+                lambda e: self.publish(bus.GripperCmd(action=e.target.value.lower()))))
         for b in BODIES:
             with g.add_folder(f"{b.capitalize()} keypoints"):
                 h[f"{b}_sel"] = g.add_dropdown(f"{b.capitalize()} keypoint", ("(none)",), initial_value="(none)")
                 h[f"{b}_sel"].on_update(lambda e, b=b: self._on_select(op, b, e.target.value))
                 h[f"{b}_add"] = g.add_button(f"Add {b}")
-                h[f"{b}_add"].on_click(lambda e, b=b: self._gui_add(op, b))
+                h[f"{b}_add"].on_click(self._ordered(lambda e, b=b: self._gui_add(op, b)))
                 h[f"{b}_ins"] = g.add_button(f"Insert {b}")
-                h[f"{b}_ins"].on_click(lambda e, b=b: self._gui_insert(op, b))
+                h[f"{b}_ins"].on_click(self._ordered(lambda e, b=b: self._gui_insert(op, b)))
                 h[f"{b}_del"] = g.add_button(f"Delete {b}", color="gray")
-                h[f"{b}_del"].on_click(lambda e, b=b: self._gui_delete(op, b))
+                h[f"{b}_del"].on_click(self._ordered(lambda e, b=b: self._gui_delete(op, b)))
                 h[f"{b}_dur"] = g.add_number(f"{b.capitalize()} duration (s)", initial_value=2.0, min=0.05,
                                              max=600.0, step=0.05)
                 h[f"{b}_dur"].on_update(lambda e, b=b: self._gui_segment(op, b, duration=float(e.target.value)))
@@ -1249,15 +1261,15 @@ class UiNode:
                 h[f"{b}_pos"].on_update(lambda e, b=b: self._gui_position(op, b, e.target.value))
         with g.add_folder("Plan"):
             h["execute"] = g.add_button("Execute", color="green")
-            h["execute"].on_click(lambda e: self._gui_execute(op))
+            h["execute"].on_click(self._ordered(lambda e: self._gui_execute(op)))
             h["live"] = g.add_checkbox("Live edit", initial_value=False,
                                        hint="send every drag at once: the running plan is replanned")
             h["stop"] = g.add_button("Stop", color="orange")
-            h["stop"].on_click(lambda e: self.stop_motion(source=f"operator{cid}"))
+            h["stop"].on_click(self._ordered(lambda e: self.stop_motion(source=f"operator{cid}")))
             h["preset"] = g.add_button("Door preset")
-            h["preset"].on_click(lambda e: self._gui_preset(op))
+            h["preset"].on_click(self._ordered(lambda e: self._gui_preset(op)))
             h["clear"] = g.add_button("Clear keypoints", color="gray")
-            h["clear"].on_click(lambda e: self._after_edit(self.editor.clear))
+            h["clear"].on_click(self._ordered(lambda e: self._after_edit(self.editor.clear)))
             h["save"] = g.add_button("Save keypoints")
             h["save"].on_click(lambda e: op.client.send_file_download("keypoints.json", self.editor.to_json(),
                                                                       save_immediately=True))
@@ -1265,7 +1277,7 @@ class UiNode:
             h["load"].on_upload(lambda e: self._gui_load(op, e.target.value.content))
             h["plan_info"] = g.add_markdown("")
 
-    # --- GUI actions (thread pool) ---
+    # --- GUI actions (on viser's loop, in the order the operators' messages arrived: see _ordered) ---
     def _set_follow(self, on: bool) -> None:
         """Camera follow on/off for everyone (the checkbox of every operator shows it)."""
         self.follow = on
