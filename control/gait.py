@@ -351,10 +351,10 @@ def keep_out_of(p_xy: np.ndarray, boxes: np.ndarray, margin: float) -> tuple[np.
     touch. Returns (foothold xy, whether it was moved)."""
     p = np.asarray(p_xy, dtype=float).copy()
     q = p.copy()
+    grown = np.asarray(boxes, dtype=float).reshape(-1, 4) + np.array([-margin, margin, -margin, margin])
     for _ in range(4):
         inside = False
-        for x0, x1, y0, y1 in np.asarray(boxes, dtype=float).reshape(-1, 4):
-            x0, x1, y0, y1 = x0 - margin, x1 + margin, y0 - margin, y1 + margin
+        for x0, x1, y0, y1 in grown:
             if x0 < q[0] < x1 and y0 < q[1] < y1:
                 inside = True
                 gaps = (q[0] - x0, x1 - q[0], q[1] - y0, y1 - q[1])

@@ -272,23 +272,23 @@ class DoorSimulation(Simulation):
             c = d.contact[i]
             g1, g2 = int(c.geom1), int(c.geom2)
             for a, b in ((g1, g2), (g2, g1)):
-                if a in self._robot_geoms and b in self._frame_geoms:
-                    body = m.body(m.geom_bodyid[a]).name
-                    if body not in self.frame_contacts:
-                        self.frame_contacts[body] = self.t
-                        self.event("warning", "frame contact", f"{body} touches {m.geom(b).name} at t={self.t:.3f} s")
-                if a in self._robot_geoms and b in self._touch_forbidden and a not in self._feet_set \
-                        and a not in self._hand_geoms:
-                    body = m.body(m.geom_bodyid[a]).name
-                    on_floor = b == self._floor
-                    seen = self.fall_contacts if on_floor else self.door_contacts
-                    if not on_floor:
+                if a not in self._robot_geoms:
+                    continue
+                if b in self._frame_geoms:
+                    seen, what = self.frame_contacts, "frame contact"
+                elif b in self._touch_forbidden and a not in self._feet_set and a not in self._hand_geoms:
+                    if b == self._floor:
+                        seen, what = self.fall_contacts, "fall contact"
+                    else:
+                        seen, what = self.door_contacts, "door contact"
                         mujoco.mj_contactForce(m, d, i, f6)
                         door_force += abs(float(f6[0]))
-                    if body not in seen:
-                        seen[body] = self.t
-                        self.event("warning", "fall contact" if on_floor else "door contact",
-                                   f"{body} touches {m.geom(b).name} at t={self.t:.3f} s")
+                else:
+                    continue
+                body = m.body(m.geom_bodyid[a]).name
+                if body not in seen:
+                    seen[body] = self.t
+                    self.event("warning", what, f"{body} touches {m.geom(b).name} at t={self.t:.3f} s")
         if door_force > 0.0:
             self.door_contact_log.append((self.t, door_force))
 

@@ -1277,7 +1277,7 @@ class UiNode:
             h["load"].on_upload(lambda e: self._gui_load(op, e.target.value.content))
             h["plan_info"] = g.add_markdown("")
 
-    # --- GUI actions (on viser's loop, in the order the operators' messages arrived: see _ordered) ---
+    # --- GUI actions (buttons on viser's loop in click order, see _ordered; value widgets in its thread pool) ---
     def _set_follow(self, on: bool) -> None:
         """Camera follow on/off for everyone (the checkbox of every operator shows it)."""
         self.follow = on
