@@ -282,6 +282,24 @@ def swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration:
 
 
 # -------------------------------------------------------------------------------------------- footholds
+def load_zmp_offset(force: np.ndarray, point: np.ndarray, com: np.ndarray, mass: float,
+                    ground_z: float = 0.0, gravity: float = GRAVITY) -> np.ndarray:
+    """Where the ground reaction's centre of pressure z must lie relative to the centre of mass c (xy, m) for a
+    robot of ``mass`` standing still under gravity and an external force f (world, N, on the robot) at
+    ``point`` p: the horizontal moments about z vanish,
+        m g (z - c)_xy + (p - z)_xy f_z - h f_xy = 0 with h = p_z - ground_z,
+    so z - c = (h f_xy + f_z (c - p)_xy) / (m g - f_z). A door pushing the hand back at 0.9 m height with
+    f_y = -28 N moves it 9 cm sideways for a 28 kg robot. Raises ValueError when f_z would lift the robot."""
+    f = _array("force", force, (3,))
+    pt = _array("point", point, (3,))
+    c = _array("com", com, (3,))
+    w = _scalar("mass", mass) * _scalar("gravity", gravity)
+    if w - f[2] <= 0.0:
+        raise ValueError(f"the external force's vertical part {f[2]:.1f} N lifts the robot (weight {w:.1f} N)")
+    h = pt[2] - _scalar("ground_z", ground_z)
+    return (h * f[:2] + f[2] * (c[:2] - pt[:2])) / (w - f[2])
+
+
 def raibert_foothold(X_td: np.ndarray, twist_td: np.ndarray, nominal_xy: np.ndarray, t_stance: float,
                      v_measured: np.ndarray, v_desired: np.ndarray, height: float = STAND_HEIGHT,
                      capture_gain: float = 1.0) -> np.ndarray:
@@ -579,8 +597,10 @@ class GaitCommand:
       point with zero velocity and acceleration.
     - ``foothold`` (4, 3): where each swing leg will touch down (a stance leg: its hold point).
     - ``swing_phase`` (4,): (t - t_liftoff)/T_swing in [0, 1] for swing legs, 0 for stance legs.
-    - ``base_shift``, ``base_shift_vel``, ``base_shift_acc`` (2,): add to the planned base xy and its rates.
-    - ``com_target`` (2,): the desired centre-of-mass ground projection (planned COM + shift).
+    - ``base_shift``, ``base_shift_vel``, ``base_shift_acc`` (2,): add to the planned base xy and its rates
+      (the crawl's shift minus :attr:`GaitScheduler.load_offset`; the rates are the crawl's).
+    - ``com_target`` (2,): where the centre of pressure is wanted: the planned COM + the crawl's shift (with a
+      load offset d the COM itself is wanted d away from it).
     - ``stability_margin``: distance of com_target inside the support polygon of the stance feet (m; negative
       outside; NaN with fewer than three stance feet).
     - ``touchdown`` / ``liftoff`` (4,) bool: events of this tick. ``early_touchdown``: contact measured after at
@@ -758,6 +778,19 @@ class GaitScheduler:
         self._X_now = np.eye(4)
         self._twist_now = np.zeros(6)
         self._err_xy = np.zeros(2)
+        self._load_offset = np.zeros(2)
+
+    @property
+    def load_offset(self) -> np.ndarray:
+        """Load offset d (world xy, m): where the ground reaction's centre of pressure must be relative to the
+        centre of mass to balance an external load (see :func:`load_zmp_offset`). The base reference moves by
+        -d (``GaitCommand.base_shift``) and the foot pattern stays where the plan puts it, so the feet are
+        centred d from the centre of mass; the footholds' tracking error is measured from the moved reference."""
+        return self._load_offset.copy()
+
+    @load_offset.setter
+    def load_offset(self, value: np.ndarray) -> None:
+        self._load_offset = _array("load_offset", value, (2,)).copy()
 
     # ------------------------------------------------------------------ base prediction
     def _base(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -894,7 +927,7 @@ class GaitScheduler:
         self._X_now, self._twist_now = X_now, tw_des
         self._cache_t = math.nan  # base_at may have been replanned since the last tick
         if self._base_at is not None:  # tracking error of the base xy (measured - planned, crawl shift included)
-            e = X_now[:2, 3] - (self._base(t)[0][:2, 3] + self._last_shift)
+            e = X_now[:2, 3] - (self._base(t)[0][:2, 3] + self._last_shift - self._load_offset)
             n = float(np.hypot(e[0], e[1]))
             self._err_xy = e if n <= p.max_position_error else e * (p.max_position_error / n)
         else:
@@ -1011,7 +1044,7 @@ class GaitScheduler:
         return GaitCommand(
             t=t, gait=self._gait, gait_desired=desired, contact=contact, swing_phase=swing_phase,
             foot_pos=foot_pos, foot_vel=foot_vel, foot_acc=foot_acc, foothold=foothold,
-            base_shift=shift, base_shift_vel=dshift, base_shift_acc=ddshift, com_target=com,
+            base_shift=shift - self._load_offset, base_shift_vel=dshift, base_shift_acc=ddshift, com_target=com,
             stability_margin=margin, touchdown=touchdown, liftoff=liftoff,
             early_touchdown=self._early.copy(), late_touchdown=self._late.copy(), stopping=self._stopping,
             swing_duration=sched.swing_duration if sched is not None else 0.0,

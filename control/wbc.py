@@ -61,7 +61,8 @@ import pinocchio as pin
 import models
 from control import hqp
 from control.description import RobotDescription, Workspace
-from control.gait import HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, trot_schedule
+from control.gait import (HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, load_zmp_offset,
+                          trot_schedule)
 from planner.se3 import level_pose
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
@@ -122,6 +123,11 @@ class WbcConfig:
     foothold_margin: float = 0.05
     # 1/s: footholds correct the base's position error, v_des - K e in the capture-point term (GaitParams.position_gain)
     foothold_position_gain: float = 0.0
+    # fraction of the centre-of-pressure offset that a measured hand force needs (control.gait.load_zmp_offset)
+    # which the trunk takes by moving the other way over the planned feet (see set_hand_force), at most
+    # hand_load_max_offset (m)
+    hand_load_balance: float = 1.0
+    hand_load_max_offset: float = 0.12
 
 
 @dataclass
@@ -209,6 +215,8 @@ class WholeBodyController:
         self.walking = True  # base keypoints beyond the legs' reach make the robot step
         self.arm_stowed = False  # see stow_arm
         self.last_gait: GaitCommand | None = None
+        self.hand_force: np.ndarray | None = None  # see set_hand_force
+        self.load_offset = np.zeros(2)  # the last tick's GaitScheduler.load_offset (world xy, m)
 
     def _gait_scheduler(self, com_offset_b: tuple[float, float]) -> GaitScheduler:
         """A gait scheduler with this controller's options, its foot pattern centred ``com_offset_b`` (trunk xy)
@@ -236,6 +244,7 @@ class WholeBodyController:
         self.base_trajectory = self.gripper_trajectory = None
         self.arm_stowed = False
         self.ws.external_force = None
+        self.hand_force = None
         self.solver = hqp.HierarchicalQP()
         com = pin.centerOfMass(self.robot.model, self.ws.data, q)
         com_b = Xb[:3, :3].T @ (com - Xb[:3, 3])
@@ -282,6 +291,37 @@ class WholeBodyController:
             raise ValueError(f"external force must be {self.robot.nv} finite numbers (Pinocchio's v order), "
                              f"got shape {np.shape(tau_ext)}")
         self.ws.external_force = f
+
+    def set_hand_force(self, force: np.ndarray | None) -> None:
+        """The measured force on the hand (world, N, acting on the robot; e.g. a wrist force sensor's, low-passed),
+        or None for none. While walking, the trunk balances it instead of being pushed over: each tick the
+        centre-of-pressure offset d = control.gait.load_zmp_offset(f, gripper position, COM, mass), scaled by
+        ``hand_load_balance`` and clipped to ``hand_load_max_offset``, becomes the gait's
+        :attr:`~control.gait.GaitScheduler.load_offset`: the base reference moves by -d and the feet keep the
+        plan's pattern, so they are centred under the needed centre of pressure. Without it a trot's two-foot
+        support can resist a sideways push at the hand only by stepping towards it, tick after tick. What makes
+        the force (a door's springs) stays unknown; only its current value is used."""
+        if force is None:
+            self.hand_force = None
+            return
+        f = np.asarray(force, dtype=float).reshape(-1)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise ValueError(f"hand force must be 3 finite numbers (world, N), got shape {np.shape(force)}")
+        self.hand_force = f
+
+    def _load_offset(self) -> np.ndarray:
+        """d of :meth:`set_hand_force` for the state in ``ws`` (zeros without a hand force)."""
+        c = self.config
+        if self.hand_force is None or c.hand_load_balance <= 0.0:
+            return np.zeros(2)
+        p = self.ws.frame_pose(self.robot.gripper_frame)[:3, 3]
+        try:
+            d = c.hand_load_balance * load_zmp_offset(self.hand_force, p, self.ws.data.com[0], self.robot.mass,
+                                                      ground_z=self.gait.params.ground_z)
+        except ValueError:  # a force lifting the robot: no balance point exists, nothing to shift towards
+            return np.zeros(2)
+        n = float(np.hypot(d[0], d[1]))
+        return d if n <= c.hand_load_max_offset else d * (c.hand_load_max_offset / n)
 
     def set_gripper(self, width: float) -> None:
         """Finger opening (distance between the finger pads, m), clamped to the finger travel."""
@@ -360,6 +400,8 @@ class WholeBodyController:
                 contact = self.ws.foot_positions[:, 2] <= self.gait.params.foot_z + self.config.contact_height
             else:
                 contact = np.asarray(foot_contact, dtype=bool)
+            self.load_offset = self._load_offset()
+            self.gait.load_offset = self.load_offset
             cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured)
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)

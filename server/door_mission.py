@@ -101,6 +101,9 @@ TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_
 # made the handle sag to the unlatch angle while the door was still below 0.6 deg, so the latch caught again.
 CRACK_OPEN = math.radians(12.0)
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
+HAND_LOAD_BALANCE = True  # the trunk balances the sensed hand force (WholeBodyController.set_hand_force)
+HAND_LOAD_FRACTION = 0.5
+HAND_LOAD_TAU = 0.3  # s: low-pass of the sensed hand force for that balance (a slow lean, not a reflex)
 FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
 # m/s: a swing foot meets the ground this fast in the mission (the controller's 0.3 is for open ground). The foot's
@@ -114,6 +117,7 @@ TOUCHDOWN_SPEED = 0.1
 # inside the jamb). Footholds correcting the base's position error (WbcConfig.foothold_position_gain 1.5 1/s):
 # 30 of 40. Both stay off.
 FOOTHOLD_KEEP_OUT = False
+PUSH_GAIT: str | None = None
 WALK_THROUGH_PHASE_SLIP = True  # see GaitScheduler.phase_slip: only in the walk-through (measured below)
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
 LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
@@ -172,7 +176,10 @@ class DoorSimulation(Simulation):
         self._closed_since: float | None = None
         self._checked_fail = False
         self.hand_force = np.zeros(models.NV)
+        self.hand_load_force = np.zeros(3)
         self.feed_hand_force = FEED_HAND_FORCE
+        self.hand_load = HAND_LOAD_BALANCE
+        self.hand_load_force = np.zeros(3)
         if "controller" not in kw:
             from control.wbc import WbcConfig, WholeBodyController
 
@@ -180,7 +187,8 @@ class DoorSimulation(Simulation):
             keep_out = models.frame_boxes(door) if FOOTHOLD_KEEP_OUT else ()
             kw["controller"] = WholeBodyController(robot, WbcConfig(stance_half_width=stance,
                                                                        touchdown_speed=TOUCHDOWN_SPEED,
-                                                                       foothold_keep_out=keep_out))
+                                                                       foothold_keep_out=keep_out,
+                                                                       hand_load_balance=HAND_LOAD_FRACTION))
             kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
         m = self.model
@@ -208,25 +216,33 @@ class DoorSimulation(Simulation):
         """The hand's interaction force, as a wrist force sensor would report it, for the controller.
 
         tau_w = J_w^T f_w, the weld's constraint force (MuJoCo's efc_force on the weld rows, mapped by efc_J^T)
-        on the robot's degrees of freedom, in Pinocchio's v order (free joint: linear part R^T f), low-passed
-        with time constant ``HAND_FORCE_TAU``, goes to ``controller.set_external_force``. It carries no model of
-        the door: only the force the hand feels now.
+        on the robot's degrees of freedom. Its free-joint linear part (MuJoCo's order: world frame) is the force
+        on the hand, f_w; low-passed with time constant ``HAND_LOAD_TAU`` it goes to
+        ``controller.set_hand_force`` (the trunk balances it, see WholeBodyController.set_hand_force), zero
+        force while nothing is held. With ``feed_hand_force``, tau_w itself in Pinocchio's v order (free joint:
+        linear part R^T f), low-passed with ``HAND_FORCE_TAU``, also goes to ``controller.set_external_force``.
+        Neither carries a model of the door: only the force the hand feels now.
         """
-        setter = getattr(self.controller, "set_external_force", None)
-        if setter is None or not self.feed_hand_force:
-            return  # off (the default): nothing to sense on the control path
+        balance = getattr(self.controller, "set_hand_force", None) if self.hand_load else None
+        setter = getattr(self.controller, "set_external_force", None) if self.feed_hand_force else None
+        if balance is None and setter is None:
+            return  # nothing to sense on the control path
         m, d = self.model, self.data
-        raw = np.zeros(models.NV)
+        full = np.zeros(m.nv)
         rows = models.door.weld_rows(m, d)
         if len(rows):
             vec = np.zeros(d.nefc)
             vec[rows] = d.efc_force[rows]
-            full = np.zeros(m.nv)
             mujoco.mj_mulJacTVec(m, d, full, vec)
-            _, raw = models.to_pinocchio(m, d.qpos, full)  # a generalized force maps like a velocity here
         dt = self.control_every / self.physics_hz
-        self.hand_force += (raw - self.hand_force) * (dt / (HAND_FORCE_TAU + dt))
-        setter(self.feed_hand_force * self.hand_force if np.any(self.hand_force) else None)
+        if balance is not None:
+            va = m.jnt_dofadr[m.joint("root").id]
+            self.hand_load_force += (full[va:va + 3] - self.hand_load_force) * (dt / (HAND_LOAD_TAU + dt))
+            balance(self.hand_load_force)
+        if setter is not None:
+            _, raw = models.to_pinocchio(m, d.qpos, full)  # a generalized force maps like a velocity here
+            self.hand_force += (raw - self.hand_force) * (dt / (HAND_FORCE_TAU + dt))
+            setter(self.feed_hand_force * self.hand_force if np.any(self.hand_force) else None)
 
     def _grasp_tick(self) -> None:
         m, d = self.model, self.data
@@ -783,7 +799,7 @@ class DoorMission:
 
         # push open: the door angle reached
         ph = self._begin("push_open")
-        self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+        self._gait(PUSH_GAIT, square_up=False)  # the push ends holding the door: no squaring steps when it stops
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
         if self.crack_open > 0:
