@@ -47,6 +47,11 @@ How walking works (``walking`` on, the default; control.gait has the details and
   legs (``GaitCommand.base_shift`` added to the base xy target).
 - The gripper keeps its own target throughout: relative to the base target by default, or fixed in the world
   (``set_targets(gripper=..., gripper_in_base=False)``), loco-manipulation.
+- A measured force at the hand (``set_hand_force``, e.g. a held door pushing back) moves the centre of pressure
+  that balance needs by d (control.gait.load_zmp_offset). The base reference moves by -``hand_load_balance`` d
+  and the feet keep the plan's pattern, so the trunk leans against the load over feet that stay where the plan
+  puts them (GaitScheduler.load_offset). A trot, with two feet down, otherwise resists a sideways push at the
+  hand only by stepping towards it.
 """
 
 from __future__ import annotations
@@ -125,8 +130,9 @@ class WbcConfig:
     foothold_position_gain: float = 0.0
     # fraction of the centre-of-pressure offset that a measured hand force needs (control.gait.load_zmp_offset)
     # which the trunk takes by moving the other way over the planned feet (see set_hand_force), at most
-    # hand_load_max_offset (m)
-    hand_load_balance: float = 1.0
+    # hand_load_max_offset (m). Measured: the door mission's seed-1 sweep doors that fell, 1.0 moved the trunk
+    # into the opening leaf (4 of 4 failed), 0.5 kept it clear and 11 of 12 hard doors succeeded
+    hand_load_balance: float = 0.5
     hand_load_max_offset: float = 0.12
 
 

@@ -101,8 +101,13 @@ TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_
 # made the handle sag to the unlatch angle while the door was still below 0.6 deg, so the latch caught again.
 CRACK_OPEN = math.radians(12.0)
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
-HAND_LOAD_BALANCE = True  # the trunk balances the sensed hand force (WholeBodyController.set_hand_force)
-HAND_LOAD_FRACTION = 0.5
+# The trunk leans against the sensed hand force (WholeBodyController.set_hand_force, WbcConfig's default half of
+# the centre-of-pressure offset). Late in the push the held door pushes the hand back and to the right with
+# 25-30 N at 0.9 m; without the lean the trot stepped towards the push, the trunk swayed 10-12 cm to the right
+# and a right leg caught the free-edge jamb (the walk-through and lean falls of the seed-1 and seed-2 sweeps).
+# Measured on 12 doors of both sweeps (10 of them failing without it): 11 succeed with half the
+# offset; with all of it the trunk moved into the opening leaf (4 of 4 failed: trunk on the door).
+HAND_LOAD_BALANCE = True
 HAND_LOAD_TAU = 0.3  # s: low-pass of the sensed hand force for that balance (a slow lean, not a reflex)
 FEED_HAND_FORCE = 0.0  # fraction of the sensed hand force fed to the controller (measured: 1 and 0.5 destabilise the
 # rigid grasp, the reaction to the arm's own push feeds back; 0: the door is an unmeasured disturbance)
@@ -117,7 +122,6 @@ TOUCHDOWN_SPEED = 0.1
 # inside the jamb). Footholds correcting the base's position error (WbcConfig.foothold_position_gain 1.5 1/s):
 # 30 of 40. Both stay off.
 FOOTHOLD_KEEP_OUT = False
-PUSH_GAIT: str | None = None
 WALK_THROUGH_PHASE_SLIP = True  # see GaitScheduler.phase_slip: only in the walk-through (measured below)
 HOLD_SETTLE = 0.4  # s: standing still with the door held before it is leant back
 LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or legs before the release
@@ -187,8 +191,7 @@ class DoorSimulation(Simulation):
             keep_out = models.frame_boxes(door) if FOOTHOLD_KEEP_OUT else ()
             kw["controller"] = WholeBodyController(robot, WbcConfig(stance_half_width=stance,
                                                                        touchdown_speed=TOUCHDOWN_SPEED,
-                                                                       foothold_keep_out=keep_out,
-                                                                       hand_load_balance=HAND_LOAD_FRACTION))
+                                                                       foothold_keep_out=keep_out))
             kw["controller"].tasks["gripper"].integral_limit = GRIPPER_INTEGRAL_LIMIT
         super().__init__(door=door, robot=robot, model=models.build_scene(door, robot, start=self.start), **kw)
         m = self.model
@@ -799,7 +802,7 @@ class DoorMission:
 
         # push open: the door angle reached
         ph = self._begin("push_open")
-        self._gait(PUSH_GAIT, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+        self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
         if self.crack_open > 0:

@@ -28,6 +28,7 @@ from control.gait import (
     constrain_foothold,
     crawl_schedule,
     keep_out_of,
+    load_zmp_offset,
     raibert_foothold,
     swing_trajectory,
     trot_schedule,
@@ -727,6 +728,76 @@ def test_footholds_step_about_the_measured_base_not_the_planned_one() -> None:
             np.testing.assert_allclose(cmd.foothold[i, :2], expect, atol=1e-9)
             checked += 1
     assert checked >= 4
+
+
+# ------------------------------------------------------------------------------ balancing a load at the hand
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-60.0, 60.0), min_size=3, max_size=3), st.lists(st.floats(-0.5, 0.5), min_size=2, max_size=2),
+       st.floats(0.3, 1.2), st.lists(st.floats(-0.1, 0.1), min_size=2, max_size=2), st.floats(15.0, 40.0))
+def test_load_zmp_offset_leaves_no_horizontal_moment_about_the_centre_of_pressure(
+        f: list[float], p_xy: list[float], h: float, c_xy: list[float], mass: float) -> None:
+    """Gravity at the COM and the load at its point have no horizontal moment about the returned point on the
+    ground (checked with cross products, not the closed form)."""
+    f = np.array(f)
+    p = np.array([p_xy[0], p_xy[1], h])
+    c = np.array([c_xy[0], c_xy[1], 0.4])
+    d = load_zmp_offset(f, p, c, mass, gravity=G)
+    z = np.array([c[0] + d[0], c[1] + d[1], 0.0])
+    moment = np.cross(c - z, [0.0, 0.0, -mass * G]) + np.cross(p - z, f)
+    np.testing.assert_allclose(moment[:2], 0.0, atol=1e-9)
+
+
+def test_load_zmp_offset_of_a_door_pushing_the_hand_sideways() -> None:
+    """28 N to the right at 0.9 m on a 28 kg robot: the centre of pressure 9.2 cm to the right of the COM; a
+    ground 0.1 m higher shortens the lever."""
+    d = load_zmp_offset([0.0, -28.0, 0.0], [0.5, 0.3, 0.9], [0.0, 0.0, 0.4], 28.0, gravity=G)
+    np.testing.assert_allclose(d, [0.0, -0.9 * 28.0 / (28.0 * G)], atol=1e-12)
+    d2 = load_zmp_offset([0.0, -28.0, 0.0], [0.5, 0.3, 0.9], [0.0, 0.0, 0.4], 28.0, ground_z=0.1, gravity=G)
+    np.testing.assert_allclose(d2, [0.0, -0.8 * 28.0 / (28.0 * G)], atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, what", [
+    ({"force": [0.0, 0.0, 300.0]}, "lifts the robot"), ({"force": [0.0, 1.0]}, "force"),
+    ({"point": [0.0, math.nan, 1.0]}, "point"), ({"mass": -1.0}, "lifts the robot")])
+def test_bad_load_zmp_offset_input_raises(kwargs: dict, what: str) -> None:
+    args = {"force": [0.0, -20.0, 0.0], "point": [0.5, 0.0, 0.9], "com": [0.0, 0.0, 0.4], "mass": 28.0, **kwargs}
+    with pytest.raises(ValueError, match=what):
+        load_zmp_offset(**args)
+
+
+def test_load_offset_moves_the_base_reference_and_keeps_the_footholds() -> None:
+    """With a load offset d the base reference moves by -d (base_shift), and a base following it (measured at
+    plan - d) gets the footholds a base on the plan gets without an offset: the feet stay on the plan's pattern,
+    centred d from the COM. Standing, base_shift is -d too."""
+    d = np.array([0.01, -0.07])
+    base_at = constant_velocity(0.2)
+    plain, loaded = GaitScheduler(base_at=base_at), GaitScheduler(base_at=base_at)
+    loaded.load_offset = d
+    np.testing.assert_allclose(loaded.load_offset, d)
+    for s in (plain, loaded):
+        s.force_gait = "trot"
+    feet_p = feet_under(pose())
+    feet_l = feet_p.copy()
+    dt, checked = 0.002, 0
+    for k in range(500):
+        t = k * dt
+        X, tw = base_at(t)
+        Xl = X.copy()
+        Xl[:2, 3] -= d
+        cp = plain.update(t, X, tw, feet_p, feet_p[:, 2] <= FOOT_RADIUS + 1e-3, base_twist_measured=tw)
+        cl = loaded.update(t, Xl, tw, feet_l, feet_l[:, 2] <= FOOT_RADIUS + 1e-3, base_twist_measured=tw)
+        np.testing.assert_allclose(cl.base_shift, cp.base_shift - d, atol=1e-12)
+        np.testing.assert_allclose(cl.foot_pos, cp.foot_pos, atol=1e-9)
+        checked += int(np.any(cl.liftoff))
+        feet_p, feet_l = cp.foot_pos.copy(), cl.foot_pos.copy()
+    assert checked >= 4
+    standing = GaitScheduler(base_at=constant_velocity())
+    standing.load_offset = d
+    cmd = standing.update(0.0, pose(-d[0], -d[1]), np.zeros(6), feet_under(pose()), np.ones(4, dtype=bool))
+    assert cmd.gait == "stand"
+    np.testing.assert_allclose(cmd.base_shift, -d)
+    with pytest.raises(ValueError, match="load_offset"):
+        standing.load_offset = [0.0, math.inf]
 
 
 @pytest.mark.parametrize("name", ["touchdown_speed", "touchdown_search", "load_ramp", "position_gain"])

@@ -210,6 +210,69 @@ def test_foothold_options_reach_the_gait():
         WholeBodyController(config=WbcConfig(foothold_keep_out=((1.0, 0.0, 0.0, 1.0),)))
 
 
+def test_a_measured_hand_force_moves_the_base_reference_by_the_balance_offset():
+    """set_hand_force(f): the tick's load offset is hand_load_balance x load_zmp_offset(f, gripper, COM, mass)
+    (clipped to hand_load_max_offset), and the base's xy target moves by minus that; None ends it."""
+    from control.gait import load_zmp_offset
+
+    m, d, _ = setup()
+    c = WholeBodyController(config=WbcConfig(hand_load_balance=0.5, hand_load_max_offset=0.12))
+    c.reset(d.qpos, d.qvel)
+    f = np.array([3.0, -20.0, -5.0])
+    c.set_hand_force(f)
+    c.compute(0.0, d.qpos, d.qvel)
+    p = c.ws.frame_pose(c.robot.gripper_frame)[:3, 3]
+    expect = 0.5 * load_zmp_offset(f, p, c.ws.data.com[0], c.robot.mass)
+    assert np.linalg.norm(expect) > 0.02
+    np.testing.assert_allclose(c.load_offset, expect, atol=1e-12)
+    np.testing.assert_allclose(c.tasks["base_xy"].target[:2, 3], c.base_hold[:2, 3] - expect, atol=1e-12)
+    c.set_hand_force([0.0, -200.0, 0.0])
+    c.compute(0.002, d.qpos, d.qvel)
+    assert np.linalg.norm(c.load_offset) == pytest.approx(0.12)
+    c.set_hand_force(None)
+    c.compute(0.004, d.qpos, d.qvel)
+    np.testing.assert_allclose(c.load_offset, 0.0)
+    np.testing.assert_allclose(c.tasks["base_xy"].target[:2, 3], c.base_hold[:2, 3])
+    for bad in ([0.0, 1.0], [0.0, math.nan, 0.0]):
+        with pytest.raises(ValueError, match="hand force"):
+            c.set_hand_force(bad)
+
+
+@pytest.mark.parametrize("balance", [0.0, 0.5], ids=["unbalanced", "balanced"])
+def test_a_sideways_pull_at_the_hand_is_leant_against_when_measured(balance: float):
+    """20 N to the robot's right at the gripper (0.76 m high), measured through a 0.3 s low-pass. Unbalanced,
+    the trunk stays and the left feet unload to about 32 N; balanced (0.5 of the offset), the trunk moves
+    left by half the centre-of-pressure offset (2.9 cm) and every left foot keeps more than 40 N."""
+    m, d, _ = setup()
+    c = WholeBodyController(config=WbcConfig(hand_load_balance=balance))
+    c.reset(d.qpos, d.qvel)
+    y0 = float(d.qpos[1])
+    gid, sid = m.body("gripper_link").id, m.site("gripper").id
+    force = np.array([0.0, -20.0, 0.0])
+    sensed = np.zeros(3)
+    left = []
+
+    def pull(t, data):
+        nonlocal sensed
+        data.xfrc_applied[gid, :3] = force
+        data.xfrc_applied[gid, 3:] = np.cross(data.site_xpos[sid] - data.xipos[gid], force)
+        sensed = sensed + (force - sensed) * (m.opt.timestep / 0.3)
+        c.set_hand_force(sensed)
+        if t > 2.0:
+            left.append(models.foot_contact_forces(m, data)[[0, 2]].min())
+
+    out = run(m, d, c, 3.0, disturb=pull)
+    assert out.min_trunk_z > 0.3 and out.max_torque_ratio <= 1.0
+    if balance == 0.0:
+        np.testing.assert_allclose(c.load_offset, 0.0)
+        assert abs(d.qpos[1] - y0) < 0.01
+        assert 20.0 < min(left) < 38.0, min(left)
+    else:
+        assert -0.035 < c.load_offset[1] < -0.025
+        assert d.qpos[1] - y0 == pytest.approx(-c.load_offset[1], abs=0.01)
+        assert min(left) > 40.0, min(left)
+
+
 def test_nan_state_gives_zero_torque_and_error_status():
     m, d, c = setup()
     qpos = d.qpos.copy()
