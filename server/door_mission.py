@@ -29,7 +29,9 @@ Each phase has a timeout of its planned duration + :attr:`DoorMission.grace` sec
 The grasp is a weld (see :func:`models.engage_grasp`): :class:`DoorSimulation` engages it when the gripper has
 been commanded closed for ``GRASP_SETTLE`` s and the closed fingers are actually around the lever, and releases
 it when the gripper is commanded open, or when its force exceeds ``GRASP_BREAK_N`` (the grasp slipped). Its
-constraint force counts as gripper force (``state.gripper_force``).
+constraint force counts as gripper force (``state.gripper_force``). The weld's force on the hand, as a wrist
+force sensor would report it, is the controller's hand force (``WholeBodyController.set_hand_force``): the
+trunk leans against the held door instead of being pushed towards the jamb (``HAND_LOAD_BALANCE``).
 
 The report holds DESIGN's "Mission metrics", computed by :func:`metrics_from_states` from the 100 Hz states,
 the very states that ``--record`` writes, so a recording reproduces the report's figures.

@@ -1,6 +1,6 @@
 """The door mission: the grasp weld, the phases that work while standing, the metrics against the recording,
-snapshots, the sweep's door draw, and the full mission on the default door and two others (a third, the stiffest
-and narrowest, is a strict xfail with its measured cause).
+snapshots, the sweep's door draw, and the full mission on the default door and three others (a fourth, 0.85 m
+wide, is a strict xfail with its measured cause).
 """
 
 from __future__ import annotations
@@ -127,6 +127,22 @@ def test_standing_push_gripper_force_within_40n(standing_push):
     """With the full weld the lever cannot yaw onto the palm (it did with a point weld: 150 N peaks)."""
     _, rep, _ = standing_push
     assert rep["peak_gripper_force_n"] <= 40.0
+
+
+def test_the_controller_feels_the_held_door_as_a_hand_force(standing_push):
+    """At the end of the standing push the controller has the weld's force on the hand (low-passed) as its hand
+    force: the door pushing the hand back (towards -x), as large as the weld force, and the trunk's balance
+    offset along it (WholeBodyController.set_hand_force)."""
+    mission, _, _ = standing_push
+    core = mission.core
+    f = core.controller.hand_force
+    assert f is not None
+    np.testing.assert_allclose(f, core.hand_load_force)
+    weld = models.weld_force(core.model, core.data)
+    assert weld > 5.0 and f[0] < -5.0
+    assert np.linalg.norm(f) == pytest.approx(weld, rel=0.3)
+    d = core.controller.load_offset
+    assert d[0] < -0.01 and np.dot(d, f[:2]) > 0.0
 
 
 def test_report_agrees_with_the_recording(standing_push):
@@ -429,12 +445,12 @@ def test_full_mission_sweep_door_succeeds():
 @pytest.mark.parametrize("door", [
     pytest.param(SOFT_WIDE, id="soft-wide"),
     pytest.param(MODERATE_NARROW, id="moderate-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-14 (session 5; 0.85 m is not below the narrow-doorway threshold, so the 0.22 m stance): "
-        "every phase completes to the release (door 79.6 deg, leant to 53.8 deg), then the robot falls in the "
-        "walk-through, 0.45 m past the plane"))),
-    pytest.param(STIFF_NARROW, id="stiff-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-14 (session 5, the narrow doorway's 0.17 m stance): every phase completes, the robot "
-        "walks 1.15 m past the plane and the door closes, but the peak gripper force is 41.5 N (limit 40)"))),
+        "measured 2026-12-17 (the trunk leaning against the hand force; 0.85 m is not below the narrow-doorway "
+        "threshold, so the 0.22 m stance): every phase completes to the release (door 79.9 deg, leant to 66 "
+        "deg); the rear-right foot touched the free-edge jamb at 13.1 s in the push, and the robot falls 1 s "
+        "into the walk-through (front-left calf on the floor at 19.95 s)"))),
+    # failed on a 41.5 N hand-force peak (limit 40) until the trunk leant against the hand force
+    pytest.param(STIFF_NARROW, id="stiff-narrow"),
 ])
 def test_full_mission_other_doors_succeed(door):
     rep = DoorMission(door).run()
