@@ -782,10 +782,11 @@ class GaitScheduler:
 
     @property
     def load_offset(self) -> np.ndarray:
-        """Load offset d (world xy, m): where the ground reaction's centre of pressure must be relative to the
-        centre of mass to balance an external load (see :func:`load_zmp_offset`). The base reference moves by
-        -d (``GaitCommand.base_shift``) and the foot pattern stays where the plan puts it, so the feet are
-        centred d from the centre of mass; the footholds' tracking error is measured from the moved reference."""
+        """Load offset d (world xy, m): the base reference moves by -d (``GaitCommand.base_shift``) and the
+        foot pattern stays where the plan puts it, so the feet are centred d from the centre of mass; the
+        footholds' tracking error is measured from the moved reference. With d = :func:`load_zmp_offset` of an
+        external load the feet are centred under the centre of pressure that balances it (the whole-body
+        controller passes a fraction of that, ``WbcConfig.hand_load_balance``)."""
         return self._load_offset.copy()
 
     @load_offset.setter

@@ -130,8 +130,9 @@ class WbcConfig:
     foothold_position_gain: float = 0.0
     # fraction of the centre-of-pressure offset that a measured hand force needs (control.gait.load_zmp_offset)
     # which the trunk takes by moving the other way over the planned feet (see set_hand_force), at most
-    # hand_load_max_offset (m). Measured: the door mission's seed-1 sweep doors that fell, 1.0 moved the trunk
-    # into the opening leaf (4 of 4 failed), 0.5 kept it clear and 11 of 12 hard doors succeeded
+    # hand_load_max_offset (m). Measured on door-mission sweep doors that fell without it: 1.0 moved the trunk
+    # into the opening leaf (4 of 4 failed), 0.5 kept it clear (11 of 12 doors succeeded, 10 of them failing
+    # without it)
     hand_load_balance: float = 0.5
     hand_load_max_offset: float = 0.12
 
@@ -209,6 +210,10 @@ class WholeBodyController:
             raise ValueError(f"unknown task(s) in the priority list: {', '.join(unknown)}")
         if len(set(names)) != len(names):
             raise ValueError("a task appears more than once in the priority list")
+        if not (math.isfinite(c.hand_load_balance) and 0.0 <= c.hand_load_balance <= 1.0):
+            raise ValueError(f"WbcConfig.hand_load_balance must be within [0, 1], got {c.hand_load_balance!r}")
+        if not (math.isfinite(c.hand_load_max_offset) and c.hand_load_max_offset >= 0.0):
+            raise ValueError(f"WbcConfig.hand_load_max_offset must be >= 0 (m), got {c.hand_load_max_offset!r}")
         self.solver = hqp.HierarchicalQP()
         self.base_trajectory = None
         self.gripper_trajectory = None

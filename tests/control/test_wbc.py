@@ -196,6 +196,9 @@ def test_bad_configuration_refused():
         WholeBodyController(config=WbcConfig(priorities=(("floating_base", "nonsense"),)))
     with pytest.raises(ValueError, match="more than once"):
         WholeBodyController(config=WbcConfig(priorities=DEFAULT_PRIORITIES + (("posture",),)))
+    for bad in ({"hand_load_balance": 1.5}, {"hand_load_balance": math.nan}, {"hand_load_max_offset": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            WholeBodyController(config=WbcConfig(**bad))
 
 
 def test_foothold_options_reach_the_gait():
