@@ -182,10 +182,9 @@ class DoorSimulation(Simulation):
         self._closed_since: float | None = None
         self._checked_fail = False
         self.hand_force = np.zeros(models.NV)
-        self.hand_load_force = np.zeros(3)
         self.feed_hand_force = FEED_HAND_FORCE
         self.hand_load = HAND_LOAD_BALANCE
-        self.hand_load_force = np.zeros(3)
+        self.hand_load_force = np.zeros(3)  # the low-passed force on the hand for set_hand_force (world, N)
         if "controller" not in kw:
             from control.wbc import WbcConfig, WholeBodyController
 
