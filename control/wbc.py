@@ -227,7 +227,6 @@ class WholeBodyController:
         self.arm_stowed = False  # see stow_arm
         self.last_gait: GaitCommand | None = None
         self.hand_force: np.ndarray | None = None  # see set_hand_force
-        self.load_offset = np.zeros(2)  # the last tick's GaitScheduler.load_offset (world xy, m)
 
     def _gait_scheduler(self, com_offset_b: tuple[float, float]) -> GaitScheduler:
         """A gait scheduler with this controller's options, its foot pattern centred ``com_offset_b`` (trunk xy)
@@ -320,6 +319,11 @@ class WholeBodyController:
             raise ValueError(f"hand force must be 3 finite numbers (world, N), got shape {np.shape(force)}")
         self.hand_force = f
 
+    @property
+    def load_offset(self) -> np.ndarray:
+        """The last tick's balance offset (world xy, m): the gait's :attr:`~control.gait.GaitScheduler.load_offset`."""
+        return self.gait.load_offset
+
     def _load_offset(self) -> np.ndarray:
         """d of :meth:`set_hand_force` for the state in ``ws`` (zeros without a hand force)."""
         c = self.config
@@ -411,8 +415,7 @@ class WholeBodyController:
                 contact = self.ws.foot_positions[:, 2] <= self.gait.params.foot_z + self.config.contact_height
             else:
                 contact = np.asarray(foot_contact, dtype=bool)
-            self.load_offset = self._load_offset()
-            self.gait.load_offset = self.load_offset
+            self.gait.load_offset = self._load_offset()
             cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured)
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)

@@ -87,10 +87,8 @@ class SlipMeter:
         self.acc[~pressed] = 0.0
 
 
-def walk(times, keys, settle=2.0, gripper=None, gripper_in_base=True, disturb=None, force_gait=None, config=None,
-         sense=None):
-    """Close the loop (1 kHz physics, 500 Hz control) over the keypoints plus ``settle`` seconds; ``sense(c, d)``
-    runs before every control tick (a sensor feeding the controller)."""
+def walk(times, keys, settle=2.0, gripper=None, gripper_in_base=True, disturb=None, force_gait=None, config=None):
+    """Close the loop (1 kHz physics, 500 Hz control) over the keypoints plus ``settle`` seconds."""
     m, d, c = setup(config)
     c.set_targets(base=Trajectory.from_keypoints(times, keys), gripper=gripper, gripper_in_base=gripper_in_base)
     if force_gait is not None:
@@ -103,8 +101,6 @@ def walk(times, keys, settle=2.0, gripper=None, gripper_in_base=True, disturb=No
     for k in range(steps):
         if k % 2 == 0:
             contact = models.foot_contact_forces(m, d) > 1.0
-            if sense is not None:
-                sense(c, d)
             tau, st = c.compute(d.time, d.qpos, d.qvel, foot_contact=contact)
             out["clipped"] += st.message == "torque clipped to the limits"
             out["gripper_error"].append((d.time, st.gripper_error))
