@@ -25,9 +25,10 @@ Phases (paper, section V), base and gripper planned together:
    instead: see its release phase), ``retract`` s in all, before the swinging
    leaf reaches it. The leaf then comes to rest on the trunk's side, as
    in the paper, and slides along it during the walk-through.
-7. ``walk_through``: the trunk walks along its heading until it is more than max(0.9, width) beyond the door
-   plane and its footprint is clear of the circle of radius ``width`` about the hinge (the door closes
-   behind it); the gripper returns to its folded pose on the trunk.
+7. ``walk_through``: the trunk walks along its heading, and ``walk_out_side`` to the side away from the hinge
+   (one straight segment: diagonally, away from the leaf resting on its side), until it is more than
+   max(0.9, width) beyond the door plane and its footprint is clear of the circle of radius ``width`` about the
+   hinge (the door closes behind it); the gripper returns to its folded pose on the trunk.
 
 Base poses are trunk poses: level, at the standing height, yaw only. The planned door angle during the push
 follows the gripper's screw exactly: door_angle * s(t).
@@ -305,7 +306,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
               pregrasp: float = 0.10, backoff: float | None = None, lane_margin: float | None = None,
               push_lag: float = 0.15, lane_shift: float = 3.0, turn_base: bool = True,
               durations: PhaseDurations | None = None, push_keypoints: int = 8,
-              footprint: tuple[float, float] = FOOTPRINT) -> DoorPlan:
+              footprint: tuple[float, float] = FOOTPRINT, walk_out_side: float = 0.0) -> DoorPlan:
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
 
     - ``door_angle``: target opening (rad), within [55, 105] deg (the range the key poses are checked for) and
@@ -327,6 +328,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     - ``footprint``: (length, width) of the robot's outline on the floor, centred on the trunk (default
       ``FOOTPRINT``, the hips-wide stance); the lane keeps it ``lane_margin`` from the free-edge jamb and the
       walk-through end clear of the door's sweep.
+    - ``walk_out_side``: how far the walk-through's end lies to the side away from the hinge (m, within
+      [0, 0.5]; 0: straight along the heading).
     Raises ValueError for parameters outside these ranges.
     """
     if isinstance(door, DoorGeometry):
@@ -360,6 +363,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
             raise ValueError(f"{name} must be positive, got {value!r}")
     if push_keypoints < 2:
         raise ValueError(f"push_keypoints must be at least 2, got {push_keypoints}")
+    if not (math.isfinite(walk_out_side) and 0.0 <= walk_out_side <= 0.5):
+        raise ValueError(f"walk_out_side must be within [0, 0.5] m, got {walk_out_side!r}")
     dur = durations or PhaseDurations()
     start = base_pose(0.0, 0.0, 0.0) if start_pose is None else check_pose(start_pose, "start_pose").copy()
     home = gripper_home_in_base()
@@ -448,9 +453,10 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     heading = _rz(yaw_r)[:, 0]
     beyond = max(0.9, geo.width) + 0.1
     clear = geo.width + geo.thickness / 2 + 0.10
+    aside = -walk_out_side * side  # away from the hinge
     step = 0.0
     while True:
-        xy = B_rot[:2, 3] + step * heading[:2]
+        xy = B_rot[:2, 3] + step * heading[:2] + aside
         B_end = base_pose(xy[0], xy[1], yaw_r)
         if float(B_end[:3, 3] @ approach) - plane >= beyond and footprint_distance(B_end, geo.hinge_point[:2], footprint) >= clear:
             break

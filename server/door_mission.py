@@ -88,10 +88,17 @@ STANCE_HALF_WIDTH = 0.22
 NARROW_DOORWAY = 0.85
 NARROW_STANCE_HALF_WIDTH = 0.17
 
+# The walk-through ends this far to the side away from the hinge (door_plan's walk_out_side): the trunk walks out
+# diagonally, away from the leaf resting on its side, instead of straight along its heading. Walking straight,
+# the robot pushed the resting leaf of the widest doors further open with its rear-left foot and hip (160-250 N
+# impacts), and the leaf swung back against the rear leg: seed-2 doors 10, 16 and 33 (0.97-0.98 m) fell 2-3 s into
+# the walk-through; at 0.2 m all three succeed (chosen on those doors; see the README for the sweeps)
+WALK_OUT_SIDE = 0.2
 # door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
-# trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over)
-# and the release's back-off
-MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False, "backoff": RELEASE_BACKOFF}
+# trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over),
+# the release's back-off and the diagonal walk-out
+MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False, "backoff": RELEASE_BACKOFF,
+                                "walk_out_side": WALK_OUT_SIDE}
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
 # mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the

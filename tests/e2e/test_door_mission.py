@@ -496,3 +496,16 @@ def test_release_keypoints_turn_about_the_hinge():
             np.testing.assert_array_equal(after[i], before[i])
     assert mission.plan.gripper.modes[moved[0] - 1] == "screw"
 
+
+
+def test_the_mission_walks_out_diagonally_away_from_the_hinge():
+    """The mission's walk-through ends WALK_OUT_SIDE to the side away from the hinge (-y: the hinge is on the
+    robot's left), heading kept, and the browser's door preset uses the same option."""
+    from server.door_mission import MISSION_PLAN, WALK_OUT_SIDE
+
+    assert MISSION_PLAN["walk_out_side"] == WALK_OUT_SIDE > 0.0
+    P = DoorMission(start=STANCE).plan
+    release, end = P.base.poses[-2], P.base.poses[-1]
+    assert end[1, 3] - release[1, 3] == pytest.approx(-WALK_OUT_SIDE, abs=1e-9)
+    assert end[0, 3] > release[0, 3]
+    np.testing.assert_allclose(end[:3, :3], release[:3, :3], atol=1e-9)

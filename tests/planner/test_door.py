@@ -319,3 +319,35 @@ def test_footprint_wider_than_the_doorway_refused() -> None:
         door_plan(DoorParams(width=0.8), footprint=(0.65, 0.85))
     with pytest.raises(ValueError, match="footprint"):
         door_plan(DoorParams(), footprint=(0.65, -0.1))
+
+
+@pytest.mark.parametrize("width", [0.8, 0.9, 1.0])
+def test_walk_out_side_walks_out_diagonally_away_from_the_hinge(width: float) -> None:
+    """With ``walk_out_side`` the walk-through ends that far to the side away from the hinge (-y here; the trunk
+    keeps its heading +x, as in the mission), on a straight line from the release pose, and still past the door
+    and clear of its sweep."""
+    door = DoorParams(width=width)
+    straight, aside = door_plan(door, turn_base=False), door_plan(door, turn_base=False, walk_out_side=0.2)
+    start, end = aside.base.poses[-2], aside.base.poses[-1]
+    np.testing.assert_allclose(start, straight.base.poses[-2], atol=1e-12)  # the same plan up to the walk
+    assert end[1, 3] - start[1, 3] == pytest.approx(-0.2, abs=1e-12)
+    assert yaw_of(end) == pytest.approx(yaw_of(start), abs=1e-12)
+    hinge = np.array([door.distance, door.width / 2])
+    assert end[0, 3] >= door.distance + 0.9
+    assert rect_point_distance(end, hinge) > door.width + door.thickness / 2
+    for angle in np.linspace(0.0, aside.door_angle, 30):
+        assert separation(trunk_polygon(end), leaf_polygon(door, angle)) > 0.0
+    base, _ = aside.trajectories()
+    walk = aside.phase("walk_through")
+    P = base.sample(np.linspace(walk.t_start, walk.t_end, 50))[0][:, :2, 3]
+    d = end[:2, 3] - start[:2, 3]
+    cross = (P[:, 0] - start[0, 3]) * d[1] - (P[:, 1] - start[1, 3]) * d[0]
+    np.testing.assert_allclose(cross, 0.0, atol=1e-9)  # on the segment from the release pose to the end
+    dist = np.hypot(P[:, 0] - hinge[0], P[:, 1] - hinge[1])
+    assert np.all(np.diff(dist) >= -1e-12)  # always moving away from the hinge
+
+
+def test_walk_out_side_out_of_range_refused() -> None:
+    for bad in (-0.1, 0.6, float("nan")):
+        with pytest.raises(ValueError, match="walk_out_side"):
+            door_plan(walk_out_side=bad)
