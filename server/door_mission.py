@@ -99,20 +99,6 @@ WALK_OUT_SIDE = 0.2
 # the release's back-off and the diagonal walk-out
 MISSION_PLAN: dict[str, Any] = {"handle_angle": HANDLE_TURN, "turn_base": False, "backoff": RELEASE_BACKOFF,
                                 "walk_out_side": WALK_OUT_SIDE}
-# The hand grasps the lever this far from its free end (door_plan's grasp_along = handle_length - this; the finger
-# pads are 28 mm wide): 0.10 m from the pivot on the 0.12 m lever, instead of the planner's 0.085. The same hand
-# force then turns the lever further against its spring. Measured: with the two strongest handle springs of the
-# seed-1 sweep (x1.93, x1.95; unlatch 0.78 rad) the hand stalled the lever at 0.75 rad, below the unlatch angle,
-# and pushed 67-69 N against the latch; at 0.10 m both succeed (peaks 30 and 27 N). Holding the turn up to 1 s
-# longer did not move the lever further (the gripper's integral authority was spent)
-GRASP_TIP_MARGIN = 0.02
-
-
-def mission_plan_options(geometry: models.DoorGeometry) -> dict[str, Any]:
-    """The door_plan options of the mission for a door of this geometry: :data:`MISSION_PLAN` and the grasp
-    point ``GRASP_TIP_MARGIN`` from the lever's free end (at least a quarter of the lever from its pivot)."""
-    along = max(geometry.handle_length - GRASP_TIP_MARGIN, 0.25 * geometry.handle_length)
-    return {**MISSION_PLAN, "grasp_along": along}
 TURN_TOLERANCE = 0.35  # rad: turn_handle is done when the handle is within this of the planned turn
 # The gripper position task's integral authority (control.tasks.FramePose.integral_limit, m/s^2), pinned for the
 # mission: with 30-40 the handle turns further (0.8-0.86 rad) but the wound-up integral makes the hand pull the
@@ -651,7 +637,7 @@ class DoorMission:
         geo = models.door_geometry(self.door)  # geometry only: what perception would give
         st = self.states[0]
         base0 = level_pose(_matrix(st.base))
-        kwargs = {**mission_plan_options(geo), **(plan_kwargs or {})}
+        kwargs = {**MISSION_PLAN, **(plan_kwargs or {})}
         self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
         self._t_wall0 = time.perf_counter()
 

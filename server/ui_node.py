@@ -393,19 +393,16 @@ class KeypointEditor:
     def load_door_preset(self, door: Any = None, start: dict[str, np.ndarray] | None = None) -> None:
         """Replace the lists by the door mission's key poses (``planner.door.door_plan``), planned from the
         robot's current base and gripper poses when ``start`` has them (else from the default start)."""
-        import models
         from planner import door as door_planner
-        from server.door_mission import mission_plan_options
+        from server.door_mission import MISSION_PLAN
 
-        geometry = door if isinstance(door, models.DoorGeometry) else models.door_geometry(door or models.DoorParams())
-        options = mission_plan_options(geometry)  # the headless mission's options: the same keypoints
-        kw: dict[str, Any] = dict(options)
+        kw: dict[str, Any] = dict(MISSION_PLAN)  # the headless mission's options: the same keypoints
         if start and "base" in start and "gripper" in start:
             kw.update(start_pose=start["base"], gripper_start=start["gripper"])
         try:
             plan = door_planner.door_plan(door, **kw)
         except ValueError:
-            plan = door_planner.door_plan(door, **options)
+            plan = door_planner.door_plan(door, **MISSION_PLAN)
         self.load_command(_door_plan_to_command(plan))
 
 

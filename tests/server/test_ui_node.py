@@ -172,13 +172,12 @@ def test_preview_per_segment_modes_screw_leaves_the_straight_line():
 
 
 def test_preview_without_keypoints_is_empty_and_door_preset_keeps_the_mission_times():
-    import models
     from planner.door import door_plan
-    from server.door_mission import mission_plan_options
+    from server.door_mission import MISSION_PLAN
 
     e = KeypointEditor()
     assert e.preview({"base": pose(), "gripper": pose((0.5, 0, 0.6))}).poses == {}
-    plan = door_plan(**mission_plan_options(models.door_geometry(models.DoorParams())))
+    plan = door_plan(**MISSION_PLAN)
     cmd = _door_plan_to_command(plan)
     np.testing.assert_allclose([k.t for k in cmd.base], plan.base.times[1:])
     np.testing.assert_allclose([k.t for k in cmd.gripper], plan.gripper.times[1:])
@@ -377,9 +376,8 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
 
 
 def test_door_preset_is_planned_from_the_robot_and_accepted_by_the_sim():
-    import models
     from planner.door import door_plan
-    from server.door_mission import mission_plan_options
+    from server.door_mission import MISSION_PLAN
 
     with sim_and_ui() as (node, ui, s_ui):
         wait(lambda: ui.scene_ready.is_set() and ui._state is not None, what="model, state")
@@ -387,8 +385,7 @@ def test_door_preset_is_planned_from_the_robot_and_accepted_by_the_sim():
         sub = s_ui.declare_subscriber(bus.key_plan(), lambda s: plans.append(bus.decode(s.payload.to_bytes(), bus.Plan)))
         start = ui._current_start()
         ui._after_edit(ui.editor.load_door_preset, None, start)
-        ref = door_plan(None, start_pose=start["base"], gripper_start=start["gripper"],
-                        **mission_plan_options(models.door_geometry(models.DoorParams())))
+        ref = door_plan(None, start_pose=start["base"], gripper_start=start["gripper"], **MISSION_PLAN)
         np.testing.assert_allclose(ui.editor.times("base"), ref.base.times[1:], atol=1e-12)
         np.testing.assert_allclose(ui.preview.poses["gripper"][-1], ref.gripper.poses[-1], atol=1e-9)
         assert len(ui._gizmos) == len(ref.base.times) - 1 + len(ref.gripper.times) - 1
