@@ -91,8 +91,8 @@ NARROW_STANCE_HALF_WIDTH = 0.17
 # The walk-through ends this far to the side away from the hinge (door_plan's walk_out_side): the trunk walks out
 # diagonally, away from the leaf resting on its side, instead of straight along its heading. Walking straight,
 # the robot pushed the resting leaf of the widest doors further open with its rear-left foot and hip (160-250 N
-# impacts), and the leaf swung back against the rear leg: seed-2 doors 10, 16 and 33 (0.97-0.98 m) fell 2-3 s into
-# the walk-through; at 0.2 m all three succeed (chosen on those doors; see the README for the sweeps)
+# at the hip) and its rear-left swing foot dragged along the leaf: seed-2 doors 10, 16 and 33 (0.97-0.98 m) fell
+# 2-3 s into the walk-through; at 0.2 m all three succeed (chosen on those doors; see the README for the sweeps)
 WALK_OUT_SIDE = 0.2
 # door_plan options of the mission (the browser's door preset uses them too): the largest handle turn, the
 # trunk holding its heading in rotate_base (measured: turning in place with the door held tipped the robot over),
