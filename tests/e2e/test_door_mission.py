@@ -497,10 +497,9 @@ def test_release_keypoints_turn_about_the_hinge():
     assert mission.plan.gripper.modes[moved[0] - 1] == "screw"
 
 
-
 def test_the_mission_walks_out_diagonally_away_from_the_hinge():
     """The mission's walk-through ends WALK_OUT_SIDE to the side away from the hinge (-y: the hinge is on the
-    robot's left), heading kept, and the browser's door preset uses the same option."""
+    robot's left), heading kept; the option is in MISSION_PLAN, which the browser's door preset uses too."""
     from server.door_mission import MISSION_PLAN, WALK_OUT_SIDE
 
     assert MISSION_PLAN["walk_out_side"] == WALK_OUT_SIDE > 0.0
