@@ -1055,9 +1055,18 @@ class UiNode:
         except ValueError:  # keypoint deleted meanwhile
             pass
 
-    def gizmo_name(self, kid: int) -> str:
-        """The scene name of keypoint ``kid``'s transform gizmo."""
-        return self._gizmos[kid].name
+    def gizmo_name(self, kid: int, timeout: float = 0.0) -> str:
+        """The scene name of keypoint ``kid``'s transform gizmo, waiting up to ``timeout`` s for it to be drawn
+        (a keypoint is in the editor's list a moment before its gizmo is in the scene)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            h = self._gizmos.get(kid)
+            if h is not None:
+                return h.name
+            self.editor.find(kid)  # ValueError "no keypoint with id ..." when there is none
+            if time.monotonic() >= deadline:
+                raise ValueError(f"keypoint {kid}'s gizmo was not drawn within {timeout:.1f} s")
+            time.sleep(0.005)
 
     def inject_gizmo(self, kid: int, client_id: int, phase: str, pose: np.ndarray | None = None,
                      timeout: float = 5.0) -> None:
@@ -1066,7 +1075,7 @@ class UiNode:
         until it has been dispatched. For scripted demos, tests and benchmarks."""
         from viser import _messages
 
-        name = self.gizmo_name(kid)
+        name = self.gizmo_name(kid, timeout)
         if phase == "start":
             msg: Any = _messages.TransformControlsDragStartMessage(name=name)
         elif phase == "end":

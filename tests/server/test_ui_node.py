@@ -340,7 +340,13 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         goal = g0.copy()
         goal[:3, 3] += [0.05, 0.0, 0.03]
         kid = ui.editor.add("gripper", goal, duration=1.0)
+        # in the editor's list but not yet drawn: a drag waits for the gizmo, then says it never came
+        with pytest.raises(ValueError, match=f"keypoint {kid}'s gizmo was not drawn within 0.1 s"):
+            ui.inject_gizmo(kid, 1, "start", timeout=0.1)
         ui._sync_gizmos()
+        assert ui.gizmo_name(kid) == f"/keypoints/gripper/k{kid}"
+        with pytest.raises(ValueError, match=f"no keypoint with id {kid + 1}"):
+            ui.inject_gizmo(kid + 1, 1, "start")
         pv = ui.replan()
         np.testing.assert_allclose(pv.poses["gripper"][-1], goal, atol=1e-9)
         np.testing.assert_allclose(pv.poses["gripper"][0][:3, 3], g0[:3, 3], atol=0.01)
