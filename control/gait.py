@@ -76,7 +76,7 @@ def _array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"{name} must be a numeric array of shape {shape}") from exc
     if a.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or inf")
     return a
 
@@ -950,7 +950,7 @@ class GaitScheduler:
             if self._stopping:
                 self._stopping = False
                 self._done[:] = False
-            if desired != self._gait and not np.any(self._in_swing):
+            if desired != self._gait and not self._in_swing.any():
                 self._last_shift = self._current_shift(t)[0]
                 if self._gait == "crawl":
                     self._ret = (t, self._last_shift.copy())
@@ -981,7 +981,7 @@ class GaitScheduler:
                 if m != self._slot:
                     self._new_slot(m, t)
                 slot_ready = m == self._slot
-            others_swinging = bool(np.any(self._in_swing))  # a leg lifts only once the others are down
+            others_swinging = bool(self._in_swing.any())  # a leg lifts only once the others are down
             slip = 0.0
             for i in range(4):
                 if self._in_swing[i] or (self._stopping and self._done[i]) or not slot_ready or others_swinging:
@@ -1013,7 +1013,7 @@ class GaitScheduler:
                 if liftoff[i] or s < p.foothold_freeze_phase:
                     self._foothold[i] = self._plan_foothold(i, tw_meas, tw_des, stale)
                     stale[i] = False
-            if self._stopping and np.all(self._done) and not np.any(self._in_swing):
+            if self._stopping and self._done.all() and not self._in_swing.any():
                 shift = self._current_shift(t)[0]
                 self._gait = "stand"
                 self._sched = None
@@ -1059,7 +1059,7 @@ class GaitScheduler:
             return load
         sched = self._sched
         phase = sched.phase(t, self._t0) if sched is not None else None
-        anyone_swinging = bool(np.any(self._in_swing))
+        anyone_swinging = bool(self._in_swing.any())
         for i in np.flatnonzero(contact):
             up = (t - self._t_touch[i]) / ramp
             down = math.inf
@@ -1143,7 +1143,7 @@ class GaitScheduler:
         assert sched is not None
         leg = LEGS.index(sched.order[m % 4])
         others = [j for j in range(4) if j != leg]
-        if np.any(self._in_swing[others]):
+        if self._in_swing[others].any():
             return  # the previous slot's leg has not touched down yet: latch on a later tick
         self._c_prev = self._c_target.copy()
         self._slot = m

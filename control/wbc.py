@@ -297,7 +297,7 @@ class WholeBodyController:
             self.ws.external_force = None
             return
         f = np.asarray(tau_ext, dtype=float).reshape(-1)
-        if f.shape != (self.robot.nv,) or not np.all(np.isfinite(f)):
+        if f.shape != (self.robot.nv,) or not np.isfinite(f).all():
             raise ValueError(f"external force must be {self.robot.nv} finite numbers (Pinocchio's v order), "
                              f"got shape {np.shape(tau_ext)}")
         self.ws.external_force = f
@@ -315,7 +315,7 @@ class WholeBodyController:
             self.hand_force = None
             return
         f = np.asarray(force, dtype=float).reshape(-1)
-        if f.shape != (3,) or not np.all(np.isfinite(f)):
+        if f.shape != (3,) or not np.isfinite(f).all():
             raise ValueError(f"hand force must be 3 finite numbers (world, N), got shape {np.shape(force)}")
         self.hand_force = f
 
@@ -402,7 +402,7 @@ class WholeBodyController:
         if stance is not None:
             self.stance = np.asarray(stance, dtype=bool)
         q, v = models.to_pinocchio(None, qpos, qvel)
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+        if not (np.isfinite(q).all() and np.isfinite(v).all()):
             status.ok, status.message = False, "state contains NaN or inf"
             return np.zeros(self.robot.nu), status
         planned = self.base_target(t)
@@ -447,14 +447,14 @@ class WholeBodyController:
         status.solve_ms = qp_status.solve_ms
         status.level_costs = list(qp_status.level_costs)
         status.relaxed = [lv.name for lv, r in zip(levels, qp_status.relaxed) if r]
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             status.ok, status.message = False, "QP returned a non-finite solution"
             return np.zeros(self.robot.nu), status
         self.last_x = x
         T, t0 = actuated_rows(self.ws)
         tau = T @ x + t0  # eq (5)
         limit = self.robot.effort
-        if np.any(np.abs(tau) > limit * 1.001):
+        if (np.abs(tau) > limit * 1.001).any():
             status.message = "torque clipped to the limits"
         tau = np.clip(tau, -limit, limit)
         # Only a failed solve of the physics level or of the priority-1 tasks fails the tick: a level below them

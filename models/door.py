@@ -407,8 +407,9 @@ def weld_rows(model, data) -> np.ndarray:
     eq = model.equality(GRASP_WELD).id
     if not data.eq_active[eq] or not data.nefc:
         return np.zeros(0, dtype=int)
-    return np.nonzero((data.efc_type[:data.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-                      & (data.efc_id[:data.nefc] == eq))[0]
+    n = data.nefc
+    # the enum as a plain int: comparing an array with the pybind11 enum object goes through Python per element
+    return np.nonzero((data.efc_type[:n] == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (data.efc_id[:n] == eq))[0]
 
 
 def grasp_force(model, data) -> float:

@@ -82,7 +82,7 @@ def _as_s(s: float | np.ndarray, name: str = "s") -> tuple[np.ndarray, bool]:
     a = np.asarray(s, dtype=float)
     if a.ndim > 1:
         raise ValueError(f"{name} must be a scalar or a 1-D array, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or infinity")
     return np.atleast_1d(a), a.ndim == 0
 

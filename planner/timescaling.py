@@ -26,7 +26,7 @@ def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[np.ndarray, np.nda
     if not t1 > t0:
         raise ValueError(f"time scaling needs t1 > t0, got t0={t0!r}, t1={t1!r}")
     ta = np.asarray(t, dtype=float)
-    if not np.all(np.isfinite(ta)):
+    if not np.isfinite(ta).all():
         raise ValueError("time scaling: t contains NaN or infinity")
     T = float(t1 - t0)
     tau = (ta - t0) / T

@@ -246,7 +246,7 @@ def _check_times(times: Sequence[float] | np.ndarray, what: str = "times") -> np
         raise ValueError(f"{what} must be a 1-D sequence, got shape {t.shape}")
     if len(t) < 2:
         raise ValueError(f"a trajectory needs at least two keypoints, got {len(t)}")
-    if not np.all(np.isfinite(t)):
+    if not np.isfinite(t).all():
         raise ValueError(f"{what} contain NaN or infinity")
     dt = np.diff(t)
     if np.any(dt <= 0.0):
@@ -362,7 +362,7 @@ class Trajectory:
         ta = np.asarray(t, dtype=float)
         if ta.ndim > 1:
             raise ValueError(f"sample times must be a scalar or 1-D, got shape {ta.shape}")
-        if not np.all(np.isfinite(ta)):
+        if not np.isfinite(ta).all():
             raise ValueError("sample times contain NaN or infinity")
         scalar = ta.ndim == 0
         if scalar:  # fast path for control loops (which sample the same t several times per tick)

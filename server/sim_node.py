@@ -358,7 +358,7 @@ class Simulation:
             else:
                 return measured
             X = np.asarray(X, dtype=float)
-            if X.shape == (4, 4) and np.all(np.isfinite(X)):
+            if X.shape == (4, 4) and np.isfinite(X).all():
                 return X
         except Exception:  # a broken trajectory never stops the loop
             pass
@@ -646,7 +646,7 @@ class Simulation:
             self._enter_damping(f"controller raised {type(e).__name__}: {e}")
             return
         self.last_status = status
-        if tau.shape != (models.NU,) or not np.all(np.isfinite(tau)):
+        if tau.shape != (models.NU,) or not np.isfinite(tau).all():
             self._enter_damping(f"controller returned {'a non-finite' if tau.shape == (models.NU,) else 'a wrong-sized'} torque")
             return
         if not getattr(status, "ok", True):
@@ -780,7 +780,7 @@ class Simulation:
         state = np.asarray(state, dtype=float)
         if state.shape != (self._state_size,):
             raise ValueError(f"full state must have {self._state_size} numbers, got shape {state.shape}")
-        if not np.all(np.isfinite(state)):
+        if not np.isfinite(state).all():
             raise ValueError("full state has non-finite numbers")
         mujoco.mj_setState(self.model, self.data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
         mujoco.mj_forward(self.model, self.data)

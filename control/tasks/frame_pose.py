@@ -56,7 +56,7 @@ class FramePose(Task):
     def set_target(self, X: np.ndarray, twist: np.ndarray | None = None, accel: np.ndarray | None = None) -> None:
         """Desired pose (4x4, world), twist and acceleration ([linear; angular], world)."""
         X = np.asarray(X, dtype=float)
-        if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+        if X.shape != (4, 4) or not np.isfinite(X).all():
             raise ValueError(f"{self.name}: target must be a finite 4x4 pose")
         self.target = X
         self.twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
@@ -71,7 +71,7 @@ class FramePose(Task):
         kd = np.repeat(self.kd, 3)
         ki = np.repeat(self.ki, 3)
         a = self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
-        if np.any(ki > 0):
+        if (ki > 0).any():
             dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
             self.integral += e * dt
             term = np.clip(ki * self.integral, -self.integral_limit, self.integral_limit)
