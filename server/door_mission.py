@@ -12,9 +12,13 @@ phase          done when                                                        
 approach       base within 5 cm / 5 deg of the stance                               fail (timeout)
 grasp          the ``grasp`` weld engaged after closing (fingers around the lever)   re-approach, re-grasp (x2)
 turn_handle    handle within ``TURN_TOLERANCE`` of the planned turn, grasp engaged   re-approach, re-grasp (x2)
-push_open      1) the hand alone cracks the door open to ``CRACK_OPEN`` (base        fail ("did not open":
-               standing; the door must reach half of it: the latch let go); 2) the    still latched / no push)
-               plan's walking push from there: door >= planned - 5 deg, grasp held
+push_open      1) the hand alone cracks the door open to ``CRACK_OPEN`` (base        hand pushing
+               standing; the door must reach half of it: the latch let go); 2) the    ``LATCHED_PUSH_N`` on a
+               plan's walking push from there: door >= planned - 5 deg, grasp held   door still closed: re-grasp
+                                                                                    further out on the lever
+                                                                                    (``LATCHED_GRASP_ALONG``),
+                                                                                    turn again (once); else
+                                                                                    fail ("did not open")
 rotate_base    turn planned: base yaw within 6 deg of it, door still >= 70 deg;       fail (timeout)
                none (the mission's plan): standing still, the door leant back to
                ``LEAN_GAP`` from the body, within 5 deg of that angle, grasp held
@@ -109,6 +113,18 @@ TURN_INTEGRAL_LIMIT = 30.0  # during turn_handle only (back to GRIPPER_INTEGRAL_
 # walking push: measured, stepping at once (the plan also shifts the trunk 0.12 m sideways into the doorway lane)
 # made the handle sag to the unlatch angle while the door was still below 0.6 deg, so the latch caught again.
 CRACK_OPEN = math.radians(12.0)
+# A crack-open whose hand pushes LATCHED_PUSH_N with the door still below LATCHED_DOOR_DEG met the latch: the turn
+# stopped short of the (unknown) unlatch angle. The hand then lets go, grasps the lever again LATCHED_GRASP_ALONG
+# from its pivot (plan's default 0.085 m of the 0.12 m lever: the same hand force gives 18 % more torque) and turns
+# again, once. Measured (seed-1 sweep doors 21 and 34: handle spring x1.93 / x1.95, unlatch 0.78 rad): the hand
+# stalls the lever at 0.75 rad and the push climbs to 67-69 N before the latch gives; grasped at 0.10 m from the
+# start they open at 27-30 N, but doors 2 and 28 (0.85 m wide) then fell late in the walking push, so the outer
+# grasp is only a retry.
+LATCHED_PUSH_N = 32.0
+LATCHED_DOOR_DEG = 0.3
+LATCHED_GRASP_ALONG = 0.10
+LATCHED_BACK_S = 0.3  # s: the hand stops pushing (back to where the crack-open began)
+LATCHED_LET_GO_S = 1.0  # s: then takes the lever back up before letting go of it
 HAND_FORCE_TAU = 0.02  # s: low-pass of the sensed hand force fed to the controller
 # The trunk leans against the sensed hand force (WholeBodyController.set_hand_force, WbcConfig's default half of
 # the centre-of-pressure offset). Late in the push the held door pushes the hand back and to the right with
@@ -638,6 +654,7 @@ class DoorMission:
         st = self.states[0]
         base0 = level_pose(_matrix(st.base))
         kwargs = {**MISSION_PLAN, **(plan_kwargs or {})}
+        self._plan_inputs = (geo, base0, _matrix(st.gripper), kwargs)
         self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
         self._t_wall0 = time.perf_counter()
 
@@ -768,9 +785,12 @@ class DoorMission:
         if self.stop_after == "approach":
             return
 
-        # grasp (+ turn handle), with re-grasps
+        # grasp (+ turn handle; + the crack-open, which tells whether the latch let go), with re-grasps
         t_app = T["approach"][1]
         attempts = 0
+        cracked = False  # the push_open phase has begun and the crack-open is done (inside the loop)
+        latched_retry = self.crack_open > 0 and self.standing_push is None and self.stop_after not in (
+            "grasp", "turn_handle")
         while True:
             attempts += 1
             ph = self._begin("grasp")
@@ -795,12 +815,38 @@ class DoorMission:
             st = self.states[-1]
             if ok:
                 self._end(ph, True, f"handle at {st.handle_angle:.2f} rad (plan {P.handle_angle:.2f})")
-                break
+                if not latched_retry:
+                    break
+                self._retarget_handle(self.states[-1].handle_angle)
+                ph = self._begin("push_open")
+                self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+                retry_left = attempts <= self.retries and self.plan.grasp_along < LATCHED_GRASP_ALONG
+                if self._crack(self.crack_open, stop_if_latched=retry_left):
+                    cracked = True
+                    break
+                st = self.states[-1]
+                why = (f"still latched: the hand pushed {st.gripper_force:.0f} N with the door at "
+                       f"{math.degrees(st.door_angle):.1f} deg, handle at {self.held_handle:.2f} rad")
+                # stop pushing (the wound-up integral term dropped, the hand back to where the push began), then
+                # let the lever back up in the hand before opening it. Measured: opened at once, the lever sprang
+                # back through the opening fingers (47 N) and hit its stop; lowered with the integral term and the
+                # push still on, the hand pressed 52 N
+                geo, along = self.plan.geometry, self.plan.grasp_along
+                self._integral_limit(0.0)
+                self._send_gripper(door_planner.gripper_on_handle(geo, 0.0, self.held_handle, along), LATCHED_BACK_S)
+                self.wait(LATCHED_BACK_S + 0.1)
+                self._send_gripper(door_planner.gripper_on_handle(geo, 0.0, 0.0, along), LATCHED_LET_GO_S)
+                self.wait(LATCHED_LET_GO_S + 0.1)
+                self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
+                self._retry(ph, attempts, why, f"{why}; re-grasping {LATCHED_GRASP_ALONG * 100:.0f} cm out on the "
+                            "lever to turn it further", replan={"grasp_along": LATCHED_GRASP_ALONG})
+                continue
             why = "grasp slipped" if not self.core.grasped else f"handle only at {st.handle_angle:.2f} rad"
             if self._retry(ph, attempts, why, f"turn attempt {attempts}: {why}"):
                 continue
             self._end(ph, False, f"{why} after {attempts} attempts")
-        self._retarget_handle(self.states[-1].handle_angle)
+        if not cracked:
+            self._retarget_handle(self.states[-1].handle_angle)
         if self.stop_after == "turn_handle":
             return
 
@@ -809,8 +855,10 @@ class DoorMission:
             return
 
         # push open: the door angle reached
-        ph = self._begin("push_open")
-        self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+        if not cracked:
+            ph = self._begin("push_open")
+            self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+        P = self.plan  # re-planned if the lever was grasped again further out
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
         if self.crack_open > 0:
@@ -818,8 +866,9 @@ class DoorMission:
             # again, still with the turn's integral authority (measured: with the push's, a handle spring x1.8
             # lifted the lever from 0.77 back to 0.58 rad, below an unlatch angle of 0.68, and the hand pushed
             # 70 N against the latch); stage 2: the plan's walking push from the plan time at which it expects
-            # that angle
-            self._crack(self.crack_open)
+            # that angle. The crack-open is done in the grasp loop above, which re-grasps if it met the latch.
+            if not cracked:
+                self._crack(self.crack_open)
             st = self.states[-1]
             if st.door_angle < 0.5 * self.crack_open or not self.core.grasped:
                 self._end(ph, False, f"the door did not open ({math.degrees(st.door_angle):.1f} deg after "
@@ -1003,12 +1052,17 @@ class DoorMission:
         self.plan = dataclasses.replace(P, gripper=dataclasses.replace(g, poses=poses))
         self.held_handle = float(handle)
 
-    def _retry(self, ph, attempts: int, detail: str, warning: str) -> bool:
-        """If retries are left: close the phase record, warn, re-approach for a new grasp, and return True."""
+    def _retry(self, ph, attempts: int, detail: str, warning: str, replan: dict[str, Any] | None = None) -> bool:
+        """If retries are left: close the phase record, warn, re-approach for a new grasp, and return True.
+        ``replan``: door_plan options that change for the new grasp (the plan is made again from the mission's
+        start; its phase times stay the same)."""
         if attempts > self.retries:
             return False
         ph.t_end, ph.detail = self.core.t, f"{detail}; re-grasp"
         self.core.event("warning", "phase", f"{warning}; re-approaching")
+        if replan:
+            geo, base0, grip0, kwargs = self._plan_inputs
+            self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=grip0, **{**kwargs, **replan})
         self._regrasp()
         return True
 
@@ -1016,13 +1070,22 @@ class DoorMission:
         """Set the gripper position task's integral authority (m/s^2) by a ``cmd/controller`` command."""
         self.send("controller", bus.ControllerCmd(gripper_integral_limit=float(limit)))
 
-    def _crack(self, angle: float) -> None:
-        """The hand alone pushes the door to ``angle`` (rad) along the handle's circle (screw, eq 3), base still."""
+    def _crack(self, angle: float, stop_if_latched: bool = False) -> bool:
+        """The hand alone pushes the door to ``angle`` (rad) along the handle's circle (screw, eq 3), base still.
+        With ``stop_if_latched``, stops (returns False) as soon as the hand pushes ``LATCHED_PUSH_N`` with the door
+        still below ``LATCHED_DOOR_DEG``: it met the latch; otherwise pushes for the whole duration (True)."""
         P = self.plan
         X = door_planner.gripper_on_handle(P.geometry, angle, self.held_handle, P.grasp_along)
         dur = max(3.0, (P.phase("push_open").t_end - P.phase("push_open").t_start) * angle / P.door_angle)
         self._send_gripper(X, dur, mode="screw")
-        self.wait(dur)
+        t1 = self.core.t + dur
+        closed = math.radians(LATCHED_DOOR_DEG)
+
+        def latched(s: bus.State) -> bool:
+            return stop_if_latched and s.door_angle < closed and s.gripper_force >= LATCHED_PUSH_N
+
+        self.advance(lambda s: s.t >= t1 - 1e-9 or latched(s), dur + 1.0)
+        return not latched(self.states[-1])
 
     def _push_standing(self, angle: float) -> None:
         """Push the door to ``angle`` (rad) with the base standing still: the gripper follows the handle's circle
