@@ -442,6 +442,35 @@ def test_full_mission_sweep_door_succeeds():
 
 
 @pytest.mark.slow
+def test_a_crack_open_against_the_latch_grasps_the_lever_again_further_out_and_succeeds():
+    """Door 34 of ``--sweep 40 --seed 1`` (handle spring x1.95, unlatch 0.78 rad): the hand stalls the lever at
+    0.75 rad, so the crack-open meets the latch. The mission stops that push at LATCHED_PUSH_N, lets the lever
+    back up, grasps it again LATCHED_GRASP_ALONG from its pivot (same phase times), turns it past the unlatch
+    angle and completes, the hand's peak within the 40 N limit (it pushed 67 N before this retry existed)."""
+    from server.door_mission import LATCHED_GRASP_ALONG, LATCHED_PUSH_N
+
+    door, start = _sweep_draw(1, 34)
+    assert door.unlatch_angle == pytest.approx(0.7807, abs=1e-4) and door.width == pytest.approx(0.9666, abs=1e-4)
+    m = DoorMission(door, start)
+    times = [(p.name, p.t_start, p.t_end) for p in m.plan.phases]
+    assert m.plan.grasp_along < LATCHED_GRASP_ALONG
+    rep = m.run()
+    names = [p["name"] for p in rep["phases"]]
+    assert names == ["approach", "grasp", "turn_handle", "push_open", "grasp", "turn_handle", "push_open",
+                     "rotate_base", "release", "walk_through"], names
+    latched = rep["phases"][3]
+    assert "still latched" in latched["detail"] and "re-grasp" in latched["detail"]
+    # the push stopped at the threshold, the door still closed; the turn after the re-grasp got past the latch
+    at_stop = [s for s in m.states if s.t <= latched["t_end"] + 1e-9][-1]
+    assert math.degrees(at_stop.door_angle) < 0.3 and at_stop.gripper_force >= LATCHED_PUSH_N
+    assert m.plan.grasp_along == LATCHED_GRASP_ALONG
+    assert [(p.name, p.t_start, p.t_end) for p in m.plan.phases] == times
+    assert rep["phases"][5]["ok"] and rep["handle_max_angle_deg"] > math.degrees(door.unlatch_angle)
+    assert rep["success"], (rep["failure"], rep["success_criteria"])
+    assert rep["peak_gripper_force_n"] <= 40.0
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("door", [
     pytest.param(SOFT_WIDE, id="soft-wide"),
     pytest.param(MODERATE_NARROW, id="moderate-narrow", marks=pytest.mark.xfail(strict=True, reason=(
