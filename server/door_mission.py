@@ -88,8 +88,11 @@ STANCE_HALF_WIDTH = 0.22
 # sweep got worse: 19 of 40 with the planner's lane margin, 27 with 4 cm (with the 0.02 s weld), against 31.
 # Instead, in a doorway narrower than NARROW_DOORWAY the stance narrows to NARROW_STANCE_HALF_WIDTH (the right
 # feet then clear the jamb by about 6 cm). Measured on the six seed-1 doors below 0.85 m: 3 of 6 succeed at
-# 0.22 m, 4 at 0.19 m, 5 at 0.17 m (chosen on those doors; the held-out seed-2 sweep is in the README).
-NARROW_DOORWAY = 0.85
+# 0.22 m, 4 at 0.19 m, 5 at 0.17 m (chosen on those doors). The threshold was 0.85 m until the 0.85-0.86 m doors
+# were measured: at 0.22 m the rear-right foot caught the free-edge jamb in the push on seed-3 door 1 (0.857 m)
+# and on the moderate-narrow test door (0.85 m), and the robot fell; at 0.17 m all 8 such doors of seeds 1-3 and
+# the test door succeed (the held-out seed-4 sweep is in the README).
+NARROW_DOORWAY = 0.86
 NARROW_STANCE_HALF_WIDTH = 0.17
 
 # The walk-through ends this far to the side away from the hinge (door_plan's walk_out_side): the trunk walks out

@@ -1,6 +1,6 @@
 """The door mission: the grasp weld, the phases that work while standing, the metrics against the recording,
-snapshots, the sweep's door draw, and the full mission on the default door and three others (a fourth, 0.85 m
-wide, is a strict xfail with its measured cause).
+snapshots, the sweep's door draw, and the full mission on the default door and five others (one of them through the
+re-grasp after a crack-open that met the latch).
 """
 
 from __future__ import annotations
@@ -423,6 +423,16 @@ def _sweep_draw(seed: int, index: int) -> tuple[models.DoorParams, tuple[float, 
     return door, start
 
 
+def test_doorways_below_0p86_m_get_the_narrow_stance():
+    from server.door_mission import NARROW_STANCE_HALF_WIDTH, STANCE_HALF_WIDTH, mission_stance_half_width
+
+    assert NARROW_STANCE_HALF_WIDTH < STANCE_HALF_WIDTH
+    for w in (0.80, 0.85, 0.857, 0.8599):
+        assert mission_stance_half_width(w) == NARROW_STANCE_HALF_WIDTH, w
+    for w in (0.86, 0.9, 1.0):
+        assert mission_stance_half_width(w) == STANCE_HALF_WIDTH, w
+
+
 def test_sweep_draw_is_the_sweeps():
     door, start = _sweep_draw(1, 1)
     assert door.width == pytest.approx(0.8268, abs=1e-4) and door.hinge_stiffness == pytest.approx(9.3814, abs=1e-4)
@@ -473,11 +483,9 @@ def test_a_crack_open_against_the_latch_grasps_the_lever_again_further_out_and_s
 @pytest.mark.slow
 @pytest.mark.parametrize("door", [
     pytest.param(SOFT_WIDE, id="soft-wide"),
-    pytest.param(MODERATE_NARROW, id="moderate-narrow", marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 2026-12-17 (the trunk leaning against the hand force; 0.85 m is not below the narrow-doorway "
-        "threshold, so the 0.22 m stance): every phase completes to the release (door 79.9 deg, leant to 66 "
-        "deg); the rear-right foot touched the free-edge jamb at 13.1 s in the push, and the robot falls 1 s "
-        "into the walk-through (front-left calf on the floor at 19.95 s)"))),
+    # fell until the narrow-doorway stance reached 0.86 m doors: at 0.22 m the rear-right foot caught the
+    # free-edge jamb at 13.1 s in the push, and the robot fell 1 s into the walk-through
+    pytest.param(MODERATE_NARROW, id="moderate-narrow"),
     # failed on a 41.5 N hand-force peak (limit 40) until the trunk leant against the hand force
     pytest.param(STIFF_NARROW, id="stiff-narrow"),
 ])
