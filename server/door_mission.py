@@ -90,7 +90,7 @@ STANCE_HALF_WIDTH = 0.22
 # feet then clear the jamb by about 6 cm). Measured on the six seed-1 doors below 0.85 m: 3 of 6 succeed at
 # 0.22 m, 4 at 0.19 m, 5 at 0.17 m (chosen on those doors). The threshold was 0.85 m until the 0.85-0.86 m doors
 # were measured: at 0.22 m the rear-right foot caught the free-edge jamb in the push on seed-3 door 1 (0.857 m)
-# and on the moderate-narrow test door (0.85 m), and the robot fell; at 0.17 m all 8 such doors of seeds 1-3 and
+# and on the moderate-narrow test door (0.85 m), and the robot fell; at 0.17 m all 7 such doors of seeds 1-3 and
 # the test door succeed (the held-out seed-4 sweep is in the README).
 NARROW_DOORWAY = 0.86
 NARROW_STANCE_HALF_WIDTH = 0.17
@@ -1318,16 +1318,7 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
     if progress:
         sys.stderr.write("\n")
     wall = time.perf_counter() - wall0
-    rows = []
-    for v, r in zip(drawn, results):
-        r = r or {}
-        rows.append({**{k: round(x, 4) for k, x in v.items()}, "success": bool(r.get("success")),
-                     "door_max_angle_deg": round(float(r.get("door_max_angle_deg", 0.0)), 2),
-                     "base_past_door_m": round(float(r.get("base_past_door_m", 0.0)), 3),
-                     "peak_gripper_force_n": round(float(r.get("peak_gripper_force_n", 0.0)), 1),
-                     "fell": bool(r.get("fell", False)), "first_contacts": first_contacts(r),
-                     "failure": r.get("failure") or "",
-                     "failed_criteria": " ".join(k for k, ok in (r.get("success_criteria") or {}).items() if not ok)})
+    rows = [sweep_row(v, r) for v, r in zip(drawn, results)]
     summary = {"n": n, "seed": seed, "succeeded": sum(r["success"] for r in rows),
                "success_rate": sum(r["success"] for r in rows) / n, "wall_s": wall, "rows": rows}
     cols = list(rows[0].keys())
@@ -1341,6 +1332,18 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
         plot_sweep(rows, f"{out_prefix}.png")
         summary["csv"], summary["png"] = f"{out_prefix}.csv", f"{out_prefix}.png"
     return summary
+
+
+def sweep_row(drawn: dict[str, float], report: dict[str, Any] | None) -> dict[str, Any]:
+    """One row of the sweep's table and CSV: the drawn parameters, then the outcome from the mission's report."""
+    r = report or {}
+    return {**{k: round(x, 4) for k, x in drawn.items()}, "success": bool(r.get("success")),
+            "door_max_angle_deg": round(float(r.get("door_max_angle_deg", 0.0)), 2),
+            "base_past_door_m": round(float(r.get("base_past_door_m", 0.0)), 3),
+            "peak_gripper_force_n": round(float(r.get("peak_gripper_force_n", 0.0)), 1),
+            "fell": bool(r.get("fell", False)), "first_contacts": first_contacts(r),
+            "failure": r.get("failure") or "",
+            "failed_criteria": " ".join(k for k, ok in (r.get("success_criteria") or {}).items() if not ok)}
 
 
 def first_contacts(report: dict[str, Any]) -> str:
