@@ -470,9 +470,12 @@ def test_a_crack_open_against_the_latch_grasps_the_lever_again_further_out_and_s
                      "rotate_base", "release", "walk_through"], names
     latched = rep["phases"][3]
     assert "still latched" in latched["detail"] and "re-grasp" in latched["detail"]
-    # the push stopped at the threshold, the door still closed; the turn after the re-grasp got past the latch
-    at_stop = [s for s in m.states if s.t <= latched["t_end"] + 1e-9][-1]
-    assert math.degrees(at_stop.door_angle) < 0.3 and at_stop.gripper_force >= LATCHED_PUSH_N
+    # the push reached the threshold and stopped there, with the door closed throughout (the phase record ends
+    # when the retry begins, after the hand has let the lever back up); the turn after the re-grasp got past
+    # the latch
+    window = [s for s in m.states if latched["t_start"] <= s.t <= latched["t_end"] + 1e-9]
+    assert max(math.degrees(s.door_angle) for s in window) < 0.3
+    assert LATCHED_PUSH_N <= max(s.gripper_force for s in window) <= 40.0
     assert m.plan.grasp_along == LATCHED_GRASP_ALONG
     assert [(p.name, p.t_start, p.t_end) for p in m.plan.phases] == times
     assert rep["phases"][5]["ok"] and rep["handle_max_angle_deg"] > math.degrees(door.unlatch_angle)
