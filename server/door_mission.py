@@ -658,7 +658,7 @@ class DoorMission:
         base0 = level_pose(_matrix(st.base))
         kwargs = {**MISSION_PLAN, **(plan_kwargs or {})}
         self._plan_inputs = (geo, base0, _matrix(st.gripper), kwargs)
-        self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=_matrix(st.gripper), **kwargs)
+        self.plan = self._make_plan()
         self._t_wall0 = time.perf_counter()
 
     # ---- driving the sim ---------------------------------------------------------------------------------
@@ -821,8 +821,8 @@ class DoorMission:
                 if not latched_retry:
                     break
                 self._retarget_handle(self.states[-1].handle_angle)
-                ph = self._begin("push_open")
-                self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+                ph = self._begin_push()
+                # a retry is left (attempts <= retries), so _retry below always re-grasps
                 retry_left = attempts <= self.retries and self.plan.grasp_along < LATCHED_GRASP_ALONG
                 if self._crack(self.crack_open, stop_if_latched=retry_left):
                     cracked = True
@@ -830,17 +830,7 @@ class DoorMission:
                 st = self.states[-1]
                 why = (f"still latched: the hand pushed {st.gripper_force:.0f} N with the door at "
                        f"{math.degrees(st.door_angle):.1f} deg, handle at {self.held_handle:.2f} rad")
-                # stop pushing (the wound-up integral term dropped, the hand back to where the push began), then
-                # let the lever back up in the hand before opening it. Measured: opened at once, the lever sprang
-                # back through the opening fingers (47 N) and hit its stop; lowered with the integral term and the
-                # push still on, the hand pressed 52 N
-                geo, along = self.plan.geometry, self.plan.grasp_along
-                self._integral_limit(0.0)
-                self._send_gripper(door_planner.gripper_on_handle(geo, 0.0, self.held_handle, along), LATCHED_BACK_S)
-                self.wait(LATCHED_BACK_S + 0.1)
-                self._send_gripper(door_planner.gripper_on_handle(geo, 0.0, 0.0, along), LATCHED_LET_GO_S)
-                self.wait(LATCHED_LET_GO_S + 0.1)
-                self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
+                self._let_go_of_latched_lever()
                 self._retry(ph, attempts, why, f"{why}; re-grasping {LATCHED_GRASP_ALONG * 100:.0f} cm out on the "
                             "lever to turn it further", replan={"grasp_along": LATCHED_GRASP_ALONG})
                 continue
@@ -859,8 +849,7 @@ class DoorMission:
 
         # push open: the door angle reached
         if not cracked:
-            ph = self._begin("push_open")
-            self._gait(None, square_up=False)  # the push ends holding the door: no squaring steps when it stops
+            ph = self._begin_push()
         P = self.plan  # re-planned if the lever was grasped again further out
         goal = P.door_angle - math.radians(5.0)
         t0, t1 = T["push_open"]
@@ -1064,10 +1053,35 @@ class DoorMission:
         ph.t_end, ph.detail = self.core.t, f"{detail}; re-grasp"
         self.core.event("warning", "phase", f"{warning}; re-approaching")
         if replan:
-            geo, base0, grip0, kwargs = self._plan_inputs
-            self.plan = door_planner.door_plan(geo, start_pose=base0, gripper_start=grip0, **{**kwargs, **replan})
+            self.plan = self._make_plan(**replan)
         self._regrasp()
         return True
+
+    def _make_plan(self, **options: Any) -> door_planner.DoorPlan:
+        """``door_plan`` from the door's geometry and the robot's start (the mission's plan options, overridden by
+        ``options``)."""
+        geo, base0, grip0, kwargs = self._plan_inputs
+        return door_planner.door_plan(geo, start_pose=base0, gripper_start=grip0, **{**kwargs, **options})
+
+    def _begin_push(self) -> PhaseResult:
+        """Begin the push_open phase record, the gait free to step but not to square the feet when it stops (the
+        push ends holding the door)."""
+        ph = self._begin("push_open")
+        self._gait(None, square_up=False)
+        return ph
+
+    def _let_go_of_latched_lever(self) -> None:
+        """After a crack-open met the latch: stop pushing (the wound-up integral term dropped, the hand back to
+        where the push began), then let the lever back up in the hand, before the hand opens. Measured: opened at
+        once, the lever sprang back through the opening fingers (47 N) and hit its stop; lowered with the integral
+        term and the push still on, the hand pressed 52 N."""
+        geo, along = self.plan.geometry, self.plan.grasp_along
+        self._integral_limit(0.0)
+        self._send_gripper(door_planner.gripper_on_handle(geo, 0.0, self.held_handle, along), LATCHED_BACK_S)
+        self.wait(LATCHED_BACK_S + 0.1)
+        self._send_gripper(door_planner.gripper_on_handle(geo, 0.0, 0.0, along), LATCHED_LET_GO_S)
+        self.wait(LATCHED_LET_GO_S + 0.1)
+        self._integral_limit(GRIPPER_INTEGRAL_LIMIT)
 
     def _integral_limit(self, limit: float) -> None:
         """Set the gripper position task's integral authority (m/s^2) by a ``cmd/controller`` command."""
