@@ -613,12 +613,13 @@ class HierarchicalQP:
         piqp_settings: dict | None = None,
         profile: bool = False,
     ) -> None:
-        if not (reg > 0 and np.isfinite(reg)):
-            raise ValueError(f"reg must be a positive finite number, got {reg!r}")
-        for nm, val in (("rank_rtol", rank_rtol), ("rank_atol", rank_atol), ("relax_tol", relax_tol),
+        for nm, val in (("reg", reg), ("rank_rtol", rank_rtol), ("rank_atol", rank_atol), ("relax_tol", relax_tol),
                         ("feas_tol", feas_tol), ("stat_tol", stat_tol)):
-            if not (val >= 0 and np.isfinite(val)):
-                raise ValueError(f"{nm} must be a non-negative finite number, got {val!r}")
+            if isinstance(val, bool) or not isinstance(val, (int, float, np.integer, np.floating)):
+                raise ValueError(f"{nm} must be a number, got {val!r}")
+            if not (val >= 0 and np.isfinite(val)) or (nm == "reg" and val == 0):
+                raise ValueError(f"{nm} must be a {'positive' if nm == 'reg' else 'non-negative'} finite number, "
+                                 f"got {val!r}")
         self.reg = float(reg)
         self.rank_rtol = float(rank_rtol)
         self.rank_atol = float(rank_atol)

@@ -1,8 +1,8 @@
 """Whole-body controller: hierarchical inverse dynamics (eq 4 in control.hqp) and joint torques, eq (5).
 
 Each control tick:
-1. Pinocchio terms once (control.description.Workspace.update): M(q), h(q, v) = C(q, v) v + g(q), frame
-   placements, Jacobians and drifts.
+1. Pinocchio terms once (control.description.Workspace.update): M(q), h(q, v) = C(q, v) v + g(q) + D v - tau_ext
+   (the model's joint damping, a measured external force if any), frame placements, Jacobians and drifts.
 2. Tasks write rows over x = [vdot; lambda]; tasks of one priority are stacked (equality rows scaled by
    sqrt(weight)) into one control.hqp.Level, levels ordered by ``WbcConfig.priorities``.
 3. The strict-priority QP of eq (4) gives x* = [vdot*; lambda*].
@@ -154,18 +154,31 @@ class WbcStatus:
     forces: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
 
 
-def compose_relative(base: tuple[np.ndarray, np.ndarray, np.ndarray], X_rel: np.ndarray):
-    """Pose, twist and acceleration of a frame rigidly attached to a moving base.
+def compose_relative(base: tuple[np.ndarray, np.ndarray, np.ndarray], X_rel: np.ndarray,
+                     twist_rel: np.ndarray | None = None, accel_rel: np.ndarray | None = None):
+    """Pose, twist and acceleration of a frame X_rel (in the base frame) carried by a moving base.
 
-    X = X_b X_rel; with r = p - p_b: v = v_b + w_b x r, w = w_b;
-    a = a_b + alpha_b x r + w_b x (w_b x r), alpha = alpha_b.
+    X = X_b X_rel; with r = p - p_b = R_b p_rel, and the frame's own rates in the base frame
+    (``twist_rel`` = [v_rel; w_rel], ``accel_rel`` = [a_rel; alpha_rel], both zero when None):
+    v = v_b + w_b x r + R_b v_rel,  w = w_b + R_b w_rel;
+    a = a_b + alpha_b x r + w_b x (w_b x r) + 2 w_b x (R_b v_rel) + R_b a_rel,
+    alpha = alpha_b + w_b x (R_b w_rel) + R_b alpha_rel.
     """
     Xb, tb, ab = base
     X = Xb @ X_rel
     r = X[:3, 3] - Xb[:3, 3]
     w, alpha = tb[3:], ab[3:]
-    twist = np.concatenate([tb[:3] + _cross(w, r), w])
-    accel = np.concatenate([ab[:3] + _cross(alpha, r) + _cross(w, _cross(w, r)), alpha])
+    v = tb[:3] + _cross(w, r)
+    a = ab[:3] + _cross(alpha, r) + _cross(w, _cross(w, r))
+    moving = (twist_rel is not None and twist_rel.any()) or (accel_rel is not None and accel_rel.any())
+    if not moving:  # rigidly attached (a hold): the rigid-body terms alone
+        return X, np.concatenate([v, w]), np.concatenate([a, alpha])
+    Rb = Xb[:3, :3]
+    tr = np.zeros(6) if twist_rel is None else twist_rel
+    ar = np.zeros(6) if accel_rel is None else accel_rel
+    v_rel, w_rel = Rb @ tr[:3], Rb @ tr[3:]
+    twist = np.concatenate([v + v_rel, w + w_rel])
+    accel = np.concatenate([a + 2.0 * _cross(w, v_rel) + Rb @ ar[:3], alpha + _cross(w, w_rel) + Rb @ ar[3:]])
     return X, twist, accel
 
 
@@ -268,6 +281,10 @@ class WholeBodyController:
         With ``gripper_in_base`` and no gripper trajectory, the gripper keeps its pose relative to the base target;
         a gripper trajectory with ``gripper_in_base`` is expressed in the base frame, otherwise in the world.
         """
+        for what, traj in (("base", base), ("gripper", gripper)):
+            if traj is not None and not callable(getattr(traj, "sample", None)):
+                raise ValueError(f"the {what} trajectory must have sample(t) -> (X, twist, accel) "
+                                 f"(e.g. planner.Trajectory) or be None, got {type(traj).__name__}")
         self.base_trajectory = base
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
@@ -360,8 +377,8 @@ class WholeBodyController:
             return compose_relative(base, self.gripper_hold) if self.gripper_in_base else (
                 self.gripper_hold, np.zeros(6), np.zeros(6))
         X, tw, acc = self.gripper_trajectory.sample(t)
-        if self.gripper_in_base:
-            return compose_relative(base, X)  # trajectory given in the base frame, base treated as rigid carrier
+        if self.gripper_in_base:  # a trajectory in the base frame, carried by the moving base
+            return compose_relative(base, X, tw, acc)
         return X, tw, acc
 
     # ---- the control tick ------------------------------------------------------------------------
@@ -399,8 +416,17 @@ class WholeBodyController:
         """
         start = time.perf_counter()
         status = WbcStatus()
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise ValueError(f"the control time t must be a number, got {t!r}") from None
+        if not math.isfinite(t):
+            raise ValueError(f"the control time t must be finite, got {t!r}")
         if stance is not None:
-            self.stance = np.asarray(stance, dtype=bool)
+            st = np.asarray(stance, dtype=bool)
+            if st.shape != (self.robot.ncontact,):
+                raise ValueError(f"stance must give one flag per foot ({self.robot.ncontact}), got shape {st.shape}")
+            self.stance = st
         q, v = models.to_pinocchio(None, qpos, qvel)
         if not (np.isfinite(q).all() and np.isfinite(v).all()):
             status.ok, status.message = False, "state contains NaN or inf"

@@ -82,8 +82,13 @@ class DoorParams:
         import tomllib
 
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            try:
+                data = tomllib.load(fh)
+            except tomllib.TOMLDecodeError as e:
+                raise ValueError(f"{path} is not valid TOML: {e}") from None
         data = data.get("door", data)
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: 'door' must be a table of DoorParams fields, got {type(data).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:

@@ -104,8 +104,9 @@ class PhaseDurations:
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"PhaseDurations.{name} must be positive and finite, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not (
+                    math.isfinite(value) and value > 0):
+                raise ValueError(f"PhaseDurations.{name} must be a positive finite number (s), got {value!r}")
 
 
 @dataclass
@@ -350,7 +351,11 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     handle_angle = min(max(handle_angle, lo), hi)
     if not (math.isfinite(grasp_along) and 0.0 < grasp_along <= geo.handle_length):
         raise ValueError(f"grasp_along must be in (0, {geo.handle_length}] m, got {grasp_along!r}")
-    footprint = (float(footprint[0]), float(footprint[1]))
+    try:
+        length, width = footprint
+        footprint = (float(length), float(width))
+    except (TypeError, ValueError):
+        raise ValueError(f"footprint must be two lengths (m): (length, width), got {footprint!r}") from None
     if not all(math.isfinite(v) and v > 0 for v in footprint):
         raise ValueError(f"footprint must be two positive lengths (m), got {footprint!r}")
     if footprint[1] >= geo.width:
@@ -361,8 +366,8 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
                         ("lane_margin", lane_margin), ("backoff", pregrasp if backoff is None else backoff)):
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be positive, got {value!r}")
-    if push_keypoints < 2:
-        raise ValueError(f"push_keypoints must be at least 2, got {push_keypoints}")
+    if isinstance(push_keypoints, bool) or not isinstance(push_keypoints, (int, np.integer)) or push_keypoints < 2:
+        raise ValueError(f"push_keypoints must be an integer of at least 2, got {push_keypoints!r}")
     if not (math.isfinite(walk_out_side) and 0.0 <= walk_out_side <= 0.5):
         raise ValueError(f"walk_out_side must be within [0, 0.5] m, got {walk_out_side!r}")
     dur = durations or PhaseDurations()

@@ -87,6 +87,12 @@ def _as_s(s: float | np.ndarray, name: str = "s") -> tuple[np.ndarray, bool]:
     return np.atleast_1d(a), a.ndim == 0
 
 
+def _check_path_parameter(s: np.ndarray) -> None:
+    """Refuse path parameters outside [0, 1] (the interpolation runs from X0 at s = 0 to X1 at s = 1)."""
+    if s.size and (s.min() < 0.0 or s.max() > 1.0):
+        raise ValueError(f"s must be within [0, 1] (0: X0, 1: X1), got values in [{s.min():g}, {s.max():g}]")
+
+
 def _exp3_stack(w: np.ndarray) -> np.ndarray:
     """pin.exp3 of each row of w (N, 3) -> (N, 3, 3)."""
     out = np.empty((len(w), 3, 3))
@@ -175,10 +181,12 @@ class Segment:
 def interpolate(X0: np.ndarray, X1: np.ndarray, s: float | np.ndarray, mode: str = "decoupled") -> np.ndarray:
     """X(s) between X0 (s = 0) and X1 (s = 1): eq (2) for "decoupled", eq (3) for "screw".
 
-    Scalar s gives a (4, 4) pose, a 1-D array of s gives (N, 4, 4).
+    Scalar s gives a (4, 4) pose, a 1-D array of s gives (N, 4, 4); s outside [0, 1] (an extrapolation
+    past the key poses) is refused.
     """
     seg = Segment(X0, X1, mode)
     sa, scalar = _as_s(s)
+    _check_path_parameter(sa)
     X = seg.poses(sa)
     return X[0] if scalar else X
 
@@ -193,8 +201,12 @@ def interpolate_rates(X0: np.ndarray, X1: np.ndarray, s: float | np.ndarray, sdo
     """
     seg = Segment(X0, X1, mode)
     sa, scalar = _as_s(s)
+    _check_path_parameter(sa)
     sd, _ = _as_s(sdot, "sdot")
     sdd, _ = _as_s(sddot, "sddot")
+    for name, rate in (("sdot", sd), ("sddot", sdd)):
+        if rate.shape not in ((1,), sa.shape):
+            raise ValueError(f"{name} must be a scalar or have one entry per s ({sa.shape[0]}), got {rate.shape[0]}")
     sd = np.broadcast_to(sd, sa.shape)
     sdd = np.broadcast_to(sdd, sa.shape)
     X, V, A = seg.evaluate(sa, sd, sdd)
@@ -208,7 +220,7 @@ def level_pose(X: np.ndarray) -> np.ndarray:
 
     What "hold the base where it is" means for a legged robot: level, at its current heading.
     """
-    X = np.asarray(X, dtype=float)
+    X = check_pose(X, "pose")
     yaw = float(np.arctan2(X[1, 0], X[0, 0]))
     out = np.eye(4)
     out[:3, :3] = pin.utils.rpyToMatrix(0.0, 0.0, yaw)

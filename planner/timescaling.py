@@ -21,7 +21,11 @@ ScalarOrArray = float | np.ndarray
 
 def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[np.ndarray, np.ndarray, float, bool]:
     """Validate and return (tau clamped, mask of t inside [t0, t1], T, scalar?)."""
-    if not (math.isfinite(t0) and math.isfinite(t1)):
+    try:
+        finite = math.isfinite(t0) and math.isfinite(t1)
+    except TypeError:
+        raise ValueError(f"time scaling bounds must be numbers, got t0={t0!r}, t1={t1!r}") from None
+    if not finite:
         raise ValueError(f"time scaling bounds must be finite, got t0={t0!r}, t1={t1!r}")
     if not t1 > t0:
         raise ValueError(f"time scaling needs t1 > t0, got t0={t0!r}, t1={t1!r}")

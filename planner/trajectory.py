@@ -41,6 +41,10 @@ MODES = (*_SE3_MODES, "smooth")
 _ZERO_TWIST_TOL = 1e-12
 _FEW = 16  # up to this many samples, smooth-mode rotation rates are evaluated with Pinocchio per sample
 _HLOG3_MIN_ANGLE = 1e-2  # pin.Hlog3 is NaN at 0 and inaccurate below ~1e-3 rad; agrees with scipy to 1e-14 above
+# Hlog3(exp r) differentiates log3, which wraps rotation vectors into [0, pi]: it is d/dt Jlog3 at r only for
+# |r| < pi, and ill-conditioned near pi. A spline's r_i(t) can pass pi (consecutive keypoints nearly a half
+# turn apart), so beyond this angle the acceleration uses the analytic d/dt Jexp3(r), valid for every r.
+_HLOG3_MAX_ANGLE = 3.0
 
 
 class _Piece(Protocol):
@@ -214,15 +218,16 @@ class _SplinePiece:
             E = np.empty((n, 3, 3))
             if n <= _FEW:
                 # body rate w_b = Jexp3(r) r_dot; with d/dt Jlog3(exp r) = Hlog3(exp r, w_b) and Jlog3 = Jexp3^-1:
-                # w_b_dot = Jexp3(r) (r_ddot - Hlog3(exp r, w_b) w_b). Hlog3 loses accuracy near r = 0: there
-                # w_b_dot = Jexp3(r) r_ddot + (d/dt Jexp3(r)) r_dot, the second term by _jexp3_rate_term.
+                # w_b_dot = Jexp3(r) (r_ddot - Hlog3(exp r, w_b) w_b). Hlog3 loses accuracy near r = 0 and
+                # wraps beyond pi: there w_b_dot = Jexp3(r) r_ddot + (d/dt Jexp3(r)) r_dot, the second term by
+                # _jexp3_rate_term.
                 w_b = np.empty((n, 3))
                 a_b = np.empty((n, 3))
                 for k in range(n):
                     E[k] = pin.exp3(r[k])
                     J = pin.Jexp3(r[k])
                     w_b[k] = J @ rd[k]
-                    if np.linalg.norm(r[k]) > _HLOG3_MIN_ANGLE:
+                    if _HLOG3_MIN_ANGLE < np.linalg.norm(r[k]) < _HLOG3_MAX_ANGLE:
                         a_b[k] = J @ (rdd[k] - pin.Hlog3(E[k], w_b[k]) @ w_b[k])
                     else:
                         a_b[k] = J @ rdd[k] + _jexp3_rate_term(r[k], rd[k])
@@ -416,7 +421,9 @@ class Trajectory:
         if not np.isfinite(t_now):
             raise ValueError(f"t_now must be finite, got {t_now!r}")
         new_t = np.atleast_1d(np.asarray(times, dtype=float))
-        if new_t.ndim != 1 or len(new_t) < 1:
+        if new_t.ndim != 1:
+            raise ValueError(f"replan times must be a scalar or a 1-D sequence, got shape {new_t.shape}")
+        if len(new_t) < 1:
             raise ValueError("replan needs at least one new keypoint")
         P_new = np.asarray(poses, dtype=float)
         if P_new.ndim == 2:

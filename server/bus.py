@@ -569,7 +569,7 @@ def _finite(x: float, where: str) -> None:
 def _normalise_quat(q: list[float], where: str) -> list[float]:
     for i, x in enumerate(q):
         _finite(x, f"{where}[{i}]")
-    n = math.sqrt(sum(x * x for x in q))
+    n = math.hypot(*q)  # scaled internally: no overflow for large components
     if n < 1e-9:
         raise CommandError(f"{where} is a zero quaternion {q!r}; expected a unit quaternion [w, x, y, z]")
     return [x / n for x in q]
@@ -791,6 +791,43 @@ def open_session(listen: list[str] | str | None = None, connect: list[str] | str
     return zenoh.open(make_config(listen, connect, config_file))
 
 
+def robot_argument(text: str) -> str:
+    """argparse type of ``--robot``: a name that can be one key chunk (see :func:`_check_robot`)."""
+    import argparse
+
+    try:
+        return _check_robot(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def port_argument(text: str) -> int:
+    """argparse type of a TCP port: an integer in 1..65535."""
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a port must be an integer, got {text!r}") from None
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a port must be within 1..65535, got {port}")
+    return port
+
+
+def speed_argument(text: str) -> float:
+    """argparse type of a pacing or playback speed (sim seconds per wall second) within :data:`SPEED_RANGE`."""
+    import argparse
+
+    try:
+        speed = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a speed must be a number, got {text!r}") from None
+    lo, hi = SPEED_RANGE
+    if not (math.isfinite(speed) and lo <= speed <= hi):
+        raise argparse.ArgumentTypeError(f"a speed must be within {lo:g}..{hi:g} (x real time), got {text}")
+    return speed
+
+
 def add_bus_arguments(parser: Any) -> None:
     """Add ``--listen``, ``--connect`` (repeatable), ``--zenoh-config`` and ``--robot`` to an argparse parser."""
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
@@ -798,7 +835,8 @@ def add_bus_arguments(parser: Any) -> None:
     parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config file")
-    parser.add_argument("--robot", default=DEFAULT_ROBOT, help=f"robot name in the key expressions (default {DEFAULT_ROBOT})")
+    parser.add_argument("--robot", default=DEFAULT_ROBOT, type=robot_argument,
+                        help=f"robot name in the key expressions (default {DEFAULT_ROBOT})")
 
 
 def session_from_args(args: Any) -> "Any":

@@ -63,7 +63,8 @@ def _bus_args(p: argparse.ArgumentParser, listen_default: str | None = None) -> 
 
 def _sim_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fast", action="store_true", help="run as fast as possible instead of paced to wall time")
-    p.add_argument("--speed", type=float, default=1.0, help="pacing: sim seconds per wall second (default 1)")
+    p.add_argument("--speed", type=bus.speed_argument, default=1.0,
+                   help="pacing: sim seconds per wall second (default 1)")
     p.add_argument("--door", metavar="FILE.toml", help="door parameters (field names of models.DoorParams)")
     p.add_argument("--record", metavar="FILE.mcap", help="record the session to MCAP")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds of sim time")
@@ -78,7 +79,7 @@ def _ui_args(p: argparse.ArgumentParser, mod: Any) -> None:
         mod.add_arguments(p)
     else:
         p.add_argument("--host", default="127.0.0.1", help="address to serve the UI on (default 127.0.0.1)")
-        p.add_argument("--port", type=int, default=8080, help="UI port (default 8080)")
+        p.add_argument("--port", type=bus.port_argument, default=8080, help="UI port (default 8080)")
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
@@ -171,6 +172,10 @@ def cmd_sim(args: argparse.Namespace, with_ui: bool) -> int:
               file=sys.stderr)
         ui_mod = None
     try:
+        if args.record:
+            from server.mission import prepare_output
+
+            prepare_output(args.record, "--record")
         sim = sim_node.build_simulation(args)
     except (ValueError, OSError) as e:
         print(f"quadmanip {args.command}: {e}", file=sys.stderr)
@@ -266,14 +271,20 @@ def cmd_plan(args: argparse.Namespace) -> int:
         return _not_available("door planning", "planner.door")
     import models
 
-    door = models.DoorParams.from_toml(args.door) if args.door else models.DoorParams()
-    plan = door_mod.door_plan(door)
-    if args.plot:
-        plot_mod = _try_import("planner.plot")
-        if plot_mod is None or not hasattr(plot_mod, "plot_plan"):
-            return _not_available("plotting (--plot)", "planner.plot")
-        plot_mod.plot_plan(plan, args.plot)
-        print(f"wrote {args.plot}", file=sys.stderr)
+    from server.mission import prepare_output
+
+    try:
+        door = models.DoorParams.from_toml(args.door) if args.door else models.DoorParams()
+        plan = door_mod.door_plan(door)
+        if args.plot:
+            plot_mod = _try_import("planner.plot")
+            if plot_mod is None or not hasattr(plot_mod, "plot_plan"):
+                return _not_available("plotting (--plot)", "planner.plot")
+            plot_mod.plot_plan(plan, prepare_output(args.plot, "--plot"))
+            print(f"wrote {args.plot}", file=sys.stderr)
+    except (ValueError, OSError) as e:  # a bad door file, a door that cannot be planned, an unwritable plot
+        print(f"quadmanip plan: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(_jsonable(plan), indent=1, default=str))
     return 0
 
@@ -305,6 +316,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Run ``benchmarks/bench_*.py`` one after the other; print ``{name: their JSON}`` (errors included)."""
     scripts = sorted((REPO / "benchmarks").glob("bench_*.py"))
     if args.only:
+        names = {s.stem.removeprefix("bench_") for s in scripts}
+        unknown = sorted(n for n in args.only if n.removeprefix("bench_") not in names)
+        if unknown:
+            print(f"quadmanip bench: no benchmark named {', '.join(unknown)}; there are {', '.join(sorted(names))}",
+                  file=sys.stderr)
+            return 2
         scripts = [s for s in scripts if s.stem.removeprefix("bench_") in args.only or s.stem in args.only]
     out: dict[str, Any] = {}
     ok = True

@@ -64,6 +64,7 @@ import models
 from planner import door as door_planner
 from planner.se3 import level_pose
 from server import bus
+from server import mission as mission_mod
 from server.mission import register
 from server.sim_node import Simulation
 
@@ -1427,34 +1428,62 @@ def main(args: argparse.Namespace) -> int:
         print("quadmanip mission door: runs against an embedded simulation only (no --connect)", file=sys.stderr)
         return 2
     progress = not getattr(args, "no_progress", False)
-    if getattr(args, "sweep", None):
-        prefix = str(Path(args.report).with_suffix("")) if args.report else "door_sweep"
+    sweep, seed = getattr(args, "sweep", None), getattr(args, "seed", None)
+    try:
+        if sweep is not None:
+            ignored = [f"--{opt}" for opt in ("record", "plot", "snapshots") if getattr(args, opt, None)]
+            if ignored:
+                raise ValueError(f"{', '.join(ignored)} cannot be used with --sweep (a sweep writes a table, a CSV "
+                                 f"and a PNG of success against the parameters; run one door for these)")
+            prefix = str(Path(args.report).with_suffix("")) if args.report else "door_sweep"
+            for path in (f"{prefix}.csv", f"{prefix}.png") + ((args.report,) if args.report else ()):
+                mission_mod.prepare_output(path, "--report" if args.report else "the sweep's output")
+        else:
+            if seed is not None:
+                raise ValueError("--seed is the random seed of --sweep; give --sweep N too")
+            for flag in ("report", "record", "plot"):
+                if getattr(args, flag, None):
+                    mission_mod.prepare_output(getattr(args, flag), f"--{flag}")
+            if getattr(args, "snapshots", None):
+                mission_mod.prepare_output(args.snapshots, "--snapshots", folder=True)
+    except ValueError as e:
+        print(f"quadmanip mission door: {e}", file=sys.stderr)
+        return 2
+    if sweep is not None:
         try:
-            summary = run_sweep(int(args.sweep), int(args.seed), prefix, progress=progress, base=door)
+            summary = run_sweep(int(sweep), int(seed or 0), prefix, progress=progress, base=door)
         except ValueError as e:
             print(f"quadmanip mission door: {e}", file=sys.stderr)
             return 2
         if args.report:
-            Path(args.report).write_text(json.dumps(summary, indent=2))
+            mission_mod.write_report(summary, args.report)
         print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
         return 0 if summary["succeeded"] == summary["n"] else 1
-    mission = DoorMission(door, record=getattr(args, "record", None), snapshots=getattr(args, "snapshots", None),
-                          progress=progress, robot_name=getattr(args, "robot", None))
+    try:
+        mission = DoorMission(door, record=getattr(args, "record", None), snapshots=getattr(args, "snapshots", None),
+                              progress=progress, robot_name=getattr(args, "robot", None))
+    except ValueError as e:  # e.g. a door the planner cannot plan for (narrower than the robot)
+        print(f"quadmanip mission door: cannot plan this door: {e}", file=sys.stderr)
+        return 2
     report = mission.run()
     rc = 0 if report["success"] else 1
     if getattr(args, "plot", None):
-        mission.plot(args.plot)
-        report["plot"] = args.plot
+        try:
+            mission.plot(args.plot)
+            report["plot"] = args.plot
+        except (ValueError, OSError) as e:  # the mission's report is still written below
+            print(f"quadmanip mission door: --plot: {e}", file=sys.stderr)
+            report["plot_error"] = str(e)
+            rc = 2 if rc == 0 else rc
     if getattr(args, "snapshots", None):
         try:
             report["snapshots"] = mission.write_snapshots()
-        except RuntimeError as e:
+        except (RuntimeError, OSError) as e:
             print(f"quadmanip mission door: --snapshots: {e}", file=sys.stderr)
             rc = 2 if rc == 0 else rc
             report["snapshots_error"] = str(e)
     if getattr(args, "report", None):
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(report, indent=2, default=str))
+        mission_mod.write_report(report, args.report)
     keys = ("success", "failure", "door_max_angle_deg", "base_past_door_m", "duration_s", "wall_s", "realtime_factor")
     print(json.dumps({k: report[k] for k in keys}))
     if progress:

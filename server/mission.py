@@ -163,6 +163,14 @@ def _positive(x: Any, what: str) -> float:
     return float(x)
 
 
+def _flag(s: dict, key: str, default: bool, where: str) -> bool:
+    """A true/false option of a step (TOML booleans only: ``relative = "no"`` would otherwise read as true)."""
+    value = s.get(key, default)
+    if not isinstance(value, bool):
+        raise ValueError(f"{where}: {key} must be true or false, got {value!r}")
+    return value
+
+
 def _parse_step(s: Any, i: int) -> Step:
     where = f"step {i + 1}"
     if not isinstance(s, dict):
@@ -177,15 +185,17 @@ def _parse_step(s: Any, i: int) -> Step:
     value = s[action]
     name = str(s.get("name", f"{action} {value}" if action not in ("keypoints",) else "keypoints"))
     step = Step(action=action, value=value, name=name, timeout=_positive(s.get("timeout", 10.0), f"{where}: timeout"),
-                relative=bool(s.get("relative", False)), fatal=bool(s.get("fatal", True)))
+                relative=_flag(s, "relative", False, where), fatal=_flag(s, "fatal", True, where))
     if action == "keypoints":
-        step.wait = bool(s.get("wait", True))
+        step.wait = _flag(s, "wait", True, where)
         if not isinstance(value, dict):
             raise ValueError(f"{where}: keypoints must be a table like the cmd/keypoints message")
         bad = sorted(set(value) - {"base", "gripper", "mode", "start", "scaling"})
         if bad:
             raise ValueError(f"{where}: unknown keypoints field(s) {', '.join(bad)}")
         for lst in ("base", "gripper"):
+            if not isinstance(value.get(lst, []), list):
+                raise ValueError(f"{where}: keypoints.{lst} must be a list of keypoint tables")
             for j, k in enumerate(value.get(lst, [])):
                 if not isinstance(k, dict) or "t" not in k or "position" not in k:
                     raise ValueError(f"{where}: {lst}[{j}] needs t and position")
@@ -577,6 +587,23 @@ def run_mission(mission: Mission, backend: Any, progress: Progress | None = None
 # ==============================================================================================================
 
 
+def prepare_output(path: str | os.PathLike, flag: str, folder: bool = False) -> Path:
+    """Make sure ``path`` can be written before any long run starts: create its folder (``folder``: the path
+    itself is a folder), refuse a path whose folder cannot be made or written, or that names the wrong kind
+    of thing. Raises ValueError naming ``flag`` and the path."""
+    out = Path(path)
+    where = out if folder else out.parent
+    if not folder and out.is_dir():
+        raise ValueError(f"{flag} {path}: is a folder, not a file")
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot create the folder {where}: {e.strerror or e}") from None
+    if not os.access(where, os.W_OK):
+        raise ValueError(f"{flag} {path}: the folder {where} is not writable")
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``quadmanip mission`` (bus options come from :func:`server.bus.add_bus_arguments`)."""
     p.add_argument("name", help="a named mission (e.g. door), a mission FILE.toml, or a file under missions/")
@@ -586,7 +613,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", metavar="FILE.png", help="(door mission) plot the planned and tracked trajectories")
     p.add_argument("--snapshots", metavar="DIR", help="(door mission) PNG snapshots at each phase")
     p.add_argument("--sweep", type=int, metavar="N", help="(door mission) run N random doors")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="(door mission) random seed of the sweep")
+    p.add_argument("--seed", type=int, default=None, metavar="S", help="(door mission) random seed of the sweep (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -648,12 +675,33 @@ def main(args: argparse.Namespace) -> int:
             print(f"quadmanip mission: --{opt} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
     try:
         mission = find_mission(args.name)
-    except ValueError as e:
+        if getattr(args, "door", None):
+            import models
+
+            models.DoorParams.from_toml(args.door)  # refused now, not after the sim is built
+        for flag in ("report", "record"):
+            if getattr(args, flag, None):
+                prepare_output(getattr(args, flag), f"--{flag}")
+    except (ValueError, OSError) as e:
         print(f"quadmanip mission: {e}", file=sys.stderr)
         return 2
-    report = _run_bus(mission, args) if args.connect else _run_embedded(mission, args)
+    try:
+        report = _run_bus(mission, args) if args.connect else _run_embedded(mission, args)
+    except TimeoutError as e:  # --connect: no sim answered
+        print(f"quadmanip mission: {e}", file=sys.stderr)
+        return 2
     if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.report, "w") as fh:
-            json.dump(report, fh, indent=2)
+        write_report(report, args.report)
     return 0 if report["success"] else 1
+
+
+def write_report(report: dict[str, Any], path: str) -> bool:
+    """Write the JSON report; on failure say so on stderr (with the report on stdout, so nothing is lost)."""
+    try:
+        prepare_output(path, "--report")
+        Path(path).write_text(json.dumps(report, indent=2, default=str))
+        return True
+    except (ValueError, OSError) as e:
+        print(f"quadmanip mission: cannot write the report ({e}); here it is:", file=sys.stderr)
+        print(json.dumps(report, default=str))
+        return False

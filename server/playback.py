@@ -764,7 +764,8 @@ def export_viser(path: str | os.PathLike | Recording, out: str | os.PathLike, fp
 def add_arguments(parser: Any) -> None:
     """``quadmanip play`` options (the bus options come from :func:`server.bus.add_bus_arguments`)."""
     parser.add_argument("file", metavar="FILE.mcap", help="a recording")
-    parser.add_argument("--speed", type=float, default=1.0, help="playback speed (x real time, default 1)")
+    parser.add_argument("--speed", type=bus.speed_argument, default=1.0,
+                        help="playback speed (x real time, default 1)")
     parser.add_argument("--verify", action="store_true",
                         help="re-simulate from the recorded initial state and commands and compare (no bus)")
     parser.add_argument("--tolerance", type=float, default=0.0,
@@ -791,13 +792,25 @@ def main(args: Any = None) -> int:
     if not os.path.exists(args.file):
         print(f"quadmanip play: no such file: {args.file}", file=sys.stderr)
         return 2
+    with open(args.file, "rb") as fh:
+        magic = fh.read(8)
+    if magic != b"\x89MCAP0\r\n":
+        print(f"quadmanip play: {args.file} is not an MCAP file (no MCAP magic at its start)", file=sys.stderr)
+        return 2
     recording = Recording.load(args.file)
     if not recording.of("state"):
         why = f" ({recording.stopped_by})" if recording.stopped_by and not recording.complete else ""
         print(f"quadmanip play: {args.file} has no recorded states of robot {recording.robot!r}{why}", file=sys.stderr)
         return 2
     if getattr(args, "export_viser", None):
-        n = export_viser(recording, args.export_viser)
+        from server.mission import prepare_output
+
+        try:
+            prepare_output(args.export_viser, "--export-viser")
+            n = export_viser(recording, args.export_viser)
+        except (ValueError, OSError) as e:
+            print(f"quadmanip play: {e}", file=sys.stderr)
+            return 2
         print(json.dumps({"output": args.export_viser, "frames": n}), flush=True)
         return 0
     if args.verify:
@@ -816,7 +829,12 @@ def main(args: Any = None) -> int:
         robot = recording.robot
     rec.install_sigterm_as_interrupt()
     takeover: list[Any] = []
-    with bus.session_from_args(args) as session:
+    try:
+        session = bus.session_from_args(args)
+    except Exception as e:  # e.g. a malformed --listen endpoint
+        print(f"quadmanip play: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 2
+    with session:
         player = Player(session, recording, robot=robot, speed=args.speed, loop=args.loop,
                         on_takeover=takeover.append, once=bool(getattr(args, "once", False)))
         player.paused = bool(getattr(args, "paused", False))

@@ -460,6 +460,7 @@ class McapSink:
             if self._started:
                 return self
             self._started = True
+        os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library=f"quadmanip/{_package_version()}")
@@ -1108,6 +1109,13 @@ def main(args: Any = None) -> int:
     old_int = signal.signal(signal.SIGINT, on_signal)
     robot = getattr(args, "robot", bus.DEFAULT_ROBOT)
     duration = getattr(args, "duration", None)
+    from server.mission import prepare_output
+
+    try:
+        prepare_output(args.output, "--output")
+    except ValueError as e:
+        print(f"quadmanip record: {e}", file=sys.stderr)
+        return 2
     try:
         with bus.session_from_args(args) as session:
             rec = Recorder(session, robot, args.output, {"recorded_by": "quadmanip record"})

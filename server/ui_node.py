@@ -39,6 +39,7 @@ import logging
 import mimetypes
 import secrets
 import threading
+import sys
 import time
 import urllib.parse
 from dataclasses import dataclass, field
@@ -1633,8 +1634,9 @@ class UiNode:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``--host``, ``--port``, ``--help-port`` (the bus arguments come from :func:`bus.add_bus_arguments`)."""
     parser.add_argument("--host", default="127.0.0.1", help="address to serve the UI on (default 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=8080, help="UI port (default 8080)")
-    parser.add_argument("--help-port", type=int, default=None, help="help page port (default: UI port + 1)")
+    parser.add_argument("--port", type=bus.port_argument, default=8080, help="UI port (default 8080)")
+    parser.add_argument("--help-port", type=bus.port_argument, default=None,
+                        help="help page port (default: UI port + 1)")
     parser.add_argument("--no-shadows", action="store_true", help="no shadows (cheaper for software WebGL)")
 
 
@@ -1645,20 +1647,31 @@ def main(args: argparse.Namespace | None = None) -> int:
         bus.add_bus_arguments(p)
         add_arguments(p)
         args = p.parse_args()
-    session = bus.session_from_args(args)
+    try:
+        session = bus.session_from_args(args)
+    except Exception as e:
+        print(f"quadmanip ui: cannot open the Zenoh session: {e}", file=sys.stderr)
+        return 2
     node = UiNode(session, robot=getattr(args, "robot", bus.DEFAULT_ROBOT), host=getattr(args, "host", "127.0.0.1"),
                   port=getattr(args, "port", 8080), help_port=getattr(args, "help_port", None), verbose=False,
                   shadows=not getattr(args, "no_shadows", False))
-    node.start()
-    print(f"quadmanip UI on {node.url} (help: {node.help_url})", flush=True)
     try:
+        try:
+            node.start()
+        except (OSError, OverflowError, ValueError) as e:  # e.g. the port is taken
+            print(f"quadmanip ui: cannot serve on {getattr(args, 'host', '127.0.0.1')}:{getattr(args, 'port', 8080)}: "
+                  f"{e}", file=sys.stderr)
+            return 2
+        print(f"quadmanip UI on {node.url} (help: {node.help_url})", flush=True)
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
         pass
     finally:
-        node.stop()
-        session.close()
+        try:
+            node.stop()
+        finally:
+            session.close()
     return 0
 
 

@@ -21,6 +21,9 @@ from control.description import Workspace
 from control.tasks.base import Task, TaskRows
 
 ALL_DIRECTIONS = (0, 1, 2, 3, 4, 5)
+_I3 = np.eye(3)
+_BOTTOM = np.array([0.0, 0.0, 0.0, 1.0])
+_ROTATION_TOL = 1e-6  # as planner.se3.check_pose
 
 
 def pose_error(X: np.ndarray, X_des: np.ndarray) -> np.ndarray:
@@ -58,9 +61,26 @@ class FramePose(Task):
         X = np.asarray(X, dtype=float)
         if X.shape != (4, 4) or not np.isfinite(X).all():
             raise ValueError(f"{self.name}: target must be a finite 4x4 pose")
+        R = X[:3, :3]
+        (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+        if np.abs(X[3] - _BOTTOM).max() > _ROTATION_TOL:
+            raise ValueError(f"{self.name}: target's last row must be [0, 0, 0, 1], got {X[3].tolist()}")
+        if np.abs(R.T @ R - _I3).max() > _ROTATION_TOL or det < 0.0:
+            raise ValueError(f"{self.name}: target's rotation part is not a rotation matrix")
+        rates = self._rate(twist, "twist"), self._rate(accel, "accel")
         self.target = X
-        self.twist = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
-        self.accel = np.zeros(6) if accel is None else np.asarray(accel, dtype=float)
+        self.twist, self.accel = rates
+
+    def _rate(self, value: np.ndarray | None, what: str) -> np.ndarray:
+        """A finite (6,) [linear; angular] vector (zeros for None), or ValueError naming it."""
+        if value is None:
+            return np.zeros(6)
+        out = np.asarray(value, dtype=float)
+        if out.shape != (6,) or not np.isfinite(out).all():
+            raise ValueError(f"{self.name}: target {what} must be a finite 6-vector [linear; angular], "
+                             f"got shape {out.shape}" + ("" if out.shape != (6,) else " with NaN or inf"))
+        return out
 
     def desired_acceleration(self, ws: Workspace) -> np.ndarray:
         """a* = a_ff + Kp e + Kd (twist_ff - twist), world-aligned."""

@@ -492,5 +492,9 @@ def test_bad_hierarchy_raises() -> None:
         solve(Level(np.eye(2), np.ones(2)))
     with pytest.raises(ValueError, match="reg must be"):
         HierarchicalQP(reg=0.0)
+    with pytest.raises(ValueError, match="reg must be a number"):
+        HierarchicalQP(reg=None)
+    with pytest.raises(ValueError, match="stat_tol must be a non-negative"):
+        HierarchicalQP(stat_tol=-1e-9)
     # an empty level with n given is fine
     np.testing.assert_allclose(solve([Level()], n=2), [0.0, 0.0])

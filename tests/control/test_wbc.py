@@ -66,8 +66,20 @@ def test_base_tracks_height_and_orientation_while_gripper_holds_world_pose():
     times = np.linspace(0.0, 12.0, len(keys))
     base = Trajectory.from_keypoints(times, keys, mode="decoupled", scaling="cubic")
     c.set_targets(base=base, gripper=Trajectory.hold(Xg), gripper_in_base=False)
-    out = run(m, d, c, 12.5)
-    # the base reached every key pose's height and orientation
+    trunk = m.body("trunk").id
+    height_err, angle_err = [], []
+
+    def measure(t: float, d) -> None:  # the measured trunk against the plan, every 10 ms
+        if round(t * 1000) % 10 == 0:
+            X_plan = base.sample(t)[0]
+            height_err.append(d.xpos[trunk][2] - X_plan[2, 3])
+            angle_err.append(np.linalg.norm(pin.log3(d.xmat[trunk].reshape(3, 3).T @ X_plan[:3, :3])))
+
+    out = run(m, d, c, 12.5, disturb=measure)
+    # the base followed every key pose's height and orientation (+-5 cm, +-15 deg; measured: 0.1 mm, 0.14 deg) ...
+    assert np.sqrt(np.mean(np.square(height_err))) <= 0.001 and max(np.abs(height_err)) <= 0.002
+    assert math.degrees(np.sqrt(np.mean(np.square(angle_err)))) <= 0.5 and math.degrees(max(angle_err)) <= 1.0
+    # ... while the gripper held its world pose
     assert out.rmse(out.gripper_error) <= 0.01
     assert out.max_slip <= 0.005
     assert out.min_trunk_z > 0.3
@@ -189,6 +201,43 @@ def test_compose_relative_matches_finite_differences():
         Xm, twm, _ = compose_relative(base.sample(t - h), X_rel)
         np.testing.assert_allclose(tw[:3], (Xp[:3, 3] - Xm[:3, 3]) / (2 * h), atol=1e-6)
         np.testing.assert_allclose(acc[:3], (twp[:3] - twm[:3]) / (2 * h), atol=1e-4)
+
+
+def test_compose_relative_with_a_moving_frame_matches_finite_differences():
+    """A gripper trajectory in the base frame, carried by a moving base: the world twist and acceleration are
+    the derivatives of the world pose (the frame's own rates included)."""
+    base = Trajectory.from_keypoints([0, 1], [np.eye(4), rpy_pose(np.eye(4), dz=0.2, roll=0.5, yaw=0.7)])
+    X0 = np.eye(4)
+    X0[:3, 3] = [0.3, 0.1, 0.2]
+    rel = Trajectory.from_keypoints([0, 1], [X0, rpy_pose(X0, dz=-0.1, pitch=0.6, yaw=-0.4)], mode="screw")
+    h = 1e-5
+
+    def world(t: float):
+        return compose_relative(base.sample(t), *rel.sample(t))
+
+    for t in (0.3, 0.6):
+        X, tw, acc = world(t)
+        (Xp, twp, _), (Xm, twm, _) = world(t + h), world(t - h)
+        np.testing.assert_allclose(tw[:3], (Xp[:3, 3] - Xm[:3, 3]) / (2 * h), atol=1e-6)
+        omega_fd = pin.log3(Xm[:3, :3].T @ Xp[:3, :3]) / (2 * h)  # body rate at t, to O(h^2)
+        np.testing.assert_allclose(tw[3:], X[:3, :3] @ omega_fd, atol=1e-6)
+        np.testing.assert_allclose(acc, (twp - twm) / (2 * h), atol=1e-4)
+        assert np.abs(rel.sample(t)[1]).max() > 0.1  # the relative frame does move
+
+
+def test_bad_inputs_to_the_controller_are_refused_and_leave_it_working():
+    m, d, c = setup()
+    with pytest.raises(ValueError, match="time"):
+        c.compute(math.nan, d.qpos, d.qvel)
+    with pytest.raises(ValueError, match="stance"):
+        c.compute(0.0, d.qpos, d.qvel, stance=[True, True, True])
+    with pytest.raises(ValueError, match="base trajectory"):
+        c.set_targets(base=np.eye(4))
+    with pytest.raises(ValueError, match="gripper trajectory"):
+        c.set_targets(gripper="hold")
+    tau, st = c.compute(0.0, d.qpos, d.qvel)  # nothing was changed by the refused calls
+    assert st.ok and np.isfinite(tau).all() and c.base_trajectory is None
+    assert np.isfinite(c.tasks["gripper"].integral).all()
 
 
 def test_bad_configuration_refused():

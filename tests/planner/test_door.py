@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from models.door import DoorParams, door_geometry
-from planner.door import LEAF_ANGLE_STEP, PHASES, DoorPlan, door_plan, leaf_clearance, leaf_contact_angle
+from planner.door import LEAF_ANGLE_STEP, PHASES, DoorPlan, PhaseDurations, door_plan, leaf_clearance, leaf_contact_angle
 
 FOOT_L, FOOT_W = 0.65, 0.30
 SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
@@ -214,6 +214,12 @@ def test_bad_parameters_raise() -> None:
         door_plan(start_pose=np.full((4, 4), np.nan))
     with pytest.raises(ValueError, match="door must be"):
         door_plan("wide")
+    with pytest.raises(ValueError, match="footprint must be two lengths"):
+        door_plan(footprint=(0.65,))
+    with pytest.raises(ValueError, match="push_keypoints must be an integer"):
+        door_plan(push_keypoints=2.5)
+    with pytest.raises(ValueError, match="PhaseDurations.approach must be a positive finite number"):
+        PhaseDurations(approach="4")
 
 
 def test_accepts_geometry_and_start_pose() -> None:

@@ -11,7 +11,7 @@ from scipy.linalg import expm, logm
 
 import pinocchio as pin
 
-from planner.se3 import Segment, check_pose, interpolate, interpolate_rates
+from planner.se3 import Segment, check_pose, interpolate, interpolate_rates, level_pose
 from planner.timescaling import cubic
 
 from .helpers import angular_velocity_fd, assert_rotations, pose_from, poses
@@ -188,3 +188,21 @@ def test_level_pose_keeps_position_and_heading_drops_roll_and_pitch():
         np.testing.assert_allclose(L[:3, 2], [0.0, 0.0, 1.0], atol=1e-12)  # level
         heading = X[:2, 0] / np.linalg.norm(X[:2, 0])
         np.testing.assert_allclose(L[:2, 0], heading, atol=1e-12)  # same heading
+
+
+def test_interpolation_refuses_path_parameters_outside_the_segment_and_mismatched_rates():
+    X0, X1 = np.eye(4), pin.SE3.Random().homogeneous
+    for s in (1.5, -0.1, [0.0, 0.5, 1.2]):
+        with pytest.raises(ValueError, match=r"s must be within \[0, 1\]"):
+            interpolate(X0, X1, s)
+    with pytest.raises(ValueError, match="sdot must be a scalar or have one entry per s"):
+        interpolate_rates(X0, X1, [0.1, 0.2, 0.3], [1.0, 2.0], 0.0)
+    X, V, A = interpolate_rates(X0, X1, [0.1, 0.2], 1.0, [0.5, 0.5])  # a scalar rate applies to every s
+    assert X.shape == (2, 4, 4) and V.shape == A.shape == (2, 6)
+
+
+def test_level_pose_refuses_what_is_not_a_pose():
+    with pytest.raises(ValueError, match="4x4"):
+        level_pose(np.eye(3))
+    with pytest.raises(ValueError, match="NaN"):
+        level_pose(np.full((4, 4), np.nan))

@@ -100,5 +100,7 @@ def test_bad_input_raises(fn) -> None:
         fn(0.0, 1.0, float("nan"))
     with pytest.raises(ValueError, match="finite"):
         fn(float("nan"), 1.0, 0.5)
+    with pytest.raises(ValueError, match="bounds must be numbers"):
+        fn("0", 1.0, 0.5)
     with pytest.raises(ValueError, match="unknown time scaling"):
         get_scaling("septic")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import modern_robotics as mr
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner import Trajectory
+from planner.trajectory import _ppoly_eval
 
 from .helpers import angular_velocity_fd, assert_rotations, keypoint_sets, pose_from
 
@@ -263,3 +266,25 @@ def test_repeated_scalar_samples_are_equal_and_independent_copies() -> None:
     X2, V2, A2 = traj.sample(0.7)
     assert X2[0, 3] != 99.0 and np.any(V2 != 0.0)
     assert np.array_equal(A1, A2)
+
+
+def test_smooth_rotation_rates_stay_exact_where_the_spline_passes_a_half_turn() -> None:
+    """A slow segment followed by a fast 1.5 rad turn: the rotation spline's rotation vector passes pi inside
+    the slow segment, where log3 wraps (a falsifying example hypothesis found). The angular acceleration must
+    still be the derivative of the angular velocity."""
+    y_turn = pose_from(np.array([0.0, 1.0, 0.0]), np.zeros(3))
+    then_z = y_turn @ pose_from(np.array([0.0, 0.0, 1.5]), np.zeros(3))
+    poses = [np.eye(4), np.eye(4), y_turn, then_z]
+    times = np.array([0.0, 1.0, 4.0, 4.3125])
+    traj = Trajectory.from_keypoints(times, poses, mode="smooth")
+    piece = traj._pieces[0]
+    h = 1e-6
+    passed_pi = False
+    for t in np.linspace(1.05, 3.95, 30):
+        r = np.linalg.norm(_ppoly_eval(piece._rc, piece._rx, np.array([t]))[0])
+        passed_pi |= r > math.pi
+        _, _, A = traj.sample(t)
+        _, Vp, _ = traj.sample(t + h)
+        _, Vm, _ = traj.sample(t - h)
+        np.testing.assert_allclose(A, (Vp - Vm) / (2 * h), atol=1e-5 * (1.0 + np.abs(A).max()))
+    assert passed_pi

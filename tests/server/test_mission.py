@@ -105,6 +105,9 @@ def write(tmp_path, text: str):
     ("[[step]]\nkeypoints = { bases = [] }", "unknown keypoints field"),
     ("speed = 3\n[[step]]\nwait = 1", "unknown mission field"),
     ("[[step]\nwait = 1", "not valid TOML"),
+    ("[[step]]\nkeypoints = { base = 3 }", "keypoints.base must be a list"),
+    ("[[step]]\nkeypoints = { base = [] }\nrelative = 'no'", "relative must be true or false"),
+    ("[[step]]\nwait = 1\nfatal = 0", "fatal must be true or false"),
 ])
 def test_bad_mission_files_are_refused_with_a_named_problem(tmp_path, body, message):
     with pytest.raises(ValueError, match=message):

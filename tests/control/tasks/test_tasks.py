@@ -147,6 +147,30 @@ def test_frame_pose_rows_realise_the_desired_acceleration(ws):
         task.set_target(np.full((4, 4), np.nan))
 
 
+def test_frame_pose_refuses_targets_that_are_not_poses_or_rates(ws):
+    """A scaled or mirrored rotation, a wrong last row, a NaN or wrong-sized twist: refused by name, and the
+    task keeps its previous target."""
+    task = FramePose(ws.robot.gripper_frame)
+    good = ws.frame_pose(ws.robot.gripper_frame).copy()
+    task.set_target(good)
+    scaled, mirrored, bottom = good.copy(), good.copy(), good.copy()
+    scaled[:3, :3] *= 1.5
+    mirrored[:3, 0] *= -1.0
+    bottom[3, 0] = 0.1
+    for X, why in ((scaled, "rotation"), (mirrored, "rotation"), (bottom, "last row")):
+        with pytest.raises(ValueError, match=why):
+            task.set_target(X)
+    moved = good.copy()
+    moved[:3, 3] += 0.1
+    with pytest.raises(ValueError, match="twist"):
+        task.set_target(moved, twist=np.full(6, np.nan))
+    with pytest.raises(ValueError, match="twist.*shape \\(3,\\)"):
+        task.set_target(good, twist=np.zeros(3))
+    with pytest.raises(ValueError, match="accel"):
+        task.set_target(good, accel=[0.0, 0.0, np.inf, 0.0, 0.0, 0.0])
+    assert task.target is not None and np.array_equal(task.target, good) and np.isfinite(task.compute(ws).b).all()
+
+
 def test_swing_foot_rows_only_for_swing_feet(ws):
     task = SwingFoot(kp=100.0, kd=10.0)
     target = ws.foot_positions + [0.0, 0.0, 0.05]

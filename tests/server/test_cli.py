@@ -1,0 +1,68 @@
+"""The CLI's refusals: bad arguments, files and output paths give exit code 2 and a message that names the
+problem, before any long run starts (so nothing is lost after it)."""
+
+from __future__ import annotations
+
+import pytest
+
+from server import bus, cli
+
+
+def refused(capsys, argv: list[str]) -> str:
+    """Run the CLI; it must return 2 (or argparse's exit 2); returns what it said on stderr."""
+    try:
+        rc = cli.main(argv)
+    except SystemExit as e:  # argparse's refusals
+        rc = e.code
+    assert rc == 2, argv
+    return capsys.readouterr().err
+
+
+@pytest.fixture
+def files(tmp_path):
+    """A plain file to use as a 'folder', and door files: too narrow, not a table, not TOML, a wrong type."""
+    (tmp_path / "afile").write_text("not a folder")
+    (tmp_path / "narrow.toml").write_text("width = 0.3\n")
+    (tmp_path / "int.toml").write_text("door = 3\n")
+    (tmp_path / "syntax.toml").write_text("width = \n")
+    (tmp_path / "type.toml").write_text("width = 'wide'\n")
+    (tmp_path / "not.mcap").write_bytes(b"hello, this is no recording")
+    return tmp_path
+
+
+def test_door_mission_refuses_bad_outputs_and_options_before_it_runs(capsys, files):
+    f = files
+    assert "--sweep needs N >= 1" in refused(capsys, ["mission", "door", "--sweep", "0", "--report",
+                                                      str(f / "s.json")])
+    for flag in ("--plot", "--report", "--record"):
+        err = refused(capsys, ["mission", "door", flag, str(f / "afile" / "x.png")])
+        assert f"{flag} " in err and "cannot create the folder" in err
+    assert "--snapshots" in refused(capsys, ["mission", "door", "--snapshots", str(f / "afile")])
+    assert "cannot be used with --sweep" in refused(capsys, ["mission", "door", "--sweep", "2", "--plot", "x.png"])
+    assert "give --sweep N too" in refused(capsys, ["mission", "door", "--seed", "3"])
+    assert "cannot plan this door" in refused(capsys, ["mission", "door", "--door", str(f / "narrow.toml")])
+    assert "must be a table" in refused(capsys, ["mission", "door", "--door", str(f / "int.toml")])
+    err = refused(capsys, ["mission", "door", "--door", str(f / "syntax.toml")])
+    assert "syntax.toml is not valid TOML" in err
+
+
+def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
+    f = files
+    assert "No such file" in refused(capsys, ["mission", "squat", "--door", str(f / "missing.toml")])
+    assert "width must be a number" in refused(capsys, ["mission", "squat", "--door", str(f / "type.toml")])
+    assert "cannot create the folder" in refused(capsys, ["mission", "squat", "--report", str(f / "afile" / "r.json")])
+    assert "width must be a number" in refused(capsys, ["plan", "door", "--door", str(f / "type.toml")])
+    assert "not supported" in refused(capsys, ["plan", "door", "--plot", str(f / "plan.txt")])
+    assert "a speed must be within" in refused(capsys, ["sim", "--headless", "--speed", "0"])
+    assert "a speed must be within" in refused(capsys, ["play", str(f / "not.mcap"), "--speed", "-1"])
+    assert "robot name" in refused(capsys, ["sim", "--headless", "--robot", "a/b"])
+    assert "a port must be within 1..65535" in refused(capsys, ["ui", "--port", "99999"])
+    assert "is not an MCAP file" in refused(capsys, ["play", str(f / "not.mcap")])
+    assert "--output" in refused(capsys, ["record", "--output", str(f / "afile" / "x.mcap")])
+    assert "no benchmark named nosuch" in refused(capsys, ["bench", "--only", "nosuch"])
+
+
+def test_large_quaternions_are_normalised_not_taken_for_zero():
+    cmd = bus.parse_command("keypoints", b'{"base": [{"t": 1.0, "position": [0, 0, 0.38], '
+                                         b'"quaternion": [1e200, 1e200, 0, 0]}]}')
+    assert cmd.base[0].quaternion == pytest.approx([2 ** -0.5, 2 ** -0.5, 0.0, 0.0])
