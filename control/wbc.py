@@ -152,6 +152,7 @@ class WbcStatus:
     gripper_error: float = 0.0
     vdot: np.ndarray = field(default_factory=lambda: np.zeros(0))
     forces: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
+    tau_demand: np.ndarray = field(default_factory=lambda: np.zeros(0))  # eq (5)'s torques before the clip
 
 
 def compose_relative(base: tuple[np.ndarray, np.ndarray, np.ndarray], X_rel: np.ndarray,
@@ -480,6 +481,7 @@ class WholeBodyController:
         T, t0 = actuated_rows(self.ws)
         tau = T @ x + t0  # eq (5)
         limit = self.robot.effort
+        status.tau_demand = tau
         if (np.abs(tau) > limit * 1.001).any():
             status.message = "torque clipped to the limits"
         tau = np.clip(tau, -limit, limit)

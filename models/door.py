@@ -25,6 +25,9 @@ import numpy as np
 import pinocchio as pin
 
 
+RELATCH_MAX = 0.1  # rad: a latch bolt catches the strike plate in the last few degrees of closing
+
+
 @dataclass(frozen=True)
 class DoorParams:
     """Door parameters. Field names are the keys of a ``--door FILE.toml``."""
@@ -75,6 +78,13 @@ class DoorParams:
             raise ValueError(f"DoorParams.unlatch_angle {self.unlatch_angle} must be below handle_max {self.handle_max}")
         if self.hinge_max > math.pi:
             raise ValueError(f"DoorParams.hinge_max {self.hinge_max} must be at most pi")
+        for spring in ("hinge", "handle"):  # MuJoCo's spring carries the preload (springref = -preload / stiffness)
+            if getattr(self, f"{spring}_preload") > 0 and getattr(self, f"{spring}_stiffness") == 0:
+                raise ValueError(f"DoorParams.{spring}_preload needs {spring}_stiffness > 0 (the preload is the "
+                                 f"spring's pretension; a constant-torque closer is not modelled)")
+        if self.relatch_angle > RELATCH_MAX or self.relatch_angle >= self.hinge_max:
+            raise ValueError(f"DoorParams.relatch_angle {self.relatch_angle} rad must be at most {RELATCH_MAX} rad "
+                             f"(the latch catches in the last few degrees of closing) and below hinge_max")
 
     @classmethod
     def from_toml(cls, path: str) -> "DoorParams":
@@ -196,8 +206,9 @@ def add_door(spec, door: DoorParams) -> None:
     leaf.explicitinertial = True
     leaf.mass = door.mass
     leaf.ipos = [0.0, -door.width / 2, door.height / 2]
-    # a thin plate about its own centre: Ixx = m(h^2 + t^2)/12, Iyy = m(w^2 + h^2)/12, Izz = m(w^2 + t^2)/12
-    leaf.inertia = [door.mass * (door.height**2 + t**2) / 12, door.mass * (door.width**2 + door.height**2) / 12,
+    # a plate (x: thickness t, y: width w, z: height h) about its own centre:
+    # Ixx = m(w^2 + h^2)/12, Iyy = m(t^2 + h^2)/12, Izz = m(t^2 + w^2)/12
+    leaf.inertia = [door.mass * (door.width**2 + door.height**2) / 12, door.mass * (t**2 + door.height**2) / 12,
                     door.mass * (door.width**2 + t**2) / 12]
     j = leaf.add_joint(name="door_hinge", axis=geo.hinge_axis.tolist(), range=[0.0, door.hinge_max])
     j.damping = [door.hinge_damping, 0.0, 0.0]

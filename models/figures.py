@@ -87,13 +87,17 @@ ARM = (
 )
 EE_ARM_OFFSET = 0.042825  # ee_arm from wrist_rotate frame, along x
 FINGER_START = 0.026  # fingers start this far beyond ee_arm
-FINGER_LENGTH = 0.04
+FINGER_LENGTH = 0.04  # model assumption (robot-figures.md gives no finger length)
 GRIPPER_BAR_MASS = 0.150986
 FINGER_MASS = 0.034
-FINGER = JointFigure(0.021, 0.057, 5.0, 0.2)  # finger travel (m) from the centre line, force (N), speed (m/s)
+# finger travel (m) from the centre line and force (N) as published; the speed (m/s) is a model assumption
+FINGER = JointFigure(0.021, 0.057, 5.0, 0.2)
 ARM_DAMPING = 0.1
 ARM_FRICTION = 0.1
 
 # ---- contact ------------------------------------------------------------------------------------------
-FOOT_FRICTION = 0.9  # rubber foot on a concrete/wood floor: MuJoCo's sliding friction of the foot geom
+# Sliding friction of the feet on the floor (and on anything else they touch: the foot geoms have contact
+# priority, so their friction is the contact's). A model assumption: robot-figures.md gives none; every
+# result in the README was measured with 1.0. The controller assumes far less (CONTROLLER_FRICTION).
+FOOT_FRICTION = 1.0
 CONTROLLER_FRICTION = 0.5  # mu used inside the QP (public Aliengo WBCs use 0.3-0.7)

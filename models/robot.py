@@ -45,8 +45,13 @@ class RobotParams:
     def __post_init__(self) -> None:
         if len(self.arm_mount) != 3 or not all(math.isfinite(v) for v in self.arm_mount):
             raise ValueError(f"RobotParams.arm_mount must be three finite numbers, got {self.arm_mount!r}")
-        if abs(self.arm_mount[0]) > F.TRUNK_SIZE[0] / 2 or abs(self.arm_mount[1]) > F.TRUNK_SIZE[1] / 2:
-            raise ValueError(f"RobotParams.arm_mount {self.arm_mount} is off the trunk's top")
+        if (abs(self.arm_mount[0]) > F.TRUNK_SIZE[0] / 2 or abs(self.arm_mount[1]) > F.TRUNK_SIZE[1] / 2
+                or self.arm_mount[2] < F.TRUNK_SIZE[2] / 2 - 1e-9):
+            raise ValueError(f"RobotParams.arm_mount {self.arm_mount} is off the trunk's top "
+                             f"(|x| <= {F.TRUNK_SIZE[0] / 2}, |y| <= {F.TRUNK_SIZE[1] / 2}, z >= {F.TRUNK_SIZE[2] / 2})")
+        if not (math.isfinite(self.arm_friction) and self.arm_friction >= 0):
+            raise ValueError(f"RobotParams.arm_friction must be a finite, non-negative torque (N m), "
+                             f"got {self.arm_friction!r}")
         if not (math.isfinite(self.foot_friction) and 0 < self.foot_friction <= 3):
             raise ValueError(f"RobotParams.foot_friction must be in (0, 3], got {self.foot_friction!r}")
         if not (F.FINGER.lower <= self.finger_open <= F.FINGER.upper):
@@ -129,6 +134,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
         fg = _geom(foot, G.mjGEOM_SPHERE, [F.FOOT_RADIUS], name=f"{leg}_foot", rgba=DARK_RGBA)
         fg.friction = [params.foot_friction, 0.02, 0.001]
         fg.condim = 3
+        fg.priority = 1  # the foot's friction is the contact's (MuJoCo would otherwise take the larger of the two)
         foot.add_site(name=f"{leg}_foot", pos=[0, 0, 0])
 
     # Arm. All link frames are aligned with the arm base at zero joint angles.
@@ -175,7 +181,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
         _inertial(finger, fm, (finger_x, 0.0, 0), [fm * 1e-4] * 3)
         fj = finger.add_joint(name=f"{side}_finger", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, sign, 0],
                               range=[F.FINGER.lower, F.FINGER.upper])
-        fj.damping = [0.5, 0.0, 0.0]
+        fj.damping = [0.5, 0.0, 0.0]  # model assumption (N s/m): the published damping is the arm joints' 0.1
         pad = _geom(finger, G.mjGEOM_BOX, [F.FINGER_LENGTH / 2 + F.FINGER_START / 2, 0.006, 0.014],
                     pos=[finger_x - F.FINGER_START / 2, sign * (0.006 - F.FINGER.lower), 0], rgba=DARK_RGBA,
                     name=f"{side}_finger_pad")
@@ -221,6 +227,14 @@ def standing_qpos(params: RobotParams | None = None, arm=FOLDED_ARM, pose=(0.0, 
     """Robot qpos (MuJoCo order, length NQ) of the standing keyframe at (x, y, yaw-free z offset, yaw)."""
     params = params or RobotParams()
     x, y, dz, yaw = pose
+    arm = np.asarray(arm, dtype=float)
+    lo, hi = position_limits()
+    lo, hi = lo[12:17], hi[12:17]
+    if arm.shape != (5,) or not np.isfinite(arm).all():
+        raise ValueError(f"arm must be the 5 arm joint angles (rad), got shape {arm.shape}")
+    if ((arm < lo - 1e-9) | (arm > hi + 1e-9)).any():
+        raise ValueError(f"arm angles {arm.round(3).tolist()} are outside the joint ranges "
+                         f"[{lo.round(3).tolist()}, {hi.round(3).tolist()}]")
     q = np.zeros(NQ)
     q[:3] = [x, y, params.standing_height() + dz]
     q[3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
@@ -306,8 +320,14 @@ def to_pinocchio(model: mujoco.MjModel | None, qpos: np.ndarray, qvel: np.ndarra
         qa, va = model.jnt_qposadr[jid], model.jnt_dofadr[jid]
     qr = qpos[qa:qa + NQ]
     vr = qvel[va:va + NV]
+    if qr.shape != (NQ,) or vr.shape != (NV,):
+        raise ValueError(f"the robot's state needs {NQ} qpos and {NV} qvel entries from its root joint, got "
+                         f"{qr.shape[0]} and {vr.shape[0]}")
     q = qr.copy()
-    quat = qr[3:7] / np.linalg.norm(qr[3:7])
+    norm = np.linalg.norm(qr[3:7])
+    if not norm > 1e-9:  # also NaN
+        raise ValueError(f"the base quaternion {qr[3:7].tolist()} is zero or not finite")
+    quat = qr[3:7] / norm
     q[3:7] = [quat[1], quat[2], quat[3], quat[0]]
     rot = pin.Quaternion(quat[0], quat[1], quat[2], quat[3]).toRotationMatrix()
     v = vr.copy()

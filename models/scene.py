@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -46,6 +48,12 @@ def scene_spec(door: DoorParams | None = None, robot: RobotParams | None = None,
 def build_scene(door: DoorParams | None = None, robot: RobotParams | None = None,
                 start: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> mujoco.MjModel:
     """Floor, the robot standing at ``start`` (x, y, yaw) facing +x, and the closed, latched door."""
+    try:
+        x, y, yaw = (float(v) for v in start)
+    except (TypeError, ValueError):
+        raise ValueError(f"start must be (x, y, yaw) in m, m, rad, got {start!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, yaw)):
+        raise ValueError(f"start must be finite, got {start!r}")
     return scene_spec(door, robot, start).compile()
 
 

@@ -276,13 +276,16 @@ class Event(msgspec.Struct):
 
 
 class ControllerStatus(msgspec.Struct):
-    """The whole-body controller's last tick: solved or not, per-level costs, relaxed tasks, solve time."""
+    """The whole-body controller's last tick: solved or not, per-level costs, relaxed tasks, solve time, and
+    ``tau_demand``: the 19 torques it asked for before they were clipped to the limits (equal to the state's
+    ``tau`` unless it saturated; empty when the torques are not the controller's, e.g. in damping mode)."""
 
     ok: bool = True
     solve_ms: float = 0.0
     message: str = ""
     level_costs: list[float] = []
     relaxed: list[str] = []
+    tau_demand: list[float] = []
 
 
 class State(msgspec.Struct):
@@ -569,7 +572,9 @@ def _finite(x: float, where: str) -> None:
 def _normalise_quat(q: list[float], where: str) -> list[float]:
     for i, x in enumerate(q):
         _finite(x, f"{where}[{i}]")
-    n = math.hypot(*q)  # scaled internally: no overflow for large components
+    n = math.sqrt(sum(x * x for x in q))
+    if not math.isfinite(n):  # the squares overflowed: hypot scales internally (same norm, other rounding)
+        n = math.hypot(*q)
     if n < 1e-9:
         raise CommandError(f"{where} is a zero quaternion {q!r}; expected a unit quaternion [w, x, y, z]")
     return [x / n for x in q]

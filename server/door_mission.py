@@ -414,7 +414,8 @@ class LiveMetrics:
     while an operator runs the door preset, and what :func:`metrics_from_states` computes a report from (one
     definition of each figure).
 
-    Per state: running maxima of ``door_angle``, ``handle_angle``, ``gripper_force`` and max |tau_arm|/limit,
+    Per state: running maxima of ``door_angle``, ``handle_angle``, ``gripper_force`` and max |tau_arm|/limit
+    (the torque the controller demanded, ``controller.tau_demand``, when the state has it),
     the minimum trunk height, the last base position past the door plane (``door_distance``), and once the
     gripper has let go (``release_t``) the first state within ``CLOSE_WINDOW`` s of it with the door below
     ``CLOSED_DEG``. From events (:meth:`add_event`, the ones :class:`DoorSimulation` publishes): the release at
@@ -452,8 +453,11 @@ class LiveMetrics:
         self.min_z = min(self.min_z, s.base.position[2])
         self.past = float(s.base.position[0] - self.door_distance)
         self.peak_gripper = max(self.peak_gripper, s.gripper_force)
-        if len(s.tau) >= 17:
-            self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(s.tau[12:17])) / self._arm_limits)))
+        # the torques the controller asked for (before its clip to the limits), else the applied ones: a
+        # saturated arm fails the criterion instead of reading as exactly 100 %
+        tau = s.controller.tau_demand if len(s.controller.tau_demand) >= 17 else s.tau
+        if len(tau) >= 17:
+            self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(tau[12:17])) / self._arm_limits)))
         r = self.release_t
         if (r is not None and self.closed_at is None and r <= s.t <= r + CLOSE_WINDOW
                 and math.degrees(s.door_angle) < CLOSED_DEG):

@@ -323,8 +323,8 @@ def message_types() -> dict[str, type]:
     """Key-expression suffix -> the msgspec Struct of the messages on it."""
     return {
         "state": bus.State, "plan": bus.Plan, "events": bus.Event,
-        "cmd/keypoints": bus.KeypointsCmd, "cmd/gripper": bus.GripperCmd, "cmd/sim": bus.SimCmd,
-        "cmd/estop": bus.EstopCmd, "q/status": bus.Status, "q/model": bus.ModelDescription,
+        **{f"cmd/{kind}": typ for kind, typ in bus.COMMAND_TYPES.items()},  # every command the sim takes
+        "q/status": bus.Status, "q/model": bus.ModelDescription,
         "fullstate": bus.FullState, "applied": bus.AppliedCmd, "cmd/playback": bus.PlaybackCmd,
         "playback": bus.PlaybackStatus,
     }

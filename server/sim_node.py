@@ -730,11 +730,19 @@ class Simulation:
                                             solve_ms=float(getattr(st, "solve_ms", 0.0)),
                                             message=str(getattr(st, "message", "")),
                                             level_costs=[float(x) for x in getattr(st, "level_costs", [])],
-                                            relaxed=[str(x) for x in getattr(st, "relaxed", [])]),
+                                            relaxed=[str(x) for x in getattr(st, "relaxed", [])],
+                                            tau_demand=self._tau_demand(st)),
             tau=self.tau.tolist(), plan_id=self.plan_id, plan_progress=progress,
             missed_deadlines=self.missed_deadlines, rtf=rtf, steps=self.steps,
             wall_time=time.time() if wall_time is None else wall_time,
         )
+
+    def _tau_demand(self, status: Any) -> list[float]:
+        """The controller's torques before the clip, while its torques are the ones applied (else [])."""
+        demand = getattr(status, "tau_demand", None)
+        if self.damping or self.estop or demand is None or len(demand) != models.NU:
+            return []
+        return np.asarray(demand, dtype=float).tolist()
 
     def model_description(self) -> bus.ModelDescription:
         """Same as :meth:`describe`."""

@@ -44,7 +44,7 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import msgspec
 import numpy as np
@@ -59,6 +59,7 @@ READOUT_HZ = 5.0  # status text and plots per second
 PLOT_WINDOW_S = 10.0  # seconds of history in the plots
 PLOT_HZ = 20.0  # samples per second kept for the plots
 PREVIEW_DT = 0.05  # s between samples of the preview paths
+PREVIEW_MAX_SAMPLES = 4000  # per body: a long plan is previewed coarser
 TRIAD_EVERY_S = 0.5  # s between frame triads along the preview paths
 FORCE_SCALE = 0.004  # m of arrow per newton
 POSE_EPS = 2e-4  # m / quaternion units: smaller pose changes are not sent to the browsers
@@ -248,10 +249,10 @@ class KeypointEditor:
             if not 0 <= index < len(ks):
                 raise ValueError(f"insert index {index} out of range for {len(ks)} {body} keypoints")
             old = ks[index]
-            if duration is None:
-                duration = old.duration / 2.0
-                old.duration = old.duration - duration
-            k = self._new(pose, duration, old.mode, old.scaling)
+            split = duration is None
+            k = self._new(pose, old.duration / 2.0 if split else duration, old.mode, old.scaling)  # validates
+            if split:
+                old.duration = old.duration - k.duration
             ks.insert(index, k)
             self.version += 1
             return k.kid
@@ -265,9 +266,10 @@ class KeypointEditor:
             self.locks.pop(kid, None)
             self.version += 1
 
-    def clear(self, body: str | None = None) -> None:
-        """Remove every keypoint (of one body, or of both)."""
+    def clear(self, body: str | None = None, operator: Any = None) -> None:
+        """Remove every keypoint (of one body, or of both); refused while another operator drags one of them."""
         with self._lock:
+            self._check_no_locks(BODIES if body is None else (body,), operator)
             for b in (BODIES if body is None else (body,)):
                 for k in self._body(b):
                     self.locks.pop(k.kid, None)
@@ -300,6 +302,12 @@ class KeypointEditor:
         holder = self.locks.get(kid)
         if holder is not None and operator is not None and holder != operator:
             raise ValueError(f"keypoint {kid} is being dragged by operator {holder}")
+
+    def _check_no_locks(self, bodies: Sequence[str], operator: Any) -> None:
+        """Refuse replacing the lists of ``bodies`` while another operator drags one of their keypoints."""
+        for b in bodies:
+            for k in self._body(b):
+                self._check_lock(k.kid, operator)
 
     def lock(self, kid: int, operator: Any) -> bool:
         """Take the drag lock of ``kid`` for ``operator``; False when another operator holds it."""
@@ -339,10 +347,11 @@ class KeypointEditor:
             return bus.KeypointsCmd(base=out["base"], gripper=out["gripper"], mode="decoupled", start=start,
                                     scaling="cubic", id=ident)
 
-    def load_command(self, cmd: bus.KeypointsCmd) -> None:
+    def load_command(self, cmd: bus.KeypointsCmd, operator: Any = None) -> None:
         """Replace both lists by the keypoints of ``cmd`` (durations = differences of the times)."""
         bus.validate_keypoints(cmd)
         with self._lock:
+            self._check_no_locks(BODIES, operator)
             new: dict[str, list[EditorKeypoint]] = {}
             for b in BODIES:
                 prev = 0.0
@@ -359,12 +368,12 @@ class KeypointEditor:
         """The keypoint set as a JSON file: exactly a ``cmd/keypoints`` message."""
         return bus.encode(self.to_command())
 
-    def load_json(self, data: bytes | str) -> None:
+    def load_json(self, data: bytes | str, operator: Any = None) -> None:
         """Load a file written by :meth:`to_json` (or any valid ``cmd/keypoints`` JSON); ValueError naming the
         problem otherwise."""
         cmd = bus.parse_command("keypoints", data)
         assert isinstance(cmd, bus.KeypointsCmd)
-        self.load_command(cmd)
+        self.load_command(cmd, operator)
 
     # --- preview ---
     def preview(self, start: dict[str, np.ndarray], dt: float = PREVIEW_DT) -> Preview:
@@ -384,14 +393,16 @@ class KeypointEditor:
             times = [0.0] + [float(x) for x in np.cumsum([k.duration for k in ks])]
             traj = Trajectory.from_keypoints(times, [start[b]] + [k.pose for k in ks],
                                              mode=[k.mode for k in ks], scaling=[k.scaling for k in ks])
-            ts = np.append(np.arange(0.0, times[-1], dt), times[-1])
+            step = max(dt, times[-1] / PREVIEW_MAX_SAMPLES)  # long plans: coarser, never unbounded
+            ts = np.append(np.arange(0.0, times[-1], step), times[-1])
             X, _, _ = traj.sample(ts)
             out.times[b] = ts
             out.poses[b] = [np.asarray(x) for x in X]
             out.duration = max(out.duration, times[-1])
         return out
 
-    def load_door_preset(self, door: Any = None, start: dict[str, np.ndarray] | None = None) -> None:
+    def load_door_preset(self, door: Any = None, start: dict[str, np.ndarray] | None = None,
+                         operator: Any = None) -> None:
         """Replace the lists by the door mission's key poses (``planner.door.door_plan``), planned from the
         robot's current base and gripper poses when ``start`` has them (else from the default start)."""
         from planner import door as door_planner
@@ -404,12 +415,13 @@ class KeypointEditor:
             plan = door_planner.door_plan(door, **kw)
         except ValueError:
             plan = door_planner.door_plan(door, **MISSION_PLAN)
-        self.load_command(_door_plan_to_command(plan))
+        self.load_command(_door_plan_to_command(plan), operator)
 
 
 def _check_segment(duration: float, mode: str, scaling: str) -> None:
-    if not (isinstance(duration, (int, float)) and np.isfinite(duration) and duration > 0):
-        raise ValueError(f"segment duration must be a positive number of seconds, got {duration!r}")
+    if not (isinstance(duration, (int, float)) and np.isfinite(duration) and 0 < duration <= bus.MAX_DURATION):
+        raise ValueError(f"segment duration must be a positive number of seconds up to {bus.MAX_DURATION:g}, "
+                         f"got {duration!r}")
     if mode not in MODES:
         raise ValueError(f"unknown interpolation mode {mode!r}; expected one of {MODES}")
     if scaling not in SCALINGS:
@@ -538,7 +550,16 @@ class _Operator:
         self.token: Any = None
         self.selected: dict[str, int | None] = {b: None for b in BODIES}
         self.h: dict[str, Any] = {}
-        self.refreshing = False
+        # The panel's refresh writes its widgets; viser calls their on_update callbacks synchronously in the
+        # writing thread, so an echo of the refresh's own writes is a callback in the refreshing thread. An
+        # operator's edit arrives in viser's thread pool and is never muted, even during a refresh.
+        self.refresh_lock = threading.RLock()
+        self.refresh_thread: int | None = None
+
+    @property
+    def refreshing(self) -> bool:
+        """Whether the calling thread is the one refreshing this panel (a widget callback is then an echo)."""
+        return self.refresh_thread == threading.get_ident()
 
 
 class UiNode:
@@ -1279,7 +1300,7 @@ class UiNode:
             h["preset"] = g.add_button("Door preset")
             h["preset"].on_click(self._ordered(lambda e: self._gui_preset(op)))
             h["clear"] = g.add_button("Clear keypoints", color="gray")
-            h["clear"].on_click(self._ordered(lambda e: self._after_edit(self.editor.clear)))
+            h["clear"].on_click(self._ordered(lambda e: self._gui_clear(op)))
             h["save"] = g.add_button("Save keypoints")
             h["save"].on_click(lambda e: op.client.send_file_download("keypoints.json", self.editor.to_json(),
                                                                       save_immediately=True))
@@ -1412,16 +1433,22 @@ class UiNode:
 
                 fields = {f for f in models.DoorParams.__dataclass_fields__}
                 door = models.DoorParams(**{k: v for k, v in self.model.door.items() if k in fields})
-            self._after_edit(self.editor.load_door_preset, door, self._current_start())
+            self._after_edit(self.editor.load_door_preset, door, self._current_start(), operator=op.client.client_id)
         except Exception as e:  # noqa: BLE001 - reported to the operator
             op.client.add_notification("Door preset failed", f"{type(e).__name__}: {e}", color="red",
                                        auto_close_seconds=8.0)
 
     def _gui_load(self, op: _Operator, content: bytes) -> None:
         try:
-            self._after_edit(self.editor.load_json, content)
+            self._after_edit(self.editor.load_json, content, operator=op.client.client_id)
         except ValueError as e:
             op.client.add_notification("Not loaded", str(e), color="red", auto_close_seconds=8.0)
+
+    def _gui_clear(self, op: _Operator) -> None:
+        try:
+            self._after_edit(self.editor.clear, operator=op.client.client_id)
+        except ValueError as e:  # another operator is dragging one of them
+            op.client.add_notification("Not cleared", str(e), color="red", auto_close_seconds=8.0)
 
     def _on_timeline(self, event: Any) -> None:
         """An operator moved the timeline slider: seek the playback (``cmd/playback`` seek)."""
@@ -1443,44 +1470,50 @@ class UiNode:
         h = op.h
         if not h:
             return
-        op.refreshing = True
-        try:
-            for b in BODIES:
-                ks = snap[b]
-                times = np.cumsum([k.duration for k in ks])
-                sel = op.selected[b]
-                if sel is not None and all(k.kid != sel for k in ks):
-                    sel = op.selected[b] = None
+        with op.refresh_lock:
+            outer, op.refresh_thread = op.refresh_thread, threading.get_ident()
+            try:
+                self._write_operator_panel(op, snap, pose_only)
+            finally:
+                op.refresh_thread = outer
+
+    def _write_operator_panel(self, op: _Operator, snap: dict[str, list[EditorKeypoint]], pose_only: bool) -> None:
+        """The writes of :meth:`_refresh_operator` (its callbacks' echoes muted by the caller)."""
+        h = op.h
+        for b in BODIES:
+            ks = snap[b]
+            times = np.cumsum([k.duration for k in ks])
+            sel = op.selected[b]
+            if sel is not None and all(k.kid != sel for k in ks):
+                sel = op.selected[b] = None
+            if not pose_only:
+                labels = tuple(f"{'B' if b == 'base' else 'G'}{i + 1} t={t:.2f}s" for i, t in enumerate(times))
+                opts = ("(none)",) + labels
+                if tuple(h[f"{b}_sel"].options) != opts:
+                    h[f"{b}_sel"].options = opts
+                idx = next((i for i, k in enumerate(ks) if k.kid == sel), None)
+                value = "(none)" if idx is None else labels[idx]
+                if h[f"{b}_sel"].value != value:
+                    h[f"{b}_sel"].value = value
+            k = next((k for k in ks if k.kid == sel), None)
+            for n in ("dur", "mode", "scl", "pos", "ins", "del"):
+                if h[f"{b}_{n}"].disabled != (k is None):
+                    h[f"{b}_{n}"].disabled = k is None
+            if k is not None:
                 if not pose_only:
-                    labels = tuple(f"{'B' if b == 'base' else 'G'}{i + 1} t={t:.2f}s" for i, t in enumerate(times))
-                    opts = ("(none)",) + labels
-                    if tuple(h[f"{b}_sel"].options) != opts:
-                        h[f"{b}_sel"].options = opts
-                    idx = next((i for i, k in enumerate(ks) if k.kid == sel), None)
-                    value = "(none)" if idx is None else labels[idx]
-                    if h[f"{b}_sel"].value != value:
-                        h[f"{b}_sel"].value = value
-                k = next((k for k in ks if k.kid == sel), None)
-                for n in ("dur", "mode", "scl", "pos", "ins", "del"):
-                    if h[f"{b}_{n}"].disabled != (k is None):
-                        h[f"{b}_{n}"].disabled = k is None
-                if k is not None:
-                    if not pose_only:
-                        if h[f"{b}_dur"].value != k.duration:
-                            h[f"{b}_dur"].value = k.duration
-                        if h[f"{b}_mode"].value != k.mode:
-                            h[f"{b}_mode"].value = k.mode
-                        if h[f"{b}_scl"].value != k.scaling:
-                            h[f"{b}_scl"].value = k.scaling
-                    pos = tuple(round(float(x), 4) for x in k.pose[:3, 3])
-                    if tuple(h[f"{b}_pos"].value) != pos:
-                        h[f"{b}_pos"].value = pos
-            pv = self.preview
-            info = f"plan: {pv.duration:.2f} s" if not pv.error else f"**planner:** {pv.error}"
-            if h["plan_info"].content != info:
-                h["plan_info"].content = info
-        finally:
-            op.refreshing = False
+                    if h[f"{b}_dur"].value != k.duration:
+                        h[f"{b}_dur"].value = k.duration
+                    if h[f"{b}_mode"].value != k.mode:
+                        h[f"{b}_mode"].value = k.mode
+                    if h[f"{b}_scl"].value != k.scaling:
+                        h[f"{b}_scl"].value = k.scaling
+                pos = tuple(round(float(x), 4) for x in k.pose[:3, 3])
+                if tuple(h[f"{b}_pos"].value) != pos:
+                    h[f"{b}_pos"].value = pos
+        pv = self.preview
+        info = f"plan: {pv.duration:.2f} s" if not pv.error else f"**planner:** {pv.error}"
+        if h["plan_info"].content != info:
+            h["plan_info"].content = info
 
     # ---------------------------------------------------------------------------------------------- loop
     def _query_loop(self) -> None:

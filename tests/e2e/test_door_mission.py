@@ -548,3 +548,22 @@ def test_the_mission_walks_out_diagonally_away_from_the_hinge():
     assert end[1, 3] - release[1, 3] == pytest.approx(-WALK_OUT_SIDE, abs=1e-9)
     assert end[0, 3] > release[0, 3]
     np.testing.assert_allclose(end[:3, :3], release[:3, :3], atol=1e-9)
+
+
+def test_a_saturated_arm_fails_the_torque_criterion():
+    """The states' tau is the applied torque, which the controller clips to the limits; the criterion uses
+    the torque it demanded (controller.tau_demand), so an arm that saturates fails instead of reading 100 %."""
+    limit = models.effort_limits()[12]
+    states = ok_states()
+    within = LiveMetrics(1.0)
+    for st in states:
+        within.add_state(st)
+    assert within.summary()["success_criteria"]["arm_torques_within_limits"]
+    saturated = LiveMetrics(1.0)
+    for k, st in enumerate(states):
+        if k == 1:  # applied: exactly at the limit; demanded: 1.7 times it
+            st = _state(st.t, door=st.door_angle, x=st.base.position[0], force=st.gripper_force, tau_arm=limit)
+            st.controller = bus.ControllerStatus(tau_demand=[0.0] * 12 + [1.7 * limit] + [0.0] * 6)
+        saturated.add_state(st)
+    m = saturated.summary()
+    assert m["peak_arm_torque_ratio"] == pytest.approx(1.7) and not m["success_criteria"]["arm_torques_within_limits"]

@@ -259,6 +259,9 @@ def test_defaults_are_the_design_figures() -> None:
     ({"distance": True}, "distance"),
     ({"hinge_max": 4.0}, "hinge_max"),
     ({"width": 0.15}, "handle_inset"),
+    ({"hinge_stiffness": 0.0}, "hinge_preload needs hinge_stiffness"),
+    ({"handle_stiffness": 0.0}, "handle_preload needs handle_stiffness"),
+    ({"relatch_angle": 1.0}, "relatch_angle"),
 ])
 def test_invalid_door_params_raise_naming_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ValueError, match=field):
@@ -267,6 +270,7 @@ def test_invalid_door_params_raise_naming_the_field(kwargs: dict, field: str) ->
 
 def test_valid_edge_values_are_accepted() -> None:
     DoorParams(hinge_preload=0.0, hinge_stiffness=0.0, hinge_damping=0.0, handle_inset=0.0)
+    DoorParams(handle_preload=0.0, handle_stiffness=0.0, relatch_angle=0.1)
     DoorParams(mass=40, width=0.8)  # ints are numbers too
 
 
@@ -302,3 +306,16 @@ def test_from_toml_refuses_unknown_and_bad_fields(tmp_path: Path) -> None:
     path.write_text("mass = = 3\n")
     with pytest.raises(ValueError):
         DoorParams.from_toml(str(path))
+
+
+def test_leaf_inertia_is_a_plate_of_its_thickness_width_and_height() -> None:
+    """The leaf's explicit inertia equals what MuJoCo infers for a solid box of the leaf's size and mass."""
+    door = DoorParams(width=0.85, height=2.1, thickness=0.05, mass=30.0)
+    m = models.build_scene(door=door)
+    spec = mujoco.MjSpec()
+    body = spec.worldbody.add_body(name="plate")
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[door.thickness / 2, door.width / 2, door.height / 2],
+                  mass=door.mass)
+    box = spec.compile()
+    np.testing.assert_allclose(m.body_inertia[m.body("door_leaf").id], box.body_inertia[box.body("plate").id],
+                               rtol=1e-9)

@@ -226,7 +226,8 @@ def test_masses_are_the_published_figures(robot_model: mujoco.MjModel) -> None:
     legs = 11.041 + 4 * (1.993 + 0.639 + 0.207 + 0.06)
     arm = 0.969034 + 0.798614 + 0.792592 + 0.544659 + 0.115395 + 0.097666 + 0.150986 + 2 * 0.034
     assert m.body_subtreemass[m.body("trunk").id] == pytest.approx(legs + arm, abs=1e-9)
-    assert 21.0 < legs < 23.0  # "about 22 kg" for the Aliengo alone
+    aliengo = m.body_subtreemass[m.body("trunk").id] - m.body_subtreemass[m.body("arm_base_link").id]
+    assert 21.0 < aliengo < 23.0  # "about 22 kg" for the Aliengo alone, as compiled
     # the trunk's full published inertia (with products) survives the principal-axes decomposition
     trunk = m.body("trunk")
     rot = np.zeros(9)
@@ -341,6 +342,27 @@ def test_robot_params_refuse_bad_input() -> None:
         models.RobotParams(foot_friction=-0.1)
     with pytest.raises(ValueError, match="finger_open"):
         models.RobotParams(finger_open=0.2)
+    with pytest.raises(ValueError, match="off the trunk's top"):
+        models.RobotParams(arm_mount=(0.1, 0.0, -0.5))
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="arm_friction"):
+            models.RobotParams(arm_friction=bad)
+
+
+def test_state_and_keyframe_helpers_refuse_bad_input() -> None:
+    qpos = models.standing_qpos()
+    with pytest.raises(ValueError, match="qpos and .* qvel entries"):
+        models.to_pinocchio(None, qpos[:10], np.zeros(9))
+    zero = qpos.copy()
+    zero[3:7] = 0.0
+    with pytest.raises(ValueError, match="quaternion"):
+        models.to_pinocchio(None, zero, np.zeros(models.NV))
+    with pytest.raises(ValueError, match="5 arm joint angles"):
+        models.standing_qpos(arm=(0.3,))
+    with pytest.raises(ValueError, match="outside the joint ranges"):
+        models.standing_qpos(arm=(0.0, -3.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"start must be \(x, y, yaw\)"):
+        models.build_scene(start=(0.0, 0.0))
 
 
 def test_arm_mount_parameter_moves_the_arm() -> None:

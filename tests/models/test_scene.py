@@ -175,9 +175,18 @@ def test_non_default_door_passes_through() -> None:
 
 
 def test_robot_params_pass_through() -> None:
+    """foot_friction is the friction of the feet's contacts with the floor (not the floor's own 1.0)."""
     m = models.build_scene(robot=models.RobotParams(foot_friction=0.7, arm_mount=(0.1, 0.0, 0.056)))
-    for foot in models.FEET:
-        assert m.geom(foot).friction[0] == pytest.approx(0.7)
+    d = mujoco.MjData(m)
+    models.reset_to_stand(m, d)
+    for _ in range(20):  # the feet settle onto the floor
+        mujoco.mj_step(m, d)
+    feet = {m.geom(foot).id for foot in models.FEET}
+    floor = m.geom("floor").id
+    frictions = [d.contact[i].friction[0] for i in range(d.ncon)
+                 if {int(d.contact[i].geom1), int(d.contact[i].geom2)} & feet and floor in
+                 (d.contact[i].geom1, d.contact[i].geom2)]
+    assert len(frictions) == 4 and frictions == pytest.approx([0.7] * 4)
     assert m.body("arm_base_link").pos[0] == pytest.approx(0.1)
 
 

@@ -252,3 +252,13 @@ def test_simulation_recorder_listens_without_wrapping_the_simulation(tmp_path):
     assert whats == ["gripper", "refused keypoints command", "sim reset"]
     i = next(j for j, (k, m) in enumerate(order) if k == "applied" and m["kind"] == "sim")
     assert [(k, m.get("reason")) for k, m in order[i + 1:]][:1] == [("fullstate", "reset")]
+
+
+def test_every_command_channel_is_recorded_with_its_messages_schema():
+    """Each cmd/{kind} the sim takes (controller included) has its Struct, hence its JSON Schema, in the MCAP."""
+    from server.recorder import message_types
+
+    types = message_types()
+    for kind, typ in bus.COMMAND_TYPES.items():
+        assert types[f"cmd/{kind}"] is typ
+    assert types["cmd/controller"] is bus.ControllerCmd

@@ -67,7 +67,22 @@ def test_bad_segments_and_poses_are_refused_with_the_reason():
         e.set_pose(kid, bad)
     with pytest.raises(ValueError, match="4x4"):
         e.add("base", np.eye(3))
+    with pytest.raises(ValueError, match="up to 3600"):
+        e.set_segment(kid, duration=1e5)  # the bus refuses plans that long; the preview would be unbounded
     assert e.points["base"][0].duration == 2.0 and e.points["base"][0].mode == "decoupled"
+    nan = pose()
+    nan[0, 3] = float("nan")
+    e.add("base", pose((0.2, 0, 0.4)), duration=4.0)
+    with pytest.raises(ValueError):
+        e.insert("base", 1, nan)  # refused before the split segment is halved
+    assert e.times("base") == [2.0, 6.0]
+
+
+def test_long_plans_are_previewed_with_a_bounded_number_of_samples():
+    e = KeypointEditor()
+    e.add("base", pose((0.5, 0, 0.4)), duration=3000.0)
+    pv = e.preview({"base": pose()})
+    assert len(pv.times["base"]) <= 4001 and pv.times["base"][-1] == 3000.0
 
 
 def test_drag_lock_refuses_other_operators_until_released():
@@ -86,6 +101,18 @@ def test_drag_lock_refuses_other_operators_until_released():
     assert e.release_all("A") == [kid] and e.locks == {}
     e.set_pose(kid, pose((0.7, 0, 0.5)), operator="B")
     assert e.points["gripper"][0].pose[0, 3] == 0.7
+    # replacing the lists (Clear, Door preset, Load) is refused too while another operator drags one
+    assert e.lock(kid, "A")
+    with pytest.raises(ValueError, match="being dragged by operator A"):
+        e.clear(operator="B")
+    with pytest.raises(ValueError, match="being dragged by operator A"):
+        e.load_json(e.to_json(), operator="B")
+    with pytest.raises(ValueError, match="being dragged by operator A"):
+        e.load_door_preset(operator="B")
+    assert [k.kid for k in e.points["gripper"]] == [kid] and e.locks == {kid: "A"}
+    e.clear("base", operator="B")  # the other body's list is free
+    e.clear(operator="A")
+    assert e.points["gripper"] == [] and e.locks == {}
 
 
 def test_json_file_round_trip_is_a_keypoints_command():
@@ -456,3 +483,75 @@ def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
         t0 = time.monotonic()
         ui.stop()
     assert time.monotonic() - t0 < 8.0 and ui.session is None
+
+
+class _Widget:
+    """A viser input handle as the panel sees it: a server-side write calls the callbacks synchronously in the
+    writing thread (viser's setter); ``client_update`` is a browser's edit arriving in another thread."""
+
+    def __init__(self, value=None):
+        self._v, self.callbacks, self.disabled, self.options, self.content, self.gate = value, [], False, (), "", None
+
+    @property
+    def value(self):
+        if self.gate is not None:
+            self.gate()
+        return self._v
+
+    @value.setter
+    def value(self, v):
+        if self._v != v:
+            self._v = v
+            for cb in self.callbacks:
+                cb(self)
+
+    def client_update(self, v):
+        self._v = v
+        for cb in self.callbacks:
+            cb(self)
+
+
+def test_an_operators_edit_during_a_panel_refresh_is_applied_not_taken_for_an_echo():
+    """The refresh mutes only the echoes of its own writes (callbacks in its own thread): an operator's
+    duration edit that arrives from another thread while the panel is being refreshed reaches the editor."""
+    from server.ui_node import _Operator
+
+    class Client:
+        client_id = 7
+
+        def add_notification(self, *a, **k):
+            raise AssertionError(f"unexpected notification {a}")
+
+    node = UiNode()
+    node._sync_gizmos = lambda: None
+    node.replan = lambda: None
+    op = _Operator(Client(), "a")
+    for b in BODIES:
+        for n, v in (("sel", "(none)"), ("dur", 2.0), ("mode", "decoupled"), ("scl", "cubic"),
+                     ("pos", (0.0, 0.0, 0.0)), ("ins", None), ("del", None)):
+            op.h[f"{b}_{n}"] = _Widget(v)
+    op.h["plan_info"] = _Widget("")
+    op.h["base_dur"].callbacks.append(lambda h: node._gui_segment(op, "base", duration=float(h.value)))
+    node._ops[7] = op
+    kid = node.editor.add("base", pose((0.0, 0.0, 0.38)))
+    op.selected["base"] = kid
+    node._refresh_operator(op)
+    assert op.h["base_dur"].value == 2.0
+    paused, go = threading.Event(), threading.Event()
+
+    def hold_the_refresh():
+        if threading.current_thread().name == "refresh":
+            paused.set()
+            go.wait(5.0)
+
+    op.h["base_pos"].gate = hold_the_refresh
+    refresh = threading.Thread(target=node._refresh_operator, args=(op, True), name="refresh")
+    refresh.start()
+    assert paused.wait(5.0)
+    op.h["base_pos"].gate = None
+    threading.Timer(0.2, go.set).start()
+    op.h["base_dur"].client_update(3.0)  # the operator types 3 s while the refresh is half-way
+    refresh.join(5.0)
+    assert node.editor.find(kid)[2].duration == 3.0
+    node._refresh_operator(op)
+    assert op.h["base_dur"].value == 3.0
