@@ -404,10 +404,15 @@ class KeypointEditor:
     def load_door_preset(self, door: Any = None, start: dict[str, np.ndarray] | None = None,
                          operator: Any = None) -> None:
         """Replace the lists by the door mission's key poses (``planner.door.door_plan``), planned from the
-        robot's current base and gripper poses when ``start`` has them (else from the default start)."""
+        robot's current base and gripper poses when ``start`` has them (else from the default start). Like the
+        headless mission, it plans from the door's geometry only (``models.door_geometry``), never from its
+        springs or its latch's unlatch angle."""
+        import models
         from planner import door as door_planner
         from server.door_mission import MISSION_PLAN
 
+        if isinstance(door, models.DoorParams):
+            door = models.door_geometry(door)
         kw: dict[str, Any] = dict(MISSION_PLAN)  # the headless mission's options: the same keypoints
         if start and "base" in start and "gripper" in start:
             kw.update(start_pose=start["base"], gripper_start=start["gripper"])

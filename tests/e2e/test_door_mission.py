@@ -63,8 +63,9 @@ def test_weld_refuses_to_engage_away_from_the_lever():
 
 
 def test_weld_engages_with_zero_residual_and_holds_the_grasp_point():
-    """Fingers placed around the lever by the standing mission; once engaged the weld's residual is ~0 and
-    the gripper site stays on the same lever point while the handle turns."""
+    """Fingers placed around the lever by the standing mission; once engaged (end of the grasp phase, before
+    the turn) the weld's residual is ~0, the gripper site is on the weld's lever point, and the weld's
+    translational force is in the state's gripper force."""
     mission = DoorMission(start=STANCE, stop_after="grasp")
     rep = mission.run()
     assert rep["completed_phases"] == ["approach", "grasp"], rep["failure"]

@@ -212,6 +212,16 @@ def test_preview_without_keypoints_is_empty_and_door_preset_keeps_the_mission_ti
     e.load_door_preset()
     np.testing.assert_allclose(e.times("gripper"), plan.gripper.times[1:], atol=1e-12)
     np.testing.assert_allclose(e.points["gripper"][-1].pose, plan.gripper.poses[-1], atol=1e-12)
+    # a door whose latch and handle stop differ: the preset plans from its geometry, as the mission does
+    import models
+
+    hidden = models.DoorParams(width=0.95, unlatch_angle=0.78, handle_max=0.9)
+    mission = door_plan(models.door_geometry(hidden), **MISSION_PLAN)
+    e.load_door_preset(hidden)
+    got = _door_plan_to_command(mission)
+    np.testing.assert_allclose([k.position for k in e.to_command().gripper], [k.position for k in got.gripper],
+                               atol=1e-9)
+    assert door_plan(hidden, **MISSION_PLAN).handle_angle != mission.handle_angle  # it would have differed
 
 
 # ================================================================================================ geometry
