@@ -295,7 +295,8 @@ class State(msgspec.Struct):
     the pose reached), ``"damping"`` (controller failure), ``"estop"``. ``body_poses`` is flat, 7 numbers per
     body in the order of :attr:`ModelDescription.bodies`: ``x y z qw qx qy qz``. ``foot_forces`` are the
     normal contact forces (N) of FL, FR, RL, RR; ``gripper_force`` the magnitude (N) of the contact forces on
-    the hand from anything but the robot. ``q``/``v`` are MuJoCo's full qpos/qvel (robot free joint, robot
+    the hand from anything but the robot (with the grasp weld's force in the door world), and
+    ``gripper_force_peak`` the largest of those over every physics step since the previous state. ``q``/``v`` are MuJoCo's full qpos/qvel (robot free joint, robot
     joints, door joints); ``tau`` the 19 actuator commands. ``rtf`` is sim seconds per wall second over the
     last ~0.4 s; ``steps`` the physics step count; ``wall_time`` Unix seconds at publication. ``source`` is
     ``"live"`` from a sim node and ``"playback"`` when ``quadmanip play`` republishes a recorded state.
@@ -313,6 +314,7 @@ class State(msgspec.Struct):
     estop: bool = False
     gripper_width: float = 0.0
     gripper_force: float = 0.0
+    gripper_force_peak: float = 0.0
     foot_forces: list[float] = []
     body_poses: list[float] = []
     base_error: float = 0.0

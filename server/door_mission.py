@@ -379,6 +379,9 @@ class DoorSimulation(Simulation):
         feet, grip = super()._contact_forces()
         return feet, grip + models.weld_force(self.model, self.data)
 
+    def _hand_force(self) -> float:
+        return super()._hand_force() + models.weld_force(self.model, self.data)
+
     @property
     def grasped(self) -> bool:
         """Whether the weld holds the lever."""
@@ -452,7 +455,7 @@ class LiveMetrics:
         self.handle_max = max(self.handle_max, s.handle_angle)
         self.min_z = min(self.min_z, s.base.position[2])
         self.past = float(s.base.position[0] - self.door_distance)
-        self.peak_gripper = max(self.peak_gripper, s.gripper_force)
+        self.peak_gripper = max(self.peak_gripper, s.gripper_force, s.gripper_force_peak)  # every physics step
         # the torques the controller asked for (before its clip to the limits), else the applied ones: a
         # saturated arm fails the criterion instead of reading as exactly 100 %
         tau = s.controller.tau_demand if len(s.controller.tau_demand) >= 17 else s.tau

@@ -194,6 +194,10 @@ class Simulation:
         self._feet = [self.model.geom(f).id for f in models.FEET]
         self._hand_geoms = self._subtree_geoms(self.model.site_bodyid[self._grip_site])
         self._robot_geoms = self._subtree_geoms(self._trunk)
+        self._hand_mask = np.zeros(self.model.ngeom, dtype=bool)  # hand geoms
+        self._hand_mask[list(self._hand_geoms)] = True
+        self._robot_mask = np.zeros(self.model.ngeom, dtype=bool)
+        self._robot_mask[list(self._robot_geoms)] = True
         self._kd = np.full(models.NU, DAMPING_KD)
         self._kd[-2:] = 20.0  # fingers (N s/m)
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=10000)
@@ -242,6 +246,9 @@ class Simulation:
         self._bad_qacc = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         self.steps = 0
         self.control_ticks = 0
+        self._grip_window = 0.0  # the largest hand force over the physics steps since the last state
+        self._grip_window_steps = 0  # the step count of the last state (its window is then closed)
+        self._grip_peak = 0.0  # the closed window's largest hand force, reported by every state of that step
         self.estop = estop
         self.damping = False
         self.failed_ticks = 0
@@ -670,6 +677,9 @@ class Simulation:
             self.data.ctrl[:] = self.tau
             models.sim_step(self.model, self.data)
             self.steps += 1
+            grip = self._hand_force()
+            if grip > self._grip_window:
+                self._grip_window = grip
             bad = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
             if bad != self._bad_qacc or not np.isfinite(self.data.qacc).all():
                 # physics blew up (MuJoCo resets the data by itself on a bad qacc): restart from the stand
@@ -706,6 +716,32 @@ class Simulation:
                     grip += float(np.linalg.norm(f6[:3]))
         return feet, grip
 
+    def _hand_force(self) -> float:
+        """The magnitude of the force on the hand from anything but the robot and the floor, summed over its
+        contacts, as :meth:`_contact_forces` has it (each physics step: the largest between two states is the
+        state's ``gripper_force_peak``)."""
+        d = self.data
+        n = d.ncon
+        grip = 0.0
+        if n:
+            g1, g2 = d.contact.geom1, d.contact.geom2
+            h1, h2 = self._hand_mask[g1], self._hand_mask[g2]
+            other = np.where(h1, g2, g1)
+            sel = np.flatnonzero((h1 != h2) & ~self._robot_mask[other] & (g1 != self._floor) & (g2 != self._floor))
+            if sel.size:
+                f6 = np.zeros(6)
+                for i in sel.tolist():
+                    mujoco.mj_contactForce(self.model, d, i, f6)
+                    grip += float(np.linalg.norm(f6[:3]))
+        return grip
+
+    def _gripper_force_peak(self, now: float) -> float:
+        """The largest hand force over the physics steps since the previous state (``now``: this state's own
+        value, included). Several states of the same step (a recorder's and a mission's) report the same."""
+        if self.steps != self._grip_window_steps:
+            self._grip_peak, self._grip_window, self._grip_window_steps = self._grip_window, 0.0, self.steps
+        return max(self._grip_peak, now)
+
     def state(self, rtf: float = 0.0, wall_time: float | None = None) -> bus.State:
         """The :class:`server.bus.State` message of now."""
         d = self.data
@@ -722,7 +758,7 @@ class Simulation:
             door_angle=door_angle, handle_angle=handle_angle,
             q=d.qpos.tolist(), v=d.qvel.tolist(), mode=self.mode, estop=self.estop,
             gripper_width=float(2.0 * (d.qpos[7 + models.NU - 2:7 + models.NU].mean() - _FINGER.lower)),
-            gripper_force=grip, foot_forces=feet,
+            gripper_force=grip, gripper_force_peak=self._gripper_force_peak(grip), foot_forces=feet,
             body_poses=np.hstack([d.xpos, d.xquat]).ravel().tolist(),
             base_error=float(getattr(st, "base_error", 0.0) or 0.0),
             gripper_error=float(getattr(st, "gripper_error", 0.0) or 0.0),

@@ -213,11 +213,11 @@ def test_snapshots_render_or_say_why(standing_push, tmp_path):
 # ---------------------------------------------------------------------------------------------- metrics and sweep
 
 
-def _state(t, door=0.0, z=0.38, x=0.0, force=0.0, tau_arm=0.0):
+def _state(t, door=0.0, z=0.38, x=0.0, force=0.0, tau_arm=0.0, force_peak=0.0):
     return bus.State(t=t, base=bus.Pose(position=[x, 0.0, z], quaternion=[1, 0, 0, 0]),
                      gripper=bus.Pose(position=[0, 0, 0], quaternion=[1, 0, 0, 0]), door_angle=door,
                      handle_angle=0.0, q=[], v=[], mode="track", gripper_force=force,
-                     tau=[0.0] * 12 + [tau_arm] + [0.0] * 6)
+                     gripper_force_peak=max(force, force_peak), tau=[0.0] * 12 + [tau_arm] + [0.0] * 6)
 
 
 def test_live_metrics_follow_the_events_of_the_stream():
@@ -568,3 +568,14 @@ def test_a_saturated_arm_fails_the_torque_criterion():
         saturated.add_state(st)
     m = saturated.summary()
     assert m["peak_arm_torque_ratio"] == pytest.approx(1.7) and not m["success_criteria"]["arm_torques_within_limits"]
+
+
+def test_a_gripper_force_spike_between_states_fails_the_force_criterion():
+    """The 40 N criterion takes every physics step (state.gripper_force_peak), not only the 100 Hz samples."""
+    states = ok_states()
+    states[2] = _state(2.0, door=math.radians(80), x=1.6, force=20.0, force_peak=46.0)
+    live = LiveMetrics(1.0)
+    for st in states:
+        live.add_state(st)
+    m = live.summary()
+    assert m["peak_gripper_force_n"] == pytest.approx(46.0) and not m["success_criteria"]["gripper_force_le_40n"]

@@ -63,6 +63,24 @@ def test_standing_state_message_matches_the_physics(sim):
     assert json.loads(bus.encode(s))["mode"] == "stand"
 
 
+def test_gripper_force_peak_sees_every_physics_step_between_states(sim, monkeypatch):
+    """state.gripper_force is the hand force at the state's step; gripper_force_peak the largest over every
+    physics step since the previous state (a one-step spike between two 100 Hz states included). Two states
+    of the same step (a recorder's and a mission's) report the same peak."""
+    sim.step(10)
+    assert sim.state().gripper_force_peak == 0.0  # nothing touches the hand
+    spikes = {15: 55.0}
+    monkeypatch.setattr(sim, "_hand_force", lambda: spikes.get(sim.steps, 1.0))
+    sim.step(10)  # steps 11..20, a 55 N spike at step 15
+    first, again = sim.state(), sim.state()
+    assert first.gripper_force == 0.0 and first.gripper_force_peak == 55.0 and again.gripper_force_peak == 55.0
+    sim.step(10)
+    assert sim.state().gripper_force_peak == 1.0  # the spike belongs to the previous window only
+    # the hand force of a step is what the state reports for it
+    monkeypatch.undo()
+    assert sim._hand_force() == pytest.approx(sim._contact_forces()[1], abs=1e-12)
+
+
 def test_model_description_lists_bodies_geoms_and_door(sim):
     m = sim.describe()
     assert m.bodies[1] == "trunk" and len(m.bodies) == sim.model.nbody
