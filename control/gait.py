@@ -144,6 +144,8 @@ class GaitSchedule:
         shift = _scalar("GaitSchedule.shift_fraction", self.shift_fraction)
         if not 0.0 <= shift < 1.0:
             raise ValueError(f"GaitSchedule.shift_fraction must lie in [0, 1), got {self.shift_fraction!r}")
+        if not isinstance(self.order, (tuple, list)):
+            raise ValueError(f"GaitSchedule.order must be a tuple of leg names (empty for a trot), got {self.order!r}")
         if self.order and sorted(self.order) != sorted(LEGS):
             raise ValueError(f"GaitSchedule.order must be a permutation of {LEGS}, got {self.order!r}")
         object.__setattr__(self, "period", period)
@@ -263,10 +265,15 @@ def swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration:
     foot is ``clearance`` (+ v_td T / 16) above the midpoint of p0 and pf. Past s = 1 (a late foot searching
     for the ground) the foot keeps descending: p = pf - v_td (s - 1) T e_z, v = -v_td e_z, a = 0.
     """
-    if duration <= 0.0 or not math.isfinite(duration):
+    duration, s = _scalar("swing duration", duration), _scalar("swing phase s", s)
+    clearance, touchdown_speed = _scalar("clearance", clearance), _scalar("touchdown_speed", touchdown_speed)
+    if duration <= 0.0:
         raise ValueError(f"swing duration must be > 0, got {duration!r}")
+    if clearance < 0.0 or touchdown_speed < 0.0:
+        raise ValueError(f"clearance and touchdown_speed must be >= 0, got {clearance!r}, {touchdown_speed!r}")
     ez = np.array([0.0, 0.0, 1.0])
-    pf = np.asarray(pf, dtype=float)
+    pf = _array("swing pf", pf, (3,))
+    p0 = _array("swing p0", p0, (3,))
     if s > 1.0:
         return pf - touchdown_speed * (s - 1.0) * duration * ez, -touchdown_speed * ez, np.zeros(3)
     q, dq, ddq = quintic_blend(s)
@@ -422,12 +429,20 @@ def convex_hull_2d(points: np.ndarray) -> np.ndarray:
 
 
 def polygon_margin(point: np.ndarray, polygon: np.ndarray) -> float:
-    """Signed distance of a point to the boundary of a convex polygon (any vertex order, hull taken).
-
-    min over edges (a, b) of cross(b - a, p - a)/|b - a| for the counter-clockwise hull: positive inside.
-    """
-    hull = convex_hull_2d(polygon).tolist()
-    px, py = float(point[0]), float(point[1])
+    """Stability margin of a point in a convex polygon (any vertex order, hull taken): min over the edges (a, b)
+    of the counter-clockwise hull of cross(b - a, p - a)/|b - a|, the signed distance to the nearest edge's
+    line. Inside it is the distance to the boundary (positive); outside it is negative, the largest violation
+    of an edge's line (not the Euclidean distance to the polygon near a corner)."""
+    pts = np.asarray(polygon, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or not np.isfinite(pts).all():
+        raise ValueError(f"polygon must be finite (N, 2) vertices, got shape {pts.shape}")
+    try:
+        px, py = (float(v) for v in point)
+    except (TypeError, ValueError):
+        raise ValueError(f"point must be (x, y), got {point!r}") from None
+    if not (math.isfinite(px) and math.isfinite(py)):
+        raise ValueError(f"point must be finite, got {point!r}")
+    hull = convex_hull_2d(pts).tolist()
     if len(hull) < 3:
         return -math.inf
     best = math.inf
@@ -544,6 +559,18 @@ class GaitParams:
             raise ValueError("GaitParams.trot and .crawl must be GaitSchedule objects")
         if not self.crawl.is_static:
             raise ValueError("GaitParams.crawl must be a crawl schedule (see crawl_schedule)")
+        tr = self.trot
+        off = tr.offsets
+        if (tr.is_static or tr.duty < 0.5 or off[0] != off[3] or off[1] != off[2]
+                or abs(math.remainder(off[1] - off[0], 1.0)) != 0.5):
+            raise ValueError("GaitParams.trot must be a trot (see trot_schedule): diagonal pairs FL+RR and FR+RL "
+                             f"half a period apart, duty >= 0.5; got offsets {off} and duty {tr.duty}")
+        cr = self.crawl
+        expect = crawl_schedule(cr.period, 1.0 - cr.shift_fraction, cr.order)
+        if cr.offsets != expect.offsets or abs(cr.duty - expect.duty) > 1e-12:
+            raise ValueError("GaitParams.crawl must have the offsets and duty of its order and shift fraction "
+                             f"(see crawl_schedule): expected {expect.offsets} and {expect.duty}, got "
+                             f"{cr.offsets} and {cr.duty}")
         positive = ("stand_height", "hip_x", "hip_y", "reach_radius", "lookahead", "choice_interval",
                     "max_position_error", "shift_return_time", "crawl_max_speed")
         nonneg = ("trot_clearance", "crawl_clearance", "foot_radius", "min_foot_separation", "capture_gain",
@@ -560,14 +587,17 @@ class GaitParams:
                 raise ValueError(f"GaitParams.{name} must be >= 0, got {v!r}")
             if name in unit and not 0.0 <= v <= 1.0:
                 raise ValueError(f"GaitParams.{name} must lie in [0, 1], got {v!r}")
+            if name in ("touchdown_min_phase", "late_liftoff_tolerance") and v == 0.0:
+                raise ValueError(f"GaitParams.{name} must be > 0 (at 0 a leg {'never swings' if name[0] == 't' else 'lifts only on a tick exactly at its lift-off time'})")
         _array("GaitParams.com_offset_b", self.com_offset_b, (2,))
         for k, box in enumerate(self.keep_out):
             b = _array(f"GaitParams.keep_out[{k}]", box, (4,))
             if not (b[0] < b[1] and b[2] < b[3]):
                 raise ValueError(f"GaitParams.keep_out[{k}] must be (x_min, x_max, y_min, y_max) with min < max, "
                                  f"got {tuple(box)!r}")
-        if int(self.lookahead_samples) < 1:
-            raise ValueError(f"GaitParams.lookahead_samples must be >= 1, got {self.lookahead_samples!r}")
+        if (isinstance(self.lookahead_samples, bool) or not isinstance(self.lookahead_samples, (int, np.integer))
+                or self.lookahead_samples < 1):
+            raise ValueError(f"GaitParams.lookahead_samples must be an integer >= 1, got {self.lookahead_samples!r}")
 
     @property
     def nominal_xy(self) -> np.ndarray:

@@ -631,7 +631,8 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
     Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`; every gripper keypoint within
     :data:`GRIPPER_REACH` of the base position at that time (linear interpolation of the base keypoints,
     starting from ``base_position`` when given); no coordinate beyond :data:`MAX_COORD`.
-    ``start``, when a number, must be finite and not before ``now - 0.5`` s when ``now`` is given.
+    ``start``, when a number, must be finite, not before ``now - 0.5`` s and not more than
+    :data:`MAX_DURATION` ahead when ``now`` is given.
     """
     n = len(cmd.base) + len(cmd.gripper)
     if n > MAX_KEYPOINTS:
@@ -642,6 +643,8 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
             raise CommandError(f"start = {cmd.start} is a negative sim time")
         if now is not None and cmd.start < now - 0.5:
             raise CommandError(f"start = {cmd.start} s is in the past (sim time is {now:.3f} s)")
+        if now is not None and cmd.start > now + MAX_DURATION:
+            raise CommandError(f"start = {cmd.start} s is more than {MAX_DURATION:g} s ahead (sim time is {now:.3f} s)")
     _check_keypoints(cmd.base, "base")
     _check_keypoints(cmd.gripper, "gripper")
     lo, hi = BASE_Z_RANGE

@@ -341,30 +341,38 @@ class Client:
                  listen: list[str] | str | None = None, config_file: str | None = None, *, session: Any = None,
                  role: str | None = "operator", name: str | None = None, max_events: int = 10000) -> None:
         self.robot = bus._check_robot(robot)
+        self.name = name or f"client-{uuid.uuid4().hex[:8]}"
+        if role is not None:
+            bus.key_alive(self.robot, role, self.name)  # a bad role or name is refused before a session opens
         self._own = session is None
         self.session = session if session is not None else bus.open_session(listen, connect, config_file)
-        self.name = name or f"client-{uuid.uuid4().hex[:8]}"
         self._state_raw: bytes | None = None
         self._state_n = 0
         self._state_cache: tuple[int, bus.State | None] = (0, None)
         self._plan_raw: bytes | None = None
-        self._events: collections.deque[bytes] = collections.deque(maxlen=max_events)
+        self._events: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=max_events)  # (number, raw)
         self._events_n = 0
+        self._events_lock = threading.Lock()
         self._new = threading.Event()
         self._handles: list[Any] = []
         import zenoh
 
-        # commands are never dropped on congestion: the put waits instead
-        self._pubs = {k: self.session.declare_publisher(bus.key_cmd(self.robot, k),
-                                                        congestion_control=zenoh.CongestionControl.BLOCK)
-                      for k in bus.COMMAND_TYPES}
-        self._handles += list(self._pubs.values())
-        self._handles.append(self.session.declare_subscriber(bus.key_state(self.robot), self._on_state))
-        self._handles.append(self.session.declare_subscriber(bus.key_plan(self.robot), self._on_plan))
-        self._handles.append(self.session.declare_subscriber(bus.key_events(self.robot), self._on_event))
-        if role is not None:
-            self._handles.append(self.session.liveliness().declare_token(bus.key_alive(self.robot, role, self.name)))
         self._closed = False
+        try:
+            # commands are never dropped on congestion: the put waits instead
+            self._pubs = {k: self.session.declare_publisher(bus.key_cmd(self.robot, k),
+                                                            congestion_control=zenoh.CongestionControl.BLOCK)
+                          for k in bus.COMMAND_TYPES}
+            self._handles += list(self._pubs.values())
+            self._handles.append(self.session.declare_subscriber(bus.key_state(self.robot), self._on_state))
+            self._handles.append(self.session.declare_subscriber(bus.key_plan(self.robot), self._on_plan))
+            self._handles.append(self.session.declare_subscriber(bus.key_events(self.robot), self._on_event))
+            if role is not None:
+                self._handles.append(self.session.liveliness().declare_token(bus.key_alive(self.robot, role,
+                                                                                           self.name)))
+        except BaseException:
+            self.close()  # nothing half-open is left behind
+            raise
 
     # zenoh callbacks: copy bytes, set a flag, nothing else
     def _on_state(self, sample: Any) -> None:
@@ -376,8 +384,10 @@ class Client:
         self._plan_raw = sample.payload.to_bytes()
 
     def _on_event(self, sample: Any) -> None:
-        self._events.append(sample.payload.to_bytes())
-        self._events_n += 1
+        raw = sample.payload.to_bytes()
+        with self._events_lock:
+            self._events_n += 1
+            self._events.append((self._events_n, raw))  # event number n (1-based) with its bytes
         self._new.set()
 
     # ------------------------------------------------------------------------------------------------ reading
@@ -407,7 +417,9 @@ class Client:
 
     def events(self, level: str | None = None) -> list[bus.Event]:
         """All events kept so far (optionally one level)."""
-        evs = [bus.decode(e, bus.Event) for e in list(self._events)]
+        with self._events_lock:
+            raws = [raw for _, raw in self._events]
+        evs = [bus.decode(e, bus.Event) for e in raws]
         return [e for e in evs if level is None or e.level == level]
 
     def wait_state(self, timeout: float = 10.0) -> bus.State:
@@ -443,7 +455,7 @@ class Client:
                 last_n = self._state_n
                 st = self.state
                 if st is not None:
-                    if t_start is None:
+                    if t_start is None or st.t < t_start:  # the first state, or the sim was reset
                         t_start = st.t
                     if cond(st):
                         return st
@@ -465,14 +477,13 @@ class Client:
         deadline = time.monotonic() + timeout
         seen = start
         while True:
-            n = self._events_n
-            if n > seen:
-                evs = list(self._events)[-(n - seen):] if n - seen <= len(self._events) else list(self._events)
-                for raw in evs:
-                    ev = bus.decode(raw, bus.Event)
-                    if predicate(ev):
-                        return ev
-                seen = n
+            with self._events_lock:
+                evs = [(k, raw) for k, raw in self._events if k > seen]
+            for k, raw in evs:
+                seen = k
+                ev = bus.decode(raw, bus.Event)
+                if predicate(ev):
+                    return ev
             if time.monotonic() > deadline:
                 raise TimeoutError("no matching event")
             self._new.clear()
@@ -501,6 +512,7 @@ class Client:
             except TimeoutError:
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"no sim answered {bus.key_q_status(self.robot)} within {timeout} s") from None
+                time.sleep(0.1)  # with no queryable at all the query returns at once: do not spin
 
     # ------------------------------------------------------------------------------------------------ commands
 

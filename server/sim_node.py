@@ -907,6 +907,9 @@ class SimNode:
         self._publish_plan()
 
     def _apply_sim(self, cmd: bus.SimCmd) -> None:
+        if cmd.action == "step" and not self.paused:
+            self.sim.refuse("sim", "step N works while paused; send pause first", cmd)
+            return
         if cmd.action != "reset":
             self.sim.log_applied("sim", cmd)
         if cmd.action == "pause":
@@ -918,10 +921,7 @@ class SimNode:
             self._resync()
             self.sim.event("info", "resumed", "")
         elif cmd.action == "step":
-            if not self.paused:
-                self.sim.event("warning", "step ignored", "step N works while paused; send pause first")
-            else:
-                self.pending_steps += cmd.n
+            self.pending_steps += cmd.n
         elif cmd.action == "speed":
             self.speed = cmd.speed
             self._resync()
@@ -1087,12 +1087,16 @@ class SimNode:
                 if t_end is not None and s.t >= t_end - 1e-12:
                     break
                 if self.paused and self.pending_steps <= 0:
-                    self._publish()
-                    now = time.perf_counter()
-                    if s.steps != self._last_state_step or now - last_paused_pub > 0.1:
-                        self._last_state_step = s.steps
-                        last_paused_pub = now
-                        self.publish_state()  # at 10 Hz while paused, so that watchers see it
+                    try:
+                        self._publish()
+                        now = time.perf_counter()
+                        if s.steps != self._last_state_step or now - last_paused_pub > 0.1:
+                            self._last_state_step = s.steps
+                            last_paused_pub = now
+                            self.publish_state()  # at 10 Hz while paused, so that watchers see it
+                    except Exception as e:  # never out of the loop, paused or not
+                        log.exception("sim loop (paused)")
+                        s.event("error", "sim loop error", f"{type(e).__name__}: {e}")
                     await asyncio.sleep(0.01)
                     self._resync()
                     continue

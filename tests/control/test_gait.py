@@ -29,6 +29,7 @@ from control.gait import (
     crawl_schedule,
     keep_out_of,
     load_zmp_offset,
+    polygon_margin,
     raibert_foothold,
     swing_trajectory,
     trot_schedule,
@@ -602,7 +603,7 @@ def test_bad_update_input_raises() -> None:
     skew[0, 1] = 0.5
     feet_nan = feet_under(pose())
     feet_nan[2, 1] = math.nan
-    cases = [(dict(t=math.nan), "t"), (dict(base_pose=bad_pose), "base_pose"), (dict(base_pose=skew), "rotation"),
+    cases = [(dict(t=math.nan), "t must be finite"), (dict(base_pose=bad_pose), "base_pose"), (dict(base_pose=skew), "rotation"),
              (dict(base_pose=np.eye(3)), "base_pose"),
              (dict(base_twist_desired=np.array([0, 0, 0, math.inf, 0, 0])), "base_twist_desired"),
              (dict(foot_positions=feet_nan), "foot_positions"), (dict(foot_positions=np.zeros((3, 3))), "shape"),
@@ -839,3 +840,42 @@ def test_phase_slip_keeps_every_trot_step_when_touchdowns_are_late(slip: bool) -
         assert max(gaps) < 1.5 * period, gaps  # a step every cycle, the cycle only stretched by the lateness
     else:
         assert max(gaps) > 1.5 * period, gaps  # the fixed schedule drops a step
+
+
+def test_schedules_and_inputs_that_would_break_the_gaits_are_refused():
+    """A 'trot' whose four feet swing together, a crawl whose offsets do not follow its order, zero lift-off
+    tolerance or touchdown phase, NaN or misshapen swing and margin inputs: refused, naming the problem."""
+    for offsets in ((0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.5, 0.5)):  # all four feet together; lateral pairs
+        trot = GaitSchedule("trot", 0.5, 0.6, offsets)
+        with pytest.raises(ValueError, match="GaitParams.trot must be a trot"):
+            GaitParams(trot=trot)
+    with pytest.raises(ValueError, match="GaitParams.trot must be a trot"):
+        GaitParams(trot=GaitSchedule("trot", 0.5, 0.3, (0.0, 0.5, 0.5, 0.0)))
+    with pytest.raises(ValueError, match="offsets and duty of its order"):
+        GaitParams(crawl=GaitSchedule("crawl", 2.0, 0.5, (0.0, 0.0, 0.0, 0.0), 0.4, order=LEGS))
+    for name in ("late_liftoff_tolerance", "touchdown_min_phase"):
+        with pytest.raises(ValueError, match=f"{name} must be > 0"):
+            GaitParams(**{name: 0.0})
+    for bad in (math.nan, 2.7, "3"):
+        with pytest.raises(ValueError, match="lookahead_samples must be an integer"):
+            GaitParams(lookahead_samples=bad)
+    with pytest.raises(ValueError, match="order must be a tuple"):
+        GaitSchedule("crawl", 2.0, 0.85, (0.75, 0.5, 0.0, 0.25), 0.4, order=None)
+    GaitParams()  # the defaults are valid
+    p0, pf = np.zeros(3), np.array([0.1, 0.0, 0.0])
+    with pytest.raises(ValueError, match="swing phase s must be finite"):
+        swing_trajectory(p0, pf, 0.08, 0.2, math.nan)
+    with pytest.raises(ValueError, match="clearance"):
+        swing_trajectory(p0, pf, math.nan, 0.2, 0.5)
+    with pytest.raises(ValueError, match=">= 0"):
+        swing_trajectory(p0, pf, 0.08, 0.2, 0.5, touchdown_speed=-0.1)
+    with pytest.raises(ValueError, match="swing p0"):
+        swing_trajectory(np.zeros(2), pf, 0.08, 0.2, 0.5)
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    assert polygon_margin([0.5, 0.2], square) == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="point must be finite"):
+        polygon_margin(np.array([math.nan, 0.5]), square)
+    with pytest.raises(ValueError, match="polygon must be finite"):
+        polygon_margin([0.5, 0.2], [[0, 0], [1, 0], [math.nan, 1]])
+    with pytest.raises(ValueError, match="point must be"):
+        polygon_margin([0.5], square)

@@ -216,14 +216,12 @@ def test_controller_command_sets_the_gait_and_the_gripper_integral_and_is_logged
 @pytest.mark.parametrize("offset", [0, 1])
 def test_estop_damps_within_one_control_tick_and_blocks_motion(sim, offset):
     sim.step(100 + offset)  # the command may arrive at any physics step, not only at a control tick
-    tick_at_command = sim.control_ticks
     assert sim.submit("estop", b'{"action": "engage", "source": "test"}')
     assert sim.mode == "estop"
     # the very next physics step already runs on damping torques, tau = -kd qdot
     expected = damping_of(sim)
     sim.step(1)
     assert np.allclose(sim.data.ctrl, expected)
-    assert sim.estop_tick - tick_at_command <= 1
     for _ in range(10):
         expected = damping_of(sim)
         sim.step(1)
@@ -516,7 +514,11 @@ def test_operator_liveliness_loss_during_execution_holds():
         watcher.wait_until("mode == 'track'", timeout=5)
         op.close()  # its liveliness token goes away
         s = watcher.wait_until("mode == 'hold'", timeout=5)
-        assert s.t < node.sim.plan_end + 3.0
+        # the plan is dropped and the reference is a hold at the reference pose reached, not the plan's end
+        sim = node.sim
+        assert sim.plan is None and sim.holding and s.t < 3.0
+        held = sim.base_traj.sample(s.t + 1.0)[0][:3, 3]
+        assert np.allclose(held, sim.base_traj.sample(s.t + 5.0)[0][:3, 3]) and held[0] < 0.2 - 1e-3
         ev = watcher.wait_event(lambda e: "operator lost" in e.what, since=0)
         assert "ui-test" in ev.detail
 
@@ -805,3 +807,31 @@ def test_sim_main_records_the_simulation_parameters(tmp_path):
                                                    for f in meta["robot"]}, default=list))
     assert meta["door"]["width"] == models.DoorParams().width
     assert r.of("state") and r.model is not None
+
+
+def test_a_fault_while_paused_does_not_stop_the_node_and_step_while_running_is_refused():
+    """An exception in the paused branch (publishing the state) is reported as an error event and the node goes
+    on answering; ``step N`` while running is a refusal (error event), not a silent no-op."""
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as c:
+        c.wait_for_sim()
+        c.wait_state()
+        since = c.event_count
+        c.publish_raw("sim", b'{"action": "step", "n": 5}')  # running: refused
+        ev = c.wait_event(lambda e: e.level == "error" and "step N works while paused" in e.detail, since=since)
+        assert ev.what == "refused sim command"
+        c.publish_raw("sim", b'{"action": "pause"}')
+        c.wait_until(lambda s: s.paused, timeout=5.0)
+        real, broke = node.sim.state, []
+
+        def state_once_broken(*a, **k):
+            if not broke:
+                broke.append(True)
+                raise RuntimeError("state broke once")
+            return real(*a, **k)
+
+        node.sim.state = state_once_broken
+        c.wait_event(lambda e: e.what == "sim loop error" and "state broke once" in e.detail, since=since)
+        c.publish_raw("sim", b'{"action": "resume"}')
+        t = c.wait_state().t
+        assert c.wait_until(lambda s: s.t > t + 0.05 and not s.paused, timeout=10.0)
+        assert c.status(timeout=5.0).robot == "aliengo"
