@@ -158,7 +158,9 @@ def test_report_agrees_with_the_recording(standing_push):
     door_deg = math.degrees(max(s.q[-2] for s in states))  # door_hinge qpos, independently of door_angle
     assert door_deg == pytest.approx(rep["door_max_angle_deg"], abs=1e-9)
     assert math.degrees(max(s.handle_angle for s in states)) == pytest.approx(rep["handle_max_angle_deg"], abs=1e-9)
-    assert max(s.gripper_force for s in states) == pytest.approx(rep["peak_gripper_force_n"], abs=1e-9)
+    # the peak over every physics step (each state carries the largest since the previous one), not only the samples
+    assert max(s.gripper_force_peak for s in states) == pytest.approx(rep["peak_gripper_force_n"], abs=1e-9)
+    assert all(s.gripper_force <= s.gripper_force_peak for s in states)
     assert states[-1].base.position[0] - mission.door.distance == pytest.approx(rep["base_past_door_m"], abs=1e-9)
     again = metrics_from_states(states, mission.door, rep["release_t"], rep["fall_contacts"], rep["wall_s"],
                                 rep["door_body_contacts"])
