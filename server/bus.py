@@ -832,9 +832,11 @@ def speed_argument(text: str) -> float:
         speed = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"a speed must be a number, got {text!r}") from None
-    lo, hi = SPEED_RANGE
-    if not (math.isfinite(speed) and lo <= speed <= hi):
-        raise argparse.ArgumentTypeError(f"a speed must be within {lo:g}..{hi:g} (x real time), got {text}")
+    try:
+        validate_sim(SimCmd(action="speed", speed=speed))  # the range cmd/sim speed has
+    except CommandError:
+        lo, hi = SPEED_RANGE
+        raise argparse.ArgumentTypeError(f"a speed must be within {lo:g}..{hi:g} (x real time), got {text}") from None
     return speed
 
 

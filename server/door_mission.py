@@ -375,11 +375,8 @@ class DoorSimulation(Simulation):
                 rad.append(float(m.geom_rbound[g]))
         return np.array(pts).reshape(-1, 3), np.array(rad)
 
-    def _contact_forces(self) -> tuple[list[float], float]:
-        feet, grip = super()._contact_forces()
-        return feet, grip + models.weld_force(self.model, self.data)
-
     def _hand_force(self) -> float:
+        """The contacts' force on the hand plus the grasp weld's (it counts as gripper force)."""
         return super()._hand_force() + models.weld_force(self.model, self.data)
 
     @property

@@ -644,7 +644,7 @@ class Simulation:
             return
         try:
             if self._pass_contact:  # measured touch per foot (normal force above FOOT_CONTACT_N) for touchdown
-                kw = {"foot_contact": np.asarray(self._contact_forces()[0]) > FOOT_CONTACT_N}
+                kw = {"foot_contact": np.asarray(self._foot_forces()) > FOOT_CONTACT_N}
                 tau, status = self.controller.compute(self.t, self.data.qpos, self.data.qvel, **kw)
             else:
                 tau, status = self.controller.compute(self.t, self.data.qpos, self.data.qvel)
@@ -696,8 +696,12 @@ class Simulation:
     # ---------------------------------------------------------------------------------------------- messages
 
     def _contact_forces(self) -> tuple[list[float], float]:
+        """(normal force of each foot on the floor, FL FR RL RR; the hand force of :meth:`_hand_force`)."""
+        return self._foot_forces(), self._hand_force()
+
+    def _foot_forces(self) -> list[float]:
+        """The normal contact force (N) of each foot on the floor, FL FR RL RR."""
         feet = [0.0] * 4
-        grip = 0.0
         f6 = np.zeros(6)
         for i in range(self.data.ncon):
             c = self.data.contact[i]
@@ -707,19 +711,11 @@ class Simulation:
                 if other in self._feet:
                     mujoco.mj_contactForce(self.model, self.data, i, f6)
                     feet[self._feet.index(other)] += abs(float(f6[0]))
-                continue
-            h1, h2 = g1 in self._hand_geoms, g2 in self._hand_geoms
-            if h1 != h2:
-                other = g2 if h1 else g1
-                if other not in self._robot_geoms:
-                    mujoco.mj_contactForce(self.model, self.data, i, f6)
-                    grip += float(np.linalg.norm(f6[:3]))
-        return feet, grip
+        return feet
 
     def _hand_force(self) -> float:
         """The magnitude of the force on the hand from anything but the robot and the floor, summed over its
-        contacts, as :meth:`_contact_forces` has it (each physics step: the largest between two states is the
-        state's ``gripper_force_peak``)."""
+        contacts: the state's ``gripper_force``, and each physics step's value for ``gripper_force_peak``."""
         d = self.data
         n = d.ncon
         grip = 0.0

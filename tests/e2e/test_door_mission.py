@@ -83,6 +83,17 @@ def test_weld_engages_with_zero_residual_and_holds_the_grasp_point():
     assert np.linalg.norm(anchor - d.site_xpos[m.site("gripper").id]) < 3e-3
     # its force counts as gripper force: the state's gripper force includes it
     assert sim.state().gripper_force >= models.weld_force(m, d) - 1e-9 > 0.0
+    # ... and is exactly the weld's plus the hand's contacts with anything but the robot and the floor (an
+    # independent loop over MuJoCo's contacts; the pads touch the lever here)
+    touching, expected, f6 = 0, models.weld_force(m, d), np.zeros(6)
+    for i in range(d.ncon):
+        g1, g2 = int(d.contact[i].geom1), int(d.contact[i].geom2)
+        h1, h2 = g1 in sim._hand_geoms, g2 in sim._hand_geoms
+        if h1 != h2 and m.geom("floor").id not in (g1, g2) and (g2 if h1 else g1) not in sim._robot_geoms:
+            mujoco.mj_contactForce(m, d, i, f6)
+            expected += float(np.linalg.norm(f6[:3]))
+            touching += 1
+    assert touching > 0 and sim.state().gripper_force == pytest.approx(expected, rel=1e-12)
     # welded, the lever touches only the finger pads (no palm squeeze against the weld); released, every geom
     lever = m.geom("handle_lever").id
     palm, pad = m.geom("gripper_bar").id, m.geom("left_finger_pad").id

@@ -73,12 +73,10 @@ def test_gripper_force_peak_sees_every_physics_step_between_states(sim, monkeypa
     monkeypatch.setattr(sim, "_hand_force", lambda: spikes.get(sim.steps, 1.0))
     sim.step(10)  # steps 11..20, a 55 N spike at step 15
     first, again = sim.state(), sim.state()
-    assert first.gripper_force == 0.0 and first.gripper_force_peak == 55.0 and again.gripper_force_peak == 55.0
+    # the state's own force is that of its step (1 N here); the peak that of its window
+    assert first.gripper_force == 1.0 and first.gripper_force_peak == 55.0 and again.gripper_force_peak == 55.0
     sim.step(10)
     assert sim.state().gripper_force_peak == 1.0  # the spike belongs to the previous window only
-    # the hand force of a step is what the state reports for it
-    monkeypatch.undo()
-    assert sim._hand_force() == pytest.approx(sim._contact_forces()[1], abs=1e-12)
 
 
 def test_model_description_lists_bodies_geoms_and_door(sim):
