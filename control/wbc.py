@@ -73,7 +73,8 @@ from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
 DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
-    ("floating_base", "contact", "friction_cone", "torque_limits", "joint_limits"),
+    ("floating_base", "torque_limits"),
+    ("contact", "friction_cone", "joint_limits"),
     ("base", "gripper", "swing_feet", "fingers"),
     ("base_xy", "gripper_orientation"),
     ("posture", "force_regularization"),
@@ -82,9 +83,9 @@ ARM_POSE_TASKS = ("gripper", "gripper_orientation")
 """The tasks that :meth:`WholeBodyController.stow_arm` switches off."""
 
 
-CRITICAL_LEVELS = 2
-"""The first levels of the priority list (physics, then the priority-1 tasks) that must be solved for a tick to be
-ok; the levels below may be degraded (:attr:`WbcStatus.degraded`)."""
+CRITICAL_LEVELS = 3
+"""The first levels of the priority list (the two physics levels, then the priority-1 tasks) that must be solved
+for a tick to be ok; the levels below may be degraded (:attr:`WbcStatus.degraded`)."""
 
 
 @dataclass

@@ -278,7 +278,9 @@ class Event(msgspec.Struct):
 class ControllerStatus(msgspec.Struct):
     """The whole-body controller's last tick: solved or not, per-level costs, relaxed tasks, solve time, and
     ``tau_demand``: the 19 torques it asked for before they were clipped to the limits (equal to the state's
-    ``tau`` unless it saturated; empty when the torques are not the controller's, e.g. in damping mode)."""
+    ``tau`` unless it saturated; empty when the torques are not the controller's, e.g. in damping mode), and
+    ``tau_demand_peak`` the largest |torque| it asked of each of the 19 over every control tick since the
+    previous state (empty likewise)."""
 
     ok: bool = True
     solve_ms: float = 0.0
@@ -286,6 +288,7 @@ class ControllerStatus(msgspec.Struct):
     level_costs: list[float] = []
     relaxed: list[str] = []
     tau_demand: list[float] = []
+    tau_demand_peak: list[float] = []
 
 
 class State(msgspec.Struct):

@@ -415,7 +415,8 @@ class LiveMetrics:
     definition of each figure).
 
     Per state: running maxima of ``door_angle``, ``handle_angle``, ``gripper_force`` and max |tau_arm|/limit
-    (the torque the controller demanded, ``controller.tau_demand``, when the state has it),
+    (the torque the controller demanded at every control tick since the previous state,
+    ``controller.tau_demand_peak``, when the state has it; else ``controller.tau_demand``, else ``tau``),
     the minimum trunk height, the last base position past the door plane (``door_distance``), and once the
     gripper has let go (``release_t``) the first state within ``CLOSE_WINDOW`` s of it with the door below
     ``CLOSED_DEG``. From events (:meth:`add_event`, the ones :class:`DoorSimulation` publishes): the release at
@@ -453,9 +454,11 @@ class LiveMetrics:
         self.min_z = min(self.min_z, s.base.position[2])
         self.past = float(s.base.position[0] - self.door_distance)
         self.peak_gripper = max(self.peak_gripper, s.gripper_force, s.gripper_force_peak)  # every physics step
-        # the torques the controller asked for (before its clip to the limits), else the applied ones: a
-        # saturated arm fails the criterion instead of reading as exactly 100 %
-        tau = s.controller.tau_demand if len(s.controller.tau_demand) >= 17 else s.tau
+        # the torques the controller asked for (before its clip to the limits) at every control tick since the
+        # previous state, else at this tick, else the applied ones: a saturated arm fails the criterion instead
+        # of reading as exactly 100 %, and a saturation between two states counts
+        c = s.controller
+        tau = c.tau_demand_peak if len(c.tau_demand_peak) >= 17 else c.tau_demand if len(c.tau_demand) >= 17 else s.tau
         if len(tau) >= 17:
             self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(tau[12:17])) / self._arm_limits)))
         r = self.release_t

@@ -249,6 +249,9 @@ class Simulation:
         self._grip_window = 0.0  # the largest hand force over the physics steps since the last state
         self._grip_window_steps = 0  # the step count of the last state (its window is then closed)
         self._grip_peak = 0.0  # the closed window's largest hand force, reported by every state of that step
+        self._tau_window: np.ndarray | None = None  # largest |demanded torque| per joint since the last state
+        self._tau_window_steps = 0
+        self._tau_peak: np.ndarray | None = None  # the closed window's, reported by every state of that step
         self.estop = estop
         self.damping = False
         self.failed_ticks = 0
@@ -653,6 +656,10 @@ class Simulation:
             self._enter_damping(f"controller raised {type(e).__name__}: {e}")
             return
         self.last_status = status
+        demand = getattr(status, "tau_demand", None)
+        if demand is not None and len(demand) == models.NU:
+            a = np.abs(np.asarray(demand, dtype=float))
+            self._tau_window = a if self._tau_window is None else np.maximum(self._tau_window, a)
         if tau.shape != (models.NU,) or not np.isfinite(tau).all():
             self._enter_damping(f"controller returned {'a non-finite' if tau.shape == (models.NU,) else 'a wrong-sized'} torque")
             return
@@ -763,7 +770,8 @@ class Simulation:
                                             message=str(getattr(st, "message", "")),
                                             level_costs=[float(x) for x in getattr(st, "level_costs", [])],
                                             relaxed=[str(x) for x in getattr(st, "relaxed", [])],
-                                            tau_demand=self._tau_demand(st)),
+                                            tau_demand=self._tau_demand(st),
+                                            tau_demand_peak=self._tau_demand_peak(st)),
             tau=self.tau.tolist(), plan_id=self.plan_id, plan_progress=progress,
             missed_deadlines=self.missed_deadlines, rtf=rtf, steps=self.steps,
             wall_time=time.time() if wall_time is None else wall_time,
@@ -775,6 +783,20 @@ class Simulation:
         if self.damping or self.estop or demand is None or len(demand) != models.NU:
             return []
         return np.asarray(demand, dtype=float).tolist()
+
+    def _tau_demand_peak(self, status: Any) -> list[float]:
+        """The largest |torque| the controller asked of each joint over the control ticks since the previous state
+        (this state's own demand included; [] when :meth:`_tau_demand` is). Several states of the same step
+        report the same window."""
+        now = self._tau_demand(status)
+        if self.steps != self._tau_window_steps:
+            self._tau_peak, self._tau_window, self._tau_window_steps = self._tau_window, None, self.steps
+        if not now:
+            return []
+        peak = np.abs(np.asarray(now))
+        if self._tau_peak is not None:
+            peak = np.maximum(peak, self._tau_peak)
+        return peak.tolist()
 
     def model_description(self) -> bus.ModelDescription:
         """Same as :meth:`describe`."""

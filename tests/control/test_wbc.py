@@ -343,7 +343,7 @@ def test_light_wrist_stays_still_with_its_published_dry_friction():
     assert np.linalg.norm(c.tasks["gripper_orientation"].last_error[3:]) < math.radians(2)
 
 
-@pytest.mark.parametrize("level, ok", [(1, False), (2, True), (3, True)])
+@pytest.mark.parametrize("level, ok", [(1, False), (2, False), (3, True), (4, True)])
 def test_only_physics_and_priority_one_failures_fail_the_tick(level: int, ok: bool):
     """A level that piqp leaves inaccurate still keeps every higher level's rows: below the priority-1 tasks it
     only degrades that level's tracking (``WbcStatus.degraded``), so the tick stays ok; at priority 1 it fails."""
@@ -361,3 +361,29 @@ def test_only_physics_and_priority_one_failures_fail_the_tick(level: int, ok: bo
     assert st.ok is ok
     assert st.degraded == ["+".join(DEFAULT_PRIORITIES[level])]
     assert "piqp failed on" in st.message and np.all(np.isfinite(tau))
+
+
+ONE_PHYSICS_LEVEL = (("floating_base", "contact", "friction_cone", "torque_limits", "joint_limits"),
+                     *DEFAULT_PRIORITIES[2:])
+
+
+@pytest.mark.parametrize("knee_speed", [18.0, 30.0])
+def test_torque_limits_outrank_contact_when_physics_cannot_all_hold(knee_speed: float):
+    """A stance knee spinning at 18-30 rad/s (a foot kicked, as by a closing door leaf on a rear foot) makes
+    contact, friction and joint limits impossible to meet together. The torque limits share the top level with
+    the floating-base dynamics only, which is always feasible (zero torque, free fall), so the demanded torques
+    stay within their 95 % limit and the contact level yields; with all of physics in one level the slacks are
+    shared out and the demand passes the limits (measured: 111 % and 166 %)."""
+    limit = models.effort_limits()
+    m, d, c = setup()
+    v = d.qvel.copy()
+    v[m.joint("RL_calf_joint").dofadr[0]] = knee_speed
+    tau, st = c.compute(0.0, d.qpos, v)
+    assert np.all(np.abs(st.tau_demand) <= 0.95 * limit * (1 + 1e-6))
+    assert "+".join(DEFAULT_PRIORITIES[1]) in st.relaxed and np.all(np.isfinite(tau))
+    lv = c.levels()[0]
+    assert np.abs(lv.A @ c.last_x - lv.b).max() < 1e-9  # the floating-base dynamics hold exactly
+    one = WholeBodyController(config=WbcConfig(priorities=ONE_PHYSICS_LEVEL))
+    one.reset(d.qpos, d.qvel)
+    _, st_one = one.compute(0.0, d.qpos, v)
+    assert np.max(np.abs(st_one.tau_demand) / limit) > 1.05

@@ -583,6 +583,20 @@ def test_a_saturated_arm_fails_the_torque_criterion():
     assert m["peak_arm_torque_ratio"] == pytest.approx(1.7) and not m["success_criteria"]["arm_torques_within_limits"]
 
 
+def test_an_arm_saturation_between_states_fails_the_torque_criterion():
+    """The torque criterion takes every control tick (controller.tau_demand_peak), not only the 100 Hz samples."""
+    limit = models.effort_limits()[13]
+    states = ok_states()
+    demand = [0.0] * 19
+    peak = [0.0] * 12 + [0.0, 1.2 * limit] + [0.0] * 5  # a tick between two states asked 120 % of the shoulder
+    states[2].controller = bus.ControllerStatus(tau_demand=demand, tau_demand_peak=peak)
+    live = LiveMetrics(1.0)
+    for st in states:
+        live.add_state(st)
+    m = live.summary()
+    assert m["peak_arm_torque_ratio"] == pytest.approx(1.2) and not m["success_criteria"]["arm_torques_within_limits"]
+
+
 def test_a_gripper_force_spike_between_states_fails_the_force_criterion():
     """The 40 N criterion takes every physics step (state.gripper_force_peak), not only the 100 Hz samples."""
     states = ok_states()

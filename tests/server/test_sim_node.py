@@ -79,6 +79,33 @@ def test_gripper_force_peak_sees_every_physics_step_between_states(sim, monkeypa
     assert sim.state().gripper_force_peak == 1.0  # the spike belongs to the previous window only
 
 
+def test_tau_demand_peak_sees_every_control_tick_between_states(sim, monkeypatch):
+    """controller.tau_demand is the demand of the state's last control tick; tau_demand_peak the largest |demand|
+    per joint over every tick since the previous state (a saturation between two 100 Hz states included)."""
+    compute = sim.controller.compute
+    spikes = {13: -50.0}  # a demand of -50 N m on joint 3 at control tick 13
+
+    def spiking(t, qpos, qvel, **kw):
+        tau, st = compute(t, qpos, qvel, **kw)
+        st.tau_demand = np.array(tau, dtype=float)  # the hold's torques, as if they had been demanded
+        if sim.control_ticks in spikes:
+            st.tau_demand[3] = spikes[sim.control_ticks]
+        return tau, st
+
+    monkeypatch.setattr(sim.controller, "compute", spiking)
+    sim.step(10 * sim.control_every)  # control ticks 1..10
+    first = sim.state()
+    assert len(first.controller.tau_demand_peak) == models.NU
+    assert all(p >= abs(d) for p, d in zip(first.controller.tau_demand_peak, first.controller.tau_demand))
+    sim.step(10 * sim.control_every)  # ticks 11..20, the spike at 13
+    s, again = sim.state(), sim.state()
+    assert abs(s.controller.tau_demand[3]) < 50.0  # the last tick's own demand does not show it
+    assert s.controller.tau_demand_peak[3] == 50.0 and again.controller.tau_demand_peak == s.controller.tau_demand_peak
+    assert all(p >= abs(d) for p, d in zip(s.controller.tau_demand_peak, s.controller.tau_demand))
+    sim.step(10 * sim.control_every)
+    assert sim.state().controller.tau_demand_peak[3] < 50.0  # the spike belongs to the previous window only
+
+
 def test_model_description_lists_bodies_geoms_and_door(sim):
     m = sim.describe()
     assert m.bodies[1] == "trunk" and len(m.bodies) == sim.model.nbody
