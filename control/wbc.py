@@ -10,15 +10,21 @@ Each control tick:
        tau = M_a(q) vdot* + h_a(q, v) - J_{c,a}(q)^T lambda*.
 
 Default priorities (physics first, then the motion tasks, then the preferences):
-  0. floating-base dynamics, stance contact, friction cone, torque limits, joint limits;
-  1. base height, roll, pitch and yaw; the gripper's position; swing feet; fingers;
-  2. base x and y, and the gripper's orientation (weighted against each other);
-  3. posture and force regularisation.
+  0. floating-base dynamics and torque limits;
+  1. stance contact, friction cone, joint limits;
+  2. base height, roll, pitch and yaw; the gripper's position; swing feet; fingers;
+  3. base x and y, and the gripper's orientation (weighted against each other);
+  4. posture and force regularisation.
+Physics takes two levels so that the actuators' limits never yield. Level 0 is always feasible (zero torque and
+zero force: the robot falls freely). When contact, friction and joint limits cannot all hold with those torques
+(a stance foot kicked by a closing door, a knee spun at 18 rad/s), level 1 yields. In one physics level the
+slacks were shared out among all its rows, and the demanded torques passed the limits: the shoulder asked
+108 % while a leaf kicked a rear foot.
 When the base and the gripper conflict (a 5-DoF arm cannot reach every 6-D pose alone), the gripper's position
-never yields: it may use every joint, the base's included. What yields is shared at level 2 between the
+never yields: it may use every joint, the base's included. What yields is shared at level 3 between the
 gripper's orientation and the base's horizontal position. The base's x and y carry the larger weight because
 the support polygon is narrow (feet 0.27 m apart sideways): letting the base wander under the gripper tips the
-robot over, while a few degrees of gripper orientation cost little. Base height and orientation keep level 1
+robot over, while a few degrees of gripper orientation cost little. Base height and orientation keep level 2
 because balance and the legs' reach depend on them.
 
 How walking works (``walking`` on, the default; control.gait has the details and the maths):
@@ -27,7 +33,7 @@ How walking works (``walking`` on, the default; control.gait has the details and
   it walks, a static crawl below 0.15 m/s of effective speed (|v_xy| + |w_z| r_turn) and a trot above, and it
   returns to a square four-foot stand when the plan comes to rest. ``gait.force_gait`` overrides the choice.
 - Stance legs carry the contact task (foot acceleration zero) and the friction pyramid; swing legs carry the
-  swing-foot task (level 1, with the base orientation) and zero force. The gait gives each swing foot a
+  swing-foot task (level 2, with the base orientation) and zero force. The gait gives each swing foot a
   quintic-plus-bump trajectory from its lift-off point to its foothold, ``clearance`` high, that meets the ground
   moving down at ``touchdown_speed`` (0.3 m/s): MuJoCo's soft contact needs a few millimetres of penetration to
   carry load, and a foot that arrives with zero speed hovers on the surface.
@@ -84,7 +90,7 @@ ARM_POSE_TASKS = ("gripper", "gripper_orientation")
 
 
 CRITICAL_LEVELS = 3
-"""The first levels of the priority list (the two physics levels, then the priority-1 tasks) that must be solved
+"""The first levels of the priority list (the two physics levels, then the motion tasks) that must be solved
 for a tick to be ok; the levels below may be degraded (:attr:`WbcStatus.degraded`)."""
 
 
@@ -300,7 +306,7 @@ class WholeBodyController:
         vdot_arm = kp (q_stand - q) - kd v (``WbcConfig.arm_stow_kp/kd``), until the next gripper trajectory
         (:meth:`set_targets`). For a free arm that only has to get out of the way while the base
         walks: a Cartesian fold between two reachable poses passes through orientations a 5-DoF arm cannot
-        reach, and at level 1 the gripper's position then drags the base (measured after a door release:
+        reach, and at level 2 the gripper's position then drags the base (measured after a door release:
         1.2 rad of orientation error and the base 0.3 m off its plan)."""
         self.arm_stowed = True
         reset = getattr(self.tasks["gripper"], "reset_integral", None)
@@ -486,7 +492,7 @@ class WholeBodyController:
         if (np.abs(tau) > limit * 1.001).any():
             status.message = "torque clipped to the limits"
         tau = np.clip(tau, -limit, limit)
-        # Only a failed solve of the physics level or of the priority-1 tasks fails the tick: a level below them
+        # Only a failed solve of the physics levels or of the motion tasks fails the tick: a level below them
         # that piqp left inaccurate (or at u = 0) still keeps every higher level's rows, so the torques are
         # physically consistent and only that level's tracking is degraded for one tick (measured: three such
         # ticks on base_xy + gripper_orientation, with the lever pressed at its stop, put the robot into damping
