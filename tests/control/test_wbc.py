@@ -111,9 +111,11 @@ def test_stowed_arm_goes_to_its_posture_without_moving_the_base():
     c.stow_arm()
     assert c.arm_stowed
     after = rows()
-    # gripper position (3 rows) -> the arm's 5 joints; no gripper orientation
-    assert after[1] - before[1] == 5 - 3 and before[2] - after[2] == 3
-    assert after[0] == before[0] and after[3] == before[3]
+    # gripper position (3 rows) -> the arm's 5 joints; no gripper orientation; the other levels unchanged
+    motion = next(i for i, names in enumerate(DEFAULT_PRIORITIES) if "gripper" in names)
+    yields = next(i for i, names in enumerate(DEFAULT_PRIORITIES) if "gripper_orientation" in names)
+    assert after[motion] - before[motion] == 5 - 3 and before[yields] - after[yields] == 3
+    assert all(after[i] == before[i] for i in range(len(before)) if i not in (motion, yields))
     arm = [models.ROBOT_JOINTS.index(j) for j in models.ARM_JOINTS]
     q_ref = c.arm_stow.reference
     d.qpos[7 + np.array(arm)] += 0.3  # start away from the posture
@@ -344,9 +346,10 @@ def test_light_wrist_stays_still_with_its_published_dry_friction():
 
 
 @pytest.mark.parametrize("level, ok", [(1, False), (2, False), (3, True), (4, True)])
-def test_only_physics_and_priority_one_failures_fail_the_tick(level: int, ok: bool):
-    """A level that piqp leaves inaccurate still keeps every higher level's rows: below the priority-1 tasks it
-    only degrades that level's tracking (``WbcStatus.degraded``), so the tick stays ok; at priority 1 it fails."""
+def test_only_physics_and_motion_failures_fail_the_tick(level: int, ok: bool):
+    """A level that piqp leaves inaccurate still keeps every higher level's rows: below the motion tasks it
+    only degrades that level's tracking (``WbcStatus.degraded``), so the tick stays ok; at a physics level or
+    at the motion tasks it fails."""
     m, d, c = setup()
     solve = c.solver.solve
 
