@@ -1317,6 +1317,9 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
 
     if n < 1:
         raise ValueError(f"--sweep needs N >= 1, got {n}")
+    if int(processes) != processes or processes < 1:
+        raise ValueError(f"a sweep needs at least 1 process, got {processes!r}")
+    processes = min(int(processes), n)
     rng = np.random.default_rng(seed)
     jobs, drawn = [], []
     for i in range(n):
@@ -1425,7 +1428,7 @@ def plot_sweep(rows: list[dict], path: str) -> None:
 @register("door")
 def main(args: argparse.Namespace) -> int:
     """``quadmanip mission door [--door F.toml] [--report F.json] [--record F.mcap] [--plot F.png]
-    [--snapshots DIR] [--sweep N --seed S]``: 0 on success, 1 on failure, 2 when it cannot start."""
+    [--snapshots DIR] [--sweep N --seed S [--jobs J]]``: 0 on success, 1 on failure, 2 when it cannot start."""
     try:
         door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else models.DoorParams()
     except (ValueError, OSError) as e:
@@ -1435,9 +1438,11 @@ def main(args: argparse.Namespace) -> int:
         print("quadmanip mission door: runs against an embedded simulation only (no --connect)", file=sys.stderr)
         return 2
     progress = not getattr(args, "no_progress", False)
-    sweep, seed = getattr(args, "sweep", None), getattr(args, "seed", None)
+    sweep, seed, jobs = getattr(args, "sweep", None), getattr(args, "seed", None), getattr(args, "jobs", None)
     try:
         if sweep is not None:
+            if jobs is not None and jobs < 1:
+                raise ValueError(f"--jobs needs at least 1 process, got {jobs}")
             ignored = [f"--{opt}" for opt in ("record", "plot", "snapshots") if getattr(args, opt, None)]
             if ignored:
                 raise ValueError(f"{', '.join(ignored)} cannot be used with --sweep (a sweep writes a table, a CSV "
@@ -1448,6 +1453,8 @@ def main(args: argparse.Namespace) -> int:
         else:
             if seed is not None:
                 raise ValueError("--seed is the random seed of --sweep; give --sweep N too")
+            if jobs is not None:
+                raise ValueError("--jobs is the number of processes of --sweep; give --sweep N too")
             for flag in ("report", "record", "plot"):
                 if getattr(args, flag, None):
                     mission_mod.prepare_output(getattr(args, flag), f"--{flag}")
@@ -1458,7 +1465,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     if sweep is not None:
         try:
-            summary = run_sweep(int(sweep), int(seed or 0), prefix, progress=progress, base=door)
+            summary = run_sweep(int(sweep), int(seed or 0), prefix, processes=2 if jobs is None else int(jobs),
+                                progress=progress, base=door)
         except ValueError as e:
             print(f"quadmanip mission door: {e}", file=sys.stderr)
             return 2

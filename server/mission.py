@@ -614,6 +614,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--snapshots", metavar="DIR", help="(door mission) PNG snapshots at each phase")
     p.add_argument("--sweep", type=int, metavar="N", help="(door mission) run N random doors")
     p.add_argument("--seed", type=int, default=None, metavar="S", help="(door mission) random seed of the sweep (default 0)")
+    p.add_argument("--jobs", type=int, default=None, metavar="J",
+                   help="(door mission) parallel processes of the sweep (default 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -670,7 +672,7 @@ def main(args: argparse.Namespace) -> int:
         print("quadmanip mission door: the door mission is not available yet (the door-mission work registers it "
               "in server.mission.MISSIONS)", file=sys.stderr)
         return 2
-    for opt in ("plot", "snapshots", "sweep"):
+    for opt in ("plot", "snapshots", "sweep", "jobs"):
         if getattr(args, opt, None):
             print(f"quadmanip mission: --{opt} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
     try:

@@ -40,6 +40,9 @@ def test_door_mission_refuses_bad_outputs_and_options_before_it_runs(capsys, fil
     assert "--snapshots" in refused(capsys, ["mission", "door", "--snapshots", str(f / "afile")])
     assert "cannot be used with --sweep" in refused(capsys, ["mission", "door", "--sweep", "2", "--plot", "x.png"])
     assert "give --sweep N too" in refused(capsys, ["mission", "door", "--seed", "3"])
+    assert "--jobs needs at least 1 process" in refused(capsys, ["mission", "door", "--sweep", "2", "--jobs", "0",
+                                                                 "--report", str(f / "s.json")])
+    assert "--jobs is the number of processes of --sweep" in refused(capsys, ["mission", "door", "--jobs", "2"])
     assert "cannot plan this door" in refused(capsys, ["mission", "door", "--door", str(f / "narrow.toml")])
     assert "must be a table" in refused(capsys, ["mission", "door", "--door", str(f / "int.toml")])
     err = refused(capsys, ["mission", "door", "--door", str(f / "syntax.toml")])
