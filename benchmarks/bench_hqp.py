@@ -13,6 +13,9 @@ Scenarios: ``nominal`` (published limits, mu = 0.6: the inequalities stay inacti
 limits become active and the active set changes during the run). Each runs 10^4 solves of
 HierarchicalQP (reused, warm) and of naive_solve on the same data; times are wall-clock per solve.
 ``python benchmarks/bench_hqp.py [--ticks N] [--quick]``.
+The hierarchy here is the solver's benchmark problem, not the controller's priority list: it keeps the torque
+limits in the level of the contacts (the controller since session 11 gives them their own top level with the
+floating-base dynamics; ``bench_wbc.py`` times the controller's own hierarchy).
 """
 
 from __future__ import annotations

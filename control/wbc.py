@@ -89,9 +89,11 @@ ARM_POSE_TASKS = ("gripper", "gripper_orientation")
 """The tasks that :meth:`WholeBodyController.stow_arm` switches off."""
 
 
-CRITICAL_LEVELS = 3
-"""The first levels of the priority list (the two physics levels, then the motion tasks) that must be solved
-for a tick to be ok; the levels below may be degraded (:attr:`WbcStatus.degraded`)."""
+CRITICAL_TASKS = frozenset(("floating_base", "torque_limits", "contact", "friction_cone", "joint_limits",
+                            "base", "gripper", "swing_feet", "fingers"))
+"""Physics and the motion tasks: every level down to the last one holding one of these must be solved for a tick
+to be ok (:attr:`WholeBodyController.critical_levels`, 3 with the default priorities); the levels below may be
+degraded (:attr:`WbcStatus.degraded`)."""
 
 
 @dataclass
@@ -231,6 +233,8 @@ class WholeBodyController:
             raise ValueError(f"unknown task(s) in the priority list: {', '.join(unknown)}")
         if len(set(names)) != len(names):
             raise ValueError("a task appears more than once in the priority list")
+        self.critical_levels = 1 + max((i for i, level in enumerate(c.priorities) if CRITICAL_TASKS & set(level)),
+                                       default=-1)
         if not (math.isfinite(c.hand_load_balance) and 0.0 <= c.hand_load_balance <= 1.0):
             raise ValueError(f"WbcConfig.hand_load_balance must be within [0, 1], got {c.hand_load_balance!r}")
         if not (math.isfinite(c.hand_load_max_offset) and c.hand_load_max_offset >= 0.0):
@@ -499,7 +503,7 @@ class WholeBodyController:
         # mode and it fell)
         failed = [i for i, lev in enumerate(qp_status.levels) if lev.failed]
         status.degraded = [qp_status.levels[i].name for i in failed]
-        status.ok = not any(i < CRITICAL_LEVELS for i in failed)
+        status.ok = not any(i < self.critical_levels for i in failed)
         if failed and not status.message:
             status.message = qp_status.message
         status.vdot = x[:self.robot.nv]

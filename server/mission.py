@@ -673,7 +673,8 @@ def main(args: argparse.Namespace) -> int:
               "in server.mission.MISSIONS)", file=sys.stderr)
         return 2
     for opt in ("plot", "snapshots", "sweep", "jobs"):
-        if getattr(args, opt, None):
+        value = getattr(args, opt, None)
+        if (value is not None) if opt in ("sweep", "jobs") else value:
             print(f"quadmanip mission: --{opt} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
     try:
         mission = find_mission(args.name)

@@ -515,6 +515,9 @@ class Simulation:
                 self._hold_here()
                 self.controller.reset(self.data.qpos.copy(), self.data.qvel.copy())
                 self._set_controller_targets()
+                # no status or torque demand from before the stop reaches a state after it
+                self.last_status = _SimpleStatus()
+                self._tau_window = self._tau_peak = None
                 self.event("info", "e-stop cleared", "holding the current pose")
 
     def _hold_here(self) -> None:
@@ -656,13 +659,14 @@ class Simulation:
             self._enter_damping(f"controller raised {type(e).__name__}: {e}")
             return
         self.last_status = status
-        demand = getattr(status, "tau_demand", None)
-        if demand is not None and len(demand) == models.NU:
-            a = np.abs(np.asarray(demand, dtype=float))
-            self._tau_window = a if self._tau_window is None else np.maximum(self._tau_window, a)
         if tau.shape != (models.NU,) or not np.isfinite(tau).all():
             self._enter_damping(f"controller returned {'a non-finite' if tau.shape == (models.NU,) else 'a wrong-sized'} torque")
             return
+        demand = getattr(status, "tau_demand", None)
+        if demand is not None and len(demand) == models.NU:
+            a = np.abs(np.asarray(demand, dtype=float))
+            if np.isfinite(a).all():
+                self._tau_window = a if self._tau_window is None else np.maximum(self._tau_window, a)
         if not getattr(status, "ok", True):
             self.failed_ticks += 1
             if self.failed_ticks >= self.max_failed_ticks:

@@ -345,7 +345,7 @@ def test_light_wrist_stays_still_with_its_published_dry_friction():
     assert np.linalg.norm(c.tasks["gripper_orientation"].last_error[3:]) < math.radians(2)
 
 
-@pytest.mark.parametrize("level, ok", [(1, False), (2, False), (3, True), (4, True)])
+@pytest.mark.parametrize("level, ok", [(0, False), (1, False), (2, False), (3, True), (4, True)])
 def test_only_physics_and_motion_failures_fail_the_tick(level: int, ok: bool):
     """A level that piqp leaves inaccurate still keeps every higher level's rows: below the motion tasks it
     only degrades that level's tracking (``WbcStatus.degraded``), so the tick stays ok; at a physics level or
@@ -384,9 +384,15 @@ def test_torque_limits_outrank_contact_when_physics_cannot_all_hold(knee_speed: 
     tau, st = c.compute(0.0, d.qpos, v)
     assert np.all(np.abs(st.tau_demand) <= 0.95 * limit * (1 + 1e-6))
     assert "+".join(DEFAULT_PRIORITIES[1]) in st.relaxed and np.all(np.isfinite(tau))
-    lv = c.levels()[0]
-    assert np.abs(lv.A @ c.last_x - lv.b).max() < 1e-9  # the floating-base dynamics hold exactly
+    rows = c.tasks["floating_base"].compute(c.ws)
+    assert np.abs(rows.A @ c.last_x - rows.b).max() < 1e-9  # the floating-base dynamics hold exactly
     one = WholeBodyController(config=WbcConfig(priorities=ONE_PHYSICS_LEVEL))
     one.reset(d.qpos, d.qvel)
     _, st_one = one.compute(0.0, d.qpos, v)
     assert np.max(np.abs(st_one.tau_demand) / limit) > 1.05
+
+
+def test_critical_levels_follow_the_priority_list():
+    """The levels down to the motion tasks are critical, wherever a custom priority list puts them."""
+    assert WholeBodyController().critical_levels == 3
+    assert WholeBodyController(config=WbcConfig(priorities=ONE_PHYSICS_LEVEL)).critical_levels == 2

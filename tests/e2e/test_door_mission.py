@@ -176,8 +176,6 @@ def test_report_agrees_with_the_recording(standing_push):
     lim = models.effort_limits()[12:17]
     arm = [np.abs(np.asarray(s.controller.tau_demand_peak[12:17])) / lim for s in states if s.controller.tau_demand_peak]
     assert len(arm) >= len(states) - 2 and max(a.max() for a in arm) == pytest.approx(rep["peak_arm_torque_ratio"], abs=1e-9)
-    assert all(p >= abs(d) for s in states if s.controller.tau_demand_peak
-               for p, d in zip(s.controller.tau_demand_peak, s.controller.tau_demand))
     assert states[-1].base.position[0] - mission.door.distance == pytest.approx(rep["base_past_door_m"], abs=1e-9)
     again = metrics_from_states(states, mission.door, rep["release_t"], rep["fall_contacts"], rep["wall_s"],
                                 rep["door_body_contacts"])

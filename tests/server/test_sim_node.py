@@ -81,29 +81,61 @@ def test_gripper_force_peak_sees_every_physics_step_between_states(sim, monkeypa
 
 def test_tau_demand_peak_sees_every_control_tick_between_states(sim, monkeypatch):
     """controller.tau_demand is the demand of the state's last control tick; tau_demand_peak the largest |demand|
-    per joint over every tick since the previous state (a saturation between two 100 Hz states included)."""
+    per joint over every tick since the previous state (a saturation between two 100 Hz states included), each
+    tick in exactly one window; a state of the same step repeats its window; a reset forgets an open window."""
     compute = sim.controller.compute
-    spikes = {13: -50.0}  # a demand of -50 N m on joint 3 at control tick 13
+    spikes = {10: 40.0, 11: -50.0, 23: 60.0}  # demands on joint 3 at these control ticks
+    demands: dict[int, np.ndarray] = {}
 
     def spiking(t, qpos, qvel, **kw):
         tau, st = compute(t, qpos, qvel, **kw)
         st.tau_demand = np.array(tau, dtype=float)  # the hold's torques, as if they had been demanded
-        if sim.control_ticks in spikes:
-            st.tau_demand[3] = spikes[sim.control_ticks]
+        st.tau_demand[3] = spikes.get(sim.control_ticks, st.tau_demand[3])
+        demands[sim.control_ticks] = np.abs(st.tau_demand)
         return tau, st
 
     monkeypatch.setattr(sim.controller, "compute", spiking)
-    sim.step(10 * sim.control_every)  # control ticks 1..10
+
+    def window(ticks: range) -> np.ndarray:
+        return np.max([demands[k] for k in ticks], axis=0)
+
+    sim.step(10 * sim.control_every)  # control ticks 1..10: the state closes the window of ticks 1..10
     first = sim.state()
-    assert len(first.controller.tau_demand_peak) == models.NU
-    assert all(p >= abs(d) for p, d in zip(first.controller.tau_demand_peak, first.controller.tau_demand))
-    sim.step(10 * sim.control_every)  # ticks 11..20, the spike at 13
+    assert first.controller.tau_demand_peak == pytest.approx(window(range(1, 11)).tolist(), abs=0)
+    assert first.controller.tau_demand_peak[3] == 40.0
+    sim.step(10 * sim.control_every)  # ticks 11..20
     s, again = sim.state(), sim.state()
-    assert abs(s.controller.tau_demand[3]) < 50.0  # the last tick's own demand does not show it
-    assert s.controller.tau_demand_peak[3] == 50.0 and again.controller.tau_demand_peak == s.controller.tau_demand_peak
-    assert all(p >= abs(d) for p, d in zip(s.controller.tau_demand_peak, s.controller.tau_demand))
-    sim.step(10 * sim.control_every)
-    assert sim.state().controller.tau_demand_peak[3] < 50.0  # the spike belongs to the previous window only
+    assert s.controller.tau_demand_peak == pytest.approx(window(range(11, 21)).tolist(), abs=0)
+    assert s.controller.tau_demand_peak[3] == 50.0 and abs(s.controller.tau_demand[3]) < 40.0
+    assert again.controller.tau_demand_peak == s.controller.tau_demand_peak
+    sim.step(10 * sim.control_every)  # ticks 21..30, 60 at tick 23: then a reset before any state sees it
+    sim.reset()
+    monkeypatch.setattr(sim.controller, "compute", spiking)  # the reset's fresh controller
+    assert sim.state().controller.tau_demand_peak == []  # no tick since the reset
+    sim.step(5 * sim.control_every)
+    assert max(sim.state().controller.tau_demand_peak) < 60.0
+
+
+def test_no_torque_demand_from_before_an_estop_reaches_a_state_after_it(sim, monkeypatch):
+    """After ``estop clear`` the state has no demand from before the stop (the last tick's status was the old one)."""
+    compute = sim.controller.compute
+
+    def demanding(t, qpos, qvel, **kw):
+        tau, st = compute(t, qpos, qvel, **kw)
+        st.tau_demand = np.full(models.NU, 7.0)
+        return tau, st
+
+    monkeypatch.setattr(sim.controller, "compute", demanding)
+    sim.step(4 * sim.control_every)
+    assert sim.state().controller.tau_demand_peak == [7.0] * models.NU
+    sim.step(4 * sim.control_every)  # an open window of demands, then the stop
+    assert sim.submit("estop", b'{"action": "engage"}')
+    sim.step(2)
+    assert sim.submit("estop", b'{"action": "clear"}')
+    s = sim.state()
+    assert s.controller.tau_demand == [] and s.controller.tau_demand_peak == []
+    sim.step(4 * sim.control_every)  # the controller's ticks after the clear count again
+    assert sim.state().controller.tau_demand_peak == [7.0] * models.NU
 
 
 def test_model_description_lists_bodies_geoms_and_door(sim):
@@ -152,9 +184,10 @@ malformed = st.one_of(
               st.floats(-10, 0.199) | st.floats(0.601, 50)),
     # beyond 100 m
     st.builds(lambda x: ("keypoints", kp_bytes(base=[K(pos=(x, 0, 0.4))])), st.floats(100.001, 1e6) | st.floats(-1e6, -100.001)),
-    # gripper out of reach of the base
+    # gripper out of reach of the base (bus.GRIPPER_REACH 0.95 m from the measured trunk, which drifts by some
+    # millimetres over the examples that share this sim: 0.96 m from the origin was once accepted at 0.95 m)
     st.builds(lambda d, a: ("keypoints", kp_bytes(gripper=[K(pos=(d * math.cos(a), d * math.sin(a), 0.38))])),
-              st.floats(0.96, 50), st.floats(0, 2 * math.pi)),
+              st.floats(1.0, 50), st.floats(0, 2 * math.pi)),
     # wrong types in each field
     st.builds(lambda f, v: ("keypoints", kp_bytes(base=[{**K(), f: v}])),
               st.sampled_from(["t", "position", "quaternion"]),
