@@ -394,4 +394,6 @@ def test_stop_ends_the_motion_and_grabbing_a_gizmo_selects_its_keypoint(stack, p
     wait(lambda: watcher.state.mode == "track", what="tracking")
     click(page, "Stop")
     wait(lambda: watcher.state.mode == "stand", what="standing after Stop")
-    assert watcher.plans[-1][1].gripper == [] and watcher.plans[-1][1].source_id.endswith("-stop")
+    # the plan arrives on its own topic: a state can reach the watcher before it (seen once on a loaded machine)
+    wait(lambda: watcher.plans[-1][1].source_id.endswith("-stop"), what="the Stop's plan")
+    assert watcher.plans[-1][1].gripper == [] and watcher.plans[-1][1].base == []
