@@ -121,6 +121,33 @@ class JointHoldController:
         return tau, _SimpleStatus()
 
 
+class _PeakWindow:
+    """The largest value added since the previous state (``combine``: ``max`` for numbers, ``np.maximum`` per
+    element for arrays); None when nothing was added. A state at a new step count closes the open window, and
+    every state of that step (a recorder's and a mission's) reports the closed one."""
+
+    __slots__ = ("combine", "open", "closed", "steps")
+
+    def __init__(self, combine: Any) -> None:
+        self.combine = combine
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget both windows."""
+        self.open = self.closed = None
+        self.steps = 0
+
+    def add(self, value: Any) -> None:
+        """One more value (a physics step's, a control tick's) into the open window."""
+        self.open = value if self.open is None else self.combine(self.open, value)
+
+    def close(self, steps: int) -> Any:
+        """The window a state at step count ``steps`` reports (closing the open one at a new step count)."""
+        if steps != self.steps:
+            self.closed, self.open, self.steps = self.open, None, steps
+        return self.closed
+
+
 @dataclass
 class _SimpleStatus:
     ok: bool = True
@@ -246,12 +273,8 @@ class Simulation:
         self._bad_qacc = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         self.steps = 0
         self.control_ticks = 0
-        self._grip_window = 0.0  # the largest hand force over the physics steps since the last state
-        self._grip_window_steps = 0  # the step count of the last state (its window is then closed)
-        self._grip_peak = 0.0  # the closed window's largest hand force, reported by every state of that step
-        self._tau_window: np.ndarray | None = None  # largest |demanded torque| per joint since the last state
-        self._tau_window_steps = 0
-        self._tau_peak: np.ndarray | None = None  # the closed window's, reported by every state of that step
+        self._grip_window = _PeakWindow(max)  # the hand force of every physics step
+        self._tau_window = _PeakWindow(np.maximum)  # |demanded torque| per joint of every control tick
         self.estop = estop
         self.damping = False
         self.failed_ticks = 0
@@ -517,7 +540,7 @@ class Simulation:
                 self._set_controller_targets()
                 # no status or torque demand from before the stop reaches a state after it
                 self.last_status = _SimpleStatus()
-                self._tau_window = self._tau_peak = None
+                self._tau_window.clear()
                 self.event("info", "e-stop cleared", "holding the current pose")
 
     def _hold_here(self) -> None:
@@ -666,7 +689,7 @@ class Simulation:
         if demand is not None and len(demand) == models.NU:
             a = np.abs(np.asarray(demand, dtype=float))
             if np.isfinite(a).all():
-                self._tau_window = a if self._tau_window is None else np.maximum(self._tau_window, a)
+                self._tau_window.add(a)
         if not getattr(status, "ok", True):
             self.failed_ticks += 1
             if self.failed_ticks >= self.max_failed_ticks:
@@ -688,9 +711,7 @@ class Simulation:
             self.data.ctrl[:] = self.tau
             models.sim_step(self.model, self.data)
             self.steps += 1
-            grip = self._hand_force()
-            if grip > self._grip_window:
-                self._grip_window = grip
+            self._grip_window.add(self._hand_force())
             bad = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
             if bad != self._bad_qacc or not np.isfinite(self.data.qacc).all():
                 # physics blew up (MuJoCo resets the data by itself on a bad qacc): restart from the stand
@@ -745,9 +766,8 @@ class Simulation:
     def _gripper_force_peak(self, now: float) -> float:
         """The largest hand force over the physics steps since the previous state (``now``: this state's own
         value, included). Several states of the same step (a recorder's and a mission's) report the same."""
-        if self.steps != self._grip_window_steps:
-            self._grip_peak, self._grip_window, self._grip_window_steps = self._grip_window, 0.0, self.steps
-        return max(self._grip_peak, now)
+        peak = self._grip_window.close(self.steps)
+        return now if peak is None else max(peak, now)
 
     def state(self, rtf: float = 0.0, wall_time: float | None = None) -> bus.State:
         """The :class:`server.bus.State` message of now."""
@@ -755,6 +775,7 @@ class Simulation:
         door_angle, handle_angle = models.door_angles(self.model, d)
         feet, grip = self._contact_forces()
         st = self.last_status
+        demand = self._tau_demand(st)
         progress = 0.0
         if self.plan is not None and self.plan.duration > 0:
             progress = float(min(1.0, max(0.0, 1.0 - (self.plan_end - self.t) / max(self.plan.duration, 1e-9))))
@@ -774,8 +795,7 @@ class Simulation:
                                             message=str(getattr(st, "message", "")),
                                             level_costs=[float(x) for x in getattr(st, "level_costs", [])],
                                             relaxed=[str(x) for x in getattr(st, "relaxed", [])],
-                                            tau_demand=self._tau_demand(st),
-                                            tau_demand_peak=self._tau_demand_peak(st)),
+                                            tau_demand=demand, tau_demand_peak=self._tau_demand_peak(demand)),
             tau=self.tau.tolist(), plan_id=self.plan_id, plan_progress=progress,
             missed_deadlines=self.missed_deadlines, rtf=rtf, steps=self.steps,
             wall_time=time.time() if wall_time is None else wall_time,
@@ -788,19 +808,15 @@ class Simulation:
             return []
         return np.asarray(demand, dtype=float).tolist()
 
-    def _tau_demand_peak(self, status: Any) -> list[float]:
+    def _tau_demand_peak(self, now: list[float]) -> list[float]:
         """The largest |torque| the controller asked of each joint over the control ticks since the previous state
-        (this state's own demand included; [] when :meth:`_tau_demand` is). Several states of the same step
+        (``now``: this state's :meth:`_tau_demand`, included; [] when that is). Several states of the same step
         report the same window."""
-        now = self._tau_demand(status)
-        if self.steps != self._tau_window_steps:
-            self._tau_peak, self._tau_window, self._tau_window_steps = self._tau_window, None, self.steps
+        peak = self._tau_window.close(self.steps)
         if not now:
             return []
-        peak = np.abs(np.asarray(now))
-        if self._tau_peak is not None:
-            peak = np.maximum(peak, self._tau_peak)
-        return peak.tolist()
+        a = np.abs(np.asarray(now))
+        return (a if peak is None else np.maximum(a, peak)).tolist()
 
     def model_description(self) -> bus.ModelDescription:
         """Same as :meth:`describe`."""
