@@ -95,6 +95,8 @@ class Workspace:
     t: float = 0.0
     # measured external generalized force (nv,), e.g. J_g^T w of a wrench sensed at the hand; None: none
     external_force: np.ndarray | None = None
+    # per-tick memo of the frame quantities and derived rows (read-only arrays), emptied by update()
+    cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def create(cls, robot: RobotDescription) -> "Workspace":
@@ -107,6 +109,7 @@ class Workspace:
         it into h makes both the floating-base rows and eq (5) account for it, M vdot + h = S tau + J_c^T lambda.
         """
         model, data = self.robot.model, self.data
+        self.cache.clear()
         self.q, self.v, self.t = q, v, t
         self.stance = np.asarray(stance, dtype=bool)
         pin.computeAllTerms(model, data, q, v)
@@ -133,18 +136,29 @@ class Workspace:
             self.foot_positions[i] = data.oMf[fid].translation
             self.foot_velocities[i] = J[:3] @ v
 
+    def memo(self, key: tuple, compute) -> np.ndarray:
+        """``compute()`` once per update for ``key``, kept read-only (several tasks read the same frame)."""
+        out = self.cache.get(key)
+        if out is None:
+            out = self.cache[key] = compute()
+            out.flags.writeable = False
+        return out
+
     def frame_pose(self, frame: int) -> np.ndarray:
-        """4x4 world pose of a frame."""
-        return self.data.oMf[frame].homogeneous
+        """4x4 world pose of a frame (read-only)."""
+        return self.memo(("pose", frame), lambda: self.data.oMf[frame].homogeneous)
 
     def frame_jacobian(self, frame: int) -> np.ndarray:
-        """6 x nv Jacobian [linear; angular] of the frame's origin, world-aligned."""
-        return pin.getFrameJacobian(self.robot.model, self.data, frame, WORLD)
+        """6 x nv Jacobian [linear; angular] of the frame's origin, world-aligned (read-only)."""
+        return self.memo(("jacobian", frame),
+                         lambda: pin.getFrameJacobian(self.robot.model, self.data, frame, WORLD))
 
     def frame_drift(self, frame: int) -> np.ndarray:
-        """Jdot v of the frame (classical acceleration at vdot = 0), [linear; angular], world-aligned."""
-        return pin.getFrameClassicalAcceleration(self.robot.model, self.data, frame, WORLD).vector
+        """Jdot v of the frame (classical acceleration at vdot = 0), [linear; angular], world-aligned (read-only)."""
+        return self.memo(("drift", frame),
+                         lambda: pin.getFrameClassicalAcceleration(self.robot.model, self.data, frame, WORLD).vector)
 
     def frame_twist(self, frame: int) -> np.ndarray:
-        """[velocity of the origin; angular velocity], world-aligned."""
-        return pin.getFrameVelocity(self.robot.model, self.data, frame, WORLD).vector
+        """[velocity of the origin; angular velocity], world-aligned (read-only)."""
+        return self.memo(("twist", frame),
+                         lambda: pin.getFrameVelocity(self.robot.model, self.data, frame, WORLD).vector)

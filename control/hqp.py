@@ -53,6 +53,7 @@ level that involves an inequality).
 from __future__ import annotations
 
 import time
+from bisect import bisect_left
 from dataclasses import dataclass, field
 from typing import Iterable, Sequence
 
@@ -60,7 +61,7 @@ import numpy as np
 import piqp
 import qpsolvers
 from scipy.linalg import lapack as _lapack
-from scipy.optimize import nnls as _nnls
+from scipy.optimize._nnls import _nnls as _nnls_lh  # Lawson-Hanson, without scipy.optimize.nnls's checks
 
 _geqp3 = _lapack.dgeqp3
 _geqrf = _lapack.dgeqrf
@@ -437,12 +438,22 @@ def _lstsq_min_norm(M: np.ndarray, c: np.ndarray, rtol: float, atol: float, scal
 _EMPTY = np.zeros(0, dtype=np.intp)
 
 
-def _block(idx: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """The entries of the sorted index array ``idx`` in [lo, hi), shifted by -lo."""
-    if idx.size == 0:
+def _block(idx: np.ndarray, idx_list: list[int], lo: int, hi: int) -> np.ndarray:
+    """The entries of the sorted index array ``idx`` (``idx_list``: the same as a list) in [lo, hi), shifted
+    by -lo."""
+    if not idx_list:
         return _EMPTY
-    i0, i1 = np.searchsorted(idx, (lo, hi))
+    i0, i1 = bisect_left(idx_list, lo), bisect_left(idx_list, hi)
     return idx[i0:i1] - lo if i1 > i0 else _EMPTY
+
+
+def _nnls(E: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, float]:
+    """Non-negative least squares ``min ||E y - g||, y >= 0`` (scipy's Lawson-Hanson routine, 3 n iterations
+    at most, as ``scipy.optimize.nnls``); E and g are finite here."""
+    y, rnorm, info = _nnls_lh(np.ascontiguousarray(E), g, 3 * E.shape[1])
+    if info == 3:
+        raise RuntimeError("Maximum number of iterations reached.")
+    return y, rnorm
 
 
 class _Lv:
@@ -452,17 +463,26 @@ class _Lv:
     ``h_hi = d̄ + w̄* - C̄ x̄* >= 0``; ``dec`` the rank-revealing QR of ``(A Z)^T``.
     """
 
-    __slots__ = ("r", "k", "K", "AZ", "r0", "dec", "CZo", "h_own", "CZh", "h_hi", "_rowh", "_rowo", "_sc",
-                 "_aA", "_aCo", "_aCh", "crow")
+    __slots__ = ("r", "k", "K", "AZ", "r0", "_dec", "_dec_args", "full", "CZo", "h_own", "CZh", "h_hi", "_rowh",
+                 "_rowo", "_sc", "_aA", "_aCo", "_aCh", "crow")
 
     def __init__(self, r: int, k: int, K: int) -> None:
         self.r, self.k, self.K = r, k, K
-        self.AZ = self.r0 = self.dec = None
+        self.AZ = self.r0 = self._dec = self._dec_args = None
+        self.full = False  # whether dec gives the kernel of A Z (every level but the last)
         self.CZo = self.CZh = np.zeros((0, r))
         self.h_own = self.h_hi = np.zeros(0)
         self._rowh = self._rowo = self._sc = None
         self._aA = self._aCo = self._aCh = None
         self.crow = np.zeros(0)  # max_j |C̄_ij| of the higher rows (original, not projected)
+
+    @property
+    def dec(self) -> "_RRQR | _TallQR":
+        """The rank-revealing QR of ``(A Z)^T`` (:func:`_factor`), computed when first needed: the last level
+        needs no kernel, and with held rows its candidate does not use it."""
+        if self._dec is None:
+            self._dec = _factor(self.AZ, *self._dec_args)
+        return self._dec
 
     def absAZ(self) -> np.ndarray:
         """|A Z| (cached)."""
@@ -496,8 +516,9 @@ class _Lv:
 
     def chmax(self) -> float:
         """max |C̄ Z|."""
-        rh = self.rowh()
-        return float(rh.max()) if rh.size else 0.0
+        if not self.K or not self.r:
+            return 0.0
+        return max(float(self.CZh.max()), -float(self.CZh.min()))
 
     def scales(self) -> tuple[float, float]:
         """(s0, s1): ``s0 + s1 ||u||_inf`` bounds the rounding scale of ``grad F(u)`` (see ``_certify``)."""
@@ -694,9 +715,12 @@ class HierarchicalQP:
             # rows of the previous solution: violated (w > 0) and met with equality, as index arrays
             prev_g = self._prev_g
             cls_tol = 1e-6 * (1.0 + np.abs(d_all))
-            viol_all = np.flatnonzero(prev_g > cls_tol)
-            near_all = np.flatnonzero(prev_g >= -cls_tol)
-            eqo_all = np.setdiff1d(near_all, viol_all, assume_unique=True) if near_all.size else near_all
+            above = prev_g > cls_tol
+            near = prev_g >= -cls_tol
+            viol_all = np.flatnonzero(above)
+            near_all = np.flatnonzero(near)
+            eqo_all = np.flatnonzero(near & ~above)  # near and not violated (the violated rows are near too)
+            viol_list, near_list, eqo_list = viol_all.tolist(), near_all.tolist(), eqo_all.tolist()
 
         x = np.zeros(n)
         Z = self._identity(n)
@@ -735,7 +759,10 @@ class HierarchicalQP:
                 prof.seconds["products"] += t1 - t0
             # rank-revealing QR of (A Z)^T: rank, kernel and the minimum-norm least-squares solution
             if m:
-                L.dec = _factor(L.AZ, self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
+                L.full = p < last_p
+                L._dec_args = (self.rank_rtol, self.rank_atol, L.full, float(np.abs(lev.A).max()) * n**0.5)
+                if L.full:
+                    L._dec = _factor(L.AZ, *L._dec_args)
             if prof is not None:
                 t2 = time.perf_counter()
                 prof.seconds["nullspace"] += t2 - t1
@@ -749,9 +776,9 @@ class HierarchicalQP:
                     # hot start: the previous solution's active rows, centred on the previous solution
                     dx = prev_x - x
                     u_c = dx if z_eye else Z.T @ dx
-                    viol = _block(viol_all, K, K + k)
-                    eq_o = _block(eqo_all, K, K + k)
-                    eq_h = _block(near_all, 0, K)
+                    viol = _block(viol_all, viol_list, K, K + k)
+                    eq_o = _block(eqo_all, eqo_list, K, K + k)
+                    eq_h = _block(near_all, near_list, 0, K)
                     u = self._refine(L, viol, eq_o, eq_h, u_c, 5)
                     if u is not None:
                         method = "hot_start"
@@ -791,7 +818,7 @@ class HierarchicalQP:
             if prof is not None:
                 t6 = time.perf_counter()
                 prof.seconds["bookkeeping"] += t6 - t5
-            if m and L.dec.rank and p < last_p:
+            if m and p < last_p and L.dec.rank:
                 Z = L.dec.kernel() if z_eye else Z @ L.dec.kernel()
                 z_eye = False
             if prof is not None:
@@ -863,7 +890,7 @@ class HierarchicalQP:
             else:
                 E, f = L.CZo[eq_o], L.h_own[eq_o]
             emax = float(np.abs(E).max())
-            if not viol.size and AZ is not None and L.dec.full:
+            if not viol.size and AZ is not None and L.full:
                 # Fast path: the held rows met inside the least-squares optimal set u_0 + ker(A Z) (the usual case
                 # where the rows only pin directions the task leaves free). Then grad F = 0 there, so the
                 # certificate needs no multiplier; ker(A Z) is the next level's basis, already computed.
@@ -994,7 +1021,7 @@ class HierarchicalQP:
         """
         feas, r = self.feas_tol, L.r
         if eq_h.size:  # rows that no longer depend on u (C̄ Z = 0) hold trivially: never hold them as equalities
-            eq_h = eq_h[L.rowh()[eq_h] > 1e-12 * (1.0 + L.chmax())]
+            eq_h = eq_h[np.abs(L.CZh[eq_h]).max(axis=1) > 1e-12 * (1.0 + L.chmax())]
         u_feas = None
         centre = u_c
         for _ in range(tries):

@@ -408,9 +408,13 @@ class WholeBodyController:
                     task = self.tasks[name]
                 rows = task.compute(self.ws)
                 if rows.A is not None:
-                    w = math.sqrt(task.weight)
-                    As.append(w * rows.A)
-                    bs.append(w * rows.b)
+                    if task.weight == 1.0:
+                        As.append(rows.A)
+                        bs.append(rows.b)
+                    else:
+                        w = math.sqrt(task.weight)
+                        As.append(w * rows.A)
+                        bs.append(w * rows.b)
                 if rows.C is not None:
                     Cs.append(rows.C)
                     ds.append(rows.d)

@@ -51,6 +51,8 @@ class FramePose(Task):
     last_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
     integral: np.ndarray = field(default_factory=lambda: np.zeros(6))
     last_time: float | None = None
+    _gain_key: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _gain: tuple = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions):
@@ -84,14 +86,11 @@ class FramePose(Task):
 
     def desired_acceleration(self, ws: Workspace) -> np.ndarray:
         """a* = a_ff + Kp e + Kd (twist_ff - twist), world-aligned."""
-        X = ws.frame_pose(self.frame)
-        e = pose_error(X, self.target)
+        e = self._error(ws)
         self.last_error = e
-        kp = np.repeat(self.kp, 3)
-        kd = np.repeat(self.kd, 3)
-        ki = np.repeat(self.ki, 3)
+        kp, kd, ki, integrating = self._gains()
         a = self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
-        if (ki > 0).any():
+        if integrating:
             dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
             self.integral += e * dt
             term = np.clip(ki * self.integral, -self.integral_limit, self.integral_limit)
@@ -99,6 +98,28 @@ class FramePose(Task):
             a = a + term
         self.last_time = ws.t
         return a
+
+    def _error(self, ws: Workspace) -> np.ndarray:
+        """pose_error of the frame against the target (read-only), computed once per workspace update for tasks
+        sharing the frame and the target object (e.g. the base's height and its x and y)."""
+        key = ("pose_error", self.frame)
+        hit = ws.cache.get(key)
+        if hit is not None and hit[0] is self.target:
+            return hit[1]
+        e = pose_error(ws.frame_pose(self.frame), self.target)
+        e.flags.writeable = False
+        ws.cache[key] = (self.target, e)
+        return e
+
+    def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """(kp, kd, ki) per direction of [linear; angular] and whether any integral gain is on (kept until the
+        gains change)."""
+        key = (tuple(self.kp), tuple(self.kd), tuple(self.ki))
+        if key != self._gain_key:
+            ki = np.repeat(self.ki, 3)
+            self._gain = (np.repeat(self.kp, 3), np.repeat(self.kd, 3), ki, bool((ki > 0).any()))
+            self._gain_key = key
+        return self._gain
 
     def reset_integral(self) -> None:
         """Forget the accumulated error (on a new target or a reset)."""

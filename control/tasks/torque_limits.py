@@ -9,13 +9,19 @@ from control.tasks.base import Task, TaskRows
 
 
 def actuated_rows(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
-    """(T, t0) with tau = T x + t0: eq (5) as an affine map of x = [vdot; lambda]."""
+    """(T, t0) with tau = T x + t0: eq (5) as an affine map of x = [vdot; lambda] (read-only, once per update)."""
+    T = ws.memo(("actuated", "T"), lambda: _actuated_matrix(ws))
+    return T, ws.memo(("actuated", "t0"), lambda: ws.h[6:].copy())
+
+
+def _actuated_matrix(ws: Workspace) -> np.ndarray:
+    """T = [M_a, -J_{c,a}^T] of eq (5): the actuated rows of M and of the feet's Jacobians."""
     nv, n = ws.robot.nv, ws.robot.ncontact
     T = np.zeros((nv - 6, ws.robot.nx))
     T[:, :nv] = ws.M[6:]
     for i in range(n):
         T[:, nv + 3 * i:nv + 3 * i + 3] = -ws.foot_jacobians[i][:, 6:].T
-    return T, ws.h[6:].copy()
+    return T
 
 
 class TorqueLimits(Task):
