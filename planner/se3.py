@@ -155,6 +155,34 @@ class Segment:
         X[s == 1.0] = self.X1
         return X
 
+    def evaluate_one(self, s: float, sdot: float, sddot: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` at one (s, sdot, sddot): the same arithmetic without the stacks (control loops)."""
+        if s == 0.0:
+            X = self.X0.copy()
+        elif s == 1.0:
+            X = self.X1.copy()
+        elif self.mode == "decoupled":
+            X = np.zeros((4, 4))
+            X[:3, :3] = self.X0[:3, :3] @ pin.exp3(s * self.w)
+            X[:3, 3] = self.X0[:3, 3] + s * self.dp
+            X[3, 3] = 1.0
+        else:
+            X = self.X0 @ pin.exp6(s * self.V).homogeneous
+        twist = np.empty(6)
+        accel = np.empty(6)
+        twist[3:] = sdot * self.omega_dir
+        accel[3:] = sddot * self.omega_dir
+        if self.mode == "decoupled":
+            twist[:3] = sdot * self.dp
+            accel[:3] = sddot * self.dp
+        else:
+            R = X[:3, :3]
+            Rv = R @ self.v
+            Rwv = R @ np.cross(self.w, self.v)
+            twist[:3] = sdot * Rv
+            accel[:3] = sddot * Rv + (sdot * sdot) * Rwv
+        return X, twist, accel
+
     def evaluate(self, s: np.ndarray, sdot: np.ndarray, sddot: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X (N,4,4), twist (N,6), accel (N,6)) for 1-D arrays s, sdot, sddot."""

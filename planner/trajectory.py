@@ -66,6 +66,12 @@ class _InterpPiece:
         s, sd, sdd = self.scaling(self.t0, self.t1, t)
         return self.segment.evaluate(s, sd, sdd)
 
+    def evaluate_one(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` at one time: (4, 4), (6,), (6,). The time scaling takes a one-element array, as in
+        :meth:`evaluate` (numpy's scalar power rounds differently from its array power)."""
+        s, sd, sdd = self.scaling(self.t0, self.t1, np.array([t]))
+        return self.segment.evaluate_one(s[0], sd[0], sdd[0])
+
 
 class _ClampedRotationSpline(RotationSpline):
     """scipy's RotationSpline with prescribed body angular rates at the first and last keypoint.
@@ -401,12 +407,17 @@ class Trajectory:
         """(X, twist, accel) at one finite time tf (end poses held outside [t0, t_end])."""
         tc = min(max(tf, self.t0), self.t_end)
         k = min(max(bisect.bisect_right(self._start_list, tc) - 1, 0), len(self._pieces) - 1)
-        Xs, Vs, As = self._pieces[k].evaluate(np.array([tc]))
+        piece = self._pieces[k]
+        if isinstance(piece, _InterpPiece):
+            X, V, A = piece.evaluate_one(tc)
+        else:
+            Xs, Vs, As = piece.evaluate(np.array([tc]))
+            X, V, A = Xs[0], Vs[0], As[0]
         if tf <= self.t0 or tf >= self.t_end:
-            Xs = (self.poses[0] if tf <= self.t0 else self.poses[-1]).copy()[None]
+            X = (self.poses[0] if tf <= self.t0 else self.poses[-1]).copy()
             if tf < self.t0 or tf > self.t_end:
-                return Xs[0], np.zeros(6), np.zeros(6)
-        return Xs[0], Vs[0], As[0]
+                return X, np.zeros(6), np.zeros(6)
+        return X, V, A
 
     def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> "Trajectory":

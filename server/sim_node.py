@@ -754,6 +754,8 @@ class Simulation:
         if n:
             g1, g2 = d.contact.geom1, d.contact.geom2
             h1, h2 = self._hand_mask[g1], self._hand_mask[g2]
+            if not (h1.any() or h2.any()):
+                return grip
             other = np.where(h1, g2, g1)
             sel = np.flatnonzero((h1 != h2) & ~self._robot_mask[other] & (g1 != self._floor) & (g2 != self._floor))
             if sel.size:

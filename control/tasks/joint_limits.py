@@ -41,10 +41,22 @@ class JointLimits(Task):
         return lower, upper
 
     def compute(self, ws: Workspace) -> TaskRows:
-        nv = ws.robot.nv
         lower, upper = self.bounds(ws)
+        return TaskRows(C=_selection(ws.robot.nv, ws.robot.nx), d=np.concatenate([upper, -lower]))
+
+
+_SELECTIONS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _selection(nv: int, nx: int) -> np.ndarray:
+    """[[0, I, 0], [0, -I, 0]] over x = [vdot; lambda]: the actuated accelerations and their negatives
+    (read-only, one per problem size)."""
+    C = _SELECTIONS.get((nv, nx))
+    if C is None:
         nu = nv - 6
-        C = np.zeros((2 * nu, ws.robot.nx))
+        C = np.zeros((2 * nu, nx))
         C[:nu, 6:nv] = np.eye(nu)
         C[nu:, 6:nv] = -np.eye(nu)
-        return TaskRows(C=C, d=np.concatenate([upper, -lower]))
+        C.flags.writeable = False
+        _SELECTIONS[(nv, nx)] = C
+    return C

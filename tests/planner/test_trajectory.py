@@ -176,6 +176,22 @@ def test_vectorised_sample_equals_scalar_samples() -> None:
         assert np.allclose(Xk, X[k]) and np.allclose(Vk, V[k]) and np.allclose(Ak, A[k])
 
 
+@pytest.mark.parametrize("mode", ["decoupled", "screw"])
+@pytest.mark.parametrize("scaling", ["cubic", "quintic"])
+def test_scalar_sample_is_the_vectorised_one_bit_for_bit(mode, scaling) -> None:
+    """The controller samples one time per tick (a path without stacks); a plot of the same plan samples
+    arrays. Both must give the very same numbers, keypoints and the held ends included."""
+    rng = np.random.default_rng(7)
+    poses = [pose_from(rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3)) for _ in range(4)]
+    traj = Trajectory.from_keypoints([0.0, 0.7, 1.9, 2.5], poses, mode=mode, scaling=scaling)
+    times = np.concatenate([rng.uniform(-0.3, 2.8, 60), [0.0, 0.7, 1.9, 2.5]])
+    X, V, A = traj.sample(times)
+    for k, t in enumerate(times):
+        traj._last = None  # no memo: each scalar sample computed afresh
+        Xk, Vk, Ak = traj.sample(float(t))
+        assert np.array_equal(Xk, X[k]) and np.array_equal(Vk, V[k]) and np.array_equal(Ak, A[k]), t
+
+
 def test_bad_input_raises() -> None:
     X = np.eye(4)
     bad_R = np.eye(4)
