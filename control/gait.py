@@ -633,7 +633,8 @@ class GaitCommand:
     - ``com_target`` (2,): where the centre of pressure is wanted: the planned COM + the crawl's shift (with a
       load offset d the COM itself is wanted d away from it).
     - ``stability_margin``: distance of com_target inside the support polygon of the stance feet (m; negative
-      outside; NaN with fewer than three stance feet).
+      outside; NaN with fewer than three stance feet), computed on access from ``support`` (k, 2), the stance
+      feet's hold points in xy.
     - ``touchdown`` / ``liftoff`` (4,) bool: events of this tick. ``early_touchdown``: contact measured after at
       least ``touchdown_min_phase`` of the swing; ``late_touchdown``: no contact at the scheduled end, the leg
       was put in stance by the timing fallback. Both flags stay set until the leg lifts again.
@@ -658,7 +659,7 @@ class GaitCommand:
     base_shift_vel: np.ndarray
     base_shift_acc: np.ndarray
     com_target: np.ndarray
-    stability_margin: float
+    support: np.ndarray  # (k, 2): the stance feet's hold points, xy (the support polygon's vertices)
     touchdown: np.ndarray
     liftoff: np.ndarray
     early_touchdown: np.ndarray
@@ -667,6 +668,12 @@ class GaitCommand:
     swing_duration: float
     stance_duration: float
     load: np.ndarray = field(default_factory=lambda: np.ones(4))
+
+    @property
+    def stability_margin(self) -> float:
+        """Distance of ``com_target`` inside the support polygon (m; negative outside, NaN with fewer than three
+        stance feet); computed when asked (a diagnostic: the gait itself keeps the crawl's COM margin)."""
+        return polygon_margin(self.com_target, self.support) if len(self.support) >= 3 else math.nan
 
     @property
     def stance_legs(self) -> list[str]:
@@ -1071,13 +1078,11 @@ class GaitScheduler:
             foothold[i] = self._foothold[i]
         load = self._load(t, contact)
         com = self._com(t)[0] + shift
-        stance_pts = self._hold[contact, :2]
-        margin = polygon_margin(com, stance_pts) if len(stance_pts) >= 3 else math.nan
         return GaitCommand(
             t=t, gait=self._gait, gait_desired=desired, contact=contact, swing_phase=swing_phase,
             foot_pos=foot_pos, foot_vel=foot_vel, foot_acc=foot_acc, foothold=foothold,
             base_shift=shift - self._load_offset, base_shift_vel=dshift, base_shift_acc=ddshift, com_target=com,
-            stability_margin=margin, touchdown=touchdown, liftoff=liftoff,
+            support=self._hold[contact, :2], touchdown=touchdown, liftoff=liftoff,
             early_touchdown=self._early.copy(), late_touchdown=self._late.copy(), stopping=self._stopping,
             swing_duration=sched.swing_duration if sched is not None else 0.0,
             stance_duration=sched.stance_duration if sched is not None else 0.0, load=load)
