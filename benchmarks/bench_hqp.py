@@ -12,10 +12,15 @@ Scenarios: ``nominal`` (published limits, mu = 0.6: the inequalities stay inacti
 (mu = 0.3, leg torque limits at 30 %, a +-3 m/s^2 lateral base acceleration demand: friction faces and torque
 limits become active and the active set changes during the run). Each runs 10^4 solves of
 HierarchicalQP (reused, warm) and of naive_solve on the same data; times are wall-clock per solve.
+This three-level hierarchy is the solver's benchmark problem, not the controller's priority list: it keeps the
+torque limits in the level of the contacts.
+
+Scenario ``door_controller``: the controller's own hierarchy (control.wbc's five levels: floating base and
+torque limits > contact, friction and joint limits > base, gripper, swing feet, fingers > base xy and gripper
+orientation > posture and force regularisation), recorded at every control tick of the default door mission
+in MuJoCo (the approach's walking, the grasp, the handle turn and the walking push; ``--quick``: up to the
+grasp), then solved again by a fresh HierarchicalQP, by piqp alone and by naive_solve.
 ``python benchmarks/bench_hqp.py [--ticks N] [--quick]``.
-The hierarchy here is the solver's benchmark problem, not the controller's priority list: it keeps the torque
-limits in the level of the contacts (the controller since session 11 gives them their own top level with the
-floating-base dynamics; ``bench_wbc.py`` times the controller's own hierarchy).
 """
 
 from __future__ import annotations
@@ -166,16 +171,40 @@ def _physics_error(levels: list[Level], x: np.ndarray) -> tuple[float, float]:
     return float(np.abs(lv.A @ x - lv.b).max()), float((lv.C @ x - lv.d).max())
 
 
-def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
+def door_controller_levels(ticks: int, quick: bool = False) -> list[list[Level]]:
+    """The whole-body controller's hierarchies of the first ``ticks`` control ticks of the default door mission
+    (simulated in MuJoCo up to the walking push, or up to the grasp with ``quick``), as the controller built them."""
+    from server.door_mission import DoorMission
+
+    mission = DoorMission(stop_after="grasp" if quick else "push_open")
+    solver = mission.core.controller.solver
+    solve = solver.solve
+    recorded: list[list[Level]] = []
+
+    def recording(levels, n=None):
+        recorded.append(list(levels))
+        return solve(levels, n)
+
+    solver.solve = recording  # this instance only: the controller solves as ever, the levels are kept
+    mission.run()
+    return recorded[:ticks]
+
+
+def run_scenario(scenario: str, ticks: int, repeats: int = 3, quick: bool = False) -> dict:
     """Time HierarchicalQP (one instance, warm), piqp alone and naive_solve on the same slowly varying ticks."""
-    prob = TickProblem(scenario)
-    data = [prob.levels(i * DT) for i in range(ticks)]
+    if scenario == "door_controller":
+        data = door_controller_levels(ticks, quick)
+        ticks = len(data)
+    else:
+        prob = TickProblem(scenario)
+        data = [prob.levels(i * DT) for i in range(ticks)]
+    n_levels = len(data[0])
     wall = np.empty((repeats, ticks))
     cpu = np.empty(ticks)
     methods: dict[str, int] = {}
     piqp_tick = np.zeros(ticks, dtype=bool)
     not_ok = 0
-    relaxed = np.zeros(3)
+    relaxed = np.zeros(n_levels)
     xs = np.empty((ticks, 37))
     for rep in range(repeats):  # fresh solver each time: the same work, so the per-tick minimum filters preemption
         solver = HierarchicalQP()
@@ -202,7 +231,7 @@ def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
         t_plain[i] = time.perf_counter() - t0
     t_naive = np.empty(ticks)
     dx = np.empty(ticks)
-    rel = np.empty((ticks, 3))  # (naive - hqp) / (1 + hqp) per level
+    rel = np.empty((ticks, n_levels))  # (naive - hqp) / (1 + hqp) per level
     phys = np.empty((ticks, 4))  # hqp |A0 x - b0|, hqp max(C0 x - d0), the same for naive
     for i, levels in enumerate(data):
         t0 = time.perf_counter()
@@ -221,6 +250,8 @@ def run_scenario(scenario: str, ticks: int, repeats: int = 3) -> dict:
     active = g > -1e-6
     raw = wall[0]
     return {
+        "ticks": ticks,
+        "levels": [lv.name for lv in data[0]],
         "hqp_wall": _stats(raw),
         "hqp_wall_min_of_%d_repeats" % repeats: _stats(best),
         "hqp_cpu": _stats(cpu),
@@ -273,8 +304,8 @@ def main(argv: list[str] | None = None) -> None:
         "notes": "wall = perf_counter per solve (what a control tick sees); min_of_3: per tick the minimum over "
                  "3 runs of the same sequence (filters preemption on a shared machine); cpu = thread CPU time.",
     }
-    for sc in ("nominal", "stressed"):
-        res[sc] = run_scenario(sc, ticks)
+    for sc in ("nominal", "stressed", "door_controller"):
+        res[sc] = run_scenario(sc, ticks, quick=args.quick)
     res["machine"]["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
     nom = res["nominal"]
     res["hqp_median_ms"] = nom["hqp_wall"]["median_ms"]
@@ -282,9 +313,13 @@ def main(argv: list[str] | None = None) -> None:
     res["naive_median_ms"] = nom["naive_wall"]["median_ms"]
     res["naive_p99_ms"] = nom["naive_wall"]["p99_ms"]
     res["ratio_median"] = nom["ratio_median_naive_over_hqp"]
+    door = res["door_controller"]
+    res["door_controller_hqp_median_ms"] = door["hqp_wall"]["median_ms"]
+    res["door_controller_hqp_p99_ms"] = door["hqp_wall"]["p99_ms"]
+    res["door_controller_ratio_median"] = door["ratio_median_naive_over_hqp"]
     res["goal_met_wall"] = {
         sc: bool(res[sc]["hqp_wall"]["median_ms"] <= 0.5 and res[sc]["hqp_wall"]["p99_ms"] <= 1.0)
-        for sc in ("nominal", "stressed")
+        for sc in ("nominal", "stressed", "door_controller")
     }
     print(json.dumps(res, indent=1))
 

@@ -1194,7 +1194,11 @@ def naive_solve(levels: Sequence[Level], n: int | None = None, reg: float = 1e-9
     """Baseline of eq (4): one ``qpsolvers.solve_qp(..., solver="piqp")`` per level, SVD null space.
 
     No warm start, no reuse of anything between levels or calls, no closed-form shortcut. Same maths as
-    :class:`HierarchicalQP` (including ``max(d̄, C̄ x̄*)`` for the higher inequalities); a failed level keeps u = 0.
+    :class:`HierarchicalQP` (including ``max(d̄, C̄ x̄*)`` for the higher inequalities, and the same margin of
+    ``1e-7 (1 + |d̄ + w̄*|)`` on them that its piqp path has: rows kept exactly as they were met leave no interior,
+    where piqp stalls; and its infeasibility tests out of reach, as there: every level is feasible. Without these
+    two it failed a third of the level solves on the controller's own hierarchy); an answer at piqp's iteration
+    limit is kept when it keeps the higher rows (as there), and a failed level keeps u = 0.
     """
     levels, n = _check_levels(levels, n)
     x = np.zeros(n)
@@ -1221,12 +1225,18 @@ def naive_solve(levels: Sequence[Level], n: int | None = None, reg: float = 1e-9
             rhs.append(lev.d - lev.C @ x)
         if C_hi.shape[0]:
             rows.append(np.hstack((C_hi @ Z, np.zeros((C_hi.shape[0], k)))))
-            rhs.append(d_hi - C_hi @ x)
+            rhs.append(d_hi - C_hi @ x + 1e-7 * (1.0 + np.abs(d_hi)))
         G = np.vstack(rows) if rows else None
         h = np.concatenate(rhs) if rhs else None
         lb = np.concatenate((np.full(r, -_INF), np.zeros(k))) if k else None
-        X = qpsolvers.solve_qp(P, q, G, h, lb=lb, solver="piqp")
-        u = X[:r] if X is not None and np.isfinite(X).all() else np.zeros(r)
+        sol = qpsolvers.solve_problem(qpsolvers.Problem(P, q, G, h, lb=lb), solver="piqp", eps_primal_inf=1e-14,
+                                      eps_dual_inf=1e-14)
+        X = sol.x if sol.x is not None and np.isfinite(sol.x).all() else None
+        if X is not None and not sol.found and C_hi.shape[0]:
+            # piqp at its iteration limit: kept if it keeps the higher rows, as HierarchicalQP keeps it
+            if (C_hi @ (x + Z @ X[:r]) - d_hi).max() > 1e-6 * (1.0 + float(np.abs(d_hi).max())):
+                X = None
+        u = X[:r] if X is not None else np.zeros(r)
         x = x + Z @ u
         if k:
             C_hi = np.vstack((C_hi, lev.C))
