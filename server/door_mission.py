@@ -1360,12 +1360,15 @@ def run_sweep(n: int, seed: int, out_prefix: str | None = None, processes: int =
 
 
 def sweep_row(drawn: dict[str, float], report: dict[str, Any] | None) -> dict[str, Any]:
-    """One row of the sweep's table and CSV: the drawn parameters, then the outcome from the mission's report."""
+    """One row of the sweep's table and CSV: the drawn parameters, then the outcome from the mission's report
+    (``peak_arm_torque_pct``: the largest demanded arm torque in % of its limit; a door that did not run has
+    zeros and no success)."""
     r = report or {}
     return {**{k: round(x, 4) for k, x in drawn.items()}, "success": bool(r.get("success")),
             "door_max_angle_deg": round(float(r.get("door_max_angle_deg", 0.0)), 2),
             "base_past_door_m": round(float(r.get("base_past_door_m", 0.0)), 3),
             "peak_gripper_force_n": round(float(r.get("peak_gripper_force_n", 0.0)), 1),
+            "peak_arm_torque_pct": round(100.0 * float(r.get("peak_arm_torque_ratio", 0.0)), 1),
             "fell": bool(r.get("fell", False)), "first_contacts": first_contacts(r),
             "failure": r.get("failure") or "",
             "failed_criteria": " ".join(k for k, ok in (r.get("success_criteria") or {}).items() if not ok)}

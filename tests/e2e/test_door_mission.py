@@ -15,7 +15,7 @@ import models
 from server import bus
 from planner.door import PHASES, door_plan
 from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, first_contacts,
-                                 metrics_from_states, print_table, random_door, random_start)
+                                 metrics_from_states, print_table, random_door, random_start, sweep_row)
 
 pytestmark = pytest.mark.e2e
 
@@ -288,6 +288,21 @@ def test_first_contacts_names_the_earliest_body_of_each_kind():
            "fall_contacts": {"FR_calf": 22.77, "trunk": 23.7}}
     assert first_contacts(rep) == "frame RR_hip 13.44; floor FR_calf 22.77"
     assert first_contacts({}) == ""
+
+
+def test_sweep_row_reports_the_outcome_and_the_failed_criteria():
+    drawn = {"width": 0.82194, "mass": 31.00004}
+    rep = {"success": False, "door_max_angle_deg": 79.8765, "base_past_door_m": 1.0912,
+           "peak_gripper_force_n": 88.64, "peak_arm_torque_ratio": 0.51037, "fell": False, "failure": None,
+           "success_criteria": {"door_opened_75deg": True, "gripper_force_le_40n": False,
+                                "arm_torque_within_limits": True}}
+    row = sweep_row(drawn, rep)
+    assert row["width"] == 0.8219 and row["mass"] == 31.0
+    assert (row["success"], row["door_max_angle_deg"], row["peak_gripper_force_n"]) == (False, 79.88, 88.6)
+    assert row["peak_arm_torque_pct"] == 51.0
+    assert row["failed_criteria"] == "gripper_force_le_40n" and row["failure"] == ""
+    empty = sweep_row(drawn, None)  # a door whose process died: no success, zeros
+    assert empty["success"] is False and empty["peak_arm_torque_pct"] == 0.0
 
 
 def test_sweep_table_ends_with_the_failure_and_the_first_contacts():
