@@ -61,7 +61,12 @@ import numpy as np
 import piqp
 import qpsolvers
 from scipy.linalg import lapack as _lapack
-from scipy.optimize._nnls import _nnls as _nnls_lh  # Lawson-Hanson, without scipy.optimize.nnls's checks
+from scipy.optimize import nnls as _nnls_checked
+
+try:  # scipy's Lawson-Hanson routine itself, without scipy.optimize.nnls's argument checks (private: may move)
+    from scipy.optimize._nnls import _nnls as _nnls_lh
+except ImportError:  # pragma: no cover - another scipy layout
+    _nnls_lh = None
 
 _geqp3 = _lapack.dgeqp3
 _geqrf = _lapack.dgeqrf
@@ -450,6 +455,8 @@ def _block(idx: np.ndarray, idx_list: list[int], lo: int, hi: int) -> np.ndarray
 def _nnls(E: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, float]:
     """Non-negative least squares ``min ||E y - g||, y >= 0`` (scipy's Lawson-Hanson routine, 3 n iterations
     at most, as ``scipy.optimize.nnls``); E and g are finite here."""
+    if _nnls_lh is None:
+        return _nnls_checked(E, g)
     y, rnorm, info = _nnls_lh(np.ascontiguousarray(E), g, 3 * E.shape[1])
     if info == 3:
         raise RuntimeError("Maximum number of iterations reached.")
@@ -1191,7 +1198,7 @@ def _svd_kernel(M: np.ndarray, rtol: float = 1e-9) -> np.ndarray:
 
 
 def naive_solve(levels: Sequence[Level], n: int | None = None, reg: float = 1e-9) -> np.ndarray:
-    """Baseline of eq (4): one ``qpsolvers.solve_qp(..., solver="piqp")`` per level, SVD null space.
+    """Baseline of eq (4): one ``qpsolvers.solve_problem(..., solver="piqp")`` per level, SVD null space.
 
     No warm start, no reuse of anything between levels or calls, no closed-form shortcut. Same maths as
     :class:`HierarchicalQP` (including ``max(d̄, C̄ x̄*)`` for the higher inequalities, and the same margin of

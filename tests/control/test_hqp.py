@@ -498,3 +498,20 @@ def test_bad_hierarchy_raises() -> None:
         HierarchicalQP(stat_tol=-1e-9)
     # an empty level with n given is fine
     np.testing.assert_allclose(solve([Level()], n=2), [0.0, 0.0])
+
+
+def test_nnls_without_checks_is_scipys_nnls_bit_for_bit():
+    """The certificate's NNLS calls scipy's Lawson-Hanson routine directly (skipping nnls's argument checks);
+    it must give what scipy.optimize.nnls gives, for the transposed (Fortran-ordered) matrices it receives."""
+    from scipy.optimize import nnls
+
+    from control.hqp import _nnls
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        E = rng.normal(size=(rng.integers(3, 12), rng.integers(19, 31))).T  # (r, active rows), as in _certify
+        g = rng.normal(size=E.shape[0])
+        y, rn = _nnls(E, g)
+        y_ref, rn_ref = nnls(E, g)
+        assert np.array_equal(y, y_ref) and rn == rn_ref
+        assert (y >= 0).all()

@@ -201,3 +201,31 @@ def test_force_regularisation_shares_the_weight(ws):
     share = ws.robot.mass * 9.81 / ws.stance.sum()
     np.testing.assert_allclose(b[ws.stance, 2], share)
     assert not b[~ws.stance].any()
+
+
+def test_workspace_frame_terms_are_kept_per_update_read_only_and_renewed(robot):
+    """Tasks sharing a frame read one copy per tick (read-only, so no task can change another's); the next
+    update computes them afresh for its own state."""
+    from control.description import Workspace
+    from tests.control.tasks.conftest import random_state
+
+    w = Workspace.create(robot)
+    q, v = random_state(robot, 5)
+    w.update(q, v, np.ones(4, dtype=bool))
+    g = robot.gripper_frame
+    X, J, tw, dr = w.frame_pose(g), w.frame_jacobian(g), w.frame_twist(g), w.frame_drift(g)
+    assert w.frame_pose(g) is X and w.frame_jacobian(g) is J
+    for arr in (X, J, tw, dr, actuated_rows(w)[0], actuated_rows(w)[1]):
+        assert not arr.flags.writeable
+        with pytest.raises(ValueError):
+            arr[0] = 1.0
+    data = robot.model.createData()  # independent Pinocchio evaluation of the same terms
+    pin.forwardKinematics(robot.model, data, q, v, np.zeros(robot.nv))
+    pin.computeJointJacobians(robot.model, data, q)
+    pin.updateFramePlacements(robot.model, data)
+    np.testing.assert_allclose(X, data.oMf[g].homogeneous, atol=1e-12)
+    np.testing.assert_allclose(J, pin.getFrameJacobian(robot.model, data, g, WORLD), atol=1e-12)
+    q2, v2 = random_state(robot, 6)
+    w.update(q2, v2, np.ones(4, dtype=bool))
+    assert w.frame_pose(g) is not X and not np.allclose(w.frame_pose(g), X)
+    assert not np.allclose(w.frame_twist(g), tw)
