@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from planner.se3 import rigid_transform_errors
+
 LEGS: tuple[str, str, str, str] = ("FL", "FR", "RL", "RR")
 """Leg order of every per-leg array."""
 GAITS: tuple[str, str, str] = ("stand", "crawl", "trot")
@@ -83,14 +85,10 @@ def _array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
 
 def _pose(name: str, value: object) -> np.ndarray:
     X = _array(name, value, (4, 4))
-    (a, b, c, _), (d, e, f, _), (g, h, i, _), (w0, w1, w2, w3) = X.tolist()
-    if abs(w0) > 1e-9 or abs(w1) > 1e-9 or abs(w2) > 1e-9 or abs(w3 - 1.0) > 1e-9:
+    bottom, ortho, det = rigid_transform_errors(X)
+    if bottom > 1e-9:
         raise ValueError(f"{name} must be homogeneous: last row [0, 0, 0, 1], got {X[3]}")
-    # R^T R - I (symmetric: six entries) and det R = col0 . (col1 x col2), in scalar arithmetic
-    gram = (a * a + d * d + g * g - 1.0, b * b + e * e + h * h - 1.0, c * c + f * f + i * i - 1.0,
-            a * b + d * e + g * h, a * c + d * f + g * i, b * c + e * f + h * i)
-    det = a * (e * i - f * h) - d * (b * i - c * h) + g * (b * f - c * e)
-    if max(abs(x) for x in gram) > 1e-6 or det < 0.0:
+    if ortho > 1e-6 or det < 0.0:
         raise ValueError(f"{name} rotation part is not a rotation matrix")
     return X
 

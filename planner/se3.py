@@ -49,6 +49,18 @@ def check_poses(X: np.ndarray, name: str = "pose") -> np.ndarray:
     return X
 
 
+def rigid_transform_errors(X: np.ndarray) -> tuple[float, float, float]:
+    """(max |bottom row - [0 0 0 1]|, max |R^T R - I|, det R) of a finite 4x4 array, in scalar arithmetic
+    (no array temporaries: cheap enough for the checks of every control tick)."""
+    (a, b, c, _), (d, e, f, _), (g, h, i, _), (w0, w1, w2, w3) = np.asarray(X, dtype=float).tolist()
+    bottom = max(abs(w0), abs(w1), abs(w2), abs(w3 - 1.0))
+    # R^T R - I is symmetric: six entries
+    ortho = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0), abs(c * c + f * f + i * i - 1.0),
+                abs(a * b + d * e + g * h), abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return bottom, ortho, det
+
+
 def check_pose(X: np.ndarray, name: str = "pose") -> np.ndarray:
     """Return X as a float (4, 4) array after checking it is a rigid transform.
 
@@ -60,13 +72,12 @@ def check_pose(X: np.ndarray, name: str = "pose") -> np.ndarray:
         raise ValueError(f"{name} must be a 4x4 homogeneous matrix, got shape {X.shape}")
     if not np.isfinite(X).all():
         raise ValueError(f"{name} contains NaN or infinity")
-    if np.abs(X[3] - [0.0, 0.0, 0.0, 1.0]).max() > ROTATION_TOL:
+    bottom, err, det = rigid_transform_errors(X)
+    if bottom > ROTATION_TOL:
         raise ValueError(f"{name} bottom row must be [0, 0, 0, 1], got {X[3].tolist()}")
-    R = X[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
     if not err <= ROTATION_TOL:
         raise ValueError(f"{name} rotation is not orthonormal (max |R^T R - I| = {err:.3g})")
-    if np.linalg.det(R) < 0.0:
+    if det < 0.0:
         raise ValueError(f"{name} rotation has det -1 (a reflection, not a rotation)")
     return X
 

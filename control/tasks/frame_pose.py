@@ -19,9 +19,9 @@ import pinocchio as pin
 
 from control.description import Workspace
 from control.tasks.base import Task, TaskRows
+from planner.se3 import ROTATION_TOL, rigid_transform_errors
 
 ALL_DIRECTIONS = (0, 1, 2, 3, 4, 5)
-_ROTATION_TOL = 1e-6  # as planner.se3.check_pose
 
 
 def pose_error(X: np.ndarray, X_des: np.ndarray) -> np.ndarray:
@@ -61,14 +61,10 @@ class FramePose(Task):
         X = np.asarray(X, dtype=float)
         if X.shape != (4, 4) or not np.isfinite(X).all():
             raise ValueError(f"{self.name}: target must be a finite 4x4 pose")
-        (a, b, c, _), (d, e, f, _), (g, h, i, _), (w0, w1, w2, w3) = X.tolist()
-        det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-        if max(abs(w0), abs(w1), abs(w2), abs(w3 - 1.0)) > _ROTATION_TOL:
+        bottom, ortho, det = rigid_transform_errors(X)
+        if bottom > ROTATION_TOL:
             raise ValueError(f"{self.name}: target's last row must be [0, 0, 0, 1], got {X[3].tolist()}")
-        # R^T R - I (symmetric: six entries) in scalar arithmetic
-        gram = (a * a + d * d + g * g - 1.0, b * b + e * e + h * h - 1.0, c * c + f * f + i * i - 1.0,
-                a * b + d * e + g * h, a * c + d * f + g * i, b * c + e * f + h * i)
-        if max(abs(x) for x in gram) > _ROTATION_TOL or det < 0.0:
+        if ortho > ROTATION_TOL or det < 0.0:
             raise ValueError(f"{self.name}: target's rotation part is not a rotation matrix")
         rates = self._rate(twist, "twist"), self._rate(accel, "accel")
         self.target = X

@@ -206,3 +206,22 @@ def test_level_pose_refuses_what_is_not_a_pose():
         level_pose(np.eye(3))
     with pytest.raises(ValueError, match="NaN"):
         level_pose(np.full((4, 4), np.nan))
+
+
+def test_rigid_transform_errors_equal_the_matrix_formulas() -> None:
+    """The scalar checks every control tick runs (gait, frame tasks, check_pose) against numpy's R^T R and det."""
+    from planner.se3 import rigid_transform_errors
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        X = rng.normal(size=(4, 4))
+        bottom, ortho, det = rigid_transform_errors(X)
+        R = X[:3, :3]
+        assert bottom == pytest.approx(np.abs(X[3] - [0, 0, 0, 1]).max(), rel=1e-12)
+        assert ortho == pytest.approx(np.abs(R.T @ R - np.eye(3)).max(), rel=1e-9)
+        assert det == pytest.approx(np.linalg.det(R), rel=1e-9, abs=1e-12)
+    X = pin.exp6(rng.normal(size=6)).homogeneous
+    bottom, ortho, det = rigid_transform_errors(X)
+    assert bottom == 0.0 and ortho < 1e-14 and det == pytest.approx(1.0, abs=1e-14)
+    X[:3, :3] = X[:3, :3] @ np.diag([1.0, 1.0, -1.0])  # a reflection: orthonormal, det -1
+    assert rigid_transform_errors(X)[1] < 1e-14 and rigid_transform_errors(X)[2] == pytest.approx(-1.0)
