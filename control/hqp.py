@@ -483,6 +483,14 @@ class _Lv:
         self._aA = self._aCo = self._aCh = None
         self.crow = np.zeros(0)  # max_j |C̄_ij| of the higher rows (original, not projected)
 
+    def factor(self, rtol: float, atol: float, full: bool, scale: float) -> None:
+        """How :attr:`dec` is computed (:func:`_factor`'s arguments). A level that passes its kernel down
+        (``full``) factors now; the last one only when its candidate needs it."""
+        self.full = full
+        self._dec_args = (rtol, atol, full, scale)
+        if full:
+            self._dec = _factor(self.AZ, *self._dec_args)
+
     @property
     def dec(self) -> "_RRQR | _TallQR":
         """The rank-revealing QR of ``(A Z)^T`` (:func:`_factor`), computed when first needed: the last level
@@ -766,10 +774,7 @@ class HierarchicalQP:
                 prof.seconds["products"] += t1 - t0
             # rank-revealing QR of (A Z)^T: rank, kernel and the minimum-norm least-squares solution
             if m:
-                L.full = p < last_p
-                L._dec_args = (self.rank_rtol, self.rank_atol, L.full, float(np.abs(lev.A).max()) * n**0.5)
-                if L.full:
-                    L._dec = _factor(L.AZ, *L._dec_args)
+                L.factor(self.rank_rtol, self.rank_atol, p < last_p, float(np.abs(lev.A).max()) * n**0.5)
             if prof is not None:
                 t2 = time.perf_counter()
                 prof.seconds["nullspace"] += t2 - t1
