@@ -20,6 +20,8 @@ torque limits > contact, friction and joint limits > base, gripper, swing feet, 
 orientation > posture and force regularisation), recorded at every control tick of the default door mission
 in MuJoCo (the approach's walking, the grasp, the handle turn and the walking push; ``--quick``: up to the
 grasp), then solved again by a fresh HierarchicalQP, by piqp alone and by naive_solve.
+Every scenario also times the Python reference of the same solver (``HierarchicalQP(native=False)``: control/hqp.py
+without its compiled kernels) on the same ticks, and compares its level costs.
 ``python benchmarks/bench_hqp.py [--ticks N] [--quick]``.
 """
 
@@ -222,6 +224,16 @@ def run_scenario(scenario: str, ticks: int, repeats: int = 3, quick: bool = Fals
                 for lv in st.levels:
                     methods[lv.method] = methods.get(lv.method, 0) + 1
     best = wall.min(axis=0)
+    # the Python reference of the same solver (control/hqp.py without its compiled kernels), same ticks
+    reference = HierarchicalQP(native=False)
+    t_ref = np.empty(ticks)
+    ref_dcost = np.empty(ticks)
+    for i, levels in enumerate(data):
+        t0 = time.perf_counter()
+        xr, st_r = reference.solve(levels)
+        t_ref[i] = time.perf_counter() - t0
+        ch, cr = _level_costs(levels, xs[i]), _level_costs(levels, xr)
+        ref_dcost[i] = float(np.max(np.abs(cr - ch) / (1.0 + np.abs(ch))))
     # piqp only (no hot start, no polish): instance reuse alone
     plain = HierarchicalQP(hot_start=False, polish=False)
     t_plain = np.empty(ticks)
@@ -257,6 +269,11 @@ def run_scenario(scenario: str, ticks: int, repeats: int = 3, quick: bool = Fals
         "hqp_cpu": _stats(cpu),
         "hqp_wall_ticks_with_piqp": _stats(raw[piqp_tick]) if piqp_tick.any() else None,
         "hqp_wall_ticks_without_piqp": _stats(raw[~piqp_tick]),
+        "compiled_kernels": solver.native,
+        "python_reference_wall": _stats(t_ref),
+        "ratio_median_python_reference_over_hqp": _pct(t_ref, 50) / _pct(raw, 50),
+        "python_reference_level_cost_rel_diff_median": float(np.median(ref_dcost)),
+        "python_reference_level_cost_rel_diff_max": float(ref_dcost.max()),
         "piqp_only_wall": _stats(t_plain),
         "naive_wall": _stats(t_naive),
         "ratio_median_naive_over_hqp": _pct(t_naive, 50) / _pct(raw, 50),

@@ -48,6 +48,12 @@ How each level's QP is solved (the answer is the optimum of eq (4) either way; o
 piqp (an interior-point method) cannot start from a given point, so the warm start across ticks is the reuse of
 its allocations plus the active-set hot start above. ``hot_start=False`` gives the plain piqp path (piqp for every
 level that involves an inequality).
+
+This module is the statement and the reference implementation of all of the above. The level loop, the
+factorisations, the candidates and the certificate also exist compiled, in control/_hqp_kernels.pyx (Cython,
+built on install): the same algorithms and LAPACK routines without numpy's per-call overhead, which at these
+sizes is most of the cost (``HierarchicalQP(native=True)``, the default when the extension is built). piqp's
+levels and their polish stay here and are called back. Both are tested against each other.
 """
 
 from __future__ import annotations
@@ -67,6 +73,14 @@ try:  # scipy's Lawson-Hanson routine itself, without scipy.optimize.nnls's argu
     from scipy.optimize._nnls import _nnls as _nnls_lh
 except ImportError:  # pragma: no cover - another scipy layout
     _nnls_lh = None
+
+try:  # the compiled kernels (control/_hqp_kernels.pyx, built on install); without them the Python reference runs
+    from control import _hqp_kernels as _kernels
+except ImportError:  # pragma: no cover - a source tree whose extension was not built
+    _kernels = None
+
+NATIVE_AVAILABLE = _kernels is not None
+"""Whether the compiled kernels of the hot start (control._hqp_kernels) are importable."""
 
 _geqp3 = _lapack.dgeqp3
 _geqrf = _lapack.dgeqrf
@@ -471,10 +485,11 @@ class _Lv:
     """
 
     __slots__ = ("r", "k", "K", "AZ", "r0", "_dec", "_dec_args", "full", "CZo", "h_own", "CZh", "h_hi", "_rowh",
-                 "_rowo", "_sc", "_aA", "_aCo", "_aCh", "crow")
+                 "_rowo", "_sc", "_aA", "_aCo", "_aCh", "crow", "_factor")
 
-    def __init__(self, r: int, k: int, K: int) -> None:
+    def __init__(self, r: int, k: int, K: int, factor=None) -> None:
         self.r, self.k, self.K = r, k, K
+        self._factor = factor or _factor  # _factor or its compiled twin
         self.AZ = self.r0 = self._dec = self._dec_args = None
         self.full = False  # whether dec gives the kernel of A Z (every level but the last)
         self.CZo = self.CZh = np.zeros((0, r))
@@ -489,14 +504,14 @@ class _Lv:
         self.full = full
         self._dec_args = (rtol, atol, full, scale)
         if full:
-            self._dec = _factor(self.AZ, *self._dec_args)
+            self._dec = self._factor(self.AZ, *self._dec_args)
 
     @property
     def dec(self) -> "_RRQR | _TallQR":
         """The rank-revealing QR of ``(A Z)^T`` (:func:`_factor`), computed when first needed: the last level
         needs no kernel, and with held rows its candidate does not use it."""
         if self._dec is None:
-            self._dec = _factor(self.AZ, *self._dec_args)
+            self._dec = self._factor(self.AZ, *self._dec_args)
         return self._dec
 
     def absAZ(self) -> np.ndarray:
@@ -554,7 +569,7 @@ class _Lv:
 
 
 class _Profile:
-    """Accumulated wall time per section (only used when profiling is on)."""
+    """Accumulated wall time per section (only used when profiling is on; "piqp" includes its polish)."""
 
     SECTIONS = ("validate", "products", "nullspace", "hot_start", "piqp", "bookkeeping")
 
@@ -634,6 +649,10 @@ class HierarchicalQP:
         tested (primal feasibility of the higher rows, stationarity); see ``_certify``.
     piqp_settings: overrides for ``piqp.DenseSolver().settings`` (e.g. ``{"eps_abs": 1e-8}``).
     profile: accumulate time per section in ``self.profile`` (costs a few microseconds per solve).
+    native: run the level loop, the factorisations, the hot start's candidates and the certificate in the
+        compiled kernels (control._hqp_kernels: the same algorithms without numpy's per-call overhead, equal to
+        the Python reference up to rounding); False, or kernels that were not built, runs the Python reference.
+        With ``profile`` the sections are timed in the Python loop (which still calls the compiled kernels).
     """
 
     def __init__(
@@ -648,6 +667,7 @@ class HierarchicalQP:
         stat_tol: float = 1e-10,
         piqp_settings: dict | None = None,
         profile: bool = False,
+        native: bool = True,
     ) -> None:
         for nm, val in (("reg", reg), ("rank_rtol", rank_rtol), ("rank_atol", rank_atol), ("relax_tol", relax_tol),
                         ("feas_tol", feas_tol), ("stat_tol", stat_tol)):
@@ -672,6 +692,8 @@ class HierarchicalQP:
         if piqp_settings:
             self.piqp_settings.update(piqp_settings)
         self.profile: _Profile | None = _Profile() if profile else None
+        self.native = bool(native) and _kernels is not None
+        self._factor = _kernels.factor if self.native else _factor
         self._slots: list[dict[tuple, _PiqpSlot]] = []
         self._key: tuple | None = None
         self._eye: dict[int, np.ndarray] = {}
@@ -706,6 +728,9 @@ class HierarchicalQP:
             self._key = key
             self._prev_x = None
             self._prev_g = None
+        if self.native and prof is None:  # the same loop, compiled (control/_hqp_kernels.pyx)
+            x, statuses, ok, piqp_calls = _kernels.solve_levels(self, levels, n, ms, ks)
+            return x, HQPStatus(ok, statuses, (time.perf_counter() - t_start) * 1e3, piqp_calls)
         if prof is not None:
             t_mark = time.perf_counter()
             prof.seconds["validate"] += t_mark - t_start
@@ -756,7 +781,7 @@ class HierarchicalQP:
                 t0 = time.perf_counter()
             K, k, m = off[p], ks[p], ms[p]
             # products: A Z, b - A x̄*, C Z and the right-hand sides of eq (4)
-            L = _Lv(r, k, K)
+            L = _Lv(r, k, K, self._factor)
             if m:
                 L.AZ = lev.A if z_eye else lev.A @ Z
                 L.r0 = lev.b - lev.A @ x
@@ -803,21 +828,11 @@ class HierarchicalQP:
                     t3 = time.perf_counter()
                     prof.seconds["hot_start"] += t3 - t2
                 if u is None:
-                    X, z_u, method, sstat, iters, good = self._piqp_level(p, L, d_eff[:K])
+                    u, method, sstat, iters, good = self._piqp_polished(p, L, d_eff[:K])
                     piqp_calls += 1
-                    u = X[:r]
-                    if prof is not None:
-                        t4 = time.perf_counter()
-                        prof.seconds["piqp"] += t4 - t3
-                    if method != "fallback" and self.polish:
-                        up = self._polish(L, u, z_u)
-                        if up is not None:  # certified optimal, whatever piqp's accuracy was
-                            u = up
-                            method = "piqp+polish"
-                            good = True
                     ok = ok and good
                     if prof is not None:
-                        prof.seconds["hot_start"] += time.perf_counter() - t4
+                        prof.seconds["piqp"] += time.perf_counter() - t3
 
             if prof is not None:
                 t5 = time.perf_counter()
@@ -883,6 +898,8 @@ class HierarchicalQP:
         Whether it is the optimum is decided by :meth:`_certify`. Also returns the factorisation of E (rows:
         ``eq_o`` then the kept ``eq_h``) for the multipliers, or None when no row is held.
         """
+        if self.native:
+            return _kernels.candidate(L, viol, eq_o, eq_h, u_c, self.rank_rtol, self.rank_atol)
         rt, at, r = self.rank_rtol, self.rank_atol, L.r
         AZ = L.AZ
         if viol.size:
@@ -946,6 +963,8 @@ class HierarchicalQP:
         ``stat_tol max(|A Z|^T (|A Z| |u| + |r|) + |C Z|_+^T (|C Z|_+ |u| + |h|_+) + |C̄ Z|_act^T nu)`` (``_+``: the
         violated own rows), i.e. about 1e6 ulps of the terms that cancel in it (stat_tol = 1e-10).
         """
+        if self.native:
+            return _kernels.certify(L, u, de, n_own, eq_h, self.feas_tol, self.stat_tol)
         if not np.isfinite(u).all():
             return False
         au = np.abs(u)
@@ -985,6 +1004,17 @@ class HierarchicalQP:
                 grad = grad + Et @ nu
                 scale = scale + aH[act].T @ nu
         return bool(np.abs(grad).max() <= self.stat_tol * float(scale.max())) if grad.size else True
+
+    def _piqp_polished(self, p: int, L: "_Lv", d_hi: np.ndarray) -> tuple[np.ndarray, str, str, int, bool]:
+        """piqp on level p (:meth:`_piqp_level`), then its polish (:meth:`_polish`, when on and piqp did not fail);
+        returns (u, method, solver status, iterations, success)."""
+        X, z_u, method, sstat, iters, good = self._piqp_level(p, L, d_hi)
+        u = X[: L.r]
+        if method != "fallback" and self.polish:
+            up = self._polish(L, u, z_u)
+            if up is not None:  # certified optimal, whatever piqp's accuracy was
+                u, method, good = up, "piqp+polish", True
+        return u, method, sstat, iters, good
 
     def _polish(self, L: "_Lv", u: np.ndarray, z_u: np.ndarray) -> np.ndarray | None:
         """Re-solve with piqp's active set in closed form, centred on piqp's ``u``; None unless certified.
@@ -1031,92 +1061,110 @@ class HierarchicalQP:
         feasible candidate. Whatever the guesses, only a candidate that passes :meth:`_certify` is returned, so
         this decides how often piqp is needed, not the answer.
         """
-        feas, r = self.feas_tol, L.r
+        if self.native:
+            return _kernels.refine(self, L, viol, eq_o, eq_h, u_c, tries)
         if eq_h.size:  # rows that no longer depend on u (C̄ Z = 0) hold trivially: never hold them as equalities
             eq_h = eq_h[np.abs(L.CZh[eq_h]).max(axis=1) > 1e-12 * (1.0 + L.chmax())]
         u_feas = None
         centre = u_c
         for _ in range(tries):
             u, de = self._candidate(L, viol, eq_o, eq_h, centre)
-            no = eq_o.size
             if u is None:
-                # dependent held rows that disagree: with c^T E = 0, not all of them can be tight; letting go of
-                # a row j with sign(c_j) = sign(c^T f) leaves it strictly satisfied, so it is not re-added
-                c = de.left_null()
-                f = np.concatenate((L.h_own[eq_o], L.h_hi[eq_h]))
-                sgn = 1.0 if c @ f > 0 else -1.0
-                score = np.where(sgn * c > 1e-12 * np.abs(c).max(), np.abs(c), -1.0)
-                j = int(np.argmax(score))
-                if score[j] < 0:
+                held = self._drop_dependent(L, de, eq_o, eq_h)
+                if held is None:
                     return None
-                if j < no:
-                    eq_o = np.delete(eq_o, j)
-                else:
-                    eq_h = np.delete(eq_h, j - no)
+                eq_o, eq_h = held
                 continue
-            if self._certify(L, u, de, no, eq_h):
+            if self._certify(L, u, de, eq_o.size, eq_h):
                 return u
-            unorm = float(np.abs(u).max()) if u.size else 0.0
-            # rows violated by u (not held, not given a slack), scaled by their norms
-            g_h = L.CZh @ u - L.h_hi if L.K else None
-            g_o = L.CZo @ u - L.h_own if L.k else None
-            bad_h = bad_o = None
-            if L.K:
-                bad_h = g_h > feas * (1.0 + L.h_hi + L.rowh() * (unorm * r))
-                bad_h[eq_h] = False
-            if L.k:
-                bad_o = g_o > feas * (1.0 + np.abs(L.h_own) + L.rowo() * (unorm * r))
-                bad_o[viol] = False
-                bad_o[eq_o] = False
-            infeasible = (bad_h is not None and bad_h.any()) or (bad_o is not None and bad_o.any())
-            if infeasible:
-                if u_feas is not None:  # ratio test: the first row crossed on the way from u_feas to u
-                    best, which, row = 2.0, 0, -1
-                    for kind, bad, g, CZ, h in ((1, bad_h, g_h, L.CZh, L.h_hi), (2, bad_o, g_o, L.CZo, L.h_own)):
-                        if bad is None or not bad.any():
-                            continue
-                        idx = np.flatnonzero(bad)
-                        g0 = CZ[idx] @ u_feas - h[idx]
-                        alpha = np.clip(-g0 / np.maximum(g[idx] - g0, 1e-300), 0.0, 1.0)
-                        j = int(np.argmin(alpha))
-                        if alpha[j] < best:
-                            best, which, row = float(alpha[j]), kind, int(idx[j])
-                    u_feas = u_feas + best * (u - u_feas)
-                    centre = u_feas
-                else:  # no feasible point yet: hold the most violated row
-                    ex_h = np.where(bad_h, g_h / (1.0 + L.rowh()), -1.0) if bad_h is not None else None
-                    ex_o = np.where(bad_o, g_o / (1.0 + L.rowo()), -1.0) if bad_o is not None else None
-                    mh = float(ex_h.max()) if ex_h is not None and ex_h.size else -1.0
-                    mo = float(ex_o.max()) if ex_o is not None and ex_o.size else -1.0
-                    which, row = (1, int(np.argmax(ex_h))) if mh >= mo else (2, int(np.argmax(ex_o)))
-                if which == 1:
-                    eq_h = np.union1d(eq_h, [row])
-                else:
-                    eq_o = np.union1d(eq_o, [row])
-                continue
-            # feasible but not optimal: correct the held set by the multipliers
-            u_feas = u
-            centre = u
-            if de is None:
+            guess = self._next_guess(L, u, de, viol, eq_o, eq_h, u_feas, centre)
+            if guess is None:
                 return None
-            nu = de.multipliers(-self._grad(L, u))
-            if nu is None:
-                return None
-            thr = 1e-9 * (1.0 + float(np.abs(nu).max()))
-            nu_o = nu[:no]
-            if no and nu_o.max() > thr:  # an own row held at its bound wants a slack
-                j = int(np.argmax(nu_o))
-                viol = np.union1d(viol, [eq_o[j]])
-                eq_o = np.delete(eq_o, j)
-                continue
-            j = int(np.argmin(nu))
-            if nu[j] >= -thr:
-                return None
-            if j < no:
-                eq_o = np.delete(eq_o, j)
-            else:
-                eq_h = np.delete(eq_h, j - no)
+            viol, eq_o, eq_h, u_feas, centre = guess
         return None
+
+    def _drop_dependent(
+        self, L: "_Lv", de: "_RRQR", eq_o: np.ndarray, eq_h: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """Held rows that are dependent and disagree (``de``: their factorisation): with ``c^T E = 0`` not all of
+        them can be tight, and letting go of a row j with ``sign(c_j) = sign(c^T f)`` leaves it strictly
+        satisfied, so it is not re-added. Returns the held rows without it (None if there is no such row)."""
+        no = eq_o.size
+        c = de.left_null()
+        f = np.concatenate((L.h_own[eq_o], L.h_hi[eq_h]))
+        sgn = 1.0 if c @ f > 0 else -1.0
+        score = np.where(sgn * c > 1e-12 * np.abs(c).max(), np.abs(c), -1.0)
+        j = int(np.argmax(score))
+        if score[j] < 0:
+            return None
+        if j < no:
+            return np.delete(eq_o, j), eq_h
+        return eq_o, np.delete(eq_h, j - no)
+
+    def _next_guess(
+        self, L: "_Lv", u: np.ndarray, de: "_RRQR | None", viol: np.ndarray, eq_o: np.ndarray, eq_h: np.ndarray,
+        u_feas: np.ndarray | None, centre: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray] | None:
+        """The corrected guess after an uncertified candidate ``u`` centred on ``centre``, ``u_feas`` the last
+        feasible candidate (see :meth:`_refine`): returns ``(viol, eq_o, eq_h, u_feas, centre)``, or None when
+        the multipliers offer no correction."""
+        feas, r = self.feas_tol, L.r
+        unorm = float(np.abs(u).max()) if u.size else 0.0
+        # rows violated by u (not held, not given a slack), scaled by their norms
+        g_h = L.CZh @ u - L.h_hi if L.K else None
+        g_o = L.CZo @ u - L.h_own if L.k else None
+        bad_h = bad_o = None
+        if L.K:
+            bad_h = g_h > feas * (1.0 + L.h_hi + L.rowh() * (unorm * r))
+            bad_h[eq_h] = False
+        if L.k:
+            bad_o = g_o > feas * (1.0 + np.abs(L.h_own) + L.rowo() * (unorm * r))
+            bad_o[viol] = False
+            bad_o[eq_o] = False
+        infeasible = (bad_h is not None and bad_h.any()) or (bad_o is not None and bad_o.any())
+        if infeasible:
+            if u_feas is not None:  # ratio test: the first row crossed on the way from u_feas to u
+                best, which, row = 2.0, 0, -1
+                for kind, bad, g, CZ, h in ((1, bad_h, g_h, L.CZh, L.h_hi), (2, bad_o, g_o, L.CZo, L.h_own)):
+                    if bad is None or not bad.any():
+                        continue
+                    idx = np.flatnonzero(bad)
+                    g0 = CZ[idx] @ u_feas - h[idx]
+                    alpha = np.clip(-g0 / np.maximum(g[idx] - g0, 1e-300), 0.0, 1.0)
+                    j = int(np.argmin(alpha))
+                    if alpha[j] < best:
+                        best, which, row = float(alpha[j]), kind, int(idx[j])
+                u_feas = u_feas + best * (u - u_feas)
+                centre = u_feas
+            else:  # no feasible point yet: hold the most violated row
+                ex_h = np.where(bad_h, g_h / (1.0 + L.rowh()), -1.0) if bad_h is not None else None
+                ex_o = np.where(bad_o, g_o / (1.0 + L.rowo()), -1.0) if bad_o is not None else None
+                mh = float(ex_h.max()) if ex_h is not None and ex_h.size else -1.0
+                mo = float(ex_o.max()) if ex_o is not None and ex_o.size else -1.0
+                which, row = (1, int(np.argmax(ex_h))) if mh >= mo else (2, int(np.argmax(ex_o)))
+            if which == 1:
+                eq_h = np.union1d(eq_h, [row])
+            else:
+                eq_o = np.union1d(eq_o, [row])
+            return viol, eq_o, eq_h, u_feas, centre
+        # feasible but not optimal: correct the held set by the multipliers
+        if de is None:
+            return None
+        nu = de.multipliers(-self._grad(L, u))
+        if nu is None:
+            return None
+        no = eq_o.size
+        thr = 1e-9 * (1.0 + float(np.abs(nu).max()))
+        nu_o = nu[:no]
+        if no and nu_o.max() > thr:  # an own row held at its bound wants a slack
+            j = int(np.argmax(nu_o))
+            return np.union1d(viol, [eq_o[j]]), np.delete(eq_o, j), eq_h, u, u
+        j = int(np.argmin(nu))
+        if nu[j] >= -thr:
+            return None
+        if j < no:
+            return viol, np.delete(eq_o, j), eq_h, u, u
+        return viol, eq_o, np.delete(eq_h, j - no), u, u
 
     def _piqp_level(
         self, p: int, L: "_Lv", d_hi: np.ndarray
@@ -1258,3 +1306,7 @@ def naive_solve(levels: Sequence[Level], n: int | None = None, reg: float = 1e-9
         if lev.m:
             Z = Z @ _svd_kernel(lev.A @ Z)
     return x
+
+
+if _kernels is not None:
+    _kernels.bind(_nnls, LevelStatus, _Lv)

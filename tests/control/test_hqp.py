@@ -222,9 +222,9 @@ def test_priorities_match_independent_lexicographic_solver(seed: int) -> None:
     # the status reports the same numbers (residual ||Ax-b||^2 and slack sum at x)
     for lev, ls in zip(levels, status.levels):
         e = lev.A @ x - lev.b if lev.m else np.zeros(0)
-        assert ls.residual == pytest.approx(float(e @ e), abs=1e-12)
+        assert ls.residual == pytest.approx(float(e @ e), rel=1e-13, abs=1e-12)
         s = np.maximum(lev.C @ x - lev.d, 0).sum() if lev.k else 0.0
-        assert ls.slack == pytest.approx(float(s), abs=1e-12)
+        assert ls.slack == pytest.approx(float(s), rel=1e-13, abs=1e-12)
 
 
 def test_lower_level_cannot_worsen_higher_one() -> None:
