@@ -1,4 +1,9 @@
-PY ?= python3
+# The interpreter of the venv: the distribution's /usr/bin/python3 when it is 3.11 or newer with venv and its C
+# headers (Debian's links libpython statically; a default pyenv build is a shared libpython without profile-guided
+# optimisation and ran the door mission 5-14 % slower here: README, "Performance"), else python3 on the PATH.
+# `make PY=python3.12 run` chooses another; an existing .venv is kept.
+SYSTEM_PY := $(shell /usr/bin/python3 -c 'import ensurepip, os, sys, sysconfig, venv; sys.exit(sys.version_info < (3, 11) or not os.path.exists(os.path.join(sysconfig.get_paths()["include"], "Python.h")))' 2>/dev/null && echo /usr/bin/python3)
+PY ?= $(if $(SYSTEM_PY),$(SYSTEM_PY),python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
