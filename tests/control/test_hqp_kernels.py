@@ -7,12 +7,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from control import _hqp_kernels as kernels  # no skip: an install that did not build them must fail here
 from control import hqp
 from control.hqp import HierarchicalQP
 
 from .test_hqp import _moving_problem, random_hierarchy
-
-kernels = pytest.importorskip("control._hqp_kernels")
 
 
 def test_kernels_are_built_and_used_by_default() -> None:
