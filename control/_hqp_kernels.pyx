@@ -521,19 +521,10 @@ cdef object _factor(Mat M, double rtol, double atol, bint full, double scale):
 
 
 cdef object _lstsq(object dec, Vec c):
+    """``dec.lstsq(c)`` of a factorisation from :func:`_factor`."""
     if type(dec) is RRQR:
         return _rrqr_lstsq(<RRQR>dec, c)
-    if type(dec) is TallQR:
-        return _tall_lstsq(<TallQR>dec, c)
-    return dec.lstsq(_own(c))
-
-
-cdef object _own(Vec c):
-    out = _empty1(c.n)
-    cdef Py_ssize_t i
-    for i in range(c.n):
-        _d(out)[i] = c.p[i * c.s]
-    return out
+    return _tall_lstsq(<TallQR?>dec, c)
 
 
 cdef object _lstsq_min_norm(Mat M, Vec c, double rtol, double atol, double scale):
@@ -639,12 +630,12 @@ cdef tuple _candidate(object L, object viol, object eq_o, object eq_h, object u_
     return _axpy(uc, _vec(du)), None
 
 
-def certify(L, u, de, int n_own, eq_h, double feas_tol, double stat_tol):
+def certify(L, u, RRQR de, int n_own, eq_h, double feas_tol, double stat_tol):
     """KKT certificate that ``u`` solves eq (4), up to rounding. See control.hqp.HierarchicalQP._certify."""
     return _certify(L, u, de, n_own, eq_h, feas_tol, stat_tol)
 
 
-cdef bint _certify(object L, object u_o, object de, int n_own, object eq_h, double feas_tol,
+cdef bint _certify(object L, object u_o, RRQR de, int n_own, object eq_h, double feas_tol,
                    double stat_tol) except -1:
     cdef Vec u = _vec(u_o)
     cdef Py_ssize_t r = u.n, i, j, kk, m, c
@@ -697,7 +688,6 @@ cdef bint _certify(object L, object u_o, object de, int n_own, object eq_h, doub
     cdef double *res
     cdef double *sc
     cdef Py_ssize_t *eh
-    cdef double bound, rmax
     cdef bint all_act
     cdef Py_ssize_t nact = 0, nh
     if K:
@@ -722,13 +712,8 @@ cdef bint _certify(object L, object u_o, object de, int n_own, object eq_h, doub
                 nact += 1
         nh = len(eq_h)
         if de is not None and nh:
-            if type(de) is RRQR:
-                neg = _empty1(r)
-                for j in range(r):
-                    _d(neg)[j] = -grad[j]
-                nu = _rrqr_multipliers(<RRQR>de, _vec(neg))
-            else:
-                nu = de.multipliers(-grad_o)
+            neg = _negated(grad, r)
+            nu = _rrqr_multipliers(de, _vec(neg))
             if nu is not None:
                 nuv = _d(nu)
                 eh = _idx(eq_h)
@@ -749,14 +734,7 @@ cdef bint _certify(object L, object u_o, object de, int n_own, object eq_h, doub
                     for j in range(r):
                         res[j] += Ch.p[i * Ch.s0 + j * Ch.s1] * a
                         sc[j] += fabs(Ch.p[i * Ch.s0 + j * Ch.s1]) * a
-                bound = 0.0
-                rmax = 0.0
-                for j in range(r):
-                    if sc[j] > bound:
-                        bound = sc[j]
-                    if fabs(res[j]) > rmax:
-                        rmax = fabs(res[j])
-                if rmax <= stat_tol * bound and all_act:
+                if all_act and _stationary(res, sc, r, stat_tol):
                     return True
         if nact:
             Et_o = _empty2(r, nact, 0)
@@ -766,9 +744,7 @@ cdef bint _certify(object L, object u_o, object de, int n_own, object eq_h, doub
                     for j in range(r):
                         _d(Et_o)[j * nact + c] = Ch.p[i * Ch.s0 + j * Ch.s1]
                     c += 1
-            neg = _empty1(r)
-            for j in range(r):
-                _d(neg)[j] = -grad[j]
+            neg = _negated(grad, r)
             nu_o, _ = _nnls(Et_o, neg)
             nuv = _d(nu_o)
             c = 0
@@ -780,16 +756,29 @@ cdef bint _certify(object L, object u_o, object de, int n_own, object eq_h, doub
                             grad[j] += Ch.p[i * Ch.s0 + j * Ch.s1] * a
                             scale[j] += fabs(Ch.p[i * Ch.s0 + j * Ch.s1]) * a
                     c += 1
-    if r == 0:
-        return True
-    bound = 0.0
-    rmax = 0.0
+    return r == 0 or _stationary(grad, scale, r, stat_tol)
+
+
+cdef object _negated(const double *g, Py_ssize_t r):
+    """-g as a new array."""
+    out = _empty1(r)
+    cdef double *o = _d(out)
+    cdef Py_ssize_t j
+    for j in range(r):
+        o[j] = -g[j]
+    return out
+
+
+cdef bint _stationary(const double *grad, const double *scale, Py_ssize_t r, double stat_tol) noexcept:
+    """max |grad| <= stat_tol max(scale): the certificate's stationarity test."""
+    cdef double bound = 0.0, gmax = 0.0
+    cdef Py_ssize_t j
     for j in range(r):
         if scale[j] > bound:
             bound = scale[j]
-        if fabs(grad[j]) > rmax:
-            rmax = fabs(grad[j])
-    return rmax <= stat_tol * bound
+        if fabs(grad[j]) > gmax:
+            gmax = fabs(grad[j])
+    return gmax <= stat_tol * bound
 
 
 cdef object _prefilter(Mat CZh, object eq_h):
