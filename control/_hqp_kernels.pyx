@@ -688,28 +688,38 @@ cdef bint _certify(object L, object u_o, RRQR de, int n_own, object eq_h, double
     cdef double *res
     cdef double *sc
     cdef Py_ssize_t *eh
+    cdef Py_ssize_t *actv
     cdef bint all_act
     cdef Py_ssize_t nact = 0, nh
+    cdef double live_thr, rmax, c_ij
     if K:
         Ch = _mat(L.CZh)
         h_hi = _vec(L.h_hi)
         crow = _vec(L.crow)
         g_o = _empty1(K)
         tol_o = _empty1(K)
+        act_o = _iempty(K)
         gv = _d(g_o)
         tolv = _d(tol_o)
+        actv = <Py_ssize_t*>cnp.PyArray_DATA(<cnp.ndarray>act_o)
+        live_thr = 1e-12 * (1.0 + (_absmax_m(Ch) if r else 0.0))  # control.hqp._Lv.live
         for i in range(K):
             s = -h_hi.p[i * h_hi.s]
             a = 0.0
+            rmax = 0.0
             for j in range(r):
-                s += Ch.p[i * Ch.s0 + j * Ch.s1] * u.p[j * u.s]
-                a += fabs(Ch.p[i * Ch.s0 + j * Ch.s1]) * fabs(u.p[j * u.s])
+                c_ij = Ch.p[i * Ch.s0 + j * Ch.s1]
+                s += c_ij * u.p[j * u.s]
+                a += fabs(c_ij) * fabs(u.p[j * u.s])
+                if fabs(c_ij) > rmax:
+                    rmax = fabs(c_ij)
             tolv[i] = feas_tol * (h_hi.p[i * h_hi.s] + a) + 1e-12 * crow.p[i * crow.s] * (1.0 + umax)
             if s > tolv[i]:
                 return False
             gv[i] = s
-            if s >= -tolv[i]:
-                nact += 1
+            # active: at the bound and still depending on u (see control.hqp.HierarchicalQP._certify)
+            actv[i] = s >= -tolv[i] and rmax > live_thr
+            nact += actv[i]
         nh = len(eq_h)
         if de is not None and nh:
             neg = _negated(grad, r)
@@ -740,7 +750,7 @@ cdef bint _certify(object L, object u_o, RRQR de, int n_own, object eq_h, double
             Et_o = _empty2(r, nact, 0)
             c = 0
             for i in range(K):
-                if gv[i] >= -tolv[i]:
+                if actv[i]:
                     for j in range(r):
                         _d(Et_o)[j * nact + c] = Ch.p[i * Ch.s0 + j * Ch.s1]
                     c += 1
@@ -749,7 +759,7 @@ cdef bint _certify(object L, object u_o, RRQR de, int n_own, object eq_h, double
             nuv = _d(nu_o)
             c = 0
             for i in range(K):
-                if gv[i] >= -tolv[i]:
+                if actv[i]:
                     a = nuv[c]
                     if a != 0.0:
                         for j in range(r):

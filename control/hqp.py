@@ -544,6 +544,11 @@ class _Lv:
             self._rowo = np.abs(self.CZo).max(axis=1) if self.k else np.zeros(0)
         return self._rowo
 
+    def live(self) -> np.ndarray:
+        """Which higher rows still depend on u: ``max_j |(C̄ Z)_ij| > 1e-12 (1 + max |C̄ Z|)``. The others are
+        ``C̄_i Z = 0`` up to the rounding of the product and hold for every u (``h̄ >= 0``)."""
+        return self.rowh() > 1e-12 * (1.0 + self.chmax())
+
     def chmax(self) -> float:
         """max |C̄ Z|."""
         if not self.K or not self.r:
@@ -956,7 +961,10 @@ class HierarchicalQP:
         to ``C̄ Z u <= h̄``, with F convex and C^1. ``u`` is a global optimum iff it is feasible and some
         ``nu >= 0`` on the active higher rows gives ``grad F(u) + (C̄ Z)_act^T nu = 0``: first tried with the
         least-squares multipliers of the rows the candidate held (``de``: their factorisation, own rows first,
-        whose multipliers must vanish), then by NNLS over all active higher rows.
+        whose multipliers must vanish), then by NNLS over all active higher rows. A row counts as active only if it
+        still depends on u (:meth:`_Lv.live`): one with ``C̄_i Z = 0`` up to rounding holds for every u, and NNLS
+        would otherwise meet stationarity with a multiplier ~ 1/|C̄_i Z| on it (seen: 6.6e18, on a level left
+        8.8x above its optimum), which the test below, relative to ``|C̄ Z|^T nu``, cannot tell from a true one.
 
         Tolerances are multiples of the rounding bounds of the quantities tested: a higher row is feasible when
         ``(C̄ Z u - h̄)_i <= feas_tol (|h̄_i| + |C̄_i Z| |u|) + 1e-12 max|C̄_i| (1 + |u|)``; the Lagrangian gradient must be below
@@ -989,7 +997,9 @@ class HierarchicalQP:
             tol = self.feas_tol * (L.h_hi + aH @ au) + 1e-12 * L.crow * (1.0 + float(au.max()))
             if (g > tol).any():
                 return False
-            act = g >= -tol
+            # active: at the bound within the tolerance, and still depending on u (rows with C̄ Z = 0 up to rounding
+            # hold for every u and get no multiplier: NNLS would meet stationarity with nu ~ 1/|C̄ Z| on them)
+            act = (g >= -tol) & L.live()
             if de is not None and eq_h.size:
                 nu = de.multipliers(-grad)
                 if nu is not None:
@@ -1064,7 +1074,7 @@ class HierarchicalQP:
         if self.native:
             return _kernels.refine(self, L, viol, eq_o, eq_h, u_c, tries)
         if eq_h.size:  # rows that no longer depend on u (C̄ Z = 0) hold trivially: never hold them as equalities
-            eq_h = eq_h[np.abs(L.CZh[eq_h]).max(axis=1) > 1e-12 * (1.0 + L.chmax())]
+            eq_h = eq_h[L.live()[eq_h]]
         u_feas = None
         centre = u_c
         for _ in range(tries):

@@ -515,3 +515,30 @@ def test_nnls_without_checks_is_scipys_nnls_bit_for_bit():
         y_ref, rn_ref = nnls(E, g)
         assert np.array_equal(y, y_ref) and rn == rn_ref
         assert (y >= 0).all()
+
+
+def _level_workspace(r: int, AZ: np.ndarray, r0: np.ndarray, CZh: np.ndarray, h_hi: np.ndarray):
+    """A level's workspace as HierarchicalQP.solve builds it: objective ``A Z u ~ r0``, higher rows
+    ``C̄ Z u <= h̄`` whose original rows have unit magnitude, no own inequalities."""
+    from control.hqp import _Lv
+
+    L = _Lv(r, 0, CZh.shape[0])
+    L.AZ, L.r0 = AZ, r0
+    L.CZh, L.h_hi, L.crow = CZh, h_hi, np.ones(CZh.shape[0])
+    return L
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_certificate_gives_no_multiplier_to_rows_that_no_longer_depend_on_u(native: bool) -> None:
+    """A higher row whose projection C̄_i Z is rounding noise (here 1e-18 of a unit row) holds for every u.
+    u = 0 is not optimal for min ||u - (1, 0)||^2 under it: NNLS alone would balance the gradient with
+    nu = 1e18 on that row and certify. The certificate must refuse, and still accept a real active row."""
+    solver = HierarchicalQP(native=native)
+    u = np.zeros(2)
+    dead = _level_workspace(2, np.eye(2), np.array([1.0, 0.0]), np.array([[1e-18, 0.0]]), np.zeros(1))
+    assert not solver._certify(dead, u)
+    # the same row, not projected away: u = 0 is the optimum, with multiplier 1
+    live = _level_workspace(2, np.eye(2), np.array([1.0, 0.0]), np.array([[1.0, 0.0]]), np.zeros(1))
+    assert solver._certify(live, u)
+    # and its suboptimal neighbour is refused
+    assert not solver._certify(live, np.array([-0.5, 0.0]))
