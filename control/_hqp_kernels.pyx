@@ -873,15 +873,17 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
     cdef double *dp = _d(d_all)
     cdef Mat Cm, Am, Zm, Km
     cdef Vec dv, bv, xv
+    cdef Py_ssize_t row0  # a C integer: off[p] is a Python int, and arithmetic on it per entry cost a fifth of the solve
     for p in range(P):
         if ks[p]:
             lev = levels[p]
             Cm = _mat(lev.C)
             dv = _vec(lev.d)
+            row0 = off[p]
             for i in range(Cm.m):
                 for j in range(n):
-                    Cp[(off[p] + i) * n + j] = Cm.p[i * Cm.s0 + j * Cm.s1]
-                dp[off[p] + i] = dv.p[i * dv.s]
+                    Cp[(row0 + i) * n + j] = Cm.p[i * Cm.s0 + j * Cm.s1]
+                dp[row0 + i] = dv.p[i * dv.s]
     d_eff = _empty1(K_tot)
     crow_all = _empty1(K_tot)
     cdef double *de = _d(d_eff)
@@ -916,6 +918,8 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
 
     x = _zeros1(n)
     cdef double *xp
+    cdef double *hp
+    cdef double *cxp
     Z = None  # None: the identity
     statuses = []
     ok = True
@@ -949,16 +953,18 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
             Cx = _matvec(_mat(Crows), xv)
             L.CZh = CZ[:K]
             hh = _empty1(K)
+            hp, cxp = _d(hh), _d(Cx)
             for i in range(K):
-                _d(hh)[i] = de[i] - _d(Cx)[i]
+                hp[i] = de[i] - cxp[i]
             L.h_hi = hh
             L.crow = crow_all[:K]
             L.CZo = CZ[K:]
             if k:
                 ho = _empty1(k)
                 dv = _vec(lev.d)
+                hp = _d(ho)
                 for i in range(k):
-                    _d(ho)[i] = dv.p[i * dv.s] - _d(Cx)[K + i]
+                    hp[i] = dv.p[i * dv.s] - cxp[K + i]
                 L.h_own = ho
             else:
                 L.h_own = Cx[:0]
@@ -973,8 +979,9 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
             if prev_x is not None:
                 # hot start: the previous solution's active rows, centred on the previous solution
                 dx = _empty1(n)
+                hp, cxp, xp = _d(dx), _d(prev_x), _d(x)
                 for i in range(n):
-                    _d(dx)[i] = _d(prev_x)[i] - _d(x)[i]
+                    hp[i] = cxp[i] - xp[i]
                 if Z is None:
                     u_c = dx
                 else:
@@ -1004,13 +1011,14 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
             x = _axpy(xv, _vec(Zu))
         if K + k:
             Cx_new = _matvec(_mat(Crows), _vec(x))
+            cxp = _d(Cx_new)
             for i in range(K):
-                if _d(Cx_new)[i] > de[i]:
-                    de[i] = _d(Cx_new)[i]
+                if cxp[i] > de[i]:
+                    de[i] = cxp[i]
             dv = _vec(lev.d) if k else _vec(Cx_new)
             for i in range(k):
                 a = dv.p[i * dv.s]
-                de[K + i] = a if a >= _d(Cx_new)[K + i] else _d(Cx_new)[K + i]
+                de[K + i] = a if a >= cxp[K + i] else cxp[K + i]
         if m and p < last_p and L.dec.rank:
             kern = L.dec.kernel()
             Z = kern if Z is None else _matmul(_mat(Z), _mat(kern))
@@ -1026,8 +1034,9 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
             break
     xv = _vec(x)
     g_all = _rhs(_mat(C_all), xv, _vec(d_all))
+    hp = _d(g_all)
     for i in range(K_tot):
-        _d(g_all)[i] = -_d(g_all)[i]
+        hp[i] = -hp[i]
     tol = self.relax_tol
     for p in range(P):
         st = statuses[p]
@@ -1045,8 +1054,8 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
         if ks[p]:
             s = 0.0
             for i in range(off[p], off[p + 1]):
-                if _d(g_all)[i] > 0.0:
-                    s += _d(g_all)[i]
+                if hp[i] > 0.0:
+                    s += hp[i]
             st.slack = s
         st.relaxed = st.residual > tol or st.slack > tol
     self.last_x = x

@@ -9,6 +9,7 @@ shape never changes with the contact set (one allocation, warm starts across tic
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
@@ -37,21 +38,28 @@ class RobotDescription:
     leg_dofs: tuple[int, ...]
     mass: float
 
-    @property
+    # sizes, read by every task every tick: computed once (cached_property writes the instance's __dict__, which
+    # a frozen dataclass allows)
+    @cached_property
     def nv(self) -> int:
         return self.model.nv
 
-    @property
+    @cached_property
     def nu(self) -> int:
         return self.model.nv - 6
 
-    @property
+    @cached_property
     def ncontact(self) -> int:
         return len(self.foot_frames)
 
-    @property
+    @cached_property
     def nx(self) -> int:
         return self.model.nv + 3 * len(self.foot_frames)
+
+    @cached_property
+    def strict_lower(self) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of the strictly lower triangle of an nv x nv matrix (the half of M that CRBA leaves)."""
+        return np.tril_indices(self.model.nv, -1)
 
     @classmethod
     def build(cls, params: models.RobotParams | None = None) -> "RobotDescription":
@@ -113,8 +121,10 @@ class Workspace:
         self.q, self.v, self.t = q, v, t
         self.stance = np.asarray(stance, dtype=bool)
         pin.computeAllTerms(model, data, q, v)
-        M = data.M
-        self.M = np.triu(M) + np.triu(M, 1).T
+        M = data.M.copy()
+        lower = self.robot.strict_lower
+        M[lower] = M.T[lower]  # CRBA fills the upper triangle
+        self.M = M
         # h(q, v) = C(q, v) v + g(q) + D v: the joint damping the model declares is part of the known dynamics.
         # The joints' dry friction is not: it sticks at zero speed, so no feed-forward can invert it, and a
         # smoothed one (F tanh(v / v_f)) acts as a negative damping that drives the light wrist into a
@@ -122,7 +132,8 @@ class Workspace:
         self.h = data.nle + model.damping * v
         if self.external_force is not None:
             self.h = self.h - self.external_force
-        pin.forwardKinematics(model, data, q, v, np.zeros(model.nv))
+        # computeAllTerms' forward pass already holds the joint accelerations at vdot = 0 (data.a), from which the
+        # drifts Jdot v are read: only the frame placements are left
         pin.updateFramePlacements(model, data)
         n = self.robot.ncontact
         self.foot_jacobians = np.empty((n, 3, model.nv))

@@ -244,10 +244,34 @@ def add_door(spec, door: DoorParams) -> None:
     eq.active = True
 
 
-def door_angles(model, data) -> tuple[float, float]:
-    """(door_angle, handle_angle) in radians."""
-    return (float(data.qpos[model.jnt_qposadr[model.joint("door_hinge").id]]),
-            float(data.qpos[model.jnt_qposadr[model.joint("door_handle").id]]))
+@dataclass(frozen=True)
+class DoorIndex:
+    """Where the door lives in a compiled scene: ids, qpos addresses and the latch thresholds, looked up once
+    (each name lookup costs microseconds, and the latch is switched every physics step)."""
+
+    latch: int  # equality id of door_latch
+    weld: int  # equality id of the grasp weld
+    hinge_qpos: int
+    handle_qpos: int
+    unlatch: float  # rad of the handle (the model's numeric door_unlatch_angle)
+    relatch: float  # rad of the leaf (door_relatch_angle)
+
+    @classmethod
+    def of(cls, model) -> "DoorIndex":
+        """Look the door up in ``model`` (a scene of :func:`models.build_scene`)."""
+        return cls(latch=int(model.equality("door_latch").id), weld=int(model.equality(GRASP_WELD).id),
+                   hinge_qpos=int(model.jnt_qposadr[model.joint("door_hinge").id]),
+                   handle_qpos=int(model.jnt_qposadr[model.joint("door_handle").id]),
+                   unlatch=float(model.numeric("door_unlatch_angle").data[0]),
+                   relatch=float(model.numeric("door_relatch_angle").data[0]))
+
+
+def door_angles(model, data, index: DoorIndex | None = None) -> tuple[float, float]:
+    """(door_angle, handle_angle) in radians (``index``: :meth:`DoorIndex.of` the model, looked up if None)."""
+    if index is None:
+        return (float(data.qpos[model.jnt_qposadr[model.joint("door_hinge").id]]),
+                float(data.qpos[model.jnt_qposadr[model.joint("door_handle").id]]))
+    return float(data.qpos[index.hinge_qpos]), float(data.qpos[index.handle_qpos])
 
 
 def latch_engaged(model, data) -> bool:
@@ -255,17 +279,18 @@ def latch_engaged(model, data) -> bool:
     return bool(data.eq_active[model.equality("door_latch").id])
 
 
-def update_latch(model, data, door: DoorParams | None = None) -> None:
+def update_latch(model, data, door: DoorParams | None = None, index: DoorIndex | None = None) -> None:
     """Switch the latch: release past ``unlatch_angle`` of the handle, catch again when the leaf is back
     at the frame (door angle below ``relatch_angle``) with the handle up (below ``unlatch_angle``).
 
-    The thresholds are read from the model's numeric fields written by :func:`models.build_scene`, so
-    callers need not pass ``door``.
+    The thresholds are read from the model's numeric fields written by :func:`models.build_scene` (or from
+    ``index``, :meth:`DoorIndex.of` the model), so callers need not pass ``door``.
     """
-    eq = model.equality("door_latch").id
-    door_angle, handle_angle = door_angles(model, data)
-    unlatch = float(model.numeric("door_unlatch_angle").data[0]) if door is None else door.unlatch_angle
-    relatch = float(model.numeric("door_relatch_angle").data[0]) if door is None else door.relatch_angle
+    index = DoorIndex.of(model) if index is None else index
+    eq = index.latch
+    door_angle, handle_angle = door_angles(model, data, index)
+    unlatch = index.unlatch if door is None else door.unlatch_angle
+    relatch = index.relatch if door is None else door.relatch_angle
     if data.eq_active[eq]:
         if handle_angle > unlatch:
             data.eq_active[eq] = 0
@@ -409,18 +434,18 @@ def sync_lever_contacts(model, data) -> None:
     model.geom_conaffinity[model.geom("handle_lever").id] = GRASP_PAD_BIT if welded else LEVER_CONAFFINITY
 
 
-def weld_force(model, data) -> float:
+def weld_force(model, data, index: DoorIndex | None = None) -> float:
     """|f| (N) of the ``grasp`` weld's translational constraint force: the first three of its equality rows
     in data.efc_force (0 when the weld is off)."""
-    rows = weld_rows(model, data)
+    rows = weld_rows(model, data, index)
     return float(np.linalg.norm(data.efc_force[rows[:3]])) if len(rows) else 0.0
 
 
-def weld_rows(model, data) -> np.ndarray:
+def weld_rows(model, data, index: DoorIndex | None = None) -> np.ndarray:
     """Indices of the ``grasp`` weld's rows in data.efc_* (empty when the weld is off): 3 force, 3 torque."""
     import mujoco
 
-    eq = model.equality(GRASP_WELD).id
+    eq = model.equality(GRASP_WELD).id if index is None else index.weld
     if not data.eq_active[eq] or not data.nefc:
         return np.zeros(0, dtype=int)
     n = data.nefc

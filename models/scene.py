@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from models import figures as F
-from models.door import DoorParams, add_door, add_grasp_weld, update_latch
+from models.door import DoorIndex, DoorParams, add_door, add_grasp_weld, update_latch
 from models.robot import RobotParams, add_robot, standing_qpos
 
 TIMESTEP = 0.001
@@ -64,10 +64,12 @@ def reset_to_stand(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     mujoco.mj_forward(model, data)
 
 
-def sim_step(model: mujoco.MjModel, data: mujoco.MjData, nstep: int = 1) -> None:
-    """Advance the world ``nstep`` physics steps, switching the door latch before each."""
+def sim_step(model: mujoco.MjModel, data: mujoco.MjData, nstep: int = 1, index: DoorIndex | None = None) -> None:
+    """Advance the world ``nstep`` physics steps, switching the door latch before each (``index``:
+    :meth:`DoorIndex.of` the model, looked up if None)."""
+    index = DoorIndex.of(model) if index is None else index
     for _ in range(nstep):
-        update_latch(model, data)
+        update_latch(model, data, index=index)
         mujoco.mj_step(model, data)
 
 

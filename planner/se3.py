@@ -148,6 +148,7 @@ class Segment:
             self.v = np.asarray(V.linear, dtype=float).copy()
             self.w = np.asarray(V.angular, dtype=float).copy()
             self.V = np.concatenate([self.v, self.w])
+            self.w_cross_v = np.cross(self.w, self.v)  # of the screw's acceleration, eq (3)
         self.omega_dir = R0 @ self.w  # world angular velocity per unit sdot
 
     def poses(self, s: np.ndarray) -> np.ndarray:
@@ -189,7 +190,7 @@ class Segment:
         else:
             R = X[:3, :3]
             Rv = R @ self.v
-            Rwv = R @ np.cross(self.w, self.v)
+            Rwv = R @ self.w_cross_v
             twist[:3] = sdot * Rv
             accel[:3] = sddot * Rv + (sdot * sdot) * Rwv
         return X, twist, accel
@@ -211,7 +212,7 @@ class Segment:
         else:
             R = X[:, :3, :3]
             Rv = R @ self.v
-            Rwv = R @ np.cross(self.w, self.v)
+            Rwv = R @ self.w_cross_v
             twist[:, :3] = sdot[:, None] * Rv
             accel[:, :3] = sddot[:, None] * Rv + (sdot * sdot)[:, None] * Rwv
         return X, twist, accel

@@ -260,7 +260,7 @@ class DoorSimulation(Simulation):
             return  # nothing to sense on the control path
         m, d = self.model, self.data
         full = np.zeros(m.nv)
-        rows = models.door.weld_rows(m, d)
+        rows = models.door.weld_rows(m, d, self.door_index)
         if len(rows):
             vec = np.zeros(d.nefc)
             vec[rows] = d.efc_force[rows]
@@ -290,7 +290,7 @@ class DoorSimulation(Simulation):
         if self._closed_since is None:
             self._closed_since = self.t
         if engaged:
-            f = models.weld_force(m, d)
+            f = models.weld_force(m, d, self.door_index)
             if f > GRASP_BREAK_N:
                 models.release_grasp(m, d)
                 self.grasp_log.append((self.t, "slipped", f"{f:.0f} N"))
@@ -377,7 +377,7 @@ class DoorSimulation(Simulation):
 
     def _hand_force(self) -> float:
         """The contacts' force on the hand plus the grasp weld's (it counts as gripper force)."""
-        return super()._hand_force() + models.weld_force(self.model, self.data)
+        return super()._hand_force() + models.weld_force(self.model, self.data, self.door_index)
 
     @property
     def grasped(self) -> bool:

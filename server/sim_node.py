@@ -191,6 +191,7 @@ class Simulation:
         if int(control_every) < 1:
             raise ValueError(f"control_every must be >= 1, got {control_every}")
         self.model.opt.timestep = 1.0 / physics_hz
+        self.door_index = models.DoorIndex.of(self.model)  # the door's ids, for the per-step latch and forces
         self.physics_hz = float(physics_hz)
         self.control_every = int(control_every)
         self.data = mujoco.MjData(self.model)
@@ -709,7 +710,7 @@ class Simulation:
             if self.estop or self.damping:
                 self.tau = self._damping_torque()
             self.data.ctrl[:] = self.tau
-            models.sim_step(self.model, self.data)
+            models.sim_step(self.model, self.data, index=self.door_index)
             self.steps += 1
             self._grip_window.add(self._hand_force())
             bad = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
@@ -774,7 +775,7 @@ class Simulation:
     def state(self, rtf: float = 0.0, wall_time: float | None = None) -> bus.State:
         """The :class:`server.bus.State` message of now."""
         d = self.data
-        door_angle, handle_angle = models.door_angles(self.model, d)
+        door_angle, handle_angle = models.door_angles(self.model, d, self.door_index)
         feet, grip = self._contact_forces()
         st = self.last_status
         demand = self._tau_demand(st)
