@@ -855,6 +855,33 @@ cdef object _block(object idx, Py_ssize_t lo, Py_ssize_t hi):
     return out
 
 
+cdef bint _finite_m(Mat A) noexcept:
+    """Whether every entry of A is finite."""
+    cdef Py_ssize_t i, j
+    for i in range(A.m):
+        for j in range(A.n):
+            if not isfinite(A.p[i * A.s0 + j * A.s1]):
+                return False
+    return True
+
+
+cdef bint _finite_v(Vec x) noexcept:
+    """Whether every entry of x is finite."""
+    cdef Py_ssize_t i
+    for i in range(x.n):
+        if not isfinite(x.p[i * x.s]):
+            return False
+    return True
+
+
+cdef int _refuse_nonfinite(object lev, str what, bint finite) except -1:
+    """Level.check_finite's ValueError for the part ``what`` of ``lev`` unless it is finite."""
+    if not finite:
+        label = f"level {lev.name!r}" if lev.name else "level"
+        raise ValueError(f"{label}: {what} contains NaN or inf")
+    return 0
+
+
 def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
     """The level loop of ``HierarchicalQP.solve`` for validated levels; returns (x, statuses, ok, piqp_calls)
     and leaves the solver's previous-tick state (``last_x``, ``_prev_x``, ``_prev_g``) as the reference does."""
@@ -874,16 +901,29 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
     cdef Mat Cm, Am, Zm, Km
     cdef Vec dv, bv, xv
     cdef Py_ssize_t row0  # a C integer: off[p] is a Python int, and arithmetic on it per entry cost a fifth of the solve
+    cdef bint finite
     for p in range(P):
+        lev = levels[p]
+        if ms[p] and not lev.finite_checked:  # a Level.stacked level: its entries are checked here
+            Am = _mat(lev.A)
+            bv = _vec(lev.b)
+            _refuse_nonfinite(lev, "A", _finite_m(Am))
+            _refuse_nonfinite(lev, "b", _finite_v(bv))
         if ks[p]:
-            lev = levels[p]
             Cm = _mat(lev.C)
             dv = _vec(lev.d)
             row0 = off[p]
+            finite = True
             for i in range(Cm.m):
                 for j in range(n):
-                    Cp[(row0 + i) * n + j] = Cm.p[i * Cm.s0 + j * Cm.s1]
-                dp[row0 + i] = dv.p[i * dv.s]
+                    a = Cm.p[i * Cm.s0 + j * Cm.s1]
+                    finite = finite and isfinite(a)
+                    Cp[(row0 + i) * n + j] = a
+                a = dv.p[i * dv.s]
+                dp[row0 + i] = a
+            if not lev.finite_checked:
+                _refuse_nonfinite(lev, "C", finite)
+                _refuse_nonfinite(lev, "d", _finite_v(dv))
     d_eff = _empty1(K_tot)
     crow_all = _empty1(K_tot)
     cdef double *de = _d(d_eff)

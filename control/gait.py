@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner.se3 import rigid_transform_errors
+from planner.trajectory import Trajectory
 
 LEGS: tuple[str, str, str, str] = ("FL", "FR", "RL", "RR")
 """Leg order of every per-leg array."""
@@ -727,6 +728,10 @@ class GaitScheduler:
         if base_at is not None and not callable(base_at):
             raise ValueError("base_at must be callable or None")
         self._base_at = base_at
+        # a planner Trajectory's own sample() returns fresh, checked arrays: its samples (a dozen a tick, for the
+        # lookahead) skip the checks a user's callback gets (9 of the 13 us each)
+        self._base_at_checked = (getattr(base_at, "__func__", None) is Trajectory.sample
+                                 and isinstance(getattr(base_at, "__self__", None), Trajectory))
         self._choice_t = -math.inf
         self._cache_t = math.nan
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.eye(4), np.zeros(6), np.zeros(6))
@@ -839,6 +844,9 @@ class GaitScheduler:
         if t == self._cache_t:
             return self._cache
         out = self._base_at(t)
+        if self._base_at_checked:
+            self._cache_t, self._cache = t, out
+            return out
         if not isinstance(out, (tuple, list)) or len(out) < 2:
             raise ValueError("base_at(t) must return (X, twist) or (X, twist, accel)")
         X = _pose("base_at(t) pose", out[0])

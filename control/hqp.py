@@ -152,6 +152,38 @@ class Level:
     C: np.ndarray | None = None
     d: np.ndarray | None = None
     name: str = ""
+    # False for a level of :meth:`stacked` whose entries the solver has yet to check for NaN and inf
+    finite_checked: bool = field(default=True, init=False, repr=False, compare=False)
+
+    @classmethod
+    def stacked(cls, A: np.ndarray | None = None, b: np.ndarray | None = None, C: np.ndarray | None = None,
+                d: np.ndarray | None = None, name: str = "") -> "Level":
+        """A level from arrays its caller built as the solver takes them (a controller stacking its tasks' rows
+        every tick): float64 2-D ``A``, ``C`` and 1-D ``b``, ``d`` with their rows and one column count. Those
+        are taken as they are, and their entries are checked for NaN and inf by whatever solves the level
+        (:meth:`HierarchicalQP.solve`, in its compiled loop as it reads them; :func:`naive_solve`), with the
+        constructor's ValueError. Anything else goes through the constructor's conversions and checks."""
+        ok = all(v is None or (type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == k)
+                 for v, k in ((A, 2), (b, 1), (C, 2), (d, 1)))
+        ok = ok and (A is None) == (b is None) and (C is None) == (d is None)
+        if ok and A is not None:
+            ok = A.shape[0] == b.shape[0] and (C is None or C.shape[1] == A.shape[1])
+        if ok and C is not None:
+            ok = C.shape[0] == d.shape[0]
+        if not ok:
+            return cls(A, b, C, d, name)
+        lev = cls.__new__(cls)
+        lev.A, lev.b, lev.C, lev.d, lev.name = A, b, C, d, name
+        lev.finite_checked = False
+        return lev
+
+    def check_finite(self) -> None:
+        """Raise the constructor's ValueError if an entry is NaN or inf (a level of :meth:`stacked`)."""
+        label = f"level {self.name!r}" if self.name else "level"
+        for what, v in (("A", self.A), ("b", self.b), ("C", self.C), ("d", self.d)):
+            if v is not None and not np.isfinite(v).all():
+                raise ValueError(f"{label}: {what} contains NaN or inf")
+        self.finite_checked = True
 
     def __post_init__(self) -> None:
         label = f"level {self.name!r}" if self.name else "level"
@@ -191,8 +223,9 @@ class Level:
         return 0 if self.C is None else self.C.shape[0]
 
 
-def _check_levels(levels: Iterable[Level], n: int | None) -> tuple[list[Level], int]:
-    """Validate a hierarchy and return it as a list with its number of variables."""
+def _check_levels(levels: Iterable[Level], n: int | None, finite: bool = True) -> tuple[list[Level], int]:
+    """Validate a hierarchy and return it as a list with its number of variables (``finite``: also the entries
+    of :meth:`Level.stacked` levels; the compiled loop checks those itself)."""
     if isinstance(levels, Level):
         raise ValueError("levels must be a sequence of Level, got a single Level")
     try:
@@ -204,6 +237,8 @@ def _check_levels(levels: Iterable[Level], n: int | None) -> tuple[list[Level], 
     for i, lev in enumerate(levels):
         if not isinstance(lev, Level):
             raise ValueError(f"levels[{i}] is a {type(lev).__name__}, not a Level")
+        if finite and not lev.finite_checked:
+            lev.check_finite()
     ns = {lev.n for lev in levels if lev.n is not None}
     if n is not None:
         if int(n) != n or n < 1:
@@ -724,7 +759,8 @@ class HierarchicalQP:
         """
         prof = self.profile
         t_start = time.perf_counter()
-        levels, n = _check_levels(levels, n)
+        compiled = self.native and prof is None  # the compiled loop checks the entries of stacked levels itself
+        levels, n = _check_levels(levels, n, finite=not compiled)
         ms = [lev.m for lev in levels]
         ks = [lev.k for lev in levels]
         key = (n, *ms, *ks)
@@ -733,7 +769,7 @@ class HierarchicalQP:
             self._key = key
             self._prev_x = None
             self._prev_g = None
-        if self.native and prof is None:  # the same loop, compiled (control/_hqp_kernels.pyx)
+        if compiled:  # the same loop, compiled (control/_hqp_kernels.pyx)
             x, statuses, ok, piqp_calls = _kernels.solve_levels(self, levels, n, ms, ks)
             return x, HQPStatus(ok, statuses, (time.perf_counter() - t_start) * 1e3, piqp_calls)
         if prof is not None:

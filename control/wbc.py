@@ -418,7 +418,7 @@ class WholeBodyController:
                 if rows.C is not None:
                     Cs.append(rows.C)
                     ds.append(rows.d)
-            out.append(hqp.Level(
+            out.append(hqp.Level.stacked(  # its entries are checked for NaN and inf as the solver reads them
                 A=np.vstack(As) if As else None, b=np.concatenate(bs) if bs else None,
                 C=np.vstack(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name="+".join(names)))
         return out

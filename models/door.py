@@ -448,9 +448,12 @@ def weld_rows(model, data, index: DoorIndex | None = None) -> np.ndarray:
     eq = model.equality(GRASP_WELD).id if index is None else index.weld
     if not data.eq_active[eq] or not data.nefc:
         return np.zeros(0, dtype=int)
-    n = data.nefc
-    # the enum as a plain int: comparing an array with the pybind11 enum object goes through Python per element
-    return np.nonzero((data.efc_type[:n] == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (data.efc_id[:n] == eq))[0]
+    # MuJoCo puts the equality rows first (data.ne of them, then friction, limit and contact rows): a dozen ids,
+    # cheaper as a Python list than as numpy masks over every row (this runs every physics step while grasped)
+    eq_type = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+    ne = data.ne
+    return np.array([i for i, (t, k) in enumerate(zip(data.efc_type[:ne].tolist(), data.efc_id[:ne].tolist()))
+                     if t == eq_type and k == eq], dtype=int)
 
 
 def grasp_force(model, data) -> float:

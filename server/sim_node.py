@@ -222,10 +222,11 @@ class Simulation:
         self._feet = [self.model.geom(f).id for f in models.FEET]
         self._hand_geoms = self._subtree_geoms(self.model.site_bodyid[self._grip_site])
         self._robot_geoms = self._subtree_geoms(self._trunk)
-        self._hand_mask = np.zeros(self.model.ngeom, dtype=bool)  # hand geoms
-        self._hand_mask[list(self._hand_geoms)] = True
-        self._robot_mask = np.zeros(self.model.ngeom, dtype=bool)
-        self._robot_mask[list(self._robot_geoms)] = True
+        # per geom id: hand geom? robot geom? (lists: the per-step hand force loops over a dozen contacts in
+        # Python, which beats numpy's fancy indexing there)
+        self._hand_flags = [g in self._hand_geoms for g in range(self.model.ngeom)]
+        self._robot_flags = [g in self._robot_geoms for g in range(self.model.ngeom)]
+        self._warn_badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
         self._kd = np.full(models.NU, DAMPING_KD)
         self._kd[-2:] = 20.0  # fingers (N s/m)
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=10000)
@@ -713,7 +714,7 @@ class Simulation:
             models.sim_step(self.model, self.data, index=self.door_index)
             self.steps += 1
             self._grip_window.add(self._hand_force())
-            bad = int(self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+            bad = int(self.data.warning[self._warn_badqacc].number)
             if bad != self._bad_qacc or not np.isfinite(self.data.qacc).all():
                 # physics blew up (MuJoCo resets the data by itself on a bad qacc): restart from the stand
                 self._bad_qacc = bad
@@ -750,20 +751,20 @@ class Simulation:
         """The magnitude of the force on the hand from anything but the robot and the floor, summed over its
         contacts: the state's ``gripper_force``, and each physics step's value for ``gripper_force_peak``."""
         d = self.data
-        n = d.ncon
         grip = 0.0
-        if n:
-            g1, g2 = d.contact.geom1, d.contact.geom2
-            h1, h2 = self._hand_mask[g1], self._hand_mask[g2]
-            if not (h1.any() or h2.any()):
-                return grip
-            other = np.where(h1, g2, g1)
-            sel = np.flatnonzero((h1 != h2) & ~self._robot_mask[other] & (g1 != self._floor) & (g2 != self._floor))
-            if sel.size:
+        if not d.ncon:
+            return grip
+        con = d.contact
+        hand, robot, floor = self._hand_flags, self._robot_flags, self._floor
+        f6 = None
+        for i, (g1, g2) in enumerate(zip(con.geom1.tolist(), con.geom2.tolist())):
+            h1 = hand[g1]
+            if h1 == hand[g2] or robot[g2 if h1 else g1] or g1 == floor or g2 == floor:
+                continue  # not between the hand and something other than the robot and the floor
+            if f6 is None:
                 f6 = np.zeros(6)
-                for i in sel.tolist():
-                    mujoco.mj_contactForce(self.model, d, i, f6)
-                    grip += float(np.linalg.norm(f6[:3]))
+            mujoco.mj_contactForce(self.model, d, i, f6)
+            grip += float(np.linalg.norm(f6[:3]))
         return grip
 
     def _gripper_force_peak(self, now: float) -> float:

@@ -84,13 +84,14 @@ class FramePose(Task):
         """a* = a_ff + Kp e + Kd (twist_ff - twist), world-aligned."""
         e = self._error(ws)
         self.last_error = e
-        kp, kd, ki, integrating = self._gains()
+        kp, kd, ki, integrating, on, ki_div = self._gains()
         a = self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
         if integrating:
             dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
             self.integral += e * dt
-            term = np.clip(ki * self.integral, -self.integral_limit, self.integral_limit)
-            self.integral = np.where(ki > 0, term / np.where(ki > 0, ki, 1.0), 0.0)
+            lim = self.integral_limit
+            term = np.minimum(np.maximum(ki * self.integral, -lim), lim)  # np.clip's values, without its overhead
+            self.integral = np.where(on, term / ki_div, 0.0)
             a = a + term
         self.last_time = ws.t
         return a
@@ -107,13 +108,14 @@ class FramePose(Task):
         ws.cache[key] = (self.target, e)
         return e
 
-    def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """(kp, kd, ki) per direction of [linear; angular] and whether any integral gain is on (kept until the
-        gains change)."""
+    def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, np.ndarray, np.ndarray]:
+        """(kp, kd, ki) per direction of [linear; angular], whether any integral gain is on, where it is on, and ki
+        with 1 where it is off (the anti-windup's divisor); kept until the gains change."""
         key = (tuple(self.kp), tuple(self.kd), tuple(self.ki))
         if key != self._gain_key:
             ki = np.repeat(self.ki, 3)
-            self._gain = (np.repeat(self.kp, 3), np.repeat(self.kd, 3), ki, bool((ki > 0).any()))
+            on = ki > 0
+            self._gain = (np.repeat(self.kp, 3), np.repeat(self.kd, 3), ki, bool(on.any()), on, np.where(on, ki, 1.0))
             self._gain_key = key
         return self._gain
 

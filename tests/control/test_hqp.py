@@ -542,3 +542,38 @@ def test_certificate_gives_no_multiplier_to_rows_that_no_longer_depend_on_u(nati
     assert solver._certify(live, u)
     # and its suboptimal neighbour is refused
     assert not solver._certify(live, np.array([-0.5, 0.0]))
+
+
+@pytest.mark.parametrize("native", [False, True])
+@pytest.mark.parametrize("part", ["A", "b", "C", "d"])
+def test_stacked_level_with_nan_or_inf_is_refused_by_the_solver(native: bool, part: str) -> None:
+    """Level.stacked takes float64 arrays as they are; the solver (compiled or not) must still refuse a NaN or
+    an inf in any of them with the constructor's message, and naive_solve too."""
+    rng = np.random.default_rng(3)
+    arrays = {"A": rng.normal(size=(3, 4)), "b": rng.normal(size=3), "C": rng.normal(size=(2, 4)),
+              "d": rng.normal(size=2)}
+    top = Level.stacked(A=np.eye(4)[:1], b=np.zeros(1), name="top")
+    bad = dict(arrays)
+    bad[part] = bad[part].copy()
+    bad[part].flat[1] = np.nan if part in ("A", "d") else np.inf
+    with pytest.raises(ValueError, match=f"level 'tasks': {part} contains NaN or inf"):
+        HierarchicalQP(native=native).solve([top, Level.stacked(**bad, name="tasks")])
+    with pytest.raises(ValueError, match=f"level 'tasks': {part} contains NaN or inf"):
+        naive_solve([top, Level.stacked(**bad, name="tasks")])
+    # the finite level solves as the constructor's does
+    x1, _ = HierarchicalQP(native=native).solve([top, Level.stacked(**arrays, name="tasks")])
+    x2, _ = HierarchicalQP(native=native).solve([Level(A=np.eye(4)[:1], b=np.zeros(1)), Level(**arrays)])
+    np.testing.assert_array_equal(x1, x2)
+
+
+def test_stacked_level_falls_back_to_the_constructor_for_other_input() -> None:
+    """Lists, other dtypes, column vectors and mismatched shapes go through the constructor: converted, or
+    refused with its messages."""
+    lev = Level.stacked(A=[[1.0, 0.0]], b=np.array([[2.0]]))
+    assert lev.finite_checked and lev.A.dtype == np.float64 and lev.b.shape == (1,)
+    with pytest.raises(ValueError, match="b has 2 entries but its matrix has 1 rows"):
+        Level.stacked(A=np.eye(2)[:1], b=np.zeros(2))
+    with pytest.raises(ValueError, match="A has 2 columns but C has 3"):
+        Level.stacked(A=np.eye(2), b=np.zeros(2), C=np.zeros((1, 3)), d=np.zeros(1))
+    with pytest.raises(ValueError, match="C contains NaN"):
+        Level.stacked(C=np.array([[np.nan, 0.0]], dtype=np.float32), d=np.zeros(1))
