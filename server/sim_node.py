@@ -194,6 +194,7 @@ class Simulation:
         self.door_index = models.DoorIndex.of(self.model)  # the door's ids, for the per-step latch and forces
         self.physics_hz = float(physics_hz)
         self.control_every = int(control_every)
+        self._deadline_ms = 1000.0 * self.control_every / self.physics_hz  # a tick later than this missed it
         self.data = mujoco.MjData(self.model)
         if controller is None:
             from control.wbc import WholeBodyController
@@ -699,7 +700,7 @@ class Simulation:
                 return
         else:
             self.failed_ticks = 0
-        if float(getattr(status, "tick_ms", 0.0) or getattr(status, "solve_ms", 0.0)) > 1000.0 * self.control_dt:
+        if float(getattr(status, "tick_ms", 0.0) or getattr(status, "solve_ms", 0.0)) > self._deadline_ms:
             self.missed_deadlines += 1
         self.tau = tau
 

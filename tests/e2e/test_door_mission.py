@@ -77,6 +77,9 @@ def test_weld_engages_with_zero_residual_and_holds_the_grasp_point():
     eq = m.equality(models.GRASP_WELD).id
     rows = np.nonzero((d.efc_type[:d.nefc] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (d.efc_id[:d.nefc] == eq))[0]
     assert len(rows) == 6 and np.max(np.abs(d.efc_pos[rows[:3]])) < 2e-3
+    # weld_rows looks among the equality rows only, with or without the simulation's DoorIndex
+    assert np.array_equal(models.door.weld_rows(m, d), rows)
+    assert np.array_equal(models.door.weld_rows(m, d, sim.door_index), rows)
     # the lever point of the weld, in world coordinates, against the gripper site
     b2 = m.eq_obj2id[eq]
     anchor = d.xpos[b2] + d.xmat[b2].reshape(3, 3) @ m.eq_data[eq, 0:3]

@@ -205,17 +205,21 @@ def test_door_without_latch_opens_under_the_push(scene: mujoco.MjModel) -> None:
     assert max_door > 0.3
 
 
-def test_update_latch_thresholds(scene: mujoco.MjModel) -> None:
-    """update_latch's switching rule at and around its thresholds, read from the model or from a DoorParams."""
+@pytest.mark.parametrize("looked_up", [False, True])
+def test_update_latch_thresholds(scene: mujoco.MjModel, looked_up: bool) -> None:
+    """update_latch's switching rule at and around its thresholds, read from the model (by name, or from the
+    DoorIndex looked up once, as the simulation does every physics step) or from a DoorParams."""
     door = DoorParams()
     d = mujoco.MjData(scene)
     hq, _, gq, _ = dofs(scene)
     eq = scene.equality("door_latch").id
+    index = models.DoorIndex.of(scene) if looked_up else None
 
     def after(active: int, door_angle: float, handle: float, params: DoorParams | None = None) -> bool:
         d.eq_active[eq] = active
         d.qpos[hq], d.qpos[gq] = door_angle, handle
-        models.update_latch(scene, d, params)
+        models.update_latch(scene, d, params, index=index)
+        assert models.door_angles(scene, d, index) == (door_angle, handle)
         return models.latch_engaged(scene, d)
 
     u, r = door.unlatch_angle, door.relatch_angle
@@ -228,6 +232,18 @@ def test_update_latch_thresholds(scene: mujoco.MjModel) -> None:
     other = DoorParams(unlatch_angle=0.3)
     assert after(1, 0.0, 0.4, other) is False
     assert after(1, 0.0, 0.4) is True
+
+
+def test_door_index_is_what_the_names_give() -> None:
+    """DoorIndex.of reads the latch thresholds of the door the scene was built with, and the same ids and qpos
+    addresses as the name lookups."""
+    door = DoorParams(unlatch_angle=0.52, relatch_angle=0.03)
+    m = models.build_scene(door)
+    ix = models.DoorIndex.of(m)
+    assert (ix.unlatch, ix.relatch) == (0.52, 0.03)
+    assert ix.latch == m.equality("door_latch").id and ix.weld == m.equality(models.GRASP_WELD).id
+    assert ix.hinge_qpos == m.jnt_qposadr[m.joint("door_hinge").id]
+    assert ix.handle_qpos == m.jnt_qposadr[m.joint("door_handle").id]
 
 
 # ---- DoorParams ---------------------------------------------------------------------------------------
