@@ -480,10 +480,10 @@ class WholeBodyController:
             self.ws.update(q, v, self.stance, t)
         base, grip = self.tasks["base"], self.tasks["gripper"]
         base.set_target(Xb, tb, ab)
-        self.tasks["base_xy"].set_target(Xb, tb, ab)
+        self.tasks["base_xy"].share_target(base)
         Xg, tg, ag = self.gripper_target(t, planned)
         grip.set_target(Xg, tg, ag)
-        self.tasks["gripper_orientation"].set_target(Xg, tg, ag)
+        self.tasks["gripper_orientation"].share_target(grip)
         levels = self.levels()
         x, qp_status = self.solver.solve(levels)
         status.solve_ms = qp_status.solve_ms

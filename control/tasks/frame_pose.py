@@ -70,6 +70,11 @@ class FramePose(Task):
         self.target = X
         self.twist, self.accel = rates
 
+    def share_target(self, other: "FramePose") -> None:
+        """Track ``other``'s target, twist and acceleration (already checked by its :meth:`set_target`): two tasks
+        on one planned pose, such as the base's height and its x and y in different levels."""
+        self.target, self.twist, self.accel = other.target, other.twist, other.accel
+
     def _rate(self, value: np.ndarray | None, what: str) -> np.ndarray:
         """A finite (6,) [linear; angular] vector (zeros for None), or ValueError naming it."""
         if value is None:

@@ -147,6 +147,26 @@ def test_frame_pose_rows_realise_the_desired_acceleration(ws):
         task.set_target(np.full((4, 4), np.nan))
 
 
+def test_frame_pose_sharing_a_target_gives_the_rows_of_setting_it(ws):
+    """share_target (the base's x, y beside its height; the gripper's orientation beside its position) gives the
+    rows that set_target with the same target, twist and acceleration gives, and follows later targets."""
+    frame = ws.robot.gripper_frame
+    leader = FramePose(frame, directions=(0, 1, 2))
+    shared = FramePose(frame, directions=(3, 4, 5), kp=(50.0, 80.0))
+    own = FramePose(frame, directions=(3, 4, 5), kp=(50.0, 80.0))
+    Xd = ws.frame_pose(frame).copy()
+    Xd[:3, 3] += [0.01, 0.02, -0.01]
+    for k in range(2):
+        Xd[:3, 3] += 0.01 * k
+        tw, acc = np.full(6, 0.1 * (k + 1)), np.full(6, -0.2)
+        leader.set_target(Xd, tw, acc)
+        shared.share_target(leader)
+        own.set_target(Xd, tw, acc)
+        a, b = shared.compute(ws), own.compute(ws)
+        np.testing.assert_array_equal(a.A, b.A)
+        np.testing.assert_array_equal(a.b, b.b)
+
+
 def test_frame_pose_refuses_targets_that_are_not_poses_or_rates(ws):
     """A scaled or mirrored rotation, a wrong last row, a NaN or wrong-sized twist: refused by name, and the
     task keeps its previous target."""
