@@ -900,7 +900,7 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
     cdef double *dp = _d(d_all)
     cdef Mat Cm, Am, Zm, Km
     cdef Vec dv, bv, xv
-    cdef Py_ssize_t row0  # a C integer: off[p] is a Python int, and arithmetic on it per entry cost a fifth of the solve
+    cdef Py_ssize_t row0  # off[p] as a C integer: Python arithmetic on it per entry took a third of the solve
     cdef bint finite
     for p in range(P):
         lev = levels[p]
