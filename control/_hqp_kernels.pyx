@@ -702,7 +702,7 @@ cdef bint _certify(object L, object u_o, RRQR de, int n_own, object eq_h, double
         gv = _d(g_o)
         tolv = _d(tol_o)
         actv = <Py_ssize_t*>cnp.PyArray_DATA(<cnp.ndarray>act_o)
-        live_thr = 1e-12 * (1.0 + (_absmax_m(Ch) if r else 0.0))  # control.hqp._Lv.live
+        live_thr = _live_threshold(Ch)
         for i in range(K):
             s = -h_hi.p[i * h_hi.s]
             a = 0.0
@@ -791,9 +791,15 @@ cdef bint _stationary(const double *grad, const double *scale, Py_ssize_t r, dou
     return gmax <= stat_tol * bound
 
 
+cdef inline double _live_threshold(Mat CZh) noexcept:
+    """A higher row still depends on u when max_j |C̄Z_ij| exceeds this, 1e-12 (1 + max|C̄Z|)
+    (control.hqp._Lv.live)."""
+    return 1e-12 * (1.0 + (_absmax_m(CZh) if CZh.n else 0.0))
+
+
 cdef object _prefilter(Mat CZh, object eq_h):
-    """The held higher rows that still depend on u: max_j |C̄Z_ij| > 1e-12 (1 + max|C̄Z|)."""
-    cdef double cmax = _absmax_m(CZh) if CZh.n else 0.0, thr = 1e-12 * (1.0 + cmax), a
+    """The held higher rows that still depend on u (:func:`_live_threshold`)."""
+    cdef double thr = _live_threshold(CZh), a
     cdef Py_ssize_t *eh = _idx(eq_h)
     cdef Py_ssize_t nh = len(eq_h), i, j, c = 0
     keep = _iempty(nh)
@@ -877,8 +883,7 @@ cdef bint _finite_v(Vec x) noexcept:
 cdef int _refuse_nonfinite(object lev, str what, bint finite) except -1:
     """Level.check_finite's ValueError for the part ``what`` of ``lev`` unless it is finite."""
     if not finite:
-        label = f"level {lev.name!r}" if lev.name else "level"
-        raise ValueError(f"{label}: {what} contains NaN or inf")
+        raise ValueError(f"{lev.label()}: {what} contains NaN or inf")
     return 0
 
 
@@ -960,6 +965,7 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
     cdef double *xp
     cdef double *hp
     cdef double *cxp
+    cdef double *pxp
     Z = None  # None: the identity
     statuses = []
     ok = True
@@ -1019,9 +1025,9 @@ def solve_levels(self, list levels, Py_ssize_t n, list ms, list ks):
             if prev_x is not None:
                 # hot start: the previous solution's active rows, centred on the previous solution
                 dx = _empty1(n)
-                hp, cxp, xp = _d(dx), _d(prev_x), _d(x)
+                hp, pxp, xp = _d(dx), _d(prev_x), _d(x)
                 for i in range(n):
-                    hp[i] = cxp[i] - xp[i]
+                    hp[i] = pxp[i] - xp[i]
                 if Z is None:
                     u_c = dx
                 else:

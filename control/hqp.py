@@ -177,16 +177,20 @@ class Level:
         lev.finite_checked = False
         return lev
 
+    def label(self) -> str:
+        """How errors name the level: ``level 'name'``, or ``level`` without a name."""
+        return f"level {self.name!r}" if self.name else "level"
+
     def check_finite(self) -> None:
         """Raise the constructor's ValueError if an entry is NaN or inf (a level of :meth:`stacked`)."""
-        label = f"level {self.name!r}" if self.name else "level"
+        label = self.label()
         for what, v in (("A", self.A), ("b", self.b), ("C", self.C), ("d", self.d)):
             if v is not None and not np.isfinite(v).all():
                 raise ValueError(f"{label}: {what} contains NaN or inf")
         self.finite_checked = True
 
     def __post_init__(self) -> None:
-        label = f"level {self.name!r}" if self.name else "level"
+        label = self.label()
         if (self.A is None) != (self.b is None):
             raise ValueError(f"{label}: A and b must be given together")
         if (self.C is None) != (self.d is None):
@@ -519,7 +523,7 @@ class _Lv:
     ``h_hi = d̄ + w̄* - C̄ x̄* >= 0``; ``dec`` the rank-revealing QR of ``(A Z)^T``.
     """
 
-    __slots__ = ("r", "k", "K", "AZ", "r0", "_dec", "_dec_args", "full", "CZo", "h_own", "CZh", "h_hi", "_rowh",
+    __slots__ = ("r", "k", "K", "AZ", "r0", "_dec", "_dec_args", "full", "CZo", "h_own", "CZh", "h_hi", "_rowh", "_live",
                  "_rowo", "_sc", "_aA", "_aCo", "_aCh", "crow", "_factor")
 
     def __init__(self, r: int, k: int, K: int, factor=None) -> None:
@@ -529,7 +533,7 @@ class _Lv:
         self.full = False  # whether dec gives the kernel of A Z (every level but the last)
         self.CZo = self.CZh = np.zeros((0, r))
         self.h_own = self.h_hi = np.zeros(0)
-        self._rowh = self._rowo = self._sc = None
+        self._rowh = self._rowo = self._sc = self._live = None
         self._aA = self._aCo = self._aCh = None
         self.crow = np.zeros(0)  # max_j |C̄_ij| of the higher rows (original, not projected)
 
@@ -581,8 +585,11 @@ class _Lv:
 
     def live(self) -> np.ndarray:
         """Which higher rows still depend on u: ``max_j |(C̄ Z)_ij| > 1e-12 (1 + max |C̄ Z|)``. The others are
-        ``C̄_i Z = 0`` up to the rounding of the product and hold for every u (``h̄ >= 0``)."""
-        return self.rowh() > 1e-12 * (1.0 + self.chmax())
+        ``C̄_i Z = 0`` up to the rounding of the product and hold for every u (``h̄ >= 0``). Cached: the
+        candidates and every certificate of the level ask."""
+        if self._live is None:
+            self._live = self.rowh() > 1e-12 * (1.0 + self.chmax())
+        return self._live
 
     def chmax(self) -> float:
         """max |C̄ Z|."""

@@ -268,9 +268,7 @@ class DoorIndex:
 
 def door_angles(model, data, index: DoorIndex | None = None) -> tuple[float, float]:
     """(door_angle, handle_angle) in radians (``index``: :meth:`DoorIndex.of` the model, looked up if None)."""
-    if index is None:
-        return (float(data.qpos[model.jnt_qposadr[model.joint("door_hinge").id]]),
-                float(data.qpos[model.jnt_qposadr[model.joint("door_handle").id]]))
+    index = DoorIndex.of(model) if index is None else index
     return float(data.qpos[index.hinge_qpos]), float(data.qpos[index.handle_qpos])
 
 

@@ -194,7 +194,7 @@ class Simulation:
         self.door_index = models.DoorIndex.of(self.model)  # the door's ids, for the per-step latch and forces
         self.physics_hz = float(physics_hz)
         self.control_every = int(control_every)
-        self._deadline_ms = 1000.0 * self.control_every / self.physics_hz  # a tick later than this missed it
+        self._deadline_ms = 1000.0 * self.control_dt  # a tick longer than this missed its deadline (kept: per tick)
         self.data = mujoco.MjData(self.model)
         if controller is None:
             from control.wbc import WholeBodyController
