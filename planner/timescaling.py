@@ -19,8 +19,8 @@ import numpy as np
 ScalarOrArray = float | np.ndarray
 
 
-def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[np.ndarray, np.ndarray, float, bool]:
-    """Validate and return (tau clamped, mask of t inside [t0, t1], T, scalar?)."""
+def _bounds(t0: float, t1: float) -> float:
+    """T = t1 - t0 after checking that t0 < t1 are finite numbers."""
     try:
         finite = math.isfinite(t0) and math.isfinite(t1)
     except TypeError:
@@ -29,17 +29,32 @@ def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[np.ndarray, np.nda
         raise ValueError(f"time scaling bounds must be finite, got t0={t0!r}, t1={t1!r}")
     if not t1 > t0:
         raise ValueError(f"time scaling needs t1 > t0, got t0={t0!r}, t1={t1!r}")
+    return float(t1 - t0)
+
+
+def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[ScalarOrArray, ScalarOrArray, float, bool]:
+    """Validate and return (tau clamped, whether t is inside [t0, t1], T, scalar?).
+
+    A Python float t (control loops) stays a float: the formulas below then run in scalar arithmetic, the same
+    IEEE operations in the same order as numpy's element-wise ones, so both paths give the same bits."""
+    T = _bounds(t0, t1)
+    if type(t) is float:
+        if not math.isfinite(t):
+            raise ValueError("time scaling: t contains NaN or infinity")
+        tau = (t - t0) / T
+        return min(max(tau, 0.0), 1.0), 0.0 <= tau <= 1.0, T, True
     ta = np.asarray(t, dtype=float)
     if not np.isfinite(ta).all():
         raise ValueError("time scaling: t contains NaN or infinity")
-    T = float(t1 - t0)
     tau = (ta - t0) / T
     inside = (tau >= 0.0) & (tau <= 1.0)
     return np.clip(tau, 0.0, 1.0), inside, T, ta.ndim == 0
 
 
-def _finish(s: np.ndarray, sd: np.ndarray, sdd: np.ndarray, inside: np.ndarray,
+def _finish(s: ScalarOrArray, sd: ScalarOrArray, sdd: ScalarOrArray, inside: ScalarOrArray,
             scalar: bool) -> tuple[ScalarOrArray, ScalarOrArray, ScalarOrArray]:
+    if type(inside) is bool:
+        return (s, sd, sdd) if inside else (s, 0.0, 0.0)
     sd = np.where(inside, sd, 0.0)
     sdd = np.where(inside, sdd, 0.0)
     if scalar:
@@ -67,7 +82,8 @@ def quintic(t0: float, t1: float, t: ScalarOrArray) -> tuple[ScalarOrArray, Scal
     tau, inside, T, scalar = _prepare(t0, t1, t)
     tau2 = tau * tau
     s = tau2 * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
-    sd = 30.0 * tau2 * (1.0 - tau) ** 2 / T
+    om = 1.0 - tau
+    sd = 30.0 * tau2 * (om * om) / T  # numpy's array ** 2 is this product: the scalar path gets the same bits
     sdd = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / (T * T)
     return _finish(s, sd, sdd, inside, scalar)
 

@@ -53,6 +53,8 @@ class _Piece(Protocol):
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
+    def evaluate_one(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
 
 class _InterpPiece:
     """One decoupled/screw segment with a time scaling s(t) on [t0, t1]."""
@@ -67,10 +69,10 @@ class _InterpPiece:
         return self.segment.evaluate(s, sd, sdd)
 
     def evaluate_one(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`evaluate` at one time: (4, 4), (6,), (6,). The time scaling takes a one-element array, as in
-        :meth:`evaluate` (numpy's scalar power rounds differently from its array power)."""
-        s, sd, sdd = self.scaling(self.t0, self.t1, np.array([t]))
-        return self.segment.evaluate_one(s[0], sd[0], sdd[0])
+        """:meth:`evaluate` at one time: (4, 4), (6,), (6,). The time scaling runs in scalar arithmetic on a float
+        t, with the same bits as on an array."""
+        s, sd, sdd = self.scaling(self.t0, self.t1, float(t))
+        return self.segment.evaluate_one(s, sd, sdd)
 
 
 class _ClampedRotationSpline(RotationSpline):
@@ -106,6 +108,14 @@ def _ppoly_eval(c: np.ndarray, x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray
     """Value, first and second derivative of a cubic scipy PPoly (c: (4, m, d), breakpoints x) at t; and the piece."""
     i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, len(x) - 2)
     d = (t - x[i])[:, None]
+    c3, c2, c1, c0 = c[0, i], c[1, i], c[2, i], c[3, i]
+    return ((c3 * d + c2) * d + c1) * d + c0, (3.0 * c3 * d + 2.0 * c2) * d + c1, 6.0 * c3 * d + 2.0 * c2, i
+
+
+def _ppoly_eval_one(c: np.ndarray, x: list[float], t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """:func:`_ppoly_eval` at one time t (breakpoints x as a list): the same arithmetic per coefficient."""
+    i = min(max(bisect.bisect_right(x, t) - 1, 0), len(x) - 2)
+    d = t - x[i]
     c3, c2, c1, c0 = c[0, i], c[1, i], c[2, i], c[3, i]
     return ((c3 * d + c2) * d + c1) * d + c0, (3.0 * c3 * d + 2.0 * c2) * d + c1, 6.0 * c3 * d + 2.0 * c2, i
 
@@ -198,6 +208,7 @@ class _SplinePiece:
         self.t0, self.t1 = float(times[0]), float(times[-1])
         pos = CubicSpline(times, poses[:, :3, 3], bc_type=((1, v_start[:3]), (1, v_end[:3])))
         self._pc, self._px = pos.c, pos.x
+        self._px_list = pos.x.tolist()
         R = poses[:, :3, :3]
         w0 = R[0].T @ v_start[3:]  # body rates at the ends
         w1 = R[-1].T @ v_end[3:]
@@ -207,7 +218,33 @@ class _SplinePiece:
         else:
             spline = _ClampedRotationSpline(times, Rotation.from_matrix(R), w0, w1)
             self._rc, self._rx = spline.interpolator.c, spline.interpolator.x
+            self._rx_list = self._rx.tolist()
             self._R = spline.rotations.as_matrix()
+
+    def evaluate_one(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` at one time: (4, 4), (6,), (6,), the same arithmetic without the stacks' overhead."""
+        t = min(max(t, self.t0), self.t1)
+        if self.rot is not None:
+            Xs, Vs, As = self.evaluate(np.array([t]))
+            return Xs[0], Vs[0], As[0]
+        X = np.zeros((4, 4))
+        X[3, 3] = 1.0
+        twist = np.empty(6)
+        accel = np.empty(6)
+        X[:3, 3], twist[:3], accel[:3], _ = _ppoly_eval_one(self._pc, self._px_list, t)
+        r, rd, rdd, i = _ppoly_eval_one(self._rc, self._rx_list, t)
+        E = pin.exp3(r)
+        J = pin.Jexp3(r)
+        w_b = J @ rd
+        if _HLOG3_MIN_ANGLE < np.linalg.norm(r) < _HLOG3_MAX_ANGLE:  # as in evaluate
+            a_b = J @ (rdd - pin.Hlog3(E, w_b) @ w_b)
+        else:
+            a_b = J @ rdd + _jexp3_rate_term(r, rd)
+        R = self._R[i] @ E
+        X[:3, :3] = R
+        twist[3:] = np.einsum("ij,j->i", R, w_b)
+        accel[3:] = np.einsum("ij,j->i", R, a_b)
+        return X, twist, accel
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = np.clip(np.asarray(t, dtype=float), self.t0, self.t1)
@@ -370,20 +407,17 @@ class Trajectory:
 
         Outside [t0, t_end] the end pose is held with zero twist and acceleration.
         """
+        if type(t) is float:  # the control loops' path (several samples of the same t per tick), without arrays
+            if not math.isfinite(t):
+                raise ValueError("sample times contain NaN or infinity")
+            return self._sample_cached(t)
         ta = np.asarray(t, dtype=float)
         if ta.ndim > 1:
             raise ValueError(f"sample times must be a scalar or 1-D, got shape {ta.shape}")
         if not np.isfinite(ta).all():
             raise ValueError("sample times contain NaN or infinity")
-        scalar = ta.ndim == 0
-        if scalar:  # fast path for control loops (which sample the same t several times per tick)
-            tf = float(ta)
-            if self._last is not None and self._last[0] == tf:
-                X0, V0, A0 = self._last[1]
-                return X0.copy(), V0.copy(), A0.copy()
-            out = self._sample_one(tf)
-            self._last = (tf, out)
-            return out[0].copy(), out[1].copy(), out[2].copy()
+        if ta.ndim == 0:
+            return self._sample_cached(float(ta))
         ta = np.atleast_1d(ta)
         n = len(ta)
         X = np.empty((n, 4, 4))
@@ -403,16 +437,23 @@ class Trajectory:
         A[outside] = 0.0
         return X, V, A
 
+    def _sample_cached(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of :meth:`_sample_one` at the finite time tf, which keeps the last scalar sample (control loops
+        sample the same t several times per tick)."""
+        last = self._last
+        if last is not None and last[0] == tf:
+            X0, V0, A0 = last[1]
+        else:
+            X0, V0, A0 = self._sample_one(tf)
+            self._last = (tf, (X0, V0, A0))
+        return X0.copy(), V0.copy(), A0.copy()
+
     def _sample_one(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X, twist, accel) at one finite time tf (end poses held outside [t0, t_end])."""
         tc = min(max(tf, self.t0), self.t_end)
         k = min(max(bisect.bisect_right(self._start_list, tc) - 1, 0), len(self._pieces) - 1)
         piece = self._pieces[k]
-        if isinstance(piece, _InterpPiece):
-            X, V, A = piece.evaluate_one(tc)
-        else:
-            Xs, Vs, As = piece.evaluate(np.array([tc]))
-            X, V, A = Xs[0], Vs[0], As[0]
+        X, V, A = piece.evaluate_one(tc)
         if tf <= self.t0 or tf >= self.t_end:
             X = (self.poses[0] if tf <= self.t0 else self.poses[-1]).copy()
             if tf < self.t0 or tf > self.t_end:

@@ -85,9 +85,10 @@ def test_vectorised_and_scalar(fn) -> None:
     t = np.linspace(-1.0, 4.0, 57)
     s, sd, sdd = fn(0.0, 3.0, t)
     assert s.shape == sd.shape == sdd.shape == t.shape
-    for k in (0, 10, 30, 56):
-        assert (s[k], sd[k], sdd[k]) == pytest.approx(fn(0.0, 3.0, float(t[k])))
-    assert isinstance(fn(0.0, 3.0, 1.0)[0], float)
+    for k in range(len(t)):  # a float t runs in scalar arithmetic: the very same bits
+        assert (s[k], sd[k], sdd[k]) == fn(0.0, 3.0, float(t[k]))
+    assert all(isinstance(x, float) for x in fn(0.0, 3.0, 1.0))
+    assert all(isinstance(x, float) for x in fn(0.0, 3.0, np.float64(1.0)))  # a 0-d number gives floats too
 
 
 @pytest.mark.parametrize("fn", [cubic, quintic])
@@ -98,6 +99,10 @@ def test_bad_input_raises(fn) -> None:
         fn(2.0, 1.0, 0.5)
     with pytest.raises(ValueError, match="NaN"):
         fn(0.0, 1.0, float("nan"))
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        fn(0.0, 1.0, float("inf"))
+    with pytest.raises(ValueError, match="NaN or infinity"):
+        fn(0.0, 1.0, np.array([0.5, np.inf]))
     with pytest.raises(ValueError, match="finite"):
         fn(float("nan"), 1.0, 0.5)
     with pytest.raises(ValueError, match="bounds must be numbers"):

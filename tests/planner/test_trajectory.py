@@ -176,20 +176,31 @@ def test_vectorised_sample_equals_scalar_samples() -> None:
         assert np.allclose(Xk, X[k]) and np.allclose(Vk, V[k]) and np.allclose(Ak, A[k])
 
 
-@pytest.mark.parametrize("mode", ["decoupled", "screw"])
+@pytest.mark.parametrize("mode", ["decoupled", "screw", "smooth"])
 @pytest.mark.parametrize("scaling", ["cubic", "quintic"])
-def test_scalar_sample_is_the_vectorised_one_bit_for_bit(mode, scaling) -> None:
+@pytest.mark.parametrize("replanned", [False, True])
+def test_scalar_sample_is_the_vectorised_one_bit_for_bit(mode, scaling, replanned) -> None:
     """The controller samples one time per tick (a path without stacks); a plot of the same plan samples
-    arrays. Both must give the very same numbers, keypoints and the held ends included."""
+    arrays. Both must give the very same numbers, keypoints and the held ends included; also for a replan that
+    starts in motion (its first segment a Hermite blend or a smooth run with a start velocity)."""
     rng = np.random.default_rng(7)
     poses = [pose_from(rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3)) for _ in range(4)]
     traj = Trajectory.from_keypoints([0.0, 0.7, 1.9, 2.5], poses, mode=mode, scaling=scaling)
-    times = np.concatenate([rng.uniform(-0.3, 2.8, 60), [0.0, 0.7, 1.9, 2.5]])
+    if replanned:
+        traj = traj.replan(0.3, [0.9, 1.9, 2.5], poses[1:], mode=mode, scaling=scaling)
+        assert np.abs(traj.v_start).max() > 0.1
+    times = np.concatenate([rng.uniform(-0.3, 2.8, 60), traj.times])
     X, V, A = traj.sample(times)
     for k, t in enumerate(times):
         traj._last = None  # no memo: each scalar sample computed afresh
         Xk, Vk, Ak = traj.sample(float(t))
-        assert np.array_equal(Xk, X[k]) and np.array_equal(Vk, V[k]) and np.array_equal(Ak, A[k]), t
+        if mode == "smooth":  # many samples take scipy's vectorised rotation rates; a few take Pinocchio's, exactly
+            assert np.allclose(Xk, X[k], atol=1e-12) and np.allclose(Vk, V[k], atol=1e-9), t
+            assert np.allclose(Ak, A[k], atol=1e-8), t
+            X1, V1, A1 = traj.sample(np.array([t]))
+            assert np.array_equal(Xk, X1[0]) and np.array_equal(Vk, V1[0]) and np.array_equal(Ak, A1[0]), t
+        else:
+            assert np.array_equal(Xk, X[k]) and np.array_equal(Vk, V[k]) and np.array_equal(Ak, A[k]), t
 
 
 def test_bad_input_raises() -> None:
@@ -229,6 +240,9 @@ def test_bad_input_raises() -> None:
         traj.replan(0.5, [], np.zeros((0, 4, 4)))
     with pytest.raises(ValueError, match="NaN"):
         traj.sample(np.nan)
+    for bad in (float("nan"), float("inf"), -float("inf")):  # the control loops' float path
+        with pytest.raises(ValueError, match="NaN or infinity"):
+            traj.sample(bad)
 
 
 @SETTINGS
