@@ -271,9 +271,14 @@ def swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration:
         raise ValueError(f"swing duration must be > 0, got {duration!r}")
     if clearance < 0.0 or touchdown_speed < 0.0:
         raise ValueError(f"clearance and touchdown_speed must be >= 0, got {clearance!r}, {touchdown_speed!r}")
+    return _swing_trajectory(_array("swing p0", p0, (3,)), _array("swing pf", pf, (3,)), clearance, duration, s,
+                             touchdown_speed)
+
+
+def _swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration: float, s: float,
+                      touchdown_speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`swing_trajectory` for finite float 3-vectors p0, pf and checked Python floats (the scheduler's own)."""
     ez = np.array([0.0, 0.0, 1.0])
-    pf = _array("swing pf", pf, (3,))
-    p0 = _array("swing p0", p0, (3,))
     if s > 1.0:
         return pf - touchdown_speed * (s - 1.0) * duration * ez, -touchdown_speed * ez, np.zeros(3)
     q, dq, ddq = quintic_blend(s)
@@ -290,20 +295,26 @@ def swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration:
 
 # -------------------------------------------------------------------------------------------- footholds
 def load_zmp_offset(force: np.ndarray, point: np.ndarray, com: np.ndarray, mass: float,
-                    ground_z: float = 0.0, gravity: float = GRAVITY) -> np.ndarray:
+                    ground_z: float = 0.0, gravity: float = GRAVITY, checked: bool = False) -> np.ndarray:
     """Where the ground reaction's centre of pressure z must lie relative to the centre of mass c (xy, m) for a
     robot of ``mass`` standing still under gravity and an external force f (world, N, on the robot) at
     ``point`` p: the horizontal moments about z vanish,
         m g (z - c)_xy + (p - z)_xy f_z - h f_xy = 0 with h = p_z - ground_z,
     so z - c = (h f_xy + f_z (c - p)_xy) / (m g - f_z). A door pushing the hand back at 0.9 m height with
-    f_y = -28 N moves it 9 cm sideways for a 28 kg robot. Raises ValueError when f_z would lift the robot."""
-    f = _array("force", force, (3,))
-    pt = _array("point", point, (3,))
-    c = _array("com", com, (3,))
-    w = _scalar("mass", mass) * _scalar("gravity", gravity)
+    f_y = -28 N moves it 9 cm sideways for a 28 kg robot. Raises ValueError when f_z would lift the robot.
+    ``checked``: the vectors are finite float 3-vectors and the numbers finite Python floats (the controller's
+    own); they are not checked again."""
+    if checked:
+        f, pt, c, w, gz = force, point, com, mass * gravity, ground_z
+    else:
+        f = _array("force", force, (3,))
+        pt = _array("point", point, (3,))
+        c = _array("com", com, (3,))
+        w = _scalar("mass", mass) * _scalar("gravity", gravity)
+        gz = _scalar("ground_z", ground_z)
     if w - f[2] <= 0.0:
         raise ValueError(f"the external force's vertical part {f[2]:.1f} N lifts the robot (weight {w:.1f} N)")
-    h = pt[2] - _scalar("ground_z", ground_z)
+    h = pt[2] - gz
     return (h * f[:2] + f[2] * (c[:2] - pt[:2])) / (w - f[2])
 
 
@@ -942,7 +953,7 @@ class GaitScheduler:
     # ------------------------------------------------------------------ main entry
     def update(self, t: float, base_pose: np.ndarray, base_twist_desired: np.ndarray,
                foot_positions: np.ndarray, contact_measured: Sequence[bool],
-               base_twist_measured: np.ndarray | None = None) -> GaitCommand:
+               base_twist_measured: np.ndarray | None = None, checked: bool = False) -> GaitCommand:
         """Advance the gait to time t and return the :class:`GaitCommand`.
 
         base_pose: measured base pose (4x4); base_twist_desired: commanded base twist now (6, world);
@@ -950,22 +961,29 @@ class GaitScheduler:
         base_twist_measured: measured base twist (6, world) for the capture-point correction
         k (v - v_des) sqrt(h/g) of the footholds (no correction when None).
         Raises ValueError on NaN/inf, wrong shapes, or t earlier than the previous call.
+        ``checked``: the arrays are already float arrays of these shapes, finite, the pose rigid and the contacts
+        bools (the whole-body controller's own, from a state it checked); they are copied, not checked again.
         """
         p = self.params
         t = _scalar("t", t)
         if t < self._t_last:
             raise ValueError(f"t went backwards: {t} < {self._t_last} (call reset() to restart)")
-        X_now = _pose("base_pose", base_pose)
-        tw_des = _array("base_twist_desired", base_twist_desired, (6,))
-        feet = _array("foot_positions", foot_positions, (4, 3))
-        cm_arr = np.asarray(contact_measured)
-        if cm_arr.shape != (4,):
-            raise ValueError(f"contact_measured must have shape (4,), got {cm_arr.shape}")
-        if cm_arr.dtype != bool:
-            cmf = _array("contact_measured", cm_arr, (4,))
-            cm_arr = cmf != 0.0
-        tw_meas = tw_des if base_twist_measured is None else _array("base_twist_measured",
-                                                                    base_twist_measured, (6,))
+        if checked:
+            X_now, tw_des, feet = base_pose.copy(), base_twist_desired.copy(), foot_positions.copy()
+            cm_arr = np.array(contact_measured, dtype=bool)
+            tw_meas = tw_des if base_twist_measured is None else base_twist_measured.copy()
+        else:
+            X_now = _pose("base_pose", base_pose)
+            tw_des = _array("base_twist_desired", base_twist_desired, (6,))
+            feet = _array("foot_positions", foot_positions, (4, 3))
+            cm_arr = np.asarray(contact_measured)
+            if cm_arr.shape != (4,):
+                raise ValueError(f"contact_measured must have shape (4,), got {cm_arr.shape}")
+            if cm_arr.dtype != bool:
+                cmf = _array("contact_measured", cm_arr, (4,))
+                cm_arr = cmf != 0.0
+            tw_meas = tw_des if base_twist_measured is None else _array("base_twist_measured",
+                                                                        base_twist_measured, (6,))
         if not self._initialised:
             self._hold = feet.copy()
             self._initialised = True
@@ -1079,8 +1097,8 @@ class GaitScheduler:
             T_sw = sched.swing_duration  # type: ignore[union-attr]
             s = max(0.0, (t - self._t_lo[i]) / T_sw)
             swing_phase[i] = min(1.0, s)
-            foot_pos[i], foot_vel[i], foot_acc[i] = swing_trajectory(
-                self._lo_pos[i], self._foothold[i], clearance, T_sw, s, p.touchdown_speed)
+            foot_pos[i], foot_vel[i], foot_acc[i] = _swing_trajectory(  # floats: Python's power, as checked
+                self._lo_pos[i], self._foothold[i], float(clearance), float(T_sw), float(s), float(p.touchdown_speed))
             foothold[i] = self._foothold[i]
         load = self._load(t, contact)
         com = self._com(t)[0] + shift

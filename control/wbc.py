@@ -360,8 +360,8 @@ class WholeBodyController:
             return np.zeros(2)
         p = self.ws.frame_pose(self.robot.gripper_frame)[:3, 3]
         try:
-            d = c.hand_load_balance * load_zmp_offset(self.hand_force, p, self.ws.data.com[0], self.robot.mass,
-                                                      ground_z=self.gait.params.ground_z)
+            d = c.hand_load_balance * load_zmp_offset(self.hand_force, p, self.ws.data.com[0], float(self.robot.mass),
+                                                      ground_z=float(self.gait.params.ground_z), checked=True)
         except ValueError:  # a force lifting the robot: no balance point exists, nothing to shift towards
             return np.zeros(2)
         n = float(np.hypot(d[0], d[1]))
@@ -457,8 +457,11 @@ class WholeBodyController:
                 contact = self.ws.foot_positions[:, 2] <= self.gait.params.foot_z + self.config.contact_height
             else:
                 contact = np.asarray(foot_contact, dtype=bool)
+                if contact.shape != (self.robot.ncontact,):
+                    raise ValueError(f"foot_contact must give one flag per foot ({self.robot.ncontact}), "
+                                     f"got shape {contact.shape}")
             self.gait.load_offset = self._load_offset()
-            cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured)
+            cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured, checked=True)
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)
             self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc)

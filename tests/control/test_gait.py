@@ -748,6 +748,43 @@ def test_load_zmp_offset_leaves_no_horizontal_moment_about_the_centre_of_pressur
     np.testing.assert_allclose(moment[:2], 0.0, atol=1e-9)
 
 
+def test_checked_inputs_give_the_same_commands_as_checked_ones() -> None:
+    """The controller passes its own validated arrays with checked=True: the commands must be the very same as
+    with the checks, through trot and stop, and the scheduler must copy what it keeps (the caller's arrays are
+    changed after each tick)."""
+    base_at = constant_velocity(vx=0.3, wz=0.2, t_end=1.5)
+    plain, trusted = GaitScheduler(base_at=base_at), GaitScheduler(base_at=base_at)
+    feet = feet_under(base_at(0.0)[0])
+    measured = np.array([0.25, 0.02, 0.0, 0.0, 0.0, 0.18])
+    gaits, liftoffs = [], 0
+    for k in range(1200):
+        t = k * 0.002
+        X, tw = base_at(t)[:2]
+        contact = feet[:, 2] <= FOOT_RADIUS + 1e-3
+        a = plain.update(t, X, tw, feet, contact, base_twist_measured=measured)
+        Xc, twc, feetc, cc, mc = X.copy(), tw.copy(), feet.copy(), contact.copy(), measured.copy()
+        b = trusted.update(t, Xc, twc, feetc, cc, base_twist_measured=mc, checked=True)
+        for arr in (Xc, twc, feetc, mc):
+            arr[...] = np.nan  # a caller reusing its buffers must not reach the scheduler's state
+        cc[:] = False
+        for name in ("contact", "foot_pos", "foot_vel", "foot_acc", "foothold", "base_shift", "load", "com_target"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (t, name)
+        assert a.gait == b.gait
+        gaits.append(a.gait)
+        liftoffs += int(a.liftoff.sum())
+        feet = a.foot_pos.copy()
+    assert runs(gaits)[0] == "trot" and liftoffs >= 8  # it walked, then stopped
+    assert gaits[-1] == "stand"
+
+
+def test_load_zmp_offset_checked_is_the_checked_one() -> None:
+    f, p, c = np.array([3.0, -28.0, 5.0]), np.array([0.5, 0.3, 0.9]), np.array([0.01, 0.0, 0.4])
+    assert np.array_equal(load_zmp_offset(f, p, c, 28.0, ground_z=0.05, gravity=G),
+                          load_zmp_offset(f, p, c, 28.0, ground_z=0.05, gravity=G, checked=True))
+    with pytest.raises(ValueError, match="lifts the robot"):
+        load_zmp_offset(np.array([0.0, 0.0, 400.0]), p, c, 28.0, gravity=G, checked=True)
+
+
 def test_load_zmp_offset_of_a_door_pushing_the_hand_sideways() -> None:
     """28 N to the right at 0.9 m on a 28 kg robot: the centre of pressure 9.2 cm to the right of the COM; a
     ground 0.1 m higher shortens the lever."""

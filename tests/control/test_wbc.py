@@ -237,6 +237,9 @@ def test_bad_inputs_to_the_controller_are_refused_and_leave_it_working():
         c.set_targets(base=np.eye(4))
     with pytest.raises(ValueError, match="gripper trajectory"):
         c.set_targets(gripper="hold")
+    assert c.walking  # the measured touch goes to the gait unchecked: the controller checks its shape
+    with pytest.raises(ValueError, match=r"foot_contact must give one flag per foot \(4\)"):
+        c.compute(0.0, d.qpos, d.qvel, foot_contact=[True, True, True])
     tau, st = c.compute(0.0, d.qpos, d.qvel)  # nothing was changed by the refused calls
     assert st.ok and np.isfinite(tau).all() and c.base_trajectory is None
     assert np.isfinite(c.tasks["gripper"].integral).all()
