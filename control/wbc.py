@@ -75,6 +75,7 @@ from control.description import RobotDescription, Workspace
 from control.gait import (HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, load_zmp_offset,
                           trot_schedule)
 from planner.se3 import level_pose
+from planner.trajectory import Trajectory
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
@@ -243,6 +244,7 @@ class WholeBodyController:
         self.base_trajectory = None
         self.gripper_trajectory = None
         self.gripper_in_base = True
+        self._targets_checked = True  # the trajectories are planner Trajectories (or holds): their samples are valid
         self.base_hold = np.eye(4)
         self.gripper_hold = np.eye(4)  # world pose, or relative to the base when gripper_in_base
         self.stance = np.ones(4, dtype=bool)
@@ -300,6 +302,7 @@ class WholeBodyController:
         self.base_trajectory = base
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
+        self._targets_checked = all(traj is None or isinstance(traj, Trajectory) for traj in (base, gripper))
         if gripper is not None:
             self.arm_stowed = False  # a gripper trajectory is a pose to track again
         self.gait.set_base_trajectory(base.sample if base is not None else None)
@@ -419,8 +422,8 @@ class WholeBodyController:
                     Cs.append(rows.C)
                     ds.append(rows.d)
             out.append(hqp.Level.stacked(  # its entries are checked for NaN and inf as the solver reads them
-                A=np.vstack(As) if As else None, b=np.concatenate(bs) if bs else None,
-                C=np.vstack(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name="+".join(names)))
+                A=np.concatenate(As) if As else None, b=np.concatenate(bs) if bs else None,
+                C=np.concatenate(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name="+".join(names)))
         return out
 
     def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray, stance=None,
@@ -482,10 +485,10 @@ class WholeBodyController:
         else:
             self.ws.update(q, v, self.stance, t)
         base, grip = self.tasks["base"], self.tasks["gripper"]
-        base.set_target(Xb, tb, ab)
+        base.set_target(Xb, tb, ab, checked=self._targets_checked)
         self.tasks["base_xy"].share_target(base)
         Xg, tg, ag = self.gripper_target(t, planned)
-        grip.set_target(Xg, tg, ag)
+        grip.set_target(Xg, tg, ag, checked=self._targets_checked)
         self.tasks["gripper_orientation"].share_target(grip)
         levels = self.levels()
         x, qp_status = self.solver.solve(levels)

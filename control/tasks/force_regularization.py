@@ -23,8 +23,7 @@ class ForceRegularization(Task):
 
     def compute(self, ws: Workspace) -> TaskRows:
         n, nv = ws.robot.ncontact, ws.robot.nv
-        A = np.zeros((3 * n, ws.robot.nx))
-        A[:, nv:] = np.eye(3 * n)
+        A = _force_rows(nv, ws.robot.nx)
         b = np.zeros(3 * n)
         share = np.where(ws.stance, np.clip(self.load, 0.0, 1.0), 0.0)
         total = float(share.sum())
@@ -34,3 +33,17 @@ class ForceRegularization(Task):
             if ws.stance[i]:
                 b[3 * i + 2] = ws.robot.mass * GRAVITY * share[i] / total
         return TaskRows(A=A, b=b)
+
+
+_FORCE_ROWS: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _force_rows(nv: int, nx: int) -> np.ndarray:
+    """[0, I] over x = [vdot; lambda]: every contact force component (read-only, one per problem size)."""
+    A = _FORCE_ROWS.get((nv, nx))
+    if A is None:
+        A = np.zeros((nx - nv, nx))
+        A[:, nv:] = np.eye(nx - nv)
+        A.flags.writeable = False
+        _FORCE_ROWS[(nv, nx)] = A
+    return A

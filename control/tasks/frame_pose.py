@@ -56,8 +56,15 @@ class FramePose(Task):
         if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions):
             raise ValueError(f"frame task directions must be a non-empty subset of 0..5, got {self.directions}")
 
-    def set_target(self, X: np.ndarray, twist: np.ndarray | None = None, accel: np.ndarray | None = None) -> None:
-        """Desired pose (4x4, world), twist and acceleration ([linear; angular], world)."""
+    def set_target(self, X: np.ndarray, twist: np.ndarray | None = None, accel: np.ndarray | None = None,
+                   checked: bool = False) -> None:
+        """Desired pose (4x4, world), twist and acceleration ([linear; angular], world).
+
+        ``checked``: X is a finite float rigid transform and the rates finite float 6-vectors (a planner
+        ``Trajectory``'s samples, as the whole-body controller passes them); they are kept as given, unchecked."""
+        if checked:
+            self.target, self.twist, self.accel = X, twist, accel
+            return
         X = np.asarray(X, dtype=float)
         if X.shape != (4, 4) or not np.isfinite(X).all():
             raise ValueError(f"{self.name}: target must be a finite 4x4 pose")
@@ -130,11 +137,13 @@ class FramePose(Task):
         self.last_time = None
 
     def compute(self, ws: Workspace) -> TaskRows:
-        sel = list(self.directions)
-        J = ws.frame_jacobian(self.frame)[sel]
-        A = np.zeros((len(sel), ws.robot.nx))
+        J = ws.frame_jacobian(self.frame)
+        b = self.desired_acceleration(ws) - ws.frame_drift(self.frame)
+        if self.directions != ALL_DIRECTIONS:
+            sel = list(self.directions)
+            J, b = J[sel], b[sel]
+        A = np.zeros((len(b), ws.robot.nx))
         A[:, :ws.robot.nv] = J
-        b = (self.desired_acceleration(ws) - ws.frame_drift(self.frame))[sel]
         return TaskRows(A=A, b=b)
 
     def error(self) -> float:

@@ -20,6 +20,8 @@ class Posture(Task):
     kp: float = 20.0
     kd: float = 6.0
     weight: float = 1.0
+    _rows_key: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _rows_cache: tuple = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self.reference = np.asarray(self.reference, dtype=float)
@@ -27,8 +29,17 @@ class Posture(Task):
             raise ValueError(f"{self.name}: reference must have one angle per dof ({len(self.dofs)})")
 
     def compute(self, ws: Workspace) -> TaskRows:
-        idx = np.asarray(self.dofs)
-        A = np.zeros((len(idx), ws.robot.nx))
-        A[np.arange(len(idx)), idx] = 1.0
-        b = self.kp * (self.reference - ws.q[idx + 1]) - self.kd * ws.v[idx]
+        A, idx, qidx = self._rows(ws.robot.nx)
+        b = self.kp * (self.reference - ws.q[qidx]) - self.kd * ws.v[idx]
         return TaskRows(A=A, b=b)
+
+    def _rows(self, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, v indices, q indices) of the dofs: A selects vdot_j (read-only), kept until dofs or nx change."""
+        key = (tuple(self.dofs), nx)
+        if self._rows_key != key:
+            idx = np.asarray(self.dofs)
+            A = np.zeros((len(idx), nx))
+            A[np.arange(len(idx)), idx] = 1.0
+            A.flags.writeable = False
+            self._rows_cache, self._rows_key = (A, idx, idx + 1), key
+        return self._rows_cache

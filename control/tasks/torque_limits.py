@@ -37,4 +37,4 @@ class TorqueLimits(Task):
     def compute(self, ws: Workspace) -> TaskRows:
         T, t0 = actuated_rows(ws)
         limit = self.margin * ws.robot.effort
-        return TaskRows(C=np.vstack([T, -T]), d=np.concatenate([limit - t0, limit + t0]))
+        return TaskRows(C=np.concatenate((T, -T)), d=np.concatenate((limit - t0, limit + t0)))

@@ -240,6 +240,18 @@ def test_bad_inputs_to_the_controller_are_refused_and_leave_it_working():
     assert c.walking  # the measured touch goes to the gait unchecked: the controller checks its shape
     with pytest.raises(ValueError, match=r"foot_contact must give one flag per foot \(4\)"):
         c.compute(0.0, d.qpos, d.qvel, foot_contact=[True, True, True])
+
+    class Sheared:  # any object with sample(t): its samples are checked, unlike a planner Trajectory's
+        def sample(self, t):
+            X = np.eye(4)
+            X[0, 1] = 0.3
+            return X, np.zeros(6), np.zeros(6)
+    c.set_targets(base=Sheared())
+    with pytest.raises(ValueError, match="base_at\\(t\\) pose rotation part is not a rotation matrix"):
+        c.compute(0.0, d.qpos, d.qvel)  # the gait reads the plan first
+    with pytest.raises(ValueError, match="base: target's rotation part is not a rotation matrix"):
+        c.compute(0.0, d.qpos, d.qvel, stance=[True] * 4)  # no gait: the base task refuses it
+    c.set_targets()
     tau, st = c.compute(0.0, d.qpos, d.qvel)  # nothing was changed by the refused calls
     assert st.ok and np.isfinite(tau).all() and c.base_trajectory is None
     assert np.isfinite(c.tasks["gripper"].integral).all()

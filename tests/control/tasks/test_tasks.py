@@ -167,6 +167,27 @@ def test_frame_pose_sharing_a_target_gives_the_rows_of_setting_it(ws):
         np.testing.assert_array_equal(a.b, b.b)
 
 
+@pytest.mark.parametrize("directions", [(0, 1, 2, 3, 4, 5), (2, 3, 4), (0, 1)])
+def test_frame_pose_checked_target_gives_the_rows_of_a_checked_one(ws, directions):
+    """set_target(..., checked=True) (a planner Trajectory's samples, from the controller) keeps the arrays as
+    given and gives the very rows of the checking path, for all six directions (no index) and subsets."""
+    frame = ws.robot.gripper_frame
+    plain, trusted = FramePose(frame, directions=directions), FramePose(frame, directions=directions)
+    Xd = ws.frame_pose(frame).copy()
+    Xd[:3, 3] += [0.01, 0.02, -0.01]
+    tw, acc = np.full(6, 0.1), np.linspace(-0.3, 0.3, 6)
+    plain.set_target(Xd, tw, acc)
+    trusted.set_target(Xd, tw, acc, checked=True)
+    assert trusted.target is Xd and trusted.twist is tw
+    a, b = plain.compute(ws), trusted.compute(ws)
+    assert a.A.shape == (len(directions), ws.robot.nx)
+    np.testing.assert_array_equal(a.A, b.A)
+    np.testing.assert_array_equal(a.b, b.b)
+    J = ws.frame_jacobian(frame)[list(directions)]
+    np.testing.assert_array_equal(a.A[:, :ws.robot.nv], J)
+    assert not a.A[:, ws.robot.nv:].any()
+
+
 def test_frame_pose_refuses_targets_that_are_not_poses_or_rates(ws):
     """A scaled or mirrored rotation, a wrong last row, a NaN or wrong-sized twist: refused by name, and the
     task keeps its previous target."""
