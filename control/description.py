@@ -57,9 +57,11 @@ class RobotDescription:
         return self.model.nv + 3 * len(self.foot_frames)
 
     @cached_property
-    def strict_lower(self) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of the strictly lower triangle of an nv x nv matrix (the half of M that CRBA leaves)."""
-        return np.tril_indices(self.model.nv, -1)
+    def strict_lower(self) -> np.ndarray:
+        """Mask (nv, nv) of the strictly lower triangle of an nv x nv matrix (the half of M that CRBA leaves)."""
+        mask = np.tri(self.model.nv, k=-1, dtype=bool)
+        mask.flags.writeable = False
+        return mask
 
     @classmethod
     def build(cls, params: models.RobotParams | None = None) -> "RobotDescription":
@@ -121,10 +123,7 @@ class Workspace:
         self.q, self.v, self.t = q, v, t
         self.stance = np.asarray(stance, dtype=bool)
         pin.computeAllTerms(model, data, q, v)
-        M = data.M.copy()
-        lower = self.robot.strict_lower
-        M[lower] = M.T[lower]  # CRBA fills the upper triangle
-        self.M = M
+        self.M = np.where(self.robot.strict_lower, data.M.T, data.M)  # CRBA fills the upper triangle
         # h(q, v) = C(q, v) v + g(q) + D v: the joint damping the model declares is part of the known dynamics.
         # The joints' dry friction is not: it sticks at zero speed, so no feed-forward can invert it, and a
         # smoothed one (F tanh(v / v_f)) acts as a negative damping that drives the light wrist into a
