@@ -154,21 +154,37 @@ class Workspace:
             out.flags.writeable = False
         return out
 
+    # The frame quantities below are memo() written out: several tasks read them every tick, and a closure per
+    # call costs as much as the Pinocchio call it would wrap.
     def frame_pose(self, frame: int) -> np.ndarray:
         """4x4 world pose of a frame (read-only)."""
-        return self.memo(("pose", frame), lambda: self.data.oMf[frame].homogeneous)
+        out = self.cache.get(("pose", frame))
+        if out is None:
+            out = self.cache[("pose", frame)] = self.data.oMf[frame].homogeneous
+            out.flags.writeable = False
+        return out
 
     def frame_jacobian(self, frame: int) -> np.ndarray:
         """6 x nv Jacobian [linear; angular] of the frame's origin, world-aligned (read-only)."""
-        return self.memo(("jacobian", frame),
-                         lambda: pin.getFrameJacobian(self.robot.model, self.data, frame, WORLD))
+        out = self.cache.get(("jacobian", frame))
+        if out is None:
+            out = self.cache[("jacobian", frame)] = pin.getFrameJacobian(self.robot.model, self.data, frame, WORLD)
+            out.flags.writeable = False
+        return out
 
     def frame_drift(self, frame: int) -> np.ndarray:
         """Jdot v of the frame (classical acceleration at vdot = 0), [linear; angular], world-aligned (read-only)."""
-        return self.memo(("drift", frame),
-                         lambda: pin.getFrameClassicalAcceleration(self.robot.model, self.data, frame, WORLD).vector)
+        out = self.cache.get(("drift", frame))
+        if out is None:
+            out = self.cache[("drift", frame)] = pin.getFrameClassicalAcceleration(
+                self.robot.model, self.data, frame, WORLD).vector
+            out.flags.writeable = False
+        return out
 
     def frame_twist(self, frame: int) -> np.ndarray:
         """[velocity of the origin; angular velocity], world-aligned (read-only)."""
-        return self.memo(("twist", frame),
-                         lambda: pin.getFrameVelocity(self.robot.model, self.data, frame, WORLD).vector)
+        out = self.cache.get(("twist", frame))
+        if out is None:
+            out = self.cache[("twist", frame)] = pin.getFrameVelocity(self.robot.model, self.data, frame, WORLD).vector
+            out.flags.writeable = False
+        return out

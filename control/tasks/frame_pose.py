@@ -24,11 +24,26 @@ from planner.se3 import ROTATION_TOL, rigid_transform_errors
 ALL_DIRECTIONS = (0, 1, 2, 3, 4, 5)
 
 
+_ROWS: dict[tuple[int, ...], slice | list[int]] = {}
+
+
+def _rows_of(directions: tuple[int, ...]) -> slice | list[int]:
+    """The rows of ``directions`` in [linear; angular]: a slice when they are consecutive (a view, no copy)."""
+    rows = _ROWS.get(directions)
+    if rows is None:
+        d = list(directions)
+        consecutive = d == list(range(d[0], d[0] + len(d)))
+        rows = _ROWS[directions] = slice(d[0], d[0] + len(d)) if consecutive else d
+    return rows
+
+
 def pose_error(X: np.ndarray, X_des: np.ndarray) -> np.ndarray:
     """[p_d - p; R log3(R^T R_d)] in the world frame (Pinocchio's log)."""
-    R = X[:3, :3]
     rot = pin.log6(pin.SE3(X).actInv(pin.SE3(X_des))).angular
-    return np.concatenate([X_des[:3, 3] - X[:3, 3], R @ rot])
+    e = np.empty(6)
+    np.subtract(X_des[:3, 3], X[:3, 3], out=e[:3])
+    e[3:] = X[:3, :3] @ rot
+    return e
 
 
 @dataclass
@@ -140,7 +155,7 @@ class FramePose(Task):
         J = ws.frame_jacobian(self.frame)
         b = self.desired_acceleration(ws) - ws.frame_drift(self.frame)
         if self.directions != ALL_DIRECTIONS:
-            sel = list(self.directions)
+            sel = _rows_of(self.directions)
             J, b = J[sel], b[sel]
         A = np.zeros((len(b), ws.robot.nx))
         A[:, :ws.robot.nv] = J

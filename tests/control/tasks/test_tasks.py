@@ -167,7 +167,7 @@ def test_frame_pose_sharing_a_target_gives_the_rows_of_setting_it(ws):
         np.testing.assert_array_equal(a.b, b.b)
 
 
-@pytest.mark.parametrize("directions", [(0, 1, 2, 3, 4, 5), (2, 3, 4), (0, 1)])
+@pytest.mark.parametrize("directions", [(0, 1, 2, 3, 4, 5), (2, 3, 4), (0, 1), (0, 2, 5)])
 def test_frame_pose_checked_target_gives_the_rows_of_a_checked_one(ws, directions):
     """set_target(..., checked=True) (a planner Trajectory's samples, from the controller) keeps the arrays as
     given and gives the very rows of the checking path, for all six directions (no index) and subsets."""
