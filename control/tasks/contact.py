@@ -9,6 +9,9 @@ import numpy as np
 from control.description import Workspace
 from control.tasks.base import Task, TaskRows
 
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+
 
 class StanceContact(Task):
     """Holds stance feet still and swing-foot forces at zero."""
@@ -30,5 +33,5 @@ class StanceContact(Task):
                 A[rows, :nv] = ws.foot_jacobians[i]
                 b[rows] = -ws.foot_drift[i] - self.kd * ws.foot_velocities[i]
             else:
-                A[rows, nv + 3 * i:nv + 3 * i + 3] = np.eye(3)
+                A[rows, nv + 3 * i:nv + 3 * i + 3] = _EYE3
         return TaskRows(A=A, b=b)

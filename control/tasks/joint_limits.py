@@ -31,7 +31,7 @@ class JointLimits(Task):
         qa = ws.q[7:]
         va = ws.v[6:]
         dt, dv = self.horizon, self.velocity_horizon
-        qmin, qmax = r.q_lower + self.margin, r.q_upper - self.margin
+        qmin, qmax = self._range(r)
         upper = np.minimum((r.speed - va) / dv, 2 * (qmax - qa - va * dt) / dt**2)
         lower = np.maximum((-r.speed - va) / dv, 2 * (qmin - qa - va * dt) / dt**2)
         crossed = lower > upper
@@ -39,6 +39,13 @@ class JointLimits(Task):
         lower = np.where(crossed, mid, lower)
         upper = np.where(crossed, mid, upper)
         return lower, upper
+
+    def _range(self, robot) -> tuple[np.ndarray, np.ndarray]:
+        """(q_min + margin, q_max - margin) of the actuated joints, kept until the robot or the margin change."""
+        cached = getattr(self, "_range_cache", None)
+        if cached is None or cached[0] is not robot or cached[1] != self.margin:
+            cached = self._range_cache = (robot, self.margin, robot.q_lower + self.margin, robot.q_upper - self.margin)
+        return cached[2], cached[3]
 
     def compute(self, ws: Workspace) -> TaskRows:
         lower, upper = self.bounds(ws)

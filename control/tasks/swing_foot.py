@@ -3,6 +3,7 @@ rows J_i vdot = a* - Jdot_i v. Stance feet contribute zero rows (the contact tas
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +40,7 @@ class SwingFoot(Task):
                 self.last_error[i] = 0.0
                 continue
             e = self.position[i] - ws.foot_positions[i]
-            self.last_error[i] = float(np.linalg.norm(e))
+            self.last_error[i] = math.sqrt(e.dot(e))  # np.linalg.norm's own formula for a vector
             a = self.acceleration[i] + self.kp * e + self.kd * (self.velocity[i] - ws.foot_velocities[i])
             A[3 * i:3 * i + 3, :nv] = ws.foot_jacobians[i]
             b[3 * i:3 * i + 3] = a - ws.foot_drift[i]

@@ -113,6 +113,13 @@ def test_joint_limits_keep_the_joints_inside_over_the_horizon(ws):
         assert np.all(q_end[inside] <= r.q_upper[inside] + 1e-9)
         assert np.all(q_end[inside] >= r.q_lower[inside] - 1e-9)
         assert np.all(np.abs(va + a * 0.02) <= r.speed + 1e-9)
+    # a wider margin (the range is kept between ticks) gives at once the bounds of a task built with it
+    task.margin = 0.2
+    fresh = JointLimits(horizon=0.05, velocity_horizon=0.02, margin=0.2).bounds(ws)
+    changed = task.bounds(ws)
+    for a, b in zip(changed, fresh):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(changed[1], upper)  # and the margin does matter at this state
 
 
 def test_pose_error_matches_independent_formula():
