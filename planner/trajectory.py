@@ -362,7 +362,9 @@ class Trajectory:
                 i += 1
         self._starts = np.array([p.t0 for p in self._pieces])
         self._start_list = self._starts.tolist()
-        self._last: tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None  # last scalar sample
+        # the last two scalar samples (time, (X, twist, accel)), newest first: a control tick samples its own time
+        # several times and, in between, a few other times (a gait's touchdown times and lookahead)
+        self._recent: list[tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray]]] = []
 
     @classmethod
     def from_keypoints(cls, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
@@ -438,14 +440,18 @@ class Trajectory:
         return X, V, A
 
     def _sample_cached(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Copies of :meth:`_sample_one` at the finite time tf, which keeps the last scalar sample (control loops
-        sample the same t several times per tick)."""
-        last = self._last
-        if last is not None and last[0] == tf:
-            X0, V0, A0 = last[1]
+        """Copies of :meth:`_sample_one` at the finite time tf, which keeps the last two scalar samples."""
+        recent = self._recent
+        for k, (tk, out) in enumerate(recent):
+            if tk == tf:
+                if k:
+                    recent.insert(0, recent.pop(k))
+                break
         else:
-            X0, V0, A0 = self._sample_one(tf)
-            self._last = (tf, (X0, V0, A0))
+            out = self._sample_one(tf)
+            recent.insert(0, (tf, out))
+            del recent[2:]
+        X0, V0, A0 = out
         return X0.copy(), V0.copy(), A0.copy()
 
     def _sample_one(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

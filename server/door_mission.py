@@ -228,6 +228,7 @@ class DoorSimulation(Simulation):
         self._touch_forbidden = {m.geom(n).id for n in ("floor", "door_leaf", "handle_rose", "handle_lever")}
         self._frame_geoms = {m.geom(n).id for n in models.FRAME_GEOMS}
         self._body_geoms = sorted(self._robot_geoms - self._subtree_geoms(m.body("arm_base_link").id))
+        self._root_dof = int(m.jnt_dofadr[m.joint("root").id])  # the free joint's first velocity coordinate
 
     def reset(self) -> None:
         """:meth:`Simulation.reset`; the weld is off (its ``eq_active0``) and the lever has its contacts."""
@@ -267,7 +268,7 @@ class DoorSimulation(Simulation):
             mujoco.mj_mulJacTVec(m, d, full, vec)
         dt = self.control_every / self.physics_hz
         if balance is not None:
-            va = m.jnt_dofadr[m.joint("root").id]
+            va = self._root_dof
             self.hand_load_force += (full[va:va + 3] - self.hand_load_force) * (dt / (HAND_LOAD_TAU + dt))
             balance(self.hand_load_force)
         if setter is not None:
@@ -315,9 +316,12 @@ class DoorSimulation(Simulation):
         m, d = self.model, self.data
         door_force = 0.0
         f6 = np.zeros(6)
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
+        if not d.ncon:
+            return
+        robot = self._robot_geoms
+        for i, (g1, g2) in enumerate(zip(d.contact.geom1.tolist(), d.contact.geom2.tolist())):
+            if g1 not in robot and g2 not in robot:
+                continue  # the door on its frame, the leaf on the floor: nothing of the robot's
             for a, b in ((g1, g2), (g2, g1)):
                 if a not in self._robot_geoms:
                     continue

@@ -192,7 +192,7 @@ def test_scalar_sample_is_the_vectorised_one_bit_for_bit(mode, scaling, replanne
     times = np.concatenate([rng.uniform(-0.3, 2.8, 60), traj.times])
     X, V, A = traj.sample(times)
     for k, t in enumerate(times):
-        traj._last = None  # no memo: each scalar sample computed afresh
+        traj._recent.clear()  # no memo: each scalar sample computed afresh
         Xk, Vk, Ak = traj.sample(float(t))
         if mode == "smooth":  # many samples take scipy's vectorised rotation rates; a few take Pinocchio's, exactly
             assert np.allclose(Xk, X[k], atol=1e-12) and np.allclose(Vk, V[k], atol=1e-9), t
@@ -296,6 +296,25 @@ def test_repeated_scalar_samples_are_equal_and_independent_copies() -> None:
     X2, V2, A2 = traj.sample(0.7)
     assert X2[0, 3] != 99.0 and np.any(V2 != 0.0)
     assert np.array_equal(A1, A2)
+
+
+def test_scalar_samples_keep_the_last_two_times(monkeypatch) -> None:
+    """A control tick samples its own time around a gait's samples of other times: the last two times are kept
+    (newest first), a third evicts the oldest, and every answer equals a fresh computation."""
+    rng = np.random.default_rng(5)
+    poses = [pose_from(rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)) for _ in range(3)]
+    traj = Trajectory.from_keypoints([0.0, 1.0, 2.0], poses, mode=["screw", "smooth"])
+    fresh = Trajectory.from_keypoints([0.0, 1.0, 2.0], poses, mode=["screw", "smooth"])
+    computed = []
+    original = traj._sample_one
+    monkeypatch.setattr(traj, "_sample_one", lambda t: computed.append(t) or original(t))
+    for t, expected_computed in ((0.4, [0.4]), (1.5, [0.4, 1.5]), (0.4, [0.4, 1.5]), (1.5, [0.4, 1.5]),
+                                 (1.9, [0.4, 1.5, 1.9]), (1.5, [0.4, 1.5, 1.9]), (0.4, [0.4, 1.5, 1.9, 0.4])):
+        got = traj.sample(t)
+        assert computed == expected_computed, t
+        fresh._recent.clear()
+        for a, b in zip(got, fresh.sample(t)):
+            assert np.array_equal(a, b)
 
 
 def test_smooth_rotation_rates_stay_exact_where_the_spline_passes_a_half_turn() -> None:
