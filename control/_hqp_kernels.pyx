@@ -184,17 +184,59 @@ cdef object _rhs(Mat M, Vec u, Vec b):
 
 
 cdef object _matmul(Mat A, Mat B):
-    """A B (C order)."""
+    """A B (C order). Each entry sums a_il b_lj over l in order (zero a_il skipped), row by row of B: B is read
+    through a C-order copy when it is not one (a factorisation's Fortran-order Q), so the loop over j has unit
+    stride and vectorises. The same sums in the same order either way."""
     out = _zeros2(A.m, B.n, 0)
     cdef double *o = _d(out)
-    cdef Py_ssize_t i, j, l, n = B.n
+    cdef double *orow
+    cdef const double *brow
+    cdef const double *bp = B.p
+    cdef Py_ssize_t i, j, l, n = B.n, bs0 = B.s0
     cdef double a
-    for i in range(A.m):
+    cdef object Bc = None
+    if B.s1 != 1 and A.m > 1:
+        Bc = _empty2(B.m, n, 0)
+        bp = _d(Bc)
+        for l in range(B.m):
+            for j in range(n):
+                (<double*>bp)[l * n + j] = B.p[l * B.s0 + j * B.s1]
+        bs0 = n
+    elif B.s1 != 1:  # one row of A: the strided read costs less than a copy
+        for l in range(A.n):
+            a = A.p[l * A.s1]
+            if a != 0.0:
+                for j in range(n):
+                    o[j] += a * B.p[l * B.s0 + j * B.s1]
+        return out
+    cdef double *o1
+    cdef double *o2
+    cdef double *o3
+    cdef double a1, a2, a3
+    cdef const double *ap
+    i = 0
+    while i + 4 <= A.m:  # four rows of A per pass over B (a zero a_il adds +-0 to a sum that is never -0: exact)
+        orow, o1, o2, o3 = o + i * n, o + (i + 1) * n, o + (i + 2) * n, o + (i + 3) * n
+        for l in range(A.n):
+            ap = A.p + i * A.s0 + l * A.s1
+            a, a1, a2, a3 = ap[0], ap[A.s0], ap[2 * A.s0], ap[3 * A.s0]
+            if a != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
+                brow = bp + l * bs0
+                for j in range(n):
+                    orow[j] += a * brow[j]
+                    o1[j] += a1 * brow[j]
+                    o2[j] += a2 * brow[j]
+                    o3[j] += a3 * brow[j]
+        i += 4
+    while i < A.m:
+        orow = o + i * n
         for l in range(A.n):
             a = A.p[i * A.s0 + l * A.s1]
             if a != 0.0:
+                brow = bp + l * bs0
                 for j in range(n):
-                    o[i * n + j] += a * B.p[l * B.s0 + j * B.s1]
+                    orow[j] += a * brow[j]
+        i += 1
     return out
 
 
@@ -484,6 +526,14 @@ cdef object _tall_lstsq(TallQR self, Vec c):
     for i in range(r):
         uv[perm[i]] = cv[i]
     return u
+
+
+def matmul(A, B):
+    """A B by the level loop's product (2-D float64 arrays of any strides; for tests)."""
+    cdef Mat Am = _mat(A), Bm = _mat(B)
+    if Am.n != Bm.m:
+        raise ValueError(f"matmul: shapes {A.shape} and {B.shape} do not chain")
+    return _matmul(Am, Bm)
 
 
 def factor(M, double rtol, double atol, bint full, double scale):

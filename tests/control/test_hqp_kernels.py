@@ -116,3 +116,27 @@ def test_compiled_and_reference_solvers_agree_tick_after_tick() -> None:
         methods.update(lv.method for lv in st_n.levels)
     assert "hot_start" in methods
     assert other_method <= 3
+
+
+@pytest.mark.parametrize("order", ["C", "F"])
+def test_the_level_loops_product_sums_each_entry_in_order(order: str) -> None:
+    """The compiled A B (four rows of A at a time, B read row by row) must give every entry as the plain sum
+    sum_l a_il b_lj in order of l, bit for bit: the solver's results may not depend on how it is blocked.
+    Rows counts 1..9 cover the blocks and the remainder; zeros and negative zeros in A are skipped or added."""
+    rng = np.random.default_rng(11)
+    for m in range(1, 10):
+        for n, r in ((1, 1), (7, 3), (37, 20)):
+            A = rng.normal(size=(m, n)) * (rng.random((m, n)) < 0.6)
+            A[rng.random((m, n)) < 0.1] = -0.0
+            B = np.asarray(rng.normal(size=(n, r)), order=order)
+            got = kernels.matmul(A, B)
+            ref = np.zeros((m, r))
+            for i in range(m):
+                for j in range(r):
+                    acc = 0.0
+                    for l in range(n):
+                        acc += float(A[i, l]) * float(B[l, j])
+                    ref[i, j] = acc
+            assert np.array_equal(got, ref) and not np.signbit(got[got == 0.0]).any(), (m, n, r)
+    with pytest.raises(ValueError, match="do not chain"):
+        kernels.matmul(np.zeros((2, 3)), np.zeros((2, 3)))
