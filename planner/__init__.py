@@ -2,6 +2,6 @@
 
 from .se3 import interpolate, interpolate_rates
 from .timescaling import cubic, quintic
-from .trajectory import Trajectory
+from .trajectory import QueuedTrajectory, Trajectory
 
-__all__ = ["Trajectory", "interpolate", "interpolate_rates", "cubic", "quintic"]
+__all__ = ["Trajectory", "QueuedTrajectory", "interpolate", "interpolate_rates", "cubic", "quintic"]

@@ -369,19 +369,26 @@ class Trajectory:
     @classmethod
     def from_keypoints(cls, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                        mode: str | Sequence[str] = "decoupled",
-                       scaling: str | Sequence[str] = "cubic") -> "Trajectory":
+                       scaling: str | Sequence[str] = "cubic",
+                       v_start: Sequence[float] | np.ndarray | None = None) -> "Trajectory":
         """A trajectory through (times[k], poses[k]).
 
         ``mode`` ("decoupled", "screw", "smooth") and ``scaling`` ("cubic", "quintic"; used by decoupled
         and screw segments) are one value for every segment or a list with one per segment.
+        ``v_start``: the world twist [p_dot, omega] at times[0] (default zero); a non-zero one makes the
+        first segment blend from it, as :meth:`replan` does.
         Raises ValueError for fewer than two keypoints, non-increasing or NaN times, a pose that is not
-        a rigid transform, or an unknown mode/scaling.
+        a rigid transform, an unknown mode/scaling, or a v_start that is not 6 finite numbers.
         """
         t = _check_times(times)
         P = _check_poses(poses, len(t))
         modes = _per_segment(mode, len(t) - 1, MODES, "mode")
         scalings = _per_segment(scaling, len(t) - 1, tuple(SCALINGS), "scaling")
-        return cls(t, P, modes, scalings)
+        if v_start is not None:
+            v_start = np.array(v_start, dtype=float)
+            if v_start.shape != (6,) or not np.isfinite(v_start).all():
+                raise ValueError(f"v_start must be 6 finite numbers [p_dot, omega], got {v_start!r}")
+        return cls(t, P, modes, scalings, v_start=v_start)
 
     @classmethod
     def hold(cls, pose: np.ndarray, t0: float = 0.0, duration: float = 1.0) -> "Trajectory":
@@ -496,3 +503,61 @@ class Trajectory:
     def __repr__(self) -> str:
         return (f"Trajectory({len(self.times)} keypoints, t0={self.t0:g}, duration={self.duration:g}, "
                 f"modes={sorted(set(self.modes))})")
+
+
+class QueuedTrajectory:
+    """A plan queued behind a running one: ``running`` until ``t_switch``, then ``running.replan(t_switch,
+    times, poses, ...)`` (:attr:`queued`), so pose and twist are continuous at the switch.
+
+    What a keypoint command with a later start means while a trajectory runs: the running motion goes on
+    (it holds its end pose if it ends first), and the new keypoints follow from wherever it is at the start.
+    """
+
+    def __init__(self, running: Trajectory, t_switch: float, times: Sequence[float] | np.ndarray,
+                 poses: Sequence[np.ndarray] | np.ndarray, mode: str | Sequence[str] = "decoupled",
+                 scaling: str | Sequence[str] = "cubic") -> None:
+        if not math.isfinite(t_switch):
+            raise ValueError(f"t_switch must be finite, got {t_switch!r}")
+        self.running = running
+        self.t_switch = float(t_switch)
+        self.queued = running.replan(self.t_switch, times, poses, mode=mode, scaling=scaling)
+
+    @property
+    def t0(self) -> float:
+        """The running trajectory's first time."""
+        return self.running.t0
+
+    @property
+    def t_end(self) -> float:
+        """The queued trajectory's last keypoint."""
+        return self.queued.t_end
+
+    @property
+    def duration(self) -> float:
+        """t_end - t0."""
+        return self.t_end - self.t0
+
+    def sample(self, t: float | Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X, twist, accel) of ``running`` before ``t_switch``, of ``queued`` from it on (shapes as
+        :meth:`Trajectory.sample`)."""
+        ta = np.asarray(t, dtype=float)
+        if ta.ndim == 0:
+            tf = float(ta)
+            return (self.running if tf < self.t_switch else self.queued).sample(tf)
+        if ta.ndim > 1:
+            raise ValueError(f"sample times must be a scalar or 1-D, got shape {ta.shape}")
+        X, V, A = self.queued.sample(ta)
+        early = ta < self.t_switch
+        if early.any():
+            X[early], V[early], A[early] = self.running.sample(ta[early])
+        return X, V, A
+
+    def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
+               mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> Trajectory:
+        """A new plan from the pose and twist at ``t_now`` (the queued keypoints are dropped if it is earlier
+        than the switch)."""
+        part = self.running if t_now < self.t_switch else self.queued
+        return part.replan(t_now, times, poses, mode=mode, scaling=scaling)
+
+    def __repr__(self) -> str:
+        return f"QueuedTrajectory({self.running!r} until {self.t_switch:g}, then {self.queued!r})"

@@ -209,7 +209,9 @@ class KeypointsCmd(msgspec.Struct, forbid_unknown_fields=True):
     """``cmd/keypoints``: set the base and gripper keypoints.
 
     ``start`` is ``"now"`` or a sim time in seconds; keypoint times count from it. The current pose is the
-    implicit keypoint at ``t = 0``, so keypoint times must be positive and strictly increasing. An empty
+    implicit keypoint at ``t = 0``, so keypoint times must be positive and strictly increasing. With a later
+    ``start`` a running plan goes on until then and the keypoints follow from where it is at the start; a
+    body at rest holds its pose until then. An empty
     ``base`` list holds the base's pose in the world; an empty ``gripper`` list holds the gripper's pose
     relative to the base. Gripper keypoints are world poses.
     """

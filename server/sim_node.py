@@ -564,36 +564,60 @@ class Simulation:
     def _set_controller_targets(self) -> None:
         self.controller.set_targets(self.base_traj, self.gripper_traj, self.gripper_in_base)
 
-    def _build(self, which: str, t0: float, kps: list[bus.Keypoint], cmd: bus.KeypointsCmd) -> Any:
+    def _reference_twist(self, which: str) -> np.ndarray:
+        """The controller's reference twist of ``which`` (world [p_dot, omega]) now; zero if it cannot say."""
+        fn = getattr(self.controller, f"{which}_target", None)
+        if fn is None:
+            return np.zeros(6)
+        try:
+            V = np.asarray(fn(self.t)[1], dtype=float)
+        except (ValueError, ArithmeticError, TypeError, IndexError):
+            return np.zeros(6)
+        return V if V.shape == (6,) and np.isfinite(V).all() else np.zeros(6)
+
+    def _build(self, which: str, t0: float, kps: list[bus.Keypoint], cmd: bus.KeypointsCmd,
+               base_plan: Any = None) -> Any:
         """Trajectory from the current reference pose of ``which`` through ``kps`` (world poses).
 
-        With ``start`` later than now the pose is held until ``t0``. An active planner trajectory is replanned
-        (``Trajectory.replan``, which keeps the reference's velocity continuous); otherwise a new one starts
-        at rest from the reference pose.
+        An active planner trajectory is replanned (``Trajectory.replan``, which keeps the reference's
+        velocity continuous); with ``start`` later than now it runs on until then and the new keypoints
+        follow from where it is at the start (``QueuedTrajectory``). Otherwise the new trajectory starts
+        from the reference pose, held until ``start``; a gripper held in the base frame starts with the
+        world twist the moving base gives it, and with a later start goes first to where the base's plan
+        (``base_plan``, the one this command makes) carries it by then.
         """
-        from planner import Trajectory
+        from planner import QueuedTrajectory, Trajectory
 
         old = self.base_traj if which == "base" else (None if self.gripper_in_base else self.gripper_traj)
-        X_now = self._reference(which)
-        times = [self.t]
-        poses = [X_now]
-        modes = []
-        scalings = []
-        if t0 > self.t + 1e-9:
-            times.append(t0)
-            poses.append(X_now.copy())
-            modes.append(cmd.mode)
-            scalings.append(cmd.scaling)
+        times, poses, modes, scalings = [], [], [], []
         for k in kps:
             times.append(t0 + k.t)
             poses.append(bus.matrix_from_pose(k.position, k.quaternion))
             modes.append(k.mode or cmd.mode)
             scalings.append(k.scaling or cmd.scaling)
-        mode: Any = modes[0] if len(set(modes)) == 1 else modes
-        scaling: Any = scalings[0] if len(set(scalings)) == 1 else scalings
-        if old is not None and hasattr(old, "replan") and self.t < getattr(old, "t_end", self.plan_end):
-            return old.replan(self.t, times[1:], poses[1:], mode=mode, scaling=scaling)
-        return Trajectory.from_keypoints(times, poses, mode=mode, scaling=scaling)
+        later = t0 > self.t + 1e-9
+        active = old is not None and hasattr(old, "replan") and self.t < getattr(old, "t_end", self.plan_end)
+
+        def per_segment(values: list[str]) -> Any:
+            return values[0] if len(set(values)) == 1 else values
+
+        if active and later:
+            return QueuedTrajectory(old, t0, times, poses, mode=per_segment(modes), scaling=per_segment(scalings))
+        if active:
+            return old.replan(self.t, times, poses, mode=per_segment(modes), scaling=per_segment(scalings))
+        X_now = self._reference(which)
+        carried = which == "gripper" and self.gripper_in_base
+        v_start = self._reference_twist(which) if carried else None
+        if later:
+            X_start = X_now.copy()
+            if carried and base_plan is not None and isinstance(self.gripper_traj, HoldTrajectory):
+                X_start = np.asarray(base_plan.sample(t0)[0]) @ self.gripper_traj.X
+            times.insert(0, t0)
+            poses.insert(0, X_start)
+            modes.insert(0, cmd.mode)
+            scalings.insert(0, cmd.scaling)
+        return Trajectory.from_keypoints([self.t, *times], [X_now, *poses], mode=per_segment(modes),
+                                         scaling=per_segment(scalings), v_start=v_start)
 
     def _apply_keypoints(self, cmd: bus.KeypointsCmd) -> None:
         t0 = self.t if cmd.start == "now" else max(float(cmd.start), self.t)
@@ -603,7 +627,7 @@ class Simulation:
             else:
                 base = HoldTrajectory(self._reference("base"))
             if cmd.gripper:
-                gripper, in_base = self._build("gripper", t0, cmd.gripper, cmd), False
+                gripper, in_base = self._build("gripper", t0, cmd.gripper, cmd, base_plan=base), False
             else:
                 gripper, in_base = self._hold_relative(), True
         except bus.CommandError:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner import Trajectory
+from planner import QueuedTrajectory, Trajectory
 from planner.trajectory import _ppoly_eval
 
 from .helpers import angular_velocity_fd, assert_rotations, keypoint_sets, pose_from
@@ -337,3 +337,50 @@ def test_smooth_rotation_rates_stay_exact_where_the_spline_passes_a_half_turn() 
         _, Vm, _ = traj.sample(t - h)
         np.testing.assert_allclose(A, (Vp - Vm) / (2 * h), atol=1e-5 * (1.0 + np.abs(A).max()))
     assert passed_pi
+
+
+def test_from_keypoints_with_a_start_twist_is_the_replan_from_that_motion() -> None:
+    X0 = pose_from(np.zeros(3), np.zeros(3))
+    X1 = pose_from(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))
+    X2 = pose_from(np.array([0.3, 0.0, 0.0]), np.array([0.2, 0.5, 0.1]))
+    moving = Trajectory.from_keypoints([0.0, 2.0], [X0, X1])
+    X, V, _ = moving.sample(1.0)
+    direct = Trajectory.from_keypoints([1.0, 3.0], [X, X2], v_start=V)
+    re = moving.replan(1.0, [3.0], [X2])
+    t = np.linspace(0.5, 3.5, 31)
+    for a, b in zip(direct.sample(t), re.sample(t)):
+        assert np.array_equal(a, b)
+    assert np.allclose(direct.sample(1.0)[1], V, atol=1e-12)
+    for bad in ([0.0] * 5, [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0]):
+        with pytest.raises(ValueError, match="v_start"):
+            Trajectory.from_keypoints([0.0, 1.0], [X0, X1], v_start=bad)
+
+
+def test_a_queued_plan_follows_the_running_one_until_its_start() -> None:
+    X0 = pose_from(np.zeros(3), np.zeros(3))
+    X1 = pose_from(np.array([0.0, 0.0, 0.6]), np.array([1.0, 0.0, 0.0]))
+    X2 = pose_from(np.array([0.0, 0.0, 0.9]), np.array([1.6, 0.4, 0.0]))
+    running = Trajectory.from_keypoints([0.0, 2.0], [X0, X1])
+    q = QueuedTrajectory(running, 1.5, [3.0], [X2])
+    assert (q.t0, q.t_end) == (0.0, 3.0)
+    for t in (0.0, 0.7, 1.4999):  # the running motion goes on (it does not turn back to where it was at 0)
+        for a, b in zip(q.sample(t), running.sample(t)):
+            assert np.array_equal(a, b)
+    X, V, _ = running.sample(1.5)
+    assert np.abs(V).max() > 0.1
+    Xq, Vq, _ = q.sample(1.5)
+    assert np.allclose(Xq, X, atol=1e-12) and np.allclose(Vq, V, atol=1e-12)  # no jump at the switch
+    assert np.allclose(q.sample(3.0)[0], X2, atol=1e-12) and np.allclose(q.sample(3.0)[1], 0.0, atol=1e-12)
+    t = np.linspace(-0.5, 3.5, 41)
+    for a, b in zip(q.sample(t), zip(*(q.sample(float(tk)) for tk in t))):
+        assert np.array_equal(a, np.array(b))
+    # a running plan that ends before the start holds its end pose until then
+    early = QueuedTrajectory(running, 2.5, [3.0], [X2])
+    assert np.array_equal(early.sample(2.2)[0], X1) and not early.sample(2.2)[1].any()
+    # a replan before the switch drops the queued keypoints; after it, it continues the queued ones
+    assert np.allclose(q.replan(1.0, [2.5], [X0]).sample(1.0)[1], running.sample(1.0)[1], atol=1e-12)
+    assert np.allclose(q.replan(2.0, [4.0], [X0]).sample(2.0)[1], q.queued.sample(2.0)[1], atol=1e-12)
+    with pytest.raises(ValueError, match="t_switch"):
+        QueuedTrajectory(running, float("nan"), [3.0], [X2])
+    with pytest.raises(ValueError):
+        QueuedTrajectory(running, 1.5, [1.0], [X2])  # a keypoint before the start

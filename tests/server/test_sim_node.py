@@ -386,6 +386,51 @@ def test_start_later_holds_until_start(sim):
     assert sim.plan_end == pytest.approx(0.8)
 
 
+def test_start_later_during_a_motion_queues_the_keypoints_behind_it(sim):
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=2.0, pos=(0.3, 0.0, 0.38))]))
+    sim.step(500)
+    running = sim.base_traj
+    now, start = sim.t, sim.t + 0.5
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.5, 0.0, 0.38))], start=start))
+    traj = sim.base_traj
+    t = np.linspace(now, start - 1e-6, 26)
+    # the running motion goes on until the start (it does not turn back to the pose of the command's arrival)
+    assert np.array_equal(traj.sample(t)[0], running.sample(t)[0])
+    x = traj.sample(np.linspace(now, start + 1.0, 151))[0][:, 0, 3]
+    assert np.all(np.diff(x) >= -1e-12) and x[-1] == pytest.approx(0.5)
+    assert np.allclose(traj.sample(start)[1], running.sample(start)[1], atol=1e-12)  # no velocity jump
+    assert sim.plan_end == pytest.approx(start + 1.0)
+    sim.step(400)  # a command that arrives before the start replaces the queued keypoints
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0.1, 0.0, 0.38))]))
+    assert sim.base_traj.sample(sim.t + 0.5)[0][0, 3] == pytest.approx(0.1)
+
+
+def test_a_gripper_plan_starts_with_the_twist_the_walking_base_gives_the_held_gripper():
+    sim = Simulation()
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=3.0, pos=(0.4, 0.0, 0.38))]))
+    assert sim.gripper_in_base
+    sim.step(400)
+    carried = sim.controller.gripper_target(sim.t)
+    assert np.abs(carried[1][:3]).max() > 0.02  # the base carries the gripper forward
+    g = sim.gripper_matrix()
+    target = (g[:3, 3] + [0.2, 0.0, 0.05]).tolist()
+    quat = bus.pose_from_matrix(g).quaternion
+    assert sim.submit("keypoints", kp_bytes(gripper=[{"t": 1.0, "position": target, "quaternion": quat}]))
+    assert not sim.gripper_in_base
+    X, V, _ = sim.gripper_traj.sample(sim.t)
+    assert np.allclose(X, carried[0], atol=1e-12) and np.allclose(V, carried[1], atol=1e-12)
+    # with a later start the gripper first goes where the base's plan carries it by then
+    sim2 = Simulation()
+    assert sim2.submit("keypoints", kp_bytes(base=[K(t=3.0, pos=(0.4, 0.0, 0.38))]))
+    sim2.step(400)
+    rel = sim2.gripper_traj.X
+    start = sim2.t + 0.5
+    assert sim2.submit("keypoints", kp_bytes(gripper=[{"t": 1.0, "position": target, "quaternion": quat}],
+                                             start=start))
+    expected = sim2.base_traj.sample(start)[0] @ rel
+    assert np.allclose(sim2.gripper_traj.sample(start)[0], expected, atol=1e-12)
+
+
 @pytest.mark.parametrize("hold", [True, False])
 def test_operator_loss_during_execution_holds_the_reference_pose(hold):
     sim = Simulation(controller=JointHoldController(), hold_on_operator_loss=hold)
