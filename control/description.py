@@ -38,6 +38,13 @@ class RobotDescription:
     leg_dofs: tuple[int, ...]
     mass: float
 
+    def __post_init__(self) -> None:
+        # immutable down to the limits: read-only copies, so that tasks may keep what they derive from them
+        for name in ("effort", "speed", "q_lower", "q_upper"):
+            value = np.array(getattr(self, name), dtype=float)
+            value.flags.writeable = False
+            object.__setattr__(self, name, value)
+
     # sizes, read by every task every tick: computed once (cached_property writes the instance's __dict__, which
     # a frozen dataclass allows)
     @cached_property

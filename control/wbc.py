@@ -75,7 +75,7 @@ from control.description import RobotDescription, Workspace
 from control.gait import (HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, load_zmp_offset,
                           trot_schedule)
 from planner.se3 import level_pose
-from planner.trajectory import Trajectory
+from planner.trajectory import QueuedTrajectory, Trajectory
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
 
@@ -302,7 +302,8 @@ class WholeBodyController:
         self.base_trajectory = base
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
-        self._targets_checked = all(traj is None or isinstance(traj, Trajectory) for traj in (base, gripper))
+        self._targets_checked = all(traj is None or isinstance(traj, (Trajectory, QueuedTrajectory))
+                                    for traj in (base, gripper))
         if gripper is not None:
             self.arm_stowed = False  # a gripper trajectory is a pose to track again
         self.gait.set_base_trajectory(base.sample if base is not None else None)
@@ -464,7 +465,8 @@ class WholeBodyController:
                     raise ValueError(f"foot_contact must give one flag per foot ({self.robot.ncontact}), "
                                      f"got shape {contact.shape}")
             self.gait.load_offset = self._load_offset()
-            cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured, checked=True)
+            cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured,
+                                   checked=self._targets_checked)
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)
             self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc)

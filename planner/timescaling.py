@@ -29,7 +29,10 @@ def _bounds(t0: float, t1: float) -> float:
         raise ValueError(f"time scaling bounds must be finite, got t0={t0!r}, t1={t1!r}")
     if not t1 > t0:
         raise ValueError(f"time scaling needs t1 > t0, got t0={t0!r}, t1={t1!r}")
-    return float(t1 - t0)
+    T = float(t1 - t0)
+    if T * T == 0.0:  # its rates (1/T, 1/T^2) would not be finite numbers
+        raise ValueError(f"time scaling: t1 - t0 = {T!r} s is too short, its rates overflow")
+    return T
 
 
 def _prepare(t0: float, t1: float, t: ScalarOrArray) -> tuple[ScalarOrArray, ScalarOrArray, float, bool]:

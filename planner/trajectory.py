@@ -39,6 +39,7 @@ from .timescaling import SCALINGS, get_scaling
 
 MODES = (*_SE3_MODES, "smooth")
 _ZERO_TWIST_TOL = 1e-12
+MIN_SEGMENT = 1e-6  # s: the shortest segment (a cubic over T has accelerations ~ 1/T^2)
 _FEW = 16  # up to this many samples, smooth-mode rotation rates are evaluated with Pinocchio per sample
 _HLOG3_MIN_ANGLE = 1e-2  # pin.Hlog3 is NaN at 0 and inaccurate below ~1e-3 rad; agrees with scipy to 1e-14 above
 # Hlog3(exp r) differentiates log3, which wraps rotation vectors into [0, pi]: it is d/dt Jlog3 at r only for
@@ -300,6 +301,10 @@ def _check_times(times: Sequence[float] | np.ndarray, what: str = "times") -> np
     if np.any(dt <= 0.0):
         k = int(np.argmax(dt <= 0.0))
         raise ValueError(f"{what} must be strictly increasing: t[{k}]={t[k]!r} >= t[{k + 1}]={t[k + 1]!r}")
+    if np.any(dt < MIN_SEGMENT):
+        k = int(np.argmax(dt < MIN_SEGMENT))
+        raise ValueError(f"{what}: the segment from t[{k}]={t[k]!r} to t[{k + 1}]={t[k + 1]!r} is shorter than "
+                         f"{MIN_SEGMENT:g} s (its rates would overflow)")
     return t
 
 
@@ -506,58 +511,93 @@ class Trajectory:
 
 
 class QueuedTrajectory:
-    """A plan queued behind a running one: ``running`` until ``t_switch``, then ``running.replan(t_switch,
-    times, poses, ...)`` (:attr:`queued`), so pose and twist are continuous at the switch.
+    """Plans queued behind a running one: ``parts[0]`` until ``switches[0]``, then ``parts[1]`` until
+    ``switches[1]``, and so on; each queued part is the previous one's ``replan(switch, times, poses, ...)``,
+    so pose and twist are continuous at every switch.
 
     What a keypoint command with a later start means while a trajectory runs: the running motion goes on
     (it holds its end pose if it ends first), and the new keypoints follow from wherever it is at the start.
+    Queuing behind a ``QueuedTrajectory`` keeps one flat list (sampling bisects the switch times); a new
+    switch at or before a queued one drops that queued part and everything after it.
     """
 
-    def __init__(self, running: Trajectory, t_switch: float, times: Sequence[float] | np.ndarray,
-                 poses: Sequence[np.ndarray] | np.ndarray, mode: str | Sequence[str] = "decoupled",
-                 scaling: str | Sequence[str] = "cubic") -> None:
+    def __init__(self, running: "Trajectory | QueuedTrajectory", t_switch: float,
+                 times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
+                 mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> None:
         if not math.isfinite(t_switch):
             raise ValueError(f"t_switch must be finite, got {t_switch!r}")
-        self.running = running
-        self.t_switch = float(t_switch)
-        self.queued = running.replan(self.t_switch, times, poses, mode=mode, scaling=scaling)
+        t_switch = float(t_switch)
+        if isinstance(running, QueuedTrajectory):
+            k = bisect.bisect_left(running.switches, t_switch)  # the parts that start before the new switch
+            parts, switches = running.parts[:k + 1], running.switches[:k]
+        else:
+            parts, switches = [running], []
+        self.parts: list[Trajectory] = [*parts, parts[-1].replan(t_switch, times, poses, mode=mode, scaling=scaling)]
+        self.switches: list[float] = [*switches, t_switch]
+
+    @property
+    def queued(self) -> "Trajectory":
+        """The last queued part (the newest keypoints)."""
+        return self.parts[-1]
+
+    @property
+    def t_switch(self) -> float:
+        """The last switch time (when the newest keypoints start)."""
+        return self.switches[-1]
 
     @property
     def t0(self) -> float:
         """The running trajectory's first time."""
-        return self.running.t0
+        return self.parts[0].t0
 
     @property
     def t_end(self) -> float:
-        """The queued trajectory's last keypoint."""
-        return self.queued.t_end
+        """The last queued part's last keypoint."""
+        return self.parts[-1].t_end
 
     @property
     def duration(self) -> float:
         """t_end - t0."""
         return self.t_end - self.t0
 
+    def part_at(self, t: float) -> "Trajectory":
+        """The part that holds at time t (the later one at a switch)."""
+        return self.parts[bisect.bisect_right(self.switches, t)]
+
+    def since(self, t: float) -> "Trajectory | QueuedTrajectory":
+        """The same motion from time t on, without the parts that ended before it (a plain ``Trajectory``
+        once every switch has passed)."""
+        k = bisect.bisect_right(self.switches, t)
+        if k == len(self.switches):
+            return self.parts[-1]
+        out = object.__new__(QueuedTrajectory)
+        out.parts, out.switches = self.parts[k:], self.switches[k:]
+        return out
+
     def sample(self, t: float | Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(X, twist, accel) of ``running`` before ``t_switch``, of ``queued`` from it on (shapes as
-        :meth:`Trajectory.sample`)."""
+        """(X, twist, accel) of the part that holds at each time (shapes as :meth:`Trajectory.sample`)."""
         ta = np.asarray(t, dtype=float)
         if ta.ndim == 0:
             tf = float(ta)
-            return (self.running if tf < self.t_switch else self.queued).sample(tf)
+            if not math.isfinite(tf):
+                raise ValueError("sample times contain NaN or infinity")
+            return self.part_at(tf).sample(tf)
         if ta.ndim > 1:
             raise ValueError(f"sample times must be a scalar or 1-D, got shape {ta.shape}")
-        X, V, A = self.queued.sample(ta)
-        early = ta < self.t_switch
-        if early.any():
-            X[early], V[early], A[early] = self.running.sample(ta[early])
+        if not np.isfinite(ta).all():
+            raise ValueError("sample times contain NaN or infinity")
+        n = len(ta)
+        X, V, A = np.empty((n, 4, 4)), np.empty((n, 6)), np.empty((n, 6))
+        which = np.searchsorted(np.asarray(self.switches), ta, side="right")
+        for k in np.unique(which):
+            sel = which == k
+            X[sel], V[sel], A[sel] = self.parts[k].sample(ta[sel])
         return X, V, A
 
     def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> Trajectory:
-        """A new plan from the pose and twist at ``t_now`` (the queued keypoints are dropped if it is earlier
-        than the switch)."""
-        part = self.running if t_now < self.t_switch else self.queued
-        return part.replan(t_now, times, poses, mode=mode, scaling=scaling)
+        """A new plan from the pose and twist at ``t_now`` (the parts queued after ``t_now`` are dropped)."""
+        return self.part_at(t_now).replan(t_now, times, poses, mode=mode, scaling=scaling)
 
     def __repr__(self) -> str:
-        return f"QueuedTrajectory({self.running!r} until {self.t_switch:g}, then {self.queued!r})"
+        return f"QueuedTrajectory({len(self.parts)} parts, switches at {[round(t, 6) for t in self.switches]})"

@@ -561,6 +561,7 @@ GRIPPER_REACH = 0.95  # m: the gripper no further than this from the base centre
 # shoulder is about 0.78 m to the gripper site, the shoulder 0.24 m from the trunk centre: 1.0 m at full stretch;
 # 0.9 refused the door mission's own hold commands when the trunk lagged its plan by a few cm)
 MAX_DURATION = 3600.0  # s: the last keypoint of a command
+MIN_KEYPOINT_GAP = 1e-3  # s: keypoints at least one physics step apart (and after the start)
 MAX_STEP_N = 1_000_000
 SPEED_RANGE = (0.01, 100.0)
 WIDTH_RANGE = (0.0, 0.2)
@@ -598,6 +599,10 @@ def _check_keypoints(kps: list[Keypoint], name: str) -> None:
             if i == 0:
                 raise CommandError(f"{where}.t = {k.t} must be > 0 (the current pose is the keypoint at t = 0)")
             raise CommandError(f"{where}.t = {k.t} is not after {name}[{i - 1}].t = {prev}; times must increase")
+        if k.t - prev < MIN_KEYPOINT_GAP:
+            after = "the start (the current pose)" if i == 0 else f"{name}[{i - 1}].t = {prev}"
+            raise CommandError(f"{where}.t = {k.t} is less than {MIN_KEYPOINT_GAP * 1e3:g} ms after {after}: "
+                               "a segment must last at least one physics step")
         if k.t > MAX_DURATION:
             raise CommandError(f"{where}.t = {k.t} s is beyond the longest plan ({MAX_DURATION} s)")
         prev = k.t

@@ -23,6 +23,7 @@ Safety:
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import copy
 import json
@@ -73,6 +74,9 @@ def _homogeneous(pos: np.ndarray, R: np.ndarray) -> np.ndarray:
     X[:3, :3] = np.asarray(R, dtype=float).reshape(3, 3)
     X[:3, 3] = pos
     return X
+
+
+MAX_QUEUED = 32  # keypoint commands with a later start queued behind a running plan, at most
 
 
 class HoldTrajectory:
@@ -564,31 +568,24 @@ class Simulation:
     def _set_controller_targets(self) -> None:
         self.controller.set_targets(self.base_traj, self.gripper_traj, self.gripper_in_base)
 
-    def _reference_twist(self, which: str) -> np.ndarray:
-        """The controller's reference twist of ``which`` (world [p_dot, omega]) now; zero if it cannot say."""
-        fn = getattr(self.controller, f"{which}_target", None)
-        if fn is None:
-            return np.zeros(6)
-        try:
-            V = np.asarray(fn(self.t)[1], dtype=float)
-        except (ValueError, ArithmeticError, TypeError, IndexError):
-            return np.zeros(6)
-        return V if V.shape == (6,) and np.isfinite(V).all() else np.zeros(6)
-
     def _build(self, which: str, t0: float, kps: list[bus.Keypoint], cmd: bus.KeypointsCmd,
                base_plan: Any = None) -> Any:
         """Trajectory from the current reference pose of ``which`` through ``kps`` (world poses).
 
         An active planner trajectory is replanned (``Trajectory.replan``, which keeps the reference's
         velocity continuous); with ``start`` later than now it runs on until then and the new keypoints
-        follow from where it is at the start (``QueuedTrajectory``). Otherwise the new trajectory starts
-        from the reference pose, held until ``start``; a gripper held in the base frame starts with the
-        world twist the moving base gives it, and with a later start goes first to where the base's plan
-        (``base_plan``, the one this command makes) carries it by then.
+        follow from where it is at the start (``QueuedTrajectory``, at most ``MAX_QUEUED`` plans deep).
+        Otherwise the new trajectory starts from the reference pose, held until ``start``. A gripper held in
+        the base frame is carried by the base's new plan ``base_plan`` (the one this command makes): its
+        world plan starts with the twist that plan gives it now, and with a later start it goes first to
+        where that plan carries it by the start.
         """
+        from control.wbc import compose_relative
         from planner import QueuedTrajectory, Trajectory
 
         old = self.base_traj if which == "base" else (None if self.gripper_in_base else self.gripper_traj)
+        if isinstance(old, QueuedTrajectory):
+            old = old.since(self.t)  # forget the parts that have run
         times, poses, modes, scalings = [], [], [], []
         for k in kps:
             times.append(t0 + k.t)
@@ -602,18 +599,29 @@ class Simulation:
             return values[0] if len(set(values)) == 1 else values
 
         if active and later:
+            ahead = 0 if not isinstance(old, QueuedTrajectory) else bisect.bisect_left(old.switches, t0)
+            if ahead >= MAX_QUEUED:  # the queued plans that start before this one stay queued
+                raise bus.CommandError(f"{which}: {ahead} plans are already queued behind the running one before "
+                                       f"t = {t0:g} s (at most {MAX_QUEUED}); send one with an earlier start or "
+                                       f"start \"now\" to replace them")
             return QueuedTrajectory(old, t0, times, poses, mode=per_segment(modes), scaling=per_segment(scalings))
         if active:
             return old.replan(self.t, times, poses, mode=per_segment(modes), scaling=per_segment(scalings))
         X_now = self._reference(which)
-        carried = which == "gripper" and self.gripper_in_base
-        v_start = self._reference_twist(which) if carried else None
-        if later:
-            X_start = X_now.copy()
-            if carried and base_plan is not None and isinstance(self.gripper_traj, HoldTrajectory):
-                X_start = np.asarray(base_plan.sample(t0)[0]) @ self.gripper_traj.X
+        v_start = None
+        if which == "gripper" and self.gripper_in_base:
+            carrier = base_plan if base_plan is not None else self.base_traj
+            Xb, Vb, Ab = carrier.sample(self.t)
+            X_rel = np.linalg.inv(Xb) @ X_now
+            v_start = compose_relative((Xb, Vb, Ab), X_rel)[1]
+            if later:
+                times.insert(0, t0)
+                poses.insert(0, carrier.sample(t0)[0] @ X_rel)
+                modes.insert(0, cmd.mode)
+                scalings.insert(0, cmd.scaling)
+        elif later:
             times.insert(0, t0)
-            poses.insert(0, X_start)
+            poses.insert(0, X_now.copy())
             modes.insert(0, cmd.mode)
             scalings.insert(0, cmd.scaling)
         return Trajectory.from_keypoints([self.t, *times], [X_now, *poses], mode=per_segment(modes),

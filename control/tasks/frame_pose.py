@@ -70,6 +70,7 @@ class FramePose(Task):
     def __post_init__(self) -> None:
         if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions):
             raise ValueError(f"frame task directions must be a non-empty subset of 0..5, got {self.directions}")
+        self.directions = tuple(int(d) for d in self.directions)
 
     def set_target(self, X: np.ndarray, twist: np.ndarray | None = None, accel: np.ndarray | None = None,
                    checked: bool = False) -> None:

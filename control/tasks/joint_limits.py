@@ -43,8 +43,9 @@ class JointLimits(Task):
     def _range(self, robot) -> tuple[np.ndarray, np.ndarray]:
         """(q_min + margin, q_max - margin) of the actuated joints, kept until the robot or the margin change."""
         cached = getattr(self, "_range_cache", None)
-        if cached is None or cached[0] is not robot or cached[1] != self.margin:
-            cached = self._range_cache = (robot, self.margin, robot.q_lower + self.margin, robot.q_upper - self.margin)
+        if cached is None or cached[0] is not robot or not np.array_equal(cached[1], self.margin):
+            margin = np.array(self.margin, dtype=float)  # a copy: a margin array changed in place is seen
+            cached = self._range_cache = (robot, margin, robot.q_lower + margin, robot.q_upper - margin)
         return cached[2], cached[3]
 
     def compute(self, ws: Workspace) -> TaskRows:

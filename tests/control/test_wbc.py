@@ -411,3 +411,27 @@ def test_critical_levels_follow_the_priority_list():
     """The levels down to the motion tasks are critical, wherever a custom priority list puts them."""
     assert WholeBodyController().critical_levels == 3
     assert WholeBodyController(config=WbcConfig(priorities=ONE_PHYSICS_LEVEL)).critical_levels == 2
+
+
+def test_a_duck_typed_base_plan_is_checked_each_tick_and_a_bad_twist_leaves_no_trace() -> None:
+    m, d, c = setup()
+    X0 = c.base_hold.copy()
+
+    class TuplePlan:  # valid values as tuples: accepted, as from any object with sample(t)
+        def sample(self, t):
+            return X0, (0.0,) * 6, (0.0,) * 6
+
+    class NanTwist:
+        def sample(self, t):
+            return X0.copy(), np.array([np.nan, 0, 0, 0, 0, 0.0]), np.zeros(6)
+
+    c.set_targets(base=TuplePlan())
+    tau, status = c.compute(0.0, d.qpos, d.qvel)
+    assert status.ok and np.isfinite(tau).all()
+    c.set_targets(base=NanTwist())
+    with pytest.raises(ValueError, match="NaN"):
+        c.compute(0.002, d.qpos, d.qvel)
+    assert np.isfinite(np.asarray(c.gait._twist_now, dtype=float)).all()  # refused before it reached the gait
+    c.set_targets()
+    tau, status = c.compute(0.004, d.qpos, d.qvel)
+    assert status.ok and np.isfinite(tau).all()

@@ -107,5 +107,8 @@ def test_bad_input_raises(fn) -> None:
         fn(float("nan"), 1.0, 0.5)
     with pytest.raises(ValueError, match="bounds must be numbers"):
         fn("0", 1.0, 0.5)
+    for t in (0.0, np.array([0.0, 1e-200])):  # rates that would not be numbers: refused, scalar and array alike
+        with pytest.raises(ValueError, match="too short"):
+            fn(0.0, 1e-200, t)
     with pytest.raises(ValueError, match="unknown time scaling"):
         get_scaling("septic")

@@ -384,3 +384,35 @@ def test_a_queued_plan_follows_the_running_one_until_its_start() -> None:
         QueuedTrajectory(running, float("nan"), [3.0], [X2])
     with pytest.raises(ValueError):
         QueuedTrajectory(running, 1.5, [1.0], [X2])  # a keypoint before the start
+
+
+def test_queues_behind_a_queue_stay_flat_and_a_new_switch_drops_the_later_ones() -> None:
+    X0 = pose_from(np.zeros(3), np.zeros(3))
+    running = Trajectory.from_keypoints([0.0, 100.0], [X0, pose_from(np.zeros(3), np.array([1.0, 0.0, 0.0]))])
+    q: Trajectory | QueuedTrajectory = running
+    for i in range(1200):  # deeper than the recursion limit, were they nested
+        q = QueuedTrajectory(q, 10.0 + 0.01 * i, [10.5 + 0.01 * i], [pose_from(np.zeros(3), np.array([0.0, 1e-3 * i, 0.0]))])
+    assert len(q.parts) == 1201 and q.switches == sorted(q.switches)
+    assert q.sample(5.0)[0][0, 3] == running.sample(5.0)[0][0, 3]
+    last = q.sample(30.0)[0]
+    assert last[1, 3] == pytest.approx(1e-3 * 1199)
+    cut = QueuedTrajectory(q, 10.015, [11.0], [X0])  # between the 2nd and the 3rd switch: those after are dropped
+    assert cut.switches == [10.0, 10.01, 10.015] and np.allclose(cut.sample(12.0)[0], X0)
+    same = QueuedTrajectory(q, 10.01, [11.0], [X0])  # at a queued switch: replaces that one
+    assert same.switches == [10.0, 10.01]
+    later = q.since(10.005)
+    assert later.switches[0] == 10.01 and np.array_equal(later.sample(10.007)[0], q.sample(10.007)[0])
+    assert q.since(50.0) is q.parts[-1]  # every switch passed: the last plan alone
+    t = np.array([1.0, 10.0, 10.0049, 10.015, 20.0])
+    for a, b in zip(q.sample(t), zip(*(q.sample(float(tk)) for tk in t))):
+        assert np.array_equal(a, np.array(b))
+    with pytest.raises(ValueError, match="NaN"):
+        q.sample(float("nan"))
+
+
+def test_segments_shorter_than_a_microsecond_are_refused() -> None:
+    X0 = np.eye(4)
+    with pytest.raises(ValueError, match="shorter than"):
+        Trajectory.from_keypoints([0.0, 1e-9], [X0, X0])
+    with pytest.raises(ValueError, match="shorter than"):
+        Trajectory.from_keypoints([0.0, 1.0], [X0, X0]).replan(0.5, [0.5 + 1e-12], [X0])

@@ -134,6 +134,8 @@ REFUSALS = [
     ("keypoints", json.dumps({"base": [K(t=0.0)]}).encode(), "must be > 0"),
     ("keypoints", json.dumps({"base": [K(t=2.0), K(t=1.0)]}).encode(), "not after"),
     ("keypoints", json.dumps({"base": [K(t=1.0), K(t=1.0)]}).encode(), "not after"),
+    ("keypoints", json.dumps({"base": [K(t=1e-200)]}).encode(), "less than 1 ms after the start"),
+    ("keypoints", json.dumps({"base": [K(t=1.0), K(t=1.0005)]}).encode(), "less than 1 ms after base.0..t = 1.0"),
     ("keypoints", json.dumps({"base": [K(pos=(0, 0, 0.9))]}).encode(), "out of the workspace"),
     ("keypoints", json.dumps({"base": [K(pos=(0, 0, 0.1))]}).encode(), "out of the workspace"),
     ("keypoints", json.dumps({"base": [K(pos=(150.0, 0, 0.4))]}).encode(), "beyond 100"),

@@ -18,7 +18,8 @@ from hypothesis import strategies as st
 import models
 from server import bus
 from server.client import Client
-from server.sim_node import DAMPING_KD, GRIPPER_OPEN_WIDTH, HoldTrajectory, JointHoldController, Simulation, SimNode
+from server.sim_node import (DAMPING_KD, GRIPPER_OPEN_WIDTH, MAX_QUEUED, HoldTrajectory, JointHoldController,
+                             Simulation, SimNode)
 
 K = lambda t=1.0, pos=(0.0, 0.0, 0.38), q=(1.0, 0.0, 0.0, 0.0): {"t": t, "position": list(pos), "quaternion": list(q)}
 
@@ -413,22 +414,43 @@ def test_a_gripper_plan_starts_with_the_twist_the_walking_base_gives_the_held_gr
     carried = sim.controller.gripper_target(sim.t)
     assert np.abs(carried[1][:3]).max() > 0.02  # the base carries the gripper forward
     g = sim.gripper_matrix()
-    target = (g[:3, 3] + [0.2, 0.0, 0.05]).tolist()
-    quat = bus.pose_from_matrix(g).quaternion
-    assert sim.submit("keypoints", kp_bytes(gripper=[{"t": 1.0, "position": target, "quaternion": quat}]))
+    grip = [{"t": 1.0, "position": (g[:3, 3] + [0.2, 0.0, 0.05]).tolist(),
+             "quaternion": bus.pose_from_matrix(g).quaternion}]
+    base_on = [K(t=2.6 - sim.t, pos=(0.4, 0.0, 0.38))]  # the base walks on: replanned, its twist kept
+    assert sim.submit("keypoints", kp_bytes(base=base_on, gripper=grip))
     assert not sim.gripper_in_base
     X, V, _ = sim.gripper_traj.sample(sim.t)
     assert np.allclose(X, carried[0], atol=1e-12) and np.allclose(V, carried[1], atol=1e-12)
-    # with a later start the gripper first goes where the base's plan carries it by then
+    # without base keypoints the base holds its pose at once, and the gripper starts from rest with it
     sim2 = Simulation()
     assert sim2.submit("keypoints", kp_bytes(base=[K(t=3.0, pos=(0.4, 0.0, 0.38))]))
     sim2.step(400)
-    rel = sim2.gripper_traj.X
-    start = sim2.t + 0.5
-    assert sim2.submit("keypoints", kp_bytes(gripper=[{"t": 1.0, "position": target, "quaternion": quat}],
-                                             start=start))
-    expected = sim2.base_traj.sample(start)[0] @ rel
-    assert np.allclose(sim2.gripper_traj.sample(start)[0], expected, atol=1e-12)
+    assert sim2.submit("keypoints", kp_bytes(gripper=grip))
+    assert not sim2.gripper_traj.sample(sim2.t)[1].any()
+    # with a later start the gripper rides on the base's plan until then, from the pose it has now
+    sim3 = Simulation(controller=JointHoldController())
+    assert sim3.submit("keypoints", kp_bytes(base=[K(t=3.0, pos=(0.4, 0.0, 0.38))]))
+    sim3.step(400)
+    X_now = sim3._reference("gripper")
+    start = sim3.t + 0.5
+    assert sim3.submit("keypoints", kp_bytes(base=[K(t=2.0, pos=(0.6, 0.0, 0.38))], gripper=grip, start=start))
+    B = sim3.base_traj
+    carry = np.linalg.inv(B.sample(sim3.t)[0]) @ X_now
+    assert np.allclose(sim3.gripper_traj.sample(sim3.t)[0], X_now, atol=1e-12)
+    assert np.allclose(sim3.gripper_traj.sample(start)[0], B.sample(start)[0] @ carry, atol=1e-12)
+
+
+def test_later_starts_queue_flat_and_at_most_max_queued(sim):
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=100.0, pos=(0.3, 0.0, 0.38))]))
+    for i in range(MAX_QUEUED):
+        assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.3, 0.01 * i, 0.38))], start=50.0 + i))
+    assert len(sim.base_traj.parts) == MAX_QUEUED + 1 and sim.base_traj.switches == [50.0 + i for i in range(MAX_QUEUED)]
+    assert not sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.3, 0.0, 0.38))], start=90.0))
+    assert "queued" in sim.pop_events()[-1].detail
+    # a later start at or before queued ones replaces them
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.2, 0.0, 0.38))], start=60.0))
+    assert sim.base_traj.switches == [50.0 + i for i in range(10)] + [60.0]
+    assert sim.base_traj.sample(61.0)[0][0, 3] == pytest.approx(0.2)
 
 
 @pytest.mark.parametrize("hold", [True, False])

@@ -120,6 +120,17 @@ def test_joint_limits_keep_the_joints_inside_over_the_horizon(ws):
     for a, b in zip(changed, fresh):
         np.testing.assert_array_equal(a, b)
     assert not np.array_equal(changed[1], upper)  # and the margin does matter at this state
+    # a margin per joint, changed in place between ticks, is seen too
+    per_joint = np.full(ws.robot.nu, 0.1)
+    task.margin = per_joint
+    task.bounds(ws)
+    per_joint[:3] = 0.3
+    fresh = JointLimits(horizon=0.05, velocity_horizon=0.02, margin=per_joint.copy()).bounds(ws)
+    for a, b in zip(task.bounds(ws), fresh):
+        np.testing.assert_array_equal(a, b)
+    # what the task keeps is derived from the robot's limits, which cannot change: the description is immutable
+    with pytest.raises(ValueError, match="read-only"):
+        ws.robot.q_upper[0] = 1.0
 
 
 def test_pose_error_matches_independent_formula():
@@ -172,6 +183,18 @@ def test_frame_pose_sharing_a_target_gives_the_rows_of_setting_it(ws):
         a, b = shared.compute(ws), own.compute(ws)
         np.testing.assert_array_equal(a.A, b.A)
         np.testing.assert_array_equal(a.b, b.b)
+
+
+def test_frame_pose_directions_may_be_any_sequence(ws):
+    frame = ws.robot.gripper_frame
+    listed, tupled = FramePose(frame, directions=[0, 2, 5]), FramePose(frame, directions=(0, 2, 5))
+    X = ws.frame_pose(frame).copy()
+    X[:3, 3] += 0.05
+    for task in (listed, tupled):
+        task.set_target(X)
+    a, b = listed.compute(ws), tupled.compute(ws)
+    np.testing.assert_array_equal(a.A, b.A)
+    np.testing.assert_array_equal(a.b, b.b)
 
 
 @pytest.mark.parametrize("directions", [(0, 1, 2, 3, 4, 5), (2, 3, 4), (0, 1), (0, 2, 5)])
