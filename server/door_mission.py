@@ -22,7 +22,8 @@ push_open      1) the hand alone cracks the door open to ``CRACK_OPEN`` (base   
 rotate_base    turn planned: base yaw within 6 deg of it, door still >= 70 deg;       fail (timeout)
                none (the mission's plan): standing still, the door leant back to
                ``LEAN_GAP`` from the body, within 5 deg of that angle, grasp held
-release        handle turned back up, gripper open, weld released, backed off       fail
+release        handle turned back up, gripper open, weld released, backed off: the  fail
+               hand ``RELEASE_CLEARANCE`` or more from the lever's axis
 walk_through   base past the door plane by the planned distance                      fail (timeout)
 =============  ===================================================================  ==========================
 
@@ -78,6 +79,8 @@ MISSION_ROBOT = models.RobotParams()
 # integral authority, 0.86 with TURN_INTEGRAL_LIMIT), so asking for the largest turn gets the lever past the latch.
 HANDLE_TURN = 0.95
 RELEASE_BACKOFF = 0.15  # m: the open hand backs off the lever this far (clear of the leaf as it settles on the body)
+RELEASE_CLEARANCE = 0.03  # m: the release is done when the hand is at least this far from the lever's axis (measured
+# 4.5-11.8 cm at the release's end on the 40 doors of sweep seed 3, after the leaf came to rest on the body)
 # m: the feet's nominal offset from the trunk's centre line for the whole mission (control.gait's default, the
 # hips' 0.134, is for open ground). The held door pulls the hand sideways with 25-30 N at 0.9 m height; on the
 # hips' width the robot stood on its right feet only, left feet at the 5 N minimum, and tipped over (measured,
@@ -944,7 +947,12 @@ class DoorMission:
         self.arm_in_base = True
         self.send("keypoints", bus.KeypointsCmd())
         self.wait(T["release"][1] - t_back)
-        self._end(ph, not self.core.grasped, "gripper open, weld released" if not self.core.grasped else "still welded")
+        st = self.states[-1]
+        clear = door_planner.lever_distance(geo, st.door_angle, st.handle_angle, np.asarray(st.gripper.position))
+        self._end(ph, not self.core.grasped and clear >= RELEASE_CLEARANCE,
+                  f"gripper open, weld released, the hand {clear * 100:.1f} cm from the lever"
+                  + ("" if clear >= RELEASE_CLEARANCE else f" (less than {RELEASE_CLEARANCE * 100:.0f} cm: still on it)")
+                  if not self.core.grasped else "still welded")
         if self.stop_after == "release":
             return
 

@@ -13,8 +13,8 @@ import pytest
 
 import models
 from server import bus
-from planner.door import PHASES, door_plan
-from server.door_mission import (STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, first_contacts,
+from planner.door import PHASES, door_plan, lever_distance
+from server.door_mission import (RELEASE_CLEARANCE, STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, first_contacts,
                                  metrics_from_states, print_table, random_door, random_start, sweep_row)
 
 pytestmark = pytest.mark.e2e
@@ -440,6 +440,12 @@ def test_full_mission_default_door_succeeds(tmp_path):
     # the door's own joint in the recorded q, independently of the reported door_angle
     assert math.degrees(max(s.q[-2] for s in states)) == pytest.approx(rep["door_max_angle_deg"], abs=1e-9)
     assert math.degrees(states[-1].q[-2]) < 5.0  # closed behind the robot at the end
+    # the release ended with the hand off the lever, as the recorded state at its end shows
+    release = next(p for p in rep["phases"] if p["name"] == "release")
+    end = min(states, key=lambda s: abs(s.t - release["t_end"]))
+    clear = lever_distance(models.door_geometry(mission.door), end.door_angle, end.handle_angle,
+                           np.asarray(end.gripper.position))
+    assert clear >= RELEASE_CLEARANCE and f"{clear * 100:.1f} cm from the lever" in release["detail"]
 
 
 STIFF_NARROW = models.DoorParams(width=0.8, hinge_stiffness=12.0, hinge_preload=5.0, handle_preload=0.45,

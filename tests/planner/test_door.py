@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from models.door import DoorParams, door_geometry
-from planner.door import LEAF_ANGLE_STEP, PHASES, DoorPlan, PhaseDurations, door_plan, leaf_clearance, leaf_contact_angle
+from planner.door import (LEAF_ANGLE_STEP, PHASES, DoorPlan, PhaseDurations, door_plan, leaf_clearance,
+                          leaf_contact_angle, lever_distance)
 
 FOOT_L, FOOT_W = 0.65, 0.30
 SHOULDER_IN_TRUNK = np.array([0.15, 0.0, 0.056 + 0.079 + 0.04805])
@@ -357,3 +358,18 @@ def test_walk_out_side_out_of_range_refused() -> None:
     for bad in (-0.1, 0.6, float("nan")):
         with pytest.raises(ValueError, match="walk_out_side"):
             door_plan(walk_out_side=bad)
+
+
+@pytest.mark.parametrize("door_angle, handle_angle", [(0.0, 0.0), (1.2, 0.0), (0.6, 0.8)])
+def test_lever_distance_is_the_nearest_point_of_the_lever_axis(door_angle, handle_angle):
+    geo = door_geometry(DoorParams())
+    rng = np.random.default_rng(3)
+    along = np.linspace(0.0, geo.handle_length, 20001)
+    axis = np.array([geo.handle_point(door_angle, handle_angle, a) for a in along])
+    pivot = geo.handle_point(door_angle, handle_angle, 0.0)
+    for _ in range(20):
+        p = pivot + rng.normal(scale=0.1, size=3)
+        dense = float(np.min(np.linalg.norm(axis - p, axis=1)))
+        assert lever_distance(geo, door_angle, handle_angle, p) == pytest.approx(dense, abs=1e-5)
+    on = geo.handle_point(door_angle, handle_angle, 0.5 * geo.handle_length)
+    assert lever_distance(geo, door_angle, handle_angle, on) == pytest.approx(0.0, abs=1e-12)
