@@ -410,6 +410,9 @@ class ModelDescription(msgspec.Struct):
     door: dict[str, float] = {}
     physics_hz: float = 1000.0
     control_hz: float = 500.0
+    # what it takes to rebuild this simulation for a re-simulation (server.recorder.simulation_metadata: its
+    # class, start, door and robot parameters, rates, controller), so a bus recording verifies like an embedded one
+    simulation: dict[str, Any] = {}
 
 
 STATE_SPEC = "mjSTATE_INTEGRATION"

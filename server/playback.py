@@ -152,6 +152,8 @@ def make_simulation(recording: Recording) -> Any:
     from server.sim_node import Simulation
 
     meta = recording.metadata.get("simulation")
+    if not isinstance(meta, dict) and recording.model is not None and recording.model.simulation:
+        meta = recording.model.simulation  # a bus recording: the sim node describes itself in q/model
     if isinstance(meta, dict):
         rp = {k: tuple(v) if isinstance(v, list) else v for k, v in meta.get("robot", {}).items()}
         robot = models.RobotParams(**rp) if rp else None
@@ -185,6 +187,12 @@ def make_simulation(recording: Recording) -> Any:
     hold = recording.status.hold_on_operator_loss if recording.status is not None else True
     return Simulation(door=door, physics_hz=m.physics_hz, control_every=max(1, int(round(m.physics_hz / m.control_hz))),
                       robot_name=m.robot, hold_on_operator_loss=hold)
+
+
+def cut_short(stopped_by: str) -> bool:
+    """Whether a recording's reading stopped where the file simply ends (a crash or a kill cut it short: no
+    footer, or the last record unfinished), rather than at damaged data (a CRC or decompression error)."""
+    return stopped_by == "no footer" or stopped_by.startswith(("EndOfFile", "error: unpack requires"))
 
 
 def _apply(sim: Any, a: AppliedCmd) -> None:
@@ -317,12 +325,24 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
         if seq and seq != list(range(seq[0], seq[0] + len(seq))):
             missing = sorted(set(range(seq[0], seq[-1] + 1)) - set(seq))
             problems.append(f"{suffix}: messages missing or out of order (sequence gaps {missing[:5]})")
+    notes: list[str] = []
+    if not r.complete:
+        if cut_short(r.stopped_by):
+            notes.append(f"the recording ends early ({r.stopped_by}): it was cut short, e.g. by a crash; what it "
+                         f"holds, up to t = {r.t_end:g} s, is verified")
+        else:
+            problems.append(f"the recording is damaged ({r.stopped_by}): only what precedes the damage, up to "
+                            f"t = {r.t_end:g} s, could be read")
     start = _start_index(r)
     if start:
         first = r.entries[start - 1].obj
         d, i = _diff(first.state, r.initial.state)
         if d != 0.0 or first.t != r.initial.t:
             problems.append(f"the first full state differs from the initial_state metadata (index {i}, by {d:g})")
+        if getattr(first, "reason", "") == "periodic":
+            problems.append(f"the recording starts mid-session (its first full state, at t = {first.t:g} s, is a "
+                            "periodic one): the controller's state at that time is not in it, so it cannot be "
+                            "re-simulated exactly; start the recorder before the sim, or branch with exact=False")
     sim = (simulation_factory or make_simulation)(r)
     sim.set_full_state(np.asarray(r.initial.state, dtype=float))
     t_init = rec.sim_time(sim)
@@ -370,7 +390,6 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
     if n_states == 0:
         problems.append("no recorded state to compare with")
     ok = not problems and worst <= tolerance
-    notes = []
     recorded = r.metadata.get("software", {}).get("source_digest") if isinstance(r.metadata.get("software"), dict) else None
     if recorded and recorded != rec.source_digest():
         notes.append(f"recorded with other simulation sources (digest {recorded}, now {rec.source_digest()}): "

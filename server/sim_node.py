@@ -877,12 +877,15 @@ class Simulation:
                                   quat=m.geom_quat[g].tolist(), rgba=[float(x) for x in rgba]))
         import dataclasses
 
+        from server.recorder import simulation_metadata
+
         return bus.ModelDescription(
             robot=self.robot_name, bodies=[m.body(i).name for i in range(m.nbody)], geoms=geoms,
             joints=[m.joint(i).name for i in range(m.njnt)], actuators=[m.actuator(i).name for i in range(m.nu)],
             nq=m.nq, nv=m.nv, nu=m.nu, feet=list(models.FEET),
             door={f.name: float(getattr(self.door, f.name)) for f in dataclasses.fields(self.door)},
-            physics_hz=self.physics_hz, control_hz=self.physics_hz / self.control_every)
+            physics_hz=self.physics_hz, control_hz=self.physics_hz / self.control_every,
+            simulation=simulation_metadata(self))
 
     # ---------------------------------------------------------------------------------------------- state I/O
 

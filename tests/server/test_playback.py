@@ -216,6 +216,55 @@ def test_bus_recording_of_a_sim_node_verifies(tmp_path):
 
 
 @pytest.mark.e2e
+def test_a_bus_recorder_of_a_door_sim_node_rebuilds_the_door_simulation(tmp_path):
+    """``quadmanip record`` (a Recorder that only listens) of a node running the door world, the robot walking:
+    the node describes its simulation in q/model, so the re-simulation is the same class and bit exact."""
+    from server.door_mission import DoorSimulation
+
+    path = str(tmp_path / "bus_door.mcap")
+    ep = bus.free_endpoint()
+    sim = DoorSimulation()
+    x, y, z = sim.base_matrix()[:3, 3]
+    walk = bus.KeypointsCmd(base=[bus.Keypoint(t=0.4, position=[x + 0.15, y, z], quaternion=[1.0, 0.0, 0.0, 0.0])])
+    with bus.open_session(listen=[ep]) as s1, bus.open_session(connect=[ep]) as s2:
+        recorder = R.Recorder(s2, "aliengo", path, {"recorded_by": "test"}).start(handle_sigterm=False)
+        time.sleep(0.5)  # the recorder's subscription reaches the node before its first state
+        node = SimNode(sim, s1, "aliengo", fast=True)
+
+        def operator() -> None:
+            while sim.t < 0.05:
+                time.sleep(0.002)
+            s2.put(bus.key_cmd_keypoints(), bus.encode(walk))
+
+        th = threading.Thread(target=operator)
+        th.start()
+        asyncio.run(node.run(duration=0.5))
+        th.join()
+        time.sleep(0.5)
+        recorder.close()
+    r = P.Recording.load(path)
+    assert "simulation" not in r.metadata and r.model is not None
+    assert r.model.simulation["class"] == "server.door_mission:DoorSimulation"
+    assert type(P.make_simulation(r)) is DoorSimulation
+    rep = P.verify(r)
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.commands_applied == 1
+
+
+def test_verify_fails_a_damaged_recording_and_notes_one_cut_short(session_file, tmp_path):
+    data = open(session_file["path"], "rb").read()
+    damaged = tmp_path / "damaged.mcap"
+    at = len(data) // 3
+    damaged.write_bytes(data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:])
+    rep = P.verify(str(damaged))
+    assert not rep.ok and any("damaged" in p for p in rep.problems)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:2 * len(data) // 3])
+    rep = P.verify(str(cut))
+    assert rep.ok and any("ends early" in n for n in rep.notes), (rep.problems, rep.notes)
+
+
+@pytest.mark.e2e
 def test_bus_recording_across_a_reset_verifies(tmp_path):
     """A sim node (fast) recorded from the bus, reset mid-plan by a second peer, then given a new plan: the
     reset's applied record carries the time before it, states resume at t = 0 every 10 ms, verify is exact."""
