@@ -560,6 +560,9 @@ MAX_PAYLOAD = 1_000_000  # bytes
 MAX_KEYPOINTS = 1000  # base + gripper
 MAX_COORD = 100.0  # m: no position further than this from the origin
 BASE_Z_RANGE = (0.2, 0.6)  # m: base (trunk centre) height
+BASE_TILT_MAX = math.radians(30.0)  # rad: a base keypoint's roll and pitch together (its z axis off the vertical)
+BASE_SPEED_MAX = 1.0  # m/s: the base's mean speed between consecutive keypoints (from its position now, if known)
+GRIPPER_Z_MIN = 0.0  # m: no gripper keypoint below the floor
 GRIPPER_REACH = 0.95  # m: the gripper no further than this from the base centre (the ViperX chain from the
 # shoulder is about 0.78 m to the gripper site, the shoulder 0.24 m from the trunk centre: 1.0 m at full stretch;
 # 0.9 refused the door mission's own hold commands when the trunk lagged its plan by a few cm)
@@ -602,7 +605,7 @@ def _check_keypoints(kps: list[Keypoint], name: str) -> None:
             if i == 0:
                 raise CommandError(f"{where}.t = {k.t} must be > 0 (the current pose is the keypoint at t = 0)")
             raise CommandError(f"{where}.t = {k.t} is not after {name}[{i - 1}].t = {prev}; times must increase")
-        if k.t - prev < MIN_KEYPOINT_GAP:
+        if k.t - prev < MIN_KEYPOINT_GAP - 1e-9:  # 1e-9: times written as 0.001 * i are 1 ms apart
             after = "the start (the current pose)" if i == 0 else f"{name}[{i - 1}].t = {prev}"
             raise CommandError(f"{where}.t = {k.t} is less than {MIN_KEYPOINT_GAP * 1e3:g} ms after {after}: "
                                "a segment must last at least one physics step")
@@ -641,7 +644,9 @@ def _base_position_at(t: float, base: list[Keypoint], current: np.ndarray | None
 def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None) -> KeypointsCmd:
     """Check a :class:`KeypointsCmd` in place (quaternions normalised) or raise :class:`CommandError`.
 
-    Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`; every gripper keypoint within
+    Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`, its tilt within :data:`BASE_TILT_MAX`
+    and its mean speed from the previous one within :data:`BASE_SPEED_MAX`; no gripper keypoint below the
+    floor; every gripper keypoint within
     :data:`GRIPPER_REACH` of the base position at that time (linear interpolation of the base keypoints,
     starting from ``base_position`` when given); no coordinate beyond :data:`MAX_COORD`.
     ``start``, when a number, must be finite, not before ``now - 0.5`` s and not more than
@@ -661,10 +666,27 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
     _check_keypoints(cmd.base, "base")
     _check_keypoints(cmd.gripper, "gripper")
     lo, hi = BASE_Z_RANGE
+    prev_t, prev_p = (0.0, np.asarray(base_position, dtype=float)) if base_position is not None else (None, None)
     for i, k in enumerate(cmd.base):
         z = k.position[2]
         if not lo <= z <= hi:
             raise CommandError(f"base[{i}].position z = {z:.3f} m is out of the workspace ({lo}..{hi} m)")
+        _, qx, qy, _ = k.quaternion  # normalised above: the body z axis's angle to the vertical
+        tilt = math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (qx * qx + qy * qy))))
+        if tilt > BASE_TILT_MAX:
+            raise CommandError(f"base[{i}] is tilted {math.degrees(tilt):.1f} deg from level: more than "
+                               f"{math.degrees(BASE_TILT_MAX):.0f} deg of roll and pitch")
+        p = np.asarray(k.position, dtype=float)
+        if prev_p is not None:
+            speed = float(np.linalg.norm(p - prev_p)) / (k.t - prev_t)
+            if speed > BASE_SPEED_MAX:
+                where = "its position now" if i == 0 else f"base[{i - 1}]"
+                raise CommandError(f"base[{i}] is {speed:.2f} m/s from {where}: faster than the base's "
+                                   f"{BASE_SPEED_MAX:g} m/s")
+        prev_t, prev_p = k.t, p
+    for i, k in enumerate(cmd.gripper):
+        if k.position[2] < GRIPPER_Z_MIN:
+            raise CommandError(f"gripper[{i}].position z = {k.position[2]:.3f} m is below the floor")
     for i, k in enumerate(cmd.gripper):
         pb = _base_position_at(k.t, cmd.base, base_position)
         if pb is None:

@@ -247,6 +247,9 @@ def find_mission(name: str) -> Mission:
 # ==============================================================================================================
 
 
+FALL_HEIGHT = 0.2  # m: a trunk below this has fallen (DESIGN's "no fall")
+
+
 class Metrics:
     """Figures accumulated from the states of a run (DESIGN's mission metrics where a state tells them)."""
 
@@ -270,6 +273,8 @@ class Metrics:
         self.t_first: float | None = None
         self.t_last = 0.0
         self.missed = 0
+        self.t_fell: float | None = None  # the first state with the trunk below FALL_HEIGHT
+        self.t_damping: float | None = None  # the first state in damping (the controller failed)
 
     def add(self, s: bus.State) -> None:
         """Fold one state in."""
@@ -281,6 +286,10 @@ class Metrics:
         self.handle_max = max(self.handle_max, s.handle_angle)
         self.base_x_max = max(self.base_x_max, s.base.position[0])
         self.min_height = min(self.min_height, s.base.position[2])
+        if self.t_fell is None and s.base.position[2] < FALL_HEIGHT:
+            self.t_fell = s.t
+        if self.t_damping is None and s.mode == "damping":
+            self.t_damping = s.t
         self.peak_grip = max(self.peak_grip, s.gripper_force)
         if len(s.tau) >= 17:
             self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(s.tau[12:17])) / self.arm_limits)))
@@ -299,7 +308,7 @@ class Metrics:
             "door_max_angle_deg": math.degrees(self.door_max),
             "handle_max_angle_deg": math.degrees(self.handle_max),
             "base_past_door_m": (self.base_x_max - self.door_plane_x) if self.n else 0.0,
-            "fell": bool(self.min_height < 0.2),
+            "fell": bool(self.min_height < FALL_HEIGHT),
             "min_base_height_m": self.min_height if self.n else 0.0,
             "peak_gripper_force_n": self.peak_grip,
             "peak_arm_torque_ratio": self.peak_arm,
@@ -552,7 +561,10 @@ def run_mission(mission: Mission, backend: Any, progress: Progress | None = None
                 backend.send("keypoints", cmd)
                 if step.wait:
                     end = backend.plan_end()
-                    backend.advance(until(lambda s: s.t >= end - 1e-9), max(timeout, end - ts + 0.5))
+                    if end - ts > left:
+                        raise MissionError(f"the plan ends at t = {end:.3f} s, after the mission's timeout of "
+                                           f"{mission.timeout:g} s (at t = {t0 + mission.timeout:.3f} s)")
+                    backend.advance(until(lambda s: s.t >= end - 1e-9), min(max(timeout, end - ts + 0.5), left))
             elif step.action in ("gripper", "estop", "sim"):
                 backend.send(step.action, step.value)
             elif step.action == "wait":
@@ -574,6 +586,10 @@ def run_mission(mission: Mission, backend: Any, progress: Progress | None = None
         if failure:
             break
     wall = time.perf_counter() - wall0
+    if failure is None and metrics.t_fell is not None:  # whatever the steps said, a fallen robot fails the run
+        failure = f"the robot fell: its trunk was below {FALL_HEIGHT:g} m at t = {metrics.t_fell:.3f} s"
+    if failure is None and metrics.t_damping is not None:
+        failure = f"the controller failed at t = {metrics.t_damping:.3f} s: the sim went into damping"
     report = {"mission": mission.name, "success": failure is None and all(r["ok"] or not s.fatal for r, s in
                                                                             zip(results, mission.steps)),
               "failure": failure, "steps": results}

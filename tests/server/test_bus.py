@@ -138,6 +138,10 @@ REFUSALS = [
     ("keypoints", json.dumps({"base": [K(t=1.0), K(t=1.0005)]}).encode(), "less than 1 ms after base.0..t = 1.0"),
     ("keypoints", json.dumps({"base": [K(pos=(0, 0, 0.9))]}).encode(), "out of the workspace"),
     ("keypoints", json.dumps({"base": [K(pos=(0, 0, 0.1))]}).encode(), "out of the workspace"),
+    ("keypoints", json.dumps({"base": [K(q=(0.7071, 0.7071, 0, 0))]}).encode(), "tilted 90.0 deg"),
+    ("keypoints", json.dumps({"base": [K(t=1.0, pos=(0, 0, 0.4)), K(t=1.5, pos=(1.0, 0, 0.4))]}).encode(),
+     "2.00 m/s from base.0.: faster"),
+    ("keypoints", json.dumps({"gripper": [K(pos=(0.3, 0, -0.3))]}).encode(), "below the floor"),
     ("keypoints", json.dumps({"base": [K(pos=(150.0, 0, 0.4))]}).encode(), "beyond 100"),
     ("keypoints", json.dumps({"gripper": [K(pos=(1.5, 0, 0.4))]}).encode(), "out of reach"),
     ("keypoints", json.dumps({"base": [K(t=i + 1.0) for i in range(1001)]}).encode(), "more than the limit"),
@@ -159,6 +163,11 @@ REFUSALS = [
     ("controller", b'{"gripper_integral_limit": NaN}', "not valid JSON"),
     ("controller", b'{"square_up": "yes"}', "wrong field"),
 ]
+
+
+def test_keypoints_one_millisecond_apart_are_accepted():
+    kps = [K(t=0.001 * (i + 1), pos=(0.0, 0.0, 0.38)) for i in range(20)]
+    assert len(bus.parse_command("keypoints", json.dumps({"base": kps}).encode()).base) == 20
 
 
 @pytest.mark.parametrize("kind,payload,message", REFUSALS, ids=[f"{k}-{m}-{i}" for i, (k, _, m) in enumerate(REFUSALS)])
@@ -186,8 +195,10 @@ def test_gripper_reach_follows_the_base_keypoints():
 
 
 def test_quaternions_are_normalised():
-    cmd = bus.parse_command("keypoints", json.dumps({"base": [K(q=(0, 3, 0, 4))]}).encode())
-    assert cmd.base[0].quaternion == pytest.approx([0.0, 0.6, 0.0, 0.8])
+    cmd = bus.parse_command("keypoints", json.dumps({"gripper": [K(q=(0, 3, 0, 4))]}).encode())
+    assert cmd.gripper[0].quaternion == pytest.approx([0.0, 0.6, 0.0, 0.8])
+    cmd = bus.parse_command("keypoints", json.dumps({"base": [K(q=(0, 0, 0, 4))]}).encode())  # a base turns only
+    assert cmd.base[0].quaternion == pytest.approx([0.0, 0.0, 0.0, 1.0])
 
 
 _json = st.recursive(st.none() | st.booleans() | st.floats(allow_nan=False) | st.integers() | st.text(max_size=8),

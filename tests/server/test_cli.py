@@ -67,5 +67,5 @@ def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
 
 def test_large_quaternions_are_normalised_not_taken_for_zero():
     cmd = bus.parse_command("keypoints", b'{"base": [{"t": 1.0, "position": [0, 0, 0.38], '
-                                         b'"quaternion": [1e200, 1e200, 0, 0]}]}')
-    assert cmd.base[0].quaternion == pytest.approx([2 ** -0.5, 2 ** -0.5, 0.0, 0.0])
+                                         b'"quaternion": [1e200, 0, 0, 1e200]}]}')
+    assert cmd.base[0].quaternion == pytest.approx([2 ** -0.5, 0.0, 0.0, 2 ** -0.5])

@@ -173,10 +173,20 @@ def test_embedded_mission_fails_on_timeouts_refusals_and_false_expectations(tmp_
         ("[[step]]\nkeypoints = { base = [ { t = 1.0, position = [0.0, 0.0, 0.9] } ] }", "out of the workspace"),
         ("[[step]]\nestop = 'engage'\n[[step]]\ngripper = 'open'", "e-stop engaged"),
         ("timeout = 0.3\n[[step]]\nwait = 0.5\n[[step]]\nwait = 0.1", "within 0.3 s"),
+        ("timeout = 1.0\n[[step]]\nkeypoints = { base = [ { t = 3.0, position = [0.0, 0.0, -0.02] } ] }\n"
+         "relative = true\ntimeout = 0.5", "after the mission's timeout of 1 s"),
     ]:
         m = mission.Mission.from_toml(write(tmp_path, body))
         rep = mission.run_mission(m, mission.EmbeddedBackend(Simulation(controller=JointHoldController())))
         assert not rep["success"] and message in rep["failure"], (body, rep["failure"])
+
+
+def test_a_mission_whose_robot_falls_fails_whatever_its_steps_said(tmp_path):
+    m = mission.Mission.from_toml(write(tmp_path, "[[step]]\nwait = 1.5"))
+    limp = Simulation(controller=JointHoldController(kp=0.0, kd=0.0))  # no torque: the legs fold
+    rep = mission.run_mission(m, mission.EmbeddedBackend(limp))
+    assert rep["steps"][0]["ok"] and rep["fell"]
+    assert not rep["success"] and "the robot fell" in rep["failure"]
 
 
 def test_cli_mission_with_the_real_controller_writes_a_report(tmp_path, capsys):
