@@ -396,12 +396,13 @@ class Client:
     def state(self) -> bus.State | None:
         """The latest state received (None before the first)."""
         n, st = self._state_cache
-        raw = self._state_raw
+        now = self._state_n  # before the bytes: the callback stores the bytes, then counts them, so these bytes
+        raw = self._state_raw  # are state number ``now`` or newer (never older)
         if raw is None:
             return None
-        if n != self._state_n:
+        if n != now:
             st = bus.decode(raw, bus.State)
-            self._state_cache = (self._state_n, st)
+            self._state_cache = (now, st)
         return st
 
     @property

@@ -649,7 +649,10 @@ class Player:
         self._publish_status()
 
     def _emit_due(self) -> None:
-        while self._i < len(self._timeline) and self._timeline[self._i][0] <= self.t:
+        """Publish the entries up to the cursor; at the end, the ones after the last state too (a command's
+        applied record, its plan or event, can come after it)."""
+        end = self.t >= self.rec.t_end
+        while self._i < len(self._timeline) and (end or self._timeline[self._i][0] <= self.t):
             _, k, m = self._timeline[self._i]
             self._publish(k, m)
             self._i += 1

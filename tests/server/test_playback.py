@@ -534,3 +534,42 @@ def test_a_recording_naming_code_outside_quadmanip_is_refused(entry, what):
                       model=None, status=None, complete=True, stopped_by="")
     with pytest.raises(ValueError, match=f"{what} .* is not one of quadmanip's"):
         P.make_simulation(rec)
+
+
+def test_a_command_recorded_after_the_last_state_is_played_and_once_ends(tmp_path):
+    """The last state at 0.02 s, then a command applied at 0.023 s (its applied record and its plan): playing
+    once publishes them and finishes (it waited forever for them)."""
+    path = str(tmp_path / "tail.mcap")
+    sim = Simulation()
+    rec = R.SimulationRecorder(sim, path).start()
+    rec.step(23)
+    X = sim.gripper_matrix()
+    pose = bus.pose_from_matrix(X)
+    rec.apply(bus.KeypointsCmd(gripper=[bus.Keypoint(t=0.3, position=[X[0, 3], X[1, 3], X[2, 3] + 0.02],
+                                                     quaternion=pose.quaternion)]))
+    rec.close()
+    r = P.Recording.load(path)
+    assert r.entries[-1].tau > r.t_end - 1e-12 and r.entries[-1].kind != "state"
+    published: list[str] = []
+
+    class Publisher:  # a stand-in for Zenoh's publishers: what the player puts, in order
+        def __init__(self, key: str) -> None:
+            self.key = key
+
+        def put(self, data: bytes) -> None:
+            published.append(self.key)
+
+        def undeclare(self) -> None:
+            pass
+
+    class Session:
+        def declare_publisher(self, key, **kw):
+            return Publisher(key)
+
+        declare_subscriber = declare_queryable = lambda self, key, cb: Publisher(key)
+
+    player = P.Player(Session(), r, speed=10.0, once=True).start()
+    assert player.wait(5.0) and player.finished and player._i == len(player._timeline)
+    player.close()
+    last = {k.rsplit("/", 1)[-1]: i for i, k in enumerate(published)}
+    assert last["plan"] > last["state"]  # the plan of the last command, after the last state
