@@ -1155,7 +1155,20 @@ class DoorMission:
         self.wait(0.5)
 
     def run(self) -> dict[str, Any]:
-        """Run everything and return the report (DESIGN's metrics + phases, failure, plan facts)."""
+        """Run everything and return the report (DESIGN's metrics + phases, failure, plan facts). A recording is
+        finished whatever happens (also on Ctrl-C); one whose writing failed fails the run."""
+        try:
+            report = self._run()
+        finally:
+            recorder, self.recorder = self.recorder, None
+            if recorder is not None:
+                recorder.close()
+        if recorder is not None and recorder.sink.failed:
+            report["success"] = False
+            report["failure"] = report["failure"] or f"the recording failed: {recorder.sink.error}"
+        return report
+
+    def _run(self) -> dict[str, Any]:
         wall0 = time.perf_counter()
         failure = None
         try:
@@ -1184,9 +1197,6 @@ class DoorMission:
                      "duration_s": self.plan.duration},
             "states": len(self.states), "missed_deadlines": self.core.missed_deadlines,
         })
-        if self.recorder is not None:
-            self.recorder.close()
-            self.recorder = None
         return report
 
     # ---- outputs -----------------------------------------------------------------------------------------
@@ -1485,10 +1495,9 @@ def main(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"quadmanip mission door: {e}", file=sys.stderr)
             return 2
-        if args.report:
-            mission_mod.write_report(summary, args.report)
+        written = mission_mod.write_report(summary, args.report) if args.report else True
         print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
-        return 0 if summary["succeeded"] == summary["n"] else 1
+        return 0 if summary["succeeded"] == summary["n"] and written else 1
     try:
         mission = DoorMission(door, record=getattr(args, "record", None), snapshots=getattr(args, "snapshots", None),
                               progress=progress, robot_name=getattr(args, "robot", None))
@@ -1512,8 +1521,8 @@ def main(args: argparse.Namespace) -> int:
             print(f"quadmanip mission door: --snapshots: {e}", file=sys.stderr)
             rc = 2 if rc == 0 else rc
             report["snapshots_error"] = str(e)
-    if getattr(args, "report", None):
-        mission_mod.write_report(report, args.report)
+    if getattr(args, "report", None) and not mission_mod.write_report(report, args.report):
+        rc = rc or 1
     keys = ("success", "failure", "door_max_angle_deg", "base_past_door_m", "duration_s", "wall_s", "realtime_factor")
     print(json.dumps({k: report[k] for k in keys}))
     if progress:

@@ -650,10 +650,15 @@ def _run_embedded(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
         sim = SimulationRecorder(sim, args.record, robot=args.robot, metadata={"mission": mission.name}).start()
     backend = EmbeddedBackend(sim)
     try:
-        return run_mission(mission, backend, Progress(len(mission.steps), not args.no_progress),
-                           Metrics(door_plane_x=door.distance))
+        report = run_mission(mission, backend, Progress(len(mission.steps), not args.no_progress),
+                             Metrics(door_plane_x=door.distance))
     finally:
         backend.close()
+    sink = getattr(sim, "sink", None)
+    if sink is not None and sink.failed:
+        report["success"] = False
+        report["failure"] = report["failure"] or f"the recording failed: {sink.error}"
+    return report
 
 
 def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
@@ -681,6 +686,9 @@ def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
 
 def main(args: argparse.Namespace) -> int:
     """``quadmanip mission NAME|FILE.toml``: 0 on success, 1 on a failed step, 2 when it cannot start."""
+    from server.recorder import install_sigterm_as_interrupt
+
+    install_sigterm_as_interrupt()  # a terminated mission finishes its recording as on Ctrl-C
     _load_plugins()
     if args.name in MISSIONS:
         return int(MISSIONS[args.name](args))
@@ -709,8 +717,8 @@ def main(args: argparse.Namespace) -> int:
     except TimeoutError as e:  # --connect: no sim answered
         print(f"quadmanip mission: {e}", file=sys.stderr)
         return 2
-    if args.report:
-        write_report(report, args.report)
+    if args.report and not write_report(report, args.report):
+        return 1
     return 0 if report["success"] else 1
 
 

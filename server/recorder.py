@@ -485,9 +485,14 @@ class McapSink:
 
     def put(self, topic: str, data: bytes, log_ns: int | None = None, sim_t: float | None = None) -> None:
         """Queue one message (``topic`` a full key expression, ``data`` its JSON bytes). Never blocks."""
-        if self._closed:
+        if self._closed or self.failed:  # nothing would write it: a dead writer's queue must not grow
             return
         self._queue.put(_Item(topic, bytes(data), time.time_ns() if log_ns is None else log_ns, sim_t))
+
+    @property
+    def failed(self) -> bool:
+        """Whether writing the file failed (an OSError such as a full disk): the recording stopped there."""
+        return isinstance(self.error, OSError)
 
     def put_message(self, suffix: str, msg: Any, sim_t: float | None = None) -> None:
         """Queue a msgspec message on ``quadmanip/{robot}/{suffix}`` (encoded with :func:`server.bus.encode`)."""
@@ -535,6 +540,8 @@ class McapSink:
                     try:
                         self._write(item)
                         dirty = True
+                    except OSError:  # the file cannot be written: the recording stops (see failed)
+                        raise
                     except Exception as e:  # a bad message must not stop the recording
                         self._note_error(e)
                 if time.monotonic() >= next_flush:
@@ -550,6 +557,8 @@ class McapSink:
                 if isinstance(item, _Item):
                     try:
                         self._write(item)
+                    except OSError:
+                        raise
                     except Exception as e:
                         self._note_error(e)
         except BaseException as e:  # pragma: no cover - I/O failure
@@ -557,8 +566,13 @@ class McapSink:
         finally:
             try:
                 self._writer.finish()
+            except OSError as e:
+                self._note_error(e)
             finally:
-                self._file.close()
+                try:
+                    self._file.close()
+                except OSError as e:
+                    self._note_error(e)
                 self.writer_cpu_s = time.thread_time() - cpu0
 
     def _note_error(self, e: BaseException) -> None:
@@ -1127,6 +1141,10 @@ def main(args: Any = None) -> int:
                     break
             rec.close()
             counts = rec.sink.counts
+        if rec.sink.failed:
+            print(f"quadmanip record: writing {args.output} failed ({rec.sink.error}): the recording is cut short "
+                  f"after {sum(counts.values())} messages", file=sys.stderr)
+            return 1
         print(json.dumps({"output": args.output, "messages": sum(counts.values()), "per_topic": counts}), flush=True)
     finally:
         signal.signal(signal.SIGTERM, old_term)

@@ -262,3 +262,28 @@ def test_every_command_channel_is_recorded_with_its_messages_schema():
     for kind, typ in bus.COMMAND_TYPES.items():
         assert types[f"cmd/{kind}"] is typ
     assert types["cmd/controller"] is bus.ControllerCmd
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_recording_that_cannot_be_written_says_so_and_stops_queueing():
+    from server.sim_node import JointHoldController, Simulation
+
+    rec = R.SimulationRecorder(Simulation(controller=JointHoldController()), "/dev/full").start()
+    for _ in range(30):
+        rec.step(50)  # a few chunks' worth: the writer's flush hits the full disk
+        time.sleep(0.01)
+    deadline = time.monotonic() + 5.0
+    while not rec.sink.failed and time.monotonic() < deadline:
+        rec.step(10)
+        time.sleep(0.05)
+    assert rec.sink.failed and "No space left" in str(rec.sink.error)
+    queued = rec.sink._queue.qsize()
+    rec.step(200)
+    assert rec.sink._queue.qsize() == queued  # nothing more is queued for a writer that is gone
+    rec.close()
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_record_cli_exits_non_zero_when_the_file_cannot_be_written(capsys):
+    assert R.main(["--output", "/dev/full", "--duration", "1.5"]) == 1
+    assert "writing /dev/full failed" in capsys.readouterr().err
