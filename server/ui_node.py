@@ -166,6 +166,10 @@ def body_meshes(model: bus.ModelDescription) -> dict[str, list[tuple[tuple[int, 
 # --------------------------------------------------------------------------------------------------------------
 
 
+STALE_AFTER = 1.5  # s of wall time without a state before the readout says the sim is not connected
+SEEK_JUMP = 0.5  # s: a playback state this far ahead of the last one is a seek (the metrics start afresh)
+
+
 @dataclass
 class EditorKeypoint:
     """A keypoint being edited: ``pose`` (4x4, world), and the segment that ends at it: ``duration`` (s from the
@@ -258,11 +262,16 @@ class KeypointEditor:
             return k.kid
 
     def delete(self, kid: int, operator: Any = None) -> None:
-        """Delete keypoint ``kid`` (refused while another operator drags it)."""
+        """Delete keypoint ``kid`` (refused while another operator drags it). The next keypoint of its list takes
+        over its segment's time, so the later keypoints keep their times (and their timing against the other
+        body's list), as :meth:`insert` keeps them when it splits a segment."""
         with self._lock:
             self._check_lock(kid, operator)
-            b, i, _ = self.find(kid)
-            del self.points[b][i]
+            b, i, k = self.find(kid)
+            ks = self.points[b]
+            if i + 1 < len(ks):
+                ks[i + 1].duration += k.duration
+            del ks[i]
             self.locks.pop(kid, None)
             self.version += 1
 
@@ -595,6 +604,7 @@ class UiNode:
         self.status: bus.Status | None = None
         self._state: bus.State | None = None
         self._state_seq = 0
+        self._state_stamp = time.monotonic()  # wall time of the last state received
         self._plan: bus.Plan | None = None
         self._plan_seq = 0
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=6)
@@ -735,11 +745,13 @@ class UiNode:
             st = bus.decode(sample.payload.to_bytes(), bus.State)
         except (msgspec.ValidationError, msgspec.DecodeError):
             return
+        jump = self._state is not None and st.source == "playback" and st.t > self._state.t + SEEK_JUMP
         self._state = st
         self._state_seq += 1
+        self._state_stamp = time.monotonic()
         with self._metrics_lock:
             if self.metrics is not None:
-                if st.t < self.metrics.t_last:  # reset or playback seek: a new run for the metrics
+                if st.t < self.metrics.t_last or jump:  # reset or playback seek: a new run for the metrics
                     self.metrics.reset()
                 self.metrics.add_state(st)
         if st.t < self._last_plot_t:  # reset or playback seek: restart the plots
@@ -1011,10 +1023,10 @@ class UiNode:
     # ---------------------------------------------------------------------------------------------- gizmos
     def _sync_gizmos(self) -> None:
         """Create / remove / re-pose the keypoint gizmos after a list change (not during drags)."""
-        snap = self.editor.snapshot()
         s = self.server
         live: set[int] = set()
         with self._scene_lock, s.atomic():
+            snap = self.editor.snapshot()  # inside the lock: a later edit's sync cannot finish before this one
             for b, ks in snap.items():
                 for i, k in enumerate(ks):
                     live.add(k.kid)
@@ -1172,9 +1184,7 @@ class UiNode:
             self._metrics_reset.on_click(lambda e: self.reset_metrics())
         safety.float(x=15, y=-15, width=320)
         # hotkeys (also in the command palette); the help page lists them
-        def toggle_pause() -> None:
-            st = self._state
-            self.publish(bus.SimCmd(action="resume" if st is not None and st.paused else "pause"))
+        toggle_pause = self.toggle_pause
 
         for label, key, desc, fn in (
             ("Emergency stop", "escape", "cmd/estop engage", lambda: self.estop(source="hotkey")),
@@ -1286,8 +1296,8 @@ class UiNode:
                 h[f"{b}_ins"].on_click(self._ordered(lambda e, b=b: self._gui_insert(op, b)))
                 h[f"{b}_del"] = g.add_button(f"Delete {b}", color="gray")
                 h[f"{b}_del"].on_click(self._ordered(lambda e, b=b: self._gui_delete(op, b)))
-                h[f"{b}_dur"] = g.add_number(f"{b.capitalize()} duration (s)", initial_value=2.0, min=0.05,
-                                             max=600.0, step=0.05)
+                h[f"{b}_dur"] = g.add_number(f"{b.capitalize()} duration (s)", initial_value=2.0,
+                                             min=bus.MIN_KEYPOINT_GAP, max=bus.MAX_DURATION, step=0.05)
                 h[f"{b}_dur"].on_update(lambda e, b=b: self._gui_segment(op, b, duration=float(e.target.value)))
                 h[f"{b}_mode"] = g.add_dropdown(f"{b.capitalize()} mode", MODES, initial_value="decoupled")
                 h[f"{b}_mode"].on_update(lambda e, b=b: self._gui_segment(op, b, mode=e.target.value))
@@ -1471,11 +1481,11 @@ class UiNode:
 
     def _refresh_operator(self, op: _Operator, pose_only: bool = False) -> None:
         """Show ``op``'s selection: list entries, the selected segment's parameters and position."""
-        snap = self.editor.snapshot()
         h = op.h
         if not h:
             return
         with op.refresh_lock:
+            snap = self.editor.snapshot()  # inside the lock, as in _sync_gizmos
             outer, op.refresh_thread = op.refresh_thread, threading.get_ident()
             try:
                 self._write_operator_panel(op, snap, pose_only)
@@ -1599,8 +1609,12 @@ class UiNode:
 
     def _update_readouts(self) -> None:
         st, stat = self._state, self.status
+        silent = time.monotonic() - self._state_stamp
         if st is None:
             text = "**no state yet** (is the sim node running?)"
+        elif silent > STALE_AFTER:
+            text = (f"**sim not connected:** no state for {silent:.0f} s (the last at t = {st.t:.2f} s); commands, "
+                    "E-STOP included, reach no sim until it is back")
         else:
             c = st.controller
             ctrl = "ok" if c.ok else f"FAILED: {c.message}"
@@ -1616,6 +1630,16 @@ class UiNode:
                     + (f", {len(stat.operators)} on the bus" if stat is not None else ""))
         if self._readout.content != text:
             self._readout.content = text
+
+    def toggle_pause(self) -> None:
+        """Play / pause (the Space hotkey): a running playback by its own pause flag (the states it replays carry
+        the recorded one), else the sim by its state's."""
+        pb = self._playback
+        if pb is not None and pb.source == "playback" and time.monotonic() - self._playback_stamp < 2.0:
+            self._pub_playback.put(bus.encode(bus.PlaybackCmd(action="resume" if pb.paused else "pause")))
+            return
+        st = self._state
+        self.publish(bus.SimCmd(action="resume" if st is not None and st.paused else "pause"))
 
     def reset_metrics(self) -> None:
         """Start the live mission metrics afresh (e.g. before running the door preset)."""

@@ -11,6 +11,7 @@ import math
 import threading
 import time
 
+import msgspec
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -39,8 +40,11 @@ def test_add_insert_delete_and_times_are_running_sums_of_durations():
     c = e.insert("gripper", 1, pose((0.55, 0, 0.5)))  # splits the 3 s segment in two halves
     assert [k.kid for k in e.points["gripper"]] == [a, c, b]
     assert e.times("gripper") == [1.0, 2.5, 4.0]
-    e.delete(c)
-    assert [k.kid for k in e.points["gripper"]] == [a, b] and e.times("gripper") == [1.0, 2.5]
+    e.delete(c)  # its segment's time goes to the next keypoint: the later times stay
+    assert [k.kid for k in e.points["gripper"]] == [a, b] and e.times("gripper") == [1.0, 4.0]
+    e.delete(b)  # the last: nothing after it to keep in time
+    assert e.times("gripper") == [1.0]
+    b = e.add("gripper", pose((0.6, 0, 0.5)), duration=3.0)
     assert e.points["base"] == []
     with pytest.raises(ValueError, match="no keypoint with id"):
         e.delete(c)
@@ -476,6 +480,43 @@ def test_timeline_follows_a_playback_and_seeks_it():
         wait(lambda: not ui._timeline.visible, timeout=5.0, what="the timeline to hide")
         pub.undeclare()
         sub.undeclare()
+
+
+def test_readouts_say_when_the_sim_is_silent_space_toggles_a_playback_and_a_forward_seek_resets_metrics():
+    from server import recorder
+
+    with sim_and_ui() as (node, ui, s_ui):
+        wait(lambda: ui._state is not None and ui.metrics is not None, what="a state and the model")
+        node.stop()  # the sim goes quiet
+        wait(lambda: (ui._update_readouts(), "sim not connected" in ui._readout.content)[1], timeout=10.0,
+             what="the readout to say the sim is silent")
+        cmds: list[recorder.PlaybackCmd] = []
+        sub = s_ui.declare_subscriber(f"quadmanip/{ui.robot}/cmd/playback",
+                                      lambda smp: cmds.append(bus.decode(smp.payload.to_bytes(), recorder.PlaybackCmd)))
+        pub = s_ui.declare_publisher(f"quadmanip/{ui.robot}/playback")
+        for paused, want in ((True, "resume"), (False, "pause")):
+            t_end = time.monotonic() + 10
+            while time.monotonic() < t_end and not (ui._playback is not None and ui._playback.paused == paused):
+                pub.put(bus.encode(recorder.PlaybackStatus(file="x.mcap", t=3.0, t_start=0.0, t_end=9.0,
+                                                           paused=paused)))
+                time.sleep(0.05)
+            n = len(cmds)
+            ui.toggle_pause()  # Space: the player's own flag, not the replayed state's
+            wait(lambda: len(cmds) > n, what="a playback command")
+            assert cmds[-1].action == want
+        sub.undeclare()
+        pub.undeclare()
+
+        class Sample:  # what zenoh hands the state callback
+            def __init__(self, st):
+                self.payload = type("P", (), {"to_bytes": lambda _self, b=bus.encode(st): b})()
+
+        base = ui._state
+        for t in (3.0, 3.01, 3.02):
+            ui._on_state_sample(Sample(msgspec.structs.replace(base, t=t, source="playback", door_angle=1.2)))
+        assert math.degrees(ui.metrics.door_max) == pytest.approx(math.degrees(1.2))
+        ui._on_state_sample(Sample(msgspec.structs.replace(base, t=8.0, source="playback", door_angle=0.1)))
+        assert ui.metrics.door_max == pytest.approx(0.1)  # seeking forward starts the metrics afresh too
 
 
 def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
