@@ -85,7 +85,10 @@ class Condition:
         self.text = text
         self._toks = self._tokenize(text)
         self._i = 0
-        self.ast = self._expr()
+        try:
+            self.ast = self._expr()
+        except RecursionError:
+            raise ValueError(f"condition {text[:40]!r}... is nested too deeply") from None
         if self._i != len(self._toks):
             raise ValueError(f"unexpected {self._toks[self._i][1]!r} in condition {text!r}")
 
@@ -258,7 +261,11 @@ class Condition:
             except (TypeError, ValueError) as e:
                 raise ValueError(f"{n[1]}() failed in condition {self.text!r}: {e}") from None
         if op == "neg":
-            return -self._eval(n[1], state, extra)
+            a = self._eval(n[1], state, extra)
+            try:
+                return -a
+            except TypeError:
+                raise ValueError(f"cannot negate a {type(a).__name__} in condition {self.text!r}") from None
         if op == "not":
             return not self._eval(n[1], state, extra)
         if op == "and":

@@ -661,11 +661,25 @@ def _run_embedded(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
     return report
 
 
+class BusUnavailable(Exception):
+    """The mission's Zenoh session could not be opened."""
+
+
+def _uses_bus(args: argparse.Namespace) -> bool:
+    """A mission runs against a sim on the bus when any bus option is given (else on an embedded sim)."""
+    return bool(args.connect or getattr(args, "listen", None) or getattr(args, "zenoh_config", None))
+
+
 def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
     from server.client import Client
 
-    with Client(args.robot, connect=args.connect, listen=args.listen, config_file=getattr(args, "zenoh_config", None),
-                role="mission", name=f"{mission.name}-{uuid.uuid4().hex[:6]}") as c:
+    try:
+        client = Client(args.robot, connect=args.connect, listen=args.listen,
+                        config_file=getattr(args, "zenoh_config", None), role="mission",
+                        name=f"{mission.name}-{uuid.uuid4().hex[:6]}")
+    except Exception as e:  # a bad endpoint, a port in use, a bad config file
+        raise BusUnavailable(f"cannot open the Zenoh session: {e}") from e
+    with client as c:
         status = c.wait_for_sim(timeout=20.0)
         rec = None
         if getattr(args, "record", None):
@@ -713,8 +727,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"quadmanip mission: {e}", file=sys.stderr)
         return 2
     try:
-        report = _run_bus(mission, args) if args.connect else _run_embedded(mission, args)
-    except TimeoutError as e:  # --connect: no sim answered
+        report = _run_bus(mission, args) if _uses_bus(args) else _run_embedded(mission, args)
+    except (TimeoutError, BusUnavailable) as e:  # no sim answered, or no session
         print(f"quadmanip mission: {e}", file=sys.stderr)
         return 2
     if args.report and not write_report(report, args.report):

@@ -1131,7 +1131,12 @@ def main(args: Any = None) -> int:
         print(f"quadmanip record: {e}", file=sys.stderr)
         return 2
     try:
-        with bus.session_from_args(args) as session:
+        try:
+            opened = bus.session_from_args(args)
+        except Exception as e:  # a bad endpoint, a port in use, a bad config file
+            print(f"quadmanip record: cannot open the Zenoh session: {e}", file=sys.stderr)
+            return 2
+        with opened as session:
             rec = Recorder(session, robot, args.output, {"recorded_by": "quadmanip record"})
             rec.start(handle_sigterm=False)
             print(f"recording quadmanip/{robot}/** to {args.output} (Ctrl-C to stop)", flush=True)

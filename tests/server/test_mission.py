@@ -56,6 +56,7 @@ def test_conditions_evaluate_like_the_formula(text, value):
     ("q[x]", "integer index"),
     ("x" * 600, "longer than"),
     ("lambda: 1", "cannot read"),
+    ("(" * 120 + "1" + ")" * 120, "nested too deeply"),
 ])
 def test_bad_conditions_are_refused_at_parse_time(text, message):
     with pytest.raises(ValueError, match=message):
@@ -67,6 +68,7 @@ def test_bad_conditions_are_refused_at_parse_time(text, message):
     ("base.__class__", "no field"),
     ("q[10] > 0", "out of range"),
     ("mode + 1", "cannot apply"),
+    ("-mode == 1", "cannot negate a str"),
 ])
 def test_bad_fields_are_refused_when_evaluated(text, message):
     with pytest.raises(ValueError, match=message):
@@ -187,6 +189,17 @@ def test_a_mission_whose_robot_falls_fails_whatever_its_steps_said(tmp_path):
     rep = mission.run_mission(m, mission.EmbeddedBackend(limp))
     assert rep["steps"][0]["ok"] and rep["fell"]
     assert not rep["success"] and "the robot fell" in rep["failure"]
+
+
+def test_cli_mission_refuses_a_bus_it_cannot_open_and_takes_any_bus_option_for_the_bus(tmp_path, capsys):
+    from server.cli import build_parser
+
+    path = write(tmp_path, "[[step]]\nwait = 0.1")
+    args = build_parser().parse_args(["mission", str(path), "--connect", "foo", "--no-progress"])
+    assert mission.main(args) == 2 and "cannot open the Zenoh session" in capsys.readouterr().err
+    args = build_parser().parse_args(["mission", str(path), "--zenoh-config", str(tmp_path / "none.json5")])
+    assert mission._uses_bus(args)
+    assert mission.main(args) == 2 and "cannot open the Zenoh session" in capsys.readouterr().err
 
 
 def test_cli_mission_with_the_real_controller_writes_a_report(tmp_path, capsys):
