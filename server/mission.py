@@ -617,6 +617,8 @@ def prepare_output(path: str | os.PathLike, flag: str, folder: bool = False) -> 
         raise ValueError(f"{flag} {path}: cannot create the folder {where}: {e.strerror or e}") from None
     if not os.access(where, os.W_OK):
         raise ValueError(f"{flag} {path}: the folder {where} is not writable")
+    if not folder and out.exists() and not os.access(out, os.W_OK):
+        raise ValueError(f"{flag} {path}: the file exists and is not writable")
     return out
 
 

@@ -814,12 +814,27 @@ def main(args: Any = None) -> int:
     if not os.path.exists(args.file):
         print(f"quadmanip play: no such file: {args.file}", file=sys.stderr)
         return 2
-    with open(args.file, "rb") as fh:
-        magic = fh.read(8)
+    if os.path.isdir(args.file):
+        print(f"quadmanip play: {args.file} is a folder, not a recording", file=sys.stderr)
+        return 2
+    try:
+        with open(args.file, "rb") as fh:
+            magic = fh.read(8)
+    except OSError as e:
+        print(f"quadmanip play: cannot read {args.file}: {e.strerror or e}", file=sys.stderr)
+        return 2
     if magic != b"\x89MCAP0\r\n":
         print(f"quadmanip play: {args.file} is not an MCAP file (no MCAP magic at its start)", file=sys.stderr)
         return 2
-    recording = Recording.load(args.file)
+    try:
+        recording = Recording.load(args.file)
+    except (ValueError, TypeError, KeyError, msgspec.MsgspecError) as e:  # messages of another schema or version
+        print(f"quadmanip play: {args.file} is not a quadmanip recording this version can read: "
+              f"{type(e).__name__}: {e}", file=sys.stderr)
+        return 2
+    if not recording.complete and recording.of("state"):
+        print(f"quadmanip play: warning: {args.file} ends early ({recording.stopped_by}); "
+              f"it is read up to t = {recording.t_end:.2f} s", file=sys.stderr)
     if not recording.of("state"):
         why = f" ({recording.stopped_by})" if recording.stopped_by and not recording.complete else ""
         print(f"quadmanip play: {args.file} has no recorded states of robot {recording.robot!r}{why}", file=sys.stderr)
@@ -841,8 +856,8 @@ def main(args: Any = None) -> int:
             return 2
         try:
             report = verify(recording, tolerance=args.tolerance)
-        except ValueError as e:
-            print(json.dumps({"ok": False, "problems": [str(e)]}))
+        except (ValueError, TypeError, AttributeError, ImportError) as e:  # e.g. a simulation it cannot rebuild
+            print(json.dumps({"ok": False, "problems": [f"{type(e).__name__}: {e}"]}))
             return 1
         print(report.to_json(), flush=True)
         return 0 if report.ok else 1

@@ -488,6 +488,16 @@ def test_play_refuses_a_file_that_is_not_a_recording(tmp_path):
     assert P.main([str(junk), "--verify"]) == 2
     assert P.main([str(junk)]) == 2
     assert P.main([str(tmp_path / "missing.mcap")]) == 2
+    assert P.main([str(tmp_path), "--verify"]) == 2  # a folder
+    other = tmp_path / "other.mcap"  # an MCAP whose state channel carries another tool's messages
+    with open(other, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start()
+        sid = w.register_schema("State", "jsonschema", b"{}")
+        cid = w.register_channel("quadmanip/aliengo/state", "json", sid)
+        w.add_message(cid, log_time=1, publish_time=1, data=b'{"t": 0.0, "speed": 3}')
+        w.finish()
+    assert P.main([str(other), "--verify"]) == 2
 
 
 def test_a_reset_between_two_states_is_replayed_at_its_own_time(tmp_path):
