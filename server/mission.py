@@ -347,8 +347,12 @@ class EmbeddedBackend:
         return self._state
 
     def send(self, kind: str, cmd: Any) -> None:
-        """Validate like the bus does and apply; a refusal raises :class:`MissionError`."""
+        """Validate like the bus does and apply; a refusal raises :class:`MissionError`. Pausing, stepping and
+        the pacing speed are refused: the mission itself steps an embedded sim, as fast as it can."""
         core = self.core
+        if kind == "sim" and getattr(cmd, "action", None) in ("pause", "resume", "step", "speed"):
+            raise MissionError(f"sim {cmd.action} has no meaning in an embedded mission (it steps the sim itself, as "
+                               "fast as it can); run it against a sim node with --connect")
         try:
             typed = bus.parse_command(kind, bus.encode(cmd), base_position=np.asarray(self._state.base.position), now=core.t)
         except bus.CommandError as e:

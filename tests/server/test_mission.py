@@ -174,6 +174,7 @@ def test_embedded_mission_fails_on_timeouts_refusals_and_false_expectations(tmp_
         ("[[step]]\nexpect = 'base.position[2] > 1.0'", "expected"),
         ("[[step]]\nkeypoints = { base = [ { t = 1.0, position = [0.0, 0.0, 0.9] } ] }", "out of the workspace"),
         ("[[step]]\nestop = 'engage'\n[[step]]\ngripper = 'open'", "e-stop engaged"),
+        ("[[step]]\nsim = 'pause'\n[[step]]\nwait = 0.2", "no meaning in an embedded mission"),
         ("timeout = 0.3\n[[step]]\nwait = 0.5\n[[step]]\nwait = 0.1", "within 0.3 s"),
         ("timeout = 1.0\n[[step]]\nkeypoints = { base = [ { t = 3.0, position = [0.0, 0.0, -0.02] } ] }\n"
          "relative = true\ntimeout = 0.5", "after the mission's timeout of 1 s"),
