@@ -18,6 +18,7 @@ that are imported only when their command runs; a command whose implementation i
 from __future__ import annotations
 
 import argparse
+import math
 import importlib
 import json
 import os
@@ -172,6 +173,9 @@ def cmd_sim(args: argparse.Namespace, with_ui: bool) -> int:
               file=sys.stderr)
         ui_mod = None
     try:
+        duration = getattr(args, "duration", None)
+        if duration is not None and not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"--duration must be a positive number of seconds, got {duration}")
         if args.record:
             from server.mission import prepare_output
 

@@ -63,6 +63,8 @@ def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
     assert "is not an MCAP file" in refused(capsys, ["play", str(f / "not.mcap")])
     assert "--output" in refused(capsys, ["record", "--output", str(f / "afile" / "x.mcap")])
     assert "no benchmark named nosuch" in refused(capsys, ["bench", "--only", "nosuch"])
+    assert "--duration must be a positive" in refused(capsys, ["sim", "--headless", "--duration", "nan"])
+    assert "--duration must be a positive" in refused(capsys, ["record", "-o", str(f / "r.mcap"), "--duration", "-1"])
 
 
 def test_large_quaternions_are_normalised_not_taken_for_zero():
