@@ -80,7 +80,7 @@ MISSION_ROBOT = models.RobotParams()
 HANDLE_TURN = 0.95
 RELEASE_BACKOFF = 0.15  # m: the open hand backs off the lever this far (clear of the leaf as it settles on the body)
 RELEASE_CLEARANCE = 0.03  # m: the release is done when the hand is at least this far from the lever's axis (measured
-# 4.5-11.8 cm at the release's end on the 40 doors of sweep seed 3, after the leaf came to rest on the body)
+# 4.3-11.8 cm at the release's end on the 160 doors of sweep seeds 1-4, after the leaf came to rest on the body)
 # m: the feet's nominal offset from the trunk's centre line for the whole mission (control.gait's default, the
 # hips' 0.134, is for open ground). The held door pulls the hand sideways with 25-30 N at 0.9 m height; on the
 # hips' width the robot stood on its right feet only, left feet at the 5 N minimum, and tipped over (measured,
