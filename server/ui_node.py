@@ -605,6 +605,7 @@ class UiNode:
         self._state: bus.State | None = None
         self._state_seq = 0
         self._state_stamp = time.monotonic()  # wall time of the last state received
+        self._sim_lost = False  # q/status went unanswered: ask q/model again when it answers
         self._plan: bus.Plan | None = None
         self._plan_seq = 0
         self._events: collections.deque[bus.Event] = collections.deque(maxlen=6)
@@ -860,7 +861,8 @@ class UiNode:
                         s.scene.add_mesh_simple(f"/plan/ghost/{name}/m{j}", np.asarray(mesh.vertices, np.float32),
                                                 np.asarray(mesh.faces, np.uint32), color=(230, 30, 160),
                                                 opacity=0.35, cast_shadow=False, receive_shadow=False)
-            self._status_label.remove()
+            if not self.scene_ready.is_set():
+                self._status_label.remove()
             self.scene_ready.set()
             self._base_frame.visible = True
             self._gripper_frame.visible = True
@@ -1551,12 +1553,37 @@ class UiNode:
                     except TimeoutError:
                         pass
                 try:
-                    self.status = bus.query_one(self.session, bus.key_q_status(self.robot), bus.Status, timeout=1.0)
+                    status = bus.query_one(self.session, bus.key_q_status(self.robot), bus.Status, timeout=1.0)
                 except TimeoutError:
-                    self.status = None
+                    status = None
+                    self._sim_lost = True
+                restarted = status is not None and self.status is not None and status.steps < self.status.steps
+                if status is not None and self.model is not None and (self._sim_lost or restarted):
+                    self._sim_lost = False
+                    self._refetch_model()  # the sim came back, perhaps another one: its door may differ
+                self.status = status
             except Exception as e:  # noqa: BLE001 - keep asking
                 self._log_once(e)
             self._stop.wait(max(0.0, 1.0 - (time.monotonic() - t0)))
+
+    def _refetch_model(self) -> None:
+        """Ask ``q/model`` again; if the scene differs (another door, another robot), redraw it and start the
+        metrics afresh with the new door's distance (the door preset plans from :attr:`model`)."""
+        try:
+            model = bus.query_one(self.session, bus.key_q_model(self.robot), bus.ModelDescription, timeout=1.0)
+        except TimeoutError:
+            self._sim_lost = True  # ask again next time
+            return
+        old = self.model
+        if old is not None and (model.door, model.bodies, model.geoms) == (old.door, old.bodies, old.geoms):
+            return
+        self.model = model
+        from server.door_mission import LiveMetrics
+
+        d = model.door.get("distance")
+        with self._metrics_lock:
+            self.metrics = LiveMetrics() if d is None else LiveMetrics(float(d))
+        self._build_model_scene(model)
 
     def _log_once(self, e: Exception) -> None:
         key = f"{type(e).__name__}: {e}"

@@ -519,6 +519,38 @@ def test_readouts_say_when_the_sim_is_silent_space_toggles_a_playback_and_a_forw
         assert ui.metrics.door_max == pytest.approx(0.1)  # seeking forward starts the metrics afresh too
 
 
+def test_a_sim_restarted_with_another_door_is_drawn_and_measured_anew():
+    import models
+
+    ep = bus.free_endpoint()
+    s_sim = bus.open_session(listen=[ep])
+    node = SimNode(Simulation(controller=JointHoldController()), s_sim, "aliengo")
+    th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
+    th.start()
+    s_ui = bus.open_session(listen=[bus.free_endpoint()], connect=[ep])
+    ui = UiNode(s_ui, port=bus.free_port(), help_port=0).start()
+    try:
+        wait(lambda: ui.metrics is not None, what="the first sim's model")
+        assert ui.model.door["distance"] == pytest.approx(1.0)
+        node.stop()
+        th.join(10)
+        s_sim.close()
+        time.sleep(2.5)  # long enough for the UI's status query to go unanswered
+        s_sim = bus.open_session(listen=[ep])
+        door = models.DoorParams(width=0.8, distance=1.3)
+        node = SimNode(Simulation(door=door, controller=JointHoldController()), s_sim, "aliengo")
+        th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
+        th.start()
+        wait(lambda: ui.model.door["distance"] == pytest.approx(1.3), timeout=20.0, what="the new sim's model")
+        assert ui.model.door["width"] == pytest.approx(0.8) and ui.metrics.door_distance == pytest.approx(1.3)
+    finally:
+        ui.stop()
+        node.stop()
+        th.join(10)
+        s_ui.close()
+        s_sim.close()
+
+
 def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
     import zenoh
 
