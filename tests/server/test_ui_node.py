@@ -299,14 +299,19 @@ def test_static_server_serves_the_help_page_and_nothing_outside_it():
 # ================================================================================================ node on the bus
 
 
-@contextlib.contextmanager
-def sim_and_ui():
-    ep = bus.free_endpoint()
+def _sim_node(ep: str, sim: Simulation) -> tuple:
+    """A sim node listening on ``ep``, running in a thread: (session, node, thread)."""
     s_sim = bus.open_session(listen=[ep])
-    sim = Simulation(controller=JointHoldController())
     node = SimNode(sim, s_sim, "aliengo")
     th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
     th.start()
+    return s_sim, node, th
+
+
+@contextlib.contextmanager
+def sim_and_ui(sim: Simulation | None = None, ep: str | None = None):
+    ep = ep or bus.free_endpoint()
+    s_sim, node, th = _sim_node(ep, sim or Simulation(controller=JointHoldController()))
     s_ui = bus.open_session(listen=[bus.free_endpoint()], connect=[ep])
     ui = UiNode(s_ui, port=bus.free_port(), help_port=0).start()
     try:
@@ -523,32 +528,21 @@ def test_a_sim_restarted_with_another_door_is_drawn_and_measured_anew():
     import models
 
     ep = bus.free_endpoint()
-    s_sim = bus.open_session(listen=[ep])
-    node = SimNode(Simulation(controller=JointHoldController()), s_sim, "aliengo")
-    th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
-    th.start()
-    s_ui = bus.open_session(listen=[bus.free_endpoint()], connect=[ep])
-    ui = UiNode(s_ui, port=bus.free_port(), help_port=0).start()
-    try:
+    with sim_and_ui(ep=ep) as (node, ui, s_ui):
         wait(lambda: ui.metrics is not None, what="the first sim's model")
         assert ui.model.door["distance"] == pytest.approx(1.0)
         node.stop()
-        th.join(10)
-        s_sim.close()
+        node.session.close()
         time.sleep(2.5)  # long enough for the UI's status query to go unanswered
-        s_sim = bus.open_session(listen=[ep])
         door = models.DoorParams(width=0.8, distance=1.3)
-        node = SimNode(Simulation(door=door, controller=JointHoldController()), s_sim, "aliengo")
-        th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
-        th.start()
-        wait(lambda: ui.model.door["distance"] == pytest.approx(1.3), timeout=20.0, what="the new sim's model")
-        assert ui.model.door["width"] == pytest.approx(0.8) and ui.metrics.door_distance == pytest.approx(1.3)
-    finally:
-        ui.stop()
-        node.stop()
-        th.join(10)
-        s_ui.close()
-        s_sim.close()
+        s2, node2, th2 = _sim_node(ep, Simulation(door=door, controller=JointHoldController()))
+        try:
+            wait(lambda: ui.model.door["distance"] == pytest.approx(1.3), timeout=20.0, what="the new sim's model")
+            assert ui.model.door["width"] == pytest.approx(0.8) and ui.metrics.door_distance == pytest.approx(1.3)
+        finally:
+            node2.stop()
+            th2.join(10)
+            s2.close()
 
 
 def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
