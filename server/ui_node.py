@@ -628,6 +628,7 @@ class UiNode:
         self._body_index: dict[str, int] = {}
         self._ghost_handles: dict[str, Any] = {}
         self._gizmos: dict[int, Any] = {}
+        self._drag_pending: dict[int, tuple[int, Any]] = {}  # keypoint -> (operator, handle) of its newest move
         self._lock_labels: dict[int, Any] = {}
         self._kp_labels: dict[int, Any] = {}
         self._gizmo_version = -1
@@ -1059,10 +1060,25 @@ class UiNode:
 
     def _make_drag_cb(self, kid: int) -> Callable[[Any], Any]:
         # async: viser awaits it on its loop, so start / update / end are handled in order (a plain def would
-        # run in the thread pool, possibly out of order); the planner takes a few ms per drag message
+        # run in the thread pool, possibly out of order). A move only records the newest pose and schedules one
+        # replan: moves that arrive meanwhile coalesce into it, so a client's next message (an E-STOP click) waits
+        # for one replan at most, not for one per queued move (0.18 s each with 500 keypoints)
         async def cb(event: Any) -> None:
+            if event.phase == "update":
+                fresh = kid not in self._drag_pending
+                self._drag_pending[kid] = (event.client_id, event.target)
+                if fresh:
+                    asyncio.get_running_loop().call_soon(self._run_pending_drag, kid)
+                return
+            self._run_pending_drag(kid)  # a start or an end comes after the moves before it
             self.on_drag(kid, event.client_id, event.phase, event.target)
         return cb
+
+    def _run_pending_drag(self, kid: int) -> None:
+        """Apply the newest recorded move of ``kid`` (if any is pending)."""
+        pending = self._drag_pending.pop(kid, None)
+        if pending is not None:
+            self.on_drag(kid, pending[0], "update", pending[1])
 
     def on_drag(self, kid: int, client_id: int, phase: str, handle: Any) -> None:
         """A gizmo message from ``client_id`` (phase start / update / end). The first operator to start a drag

@@ -545,6 +545,32 @@ def test_a_sim_restarted_with_another_door_is_drawn_and_measured_anew():
             s2.close()
 
 
+def test_queued_drag_moves_coalesce_into_one_replan_before_the_next_message():
+    with sim_and_ui() as (node, ui, s_ui):
+        calls: list[tuple[str, float]] = []
+        ui.on_drag = lambda kid, client, phase, handle: calls.append((phase, handle.position[0]))
+
+        class Handle:
+            position = (0.0, 0.0, 0.0)
+
+        class Event:
+            def __init__(self, phase):
+                self.phase, self.client_id, self.target = phase, 1, Handle
+
+        cb = ui._make_drag_cb(7)
+
+        async def drag() -> None:
+            await cb(Event("start"))
+            for i in range(50):  # 50 moves queued on the loop before it gets to run anything else
+                Handle.position = (0.01 * i, 0.0, 0.0)
+                await cb(Event("update"))
+            await cb(Event("end"))
+            await asyncio.sleep(0.01)
+
+        asyncio.run(drag())
+        assert calls == [("start", 0.0), ("update", 0.49), ("end", 0.49)]  # one replan, at the newest pose
+
+
 def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
     import zenoh
 
