@@ -1356,8 +1356,9 @@ class UiNode:
         self.publish(bus.SimCmd(action=action, n=10))
 
     def _gui_execute(self, op: _Operator) -> None:
+        st = self._state  # checked as the sim will check it: reach and speed from where the base is now
         try:
-            bus.validate_keypoints(self.editor.to_command(), None)
+            bus.validate_keypoints(self.editor.to_command(), None if st is None else np.asarray(st.base.position))
         except ValueError as e:
             op.client.add_notification("Not sent", str(e), color="red", auto_close_seconds=6.0)
             return

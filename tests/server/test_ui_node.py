@@ -571,6 +571,26 @@ def test_queued_drag_moves_coalesce_into_one_replan_before_the_next_message():
         assert calls == [("start", 0.0), ("update", 0.49), ("end", 0.49)]  # one replan, at the newest pose
 
 
+def test_execute_refuses_in_the_panel_what_the_sim_would_refuse_from_where_the_base_is():
+    with sim_and_ui() as (node, ui, s_ui):
+        wait(lambda: ui._state is not None, what="a state")
+        notes: list[tuple[str, str]] = []
+
+        class Client:
+            client_id = 3
+
+            def add_notification(self, title, body, **kw):
+                notes.append((title, body))
+
+        op = type("Op", (), {"client": Client()})()
+        x, y, z = ui._state.base.position
+        ui.editor.add("gripper", pose((x + 1.5, y, z)), duration=2.0)  # beyond the arm's reach from the base now
+        sent = []
+        ui.execute = lambda source: sent.append(source)
+        ui._gui_execute(op)
+        assert not sent and notes and notes[0][0] == "Not sent" and "out of reach" in notes[0][1]
+
+
 def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
     import zenoh
 
