@@ -338,7 +338,7 @@ def add_grasp_weld(spec) -> None:
         g.contype = int(g.contype) | GRASP_PAD_BIT
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     """Distance from point p to the segment [a, b]: |p - (a + clip(((p-a).(b-a))/|b-a|^2, 0, 1) (b-a))|."""
     ab = b - a
     s = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
@@ -361,7 +361,7 @@ def grasp_check(model, data) -> dict:
     centre = data.geom_xpos[lever_id]
     axis = data.geom_xmat[lever_id].reshape(3, 3)[:, 2]  # a capsule's axis is its local z
     site = data.site_xpos[model.site("gripper").id]
-    dist = _segment_distance(site, centre - half * axis, centre + half * axis)
+    dist = segment_distance(site, centre - half * axis, centre + half * axis)
     pads = {model.geom("left_finger_pad").id, model.geom("right_finger_pad").id}
     touching = set()
     for i in range(data.ncon):

@@ -300,11 +300,9 @@ def leaf_clearance(geo: DoorGeometry, points: np.ndarray, radii: np.ndarray, ang
 def lever_distance(geo: DoorGeometry, door_angle: float, handle_angle: float, point: np.ndarray) -> float:
     """Distance (m) from ``point`` to the lever's axis, the segment from its pivot to its tip, at the given door
     and handle angles: min over s in [0, L] of |point - handle_point(door_angle, handle_angle, s)|."""
-    p0 = geo.handle_point(door_angle, handle_angle, 0.0)
-    d = geo.handle_point(door_angle, handle_angle, geo.handle_length) - p0
-    w = np.asarray(point, dtype=float) - p0
-    s = min(max(float(w @ d) / float(d @ d), 0.0), 1.0)
-    return float(np.linalg.norm(w - s * d))
+    pivot = geo.handle_point(door_angle, handle_angle, 0.0)
+    tip = geo.handle_point(door_angle, handle_angle, geo.handle_length)
+    return door_model.segment_distance(np.asarray(point, dtype=float), pivot, tip)
 
 
 def _yaw_of(v: np.ndarray) -> float:

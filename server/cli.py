@@ -18,7 +18,6 @@ that are imported only when their command runs; a command whose implementation i
 from __future__ import annotations
 
 import argparse
-import math
 import importlib
 import json
 import os
@@ -173,12 +172,10 @@ def cmd_sim(args: argparse.Namespace, with_ui: bool) -> int:
               file=sys.stderr)
         ui_mod = None
     try:
-        duration = getattr(args, "duration", None)
-        if duration is not None and not (math.isfinite(duration) and duration > 0):
-            raise ValueError(f"--duration must be a positive number of seconds, got {duration}")
-        if args.record:
-            from server.mission import prepare_output
+        from server.mission import check_duration, prepare_output
 
+        check_duration(getattr(args, "duration", None))
+        if args.record:
             prepare_output(args.record, "--record")
         sim = sim_node.build_simulation(args)
     except (ValueError, OSError) as e:

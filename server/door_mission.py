@@ -949,10 +949,12 @@ class DoorMission:
         self.wait(T["release"][1] - t_back)
         st = self.states[-1]
         clear = door_planner.lever_distance(geo, st.door_angle, st.handle_angle, np.asarray(st.gripper.position))
-        self._end(ph, not self.core.grasped and clear >= RELEASE_CLEARANCE,
-                  f"gripper open, weld released, the hand {clear * 100:.1f} cm from the lever"
-                  + ("" if clear >= RELEASE_CLEARANCE else f" (less than {RELEASE_CLEARANCE * 100:.0f} cm: still on it)")
-                  if not self.core.grasped else "still welded")
+        detail = f"gripper open, weld released, the hand {clear * 100:.1f} cm from the lever"
+        if clear < RELEASE_CLEARANCE:
+            detail += f" (less than {RELEASE_CLEARANCE * 100:.0f} cm: still on it)"
+        if self.core.grasped:
+            detail = "still welded"
+        self._end(ph, not self.core.grasped and clear >= RELEASE_CLEARANCE, detail)
         if self.stop_after == "release":
             return
 
@@ -1163,10 +1165,7 @@ class DoorMission:
             recorder, self.recorder = self.recorder, None
             if recorder is not None:
                 recorder.close()
-        if recorder is not None and recorder.sink.failed:
-            report["success"] = False
-            report["failure"] = report["failure"] or f"the recording failed: {recorder.sink.error}"
-        return report
+        return mission_mod.fail_if_recording_failed(report, None if recorder is None else recorder.sink)
 
     def _run(self) -> dict[str, Any]:
         wall0 = time.perf_counter()

@@ -626,6 +626,12 @@ def prepare_output(path: str | os.PathLike, flag: str, folder: bool = False) -> 
     return out
 
 
+def check_duration(duration: float | None, flag: str = "--duration") -> None:
+    """A ``--duration`` option is None (no limit) or a positive, finite number of seconds; else ValueError."""
+    if duration is not None and not (math.isfinite(duration) and duration > 0):
+        raise ValueError(f"{flag} must be a positive number of seconds, got {duration}")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The options of ``quadmanip mission`` (bus options come from :func:`server.bus.add_bus_arguments`)."""
     p.add_argument("name", help="a named mission (e.g. door), a mission FILE.toml, or a file under missions/")
@@ -660,7 +666,12 @@ def _run_embedded(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
                              Metrics(door_plane_x=door.distance))
     finally:
         backend.close()
-    sink = getattr(sim, "sink", None)
+    return fail_if_recording_failed(report, getattr(sim, "sink", None))
+
+
+def fail_if_recording_failed(report: dict[str, Any], sink: Any) -> dict[str, Any]:
+    """A run whose recording could not be written (``sink``, an :class:`server.recorder.McapSink`, or None)
+    fails: ``success`` False, the write error as its ``failure`` unless it already has one."""
     if sink is not None and sink.failed:
         report["success"] = False
         report["failure"] = report["failure"] or f"the recording failed: {sink.error}"
@@ -686,7 +697,7 @@ def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
     except Exception as e:  # a bad endpoint, a port in use, a bad config file
         raise BusUnavailable(f"cannot open the Zenoh session: {e}") from e
     with client as c:
-        status = c.wait_for_sim(timeout=20.0)
+        c.wait_for_sim(timeout=20.0)
         rec = None
         if getattr(args, "record", None):
             from server.recorder import Recorder
@@ -696,12 +707,12 @@ def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
             model = c.model()
             door_x = float(model.door.get("distance", 1.0))
             backend = BusBackend(c)
-            return run_mission(mission, backend, Progress(len(mission.steps), not args.no_progress),
-                               Metrics(door_plane_x=door_x))
+            report = run_mission(mission, backend, Progress(len(mission.steps), not args.no_progress),
+                                 Metrics(door_plane_x=door_x))
         finally:
             if rec is not None:
                 rec.close()
-        del status
+        return fail_if_recording_failed(report, None if rec is None else rec.sink)
 
 
 def main(args: argparse.Namespace) -> int:

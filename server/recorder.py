@@ -1123,12 +1123,10 @@ def main(args: Any = None) -> int:
     old_int = signal.signal(signal.SIGINT, on_signal)
     robot = getattr(args, "robot", bus.DEFAULT_ROBOT)
     duration = getattr(args, "duration", None)
-    if duration is not None and not (math.isfinite(duration) and duration > 0):
-        print(f"quadmanip record: --duration must be a positive number of seconds, got {duration}", file=sys.stderr)
-        return 2
-    from server.mission import prepare_output
+    from server.mission import check_duration, prepare_output
 
     try:
+        check_duration(duration)
         prepare_output(args.output, "--output")
     except ValueError as e:
         print(f"quadmanip record: {e}", file=sys.stderr)

@@ -1202,11 +1202,10 @@ class UiNode:
             self._metrics_reset.on_click(lambda e: self.reset_metrics())
         safety.float(x=15, y=-15, width=320)
         # hotkeys (also in the command palette); the help page lists them
-        toggle_pause = self.toggle_pause
 
         for label, key, desc, fn in (
             ("Emergency stop", "escape", "cmd/estop engage", lambda: self.estop(source="hotkey")),
-            ("Play / pause", "space", "cmd/sim pause or resume", toggle_pause),
+            ("Play / pause", "space", "cmd/sim pause or resume", self.toggle_pause),
             ("Step", "N", "cmd/sim step 10 physics steps (while paused)",
              lambda: self.publish(bus.SimCmd(action="step", n=10))),
             ("Execute keypoints", "X", "cmd/keypoints with the edited keypoints", lambda: self.execute("hotkey")),
@@ -1558,15 +1557,8 @@ class UiNode:
             try:
                 if self.model is None:
                     try:
-                        model = bus.query_one(self.session, bus.key_q_model(self.robot), bus.ModelDescription,
-                                              timeout=1.0)
-                        self.model = model
-                        from server.door_mission import LiveMetrics
-
-                        d = model.door.get("distance")
-                        with self._metrics_lock:
-                            self.metrics = LiveMetrics() if d is None else LiveMetrics(float(d))
-                        self._build_model_scene(model)
+                        self._adopt_model(bus.query_one(self.session, bus.key_q_model(self.robot),
+                                                        bus.ModelDescription, timeout=1.0))
                     except TimeoutError:
                         pass
                 try:
@@ -1592,11 +1584,14 @@ class UiNode:
             self._sim_lost = True  # ask again next time
             return
         old = self.model
-        if old is not None and (model.door, model.bodies, model.geoms) == (old.door, old.bodies, old.geoms):
-            return
-        self.model = model
+        if old is None or (model.door, model.bodies, model.geoms) != (old.door, old.bodies, old.geoms):
+            self._adopt_model(model)
+
+    def _adopt_model(self, model: bus.ModelDescription) -> None:
+        """Take ``model`` as the sim's: live metrics for its door's distance, and the scene drawn from it."""
         from server.door_mission import LiveMetrics
 
+        self.model = model
         d = model.door.get("distance")
         with self._metrics_lock:
             self.metrics = LiveMetrics() if d is None else LiveMetrics(float(d))
@@ -1675,11 +1670,18 @@ class UiNode:
         if self._readout.content != text:
             self._readout.content = text
 
+    def _running_playback(self) -> bus.PlaybackStatus | None:
+        """The status of a ``quadmanip play`` that is publishing (heard from in the last 2 s), else None."""
+        pb = self._playback
+        if pb is not None and pb.source == "playback" and time.monotonic() - self._playback_stamp < 2.0:
+            return pb
+        return None
+
     def toggle_pause(self) -> None:
         """Play / pause (the Space hotkey): a running playback by its own pause flag (the states it replays carry
         the recorded one), else the sim by its state's."""
-        pb = self._playback
-        if pb is not None and pb.source == "playback" and time.monotonic() - self._playback_stamp < 2.0:
+        pb = self._running_playback()
+        if pb is not None:
             self._pub_playback.put(bus.encode(bus.PlaybackCmd(action="resume" if pb.paused else "pause")))
             return
         st = self._state
@@ -1714,8 +1716,8 @@ class UiNode:
 
     def _update_timeline(self) -> None:
         """Show the timeline while a playback publishes its status (``quadmanip/{r}/playback``), at its time."""
-        pb = self._playback
-        playback = pb is not None and pb.source == "playback" and time.monotonic() - self._playback_stamp < 2.0
+        pb = self._running_playback()
+        playback = pb is not None
         if self._timeline.visible != playback:
             self._timeline.visible = playback
         if not playback:

@@ -180,6 +180,21 @@ def test_verify_refuses_a_recording_without_initial_state(tmp_path):
 # -- a session recorded from the bus ------------------------------------------------------------------------
 
 
+def _run_driven(node: SimNode, sim: Simulation, session, duration: float, commands: list) -> None:
+    """Run ``node`` for ``duration`` s of sim time while a second peer (``session``) puts ``commands``, each
+    (sim time, key, payload), in order, as soon as the sim reaches its time."""
+    def operator() -> None:
+        for t, key, payload in commands:
+            while sim.t < t:
+                time.sleep(0.002)
+            session.put(key, payload)
+
+    th = threading.Thread(target=operator)
+    th.start()
+    asyncio.run(node.run(duration=duration))
+    th.join()
+
+
 @pytest.mark.e2e
 def test_bus_recording_of_a_sim_node_verifies(tmp_path):
     """A sim node (fast) with --record, driven by a second peer: keypoints, a refused command, e-stop."""
@@ -191,19 +206,9 @@ def test_bus_recording_of_a_sim_node_verifies(tmp_path):
         recorder = R.start_embedded(s1, "aliengo", path, sim=sim)
         node = SimNode(sim, s1, "aliengo", fast=True)
 
-        def operator() -> None:
-            while sim.t < 0.05:
-                time.sleep(0.002)
-            s2.put(bus.key_cmd_keypoints(), bus.encode(cmd))
-            while sim.t < 0.25:
-                time.sleep(0.002)
-            s2.put(bus.key_cmd_gripper(), b'{"action": "squeeze"}')
-            s2.put(bus.key_cmd_estop(), bus.encode(bus.EstopCmd(action="engage")))
-
-        th = threading.Thread(target=operator)
-        th.start()
-        asyncio.run(node.run(duration=0.4))
-        th.join()
+        _run_driven(node, sim, s2, 0.4, [(0.05, bus.key_cmd_keypoints(), bus.encode(cmd)),
+                                         (0.25, bus.key_cmd_gripper(), b'{"action": "squeeze"}'),
+                                         (0.25, bus.key_cmd_estop(), bus.encode(bus.EstopCmd(action="engage")))])
         time.sleep(0.3)
         recorder.close()
     r = P.Recording.load(path)
@@ -231,15 +236,7 @@ def test_a_bus_recorder_of_a_door_sim_node_rebuilds_the_door_simulation(tmp_path
         time.sleep(0.5)  # the recorder's subscription reaches the node before its first state
         node = SimNode(sim, s1, "aliengo", fast=True)
 
-        def operator() -> None:
-            while sim.t < 0.05:
-                time.sleep(0.002)
-            s2.put(bus.key_cmd_keypoints(), bus.encode(walk))
-
-        th = threading.Thread(target=operator)
-        th.start()
-        asyncio.run(node.run(duration=0.5))
-        th.join()
+        _run_driven(node, sim, s2, 0.5, [(0.05, bus.key_cmd_keypoints(), bus.encode(walk))])
         time.sleep(0.5)
         recorder.close()
     r = P.Recording.load(path)
