@@ -687,7 +687,6 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
     for i, k in enumerate(cmd.gripper):
         if k.position[2] < GRIPPER_Z_MIN:
             raise CommandError(f"gripper[{i}].position z = {k.position[2]:.3f} m is below the floor")
-    for i, k in enumerate(cmd.gripper):
         pb = _base_position_at(k.t, cmd.base, base_position)
         if pb is None:
             continue

@@ -608,20 +608,17 @@ class Simulation:
         if active:
             return old.replan(self.t, times, poses, mode=per_segment(modes), scaling=per_segment(scalings))
         X_now = self._reference(which)
-        v_start = None
+        X_start, v_start = X_now.copy(), None  # the pose at the start, and the twist now
         if which == "gripper" and self.gripper_in_base:
             carrier = base_plan if base_plan is not None else self.base_traj
             Xb, Vb, Ab = carrier.sample(self.t)
             X_rel = np.linalg.inv(Xb) @ X_now
             v_start = compose_relative((Xb, Vb, Ab), X_rel)[1]
             if later:
-                times.insert(0, t0)
-                poses.insert(0, carrier.sample(t0)[0] @ X_rel)
-                modes.insert(0, cmd.mode)
-                scalings.insert(0, cmd.scaling)
-        elif later:
+                X_start = carrier.sample(t0)[0] @ X_rel
+        if later:
             times.insert(0, t0)
-            poses.insert(0, X_now.copy())
+            poses.insert(0, X_start)
             modes.insert(0, cmd.mode)
             scalings.insert(0, cmd.scaling)
         return Trajectory.from_keypoints([self.t, *times], [X_now, *poses], mode=per_segment(modes),
