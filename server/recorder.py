@@ -65,6 +65,7 @@ from server import bus
 
 CHUNK_SIZE = 256 * 1024  # bytes of uncompressed records per chunk
 FLUSH_INTERVAL = 0.5  # s of wall time: the longest a message waits before its chunk reaches the file
+WAKE_INTERVAL = 0.05  # s of wall time between two batches of the writer thread
 FULLSTATE_PERIOD = 0.1  # s of sim time between two full states
 FORMAT = "quadmanip-mcap/1"
 STATE_SPEC = bus.STATE_SPEC
@@ -443,6 +444,7 @@ class McapSink:
         self._flush_interval = flush_interval
         self._tf_every = tf_every
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake = threading.Event()  # set by flush() and close(); put() does not wake the writer
         self._thread: threading.Thread | None = None
         self._closed = False
         self._lock = threading.Lock()
@@ -451,6 +453,7 @@ class McapSink:
         self.error: BaseException | None = None
         self._started = False
         self.writer_cpu_s = 0.0  # CPU time the writer thread used (set when closed)
+        self.batches = 0  # how many times the writer thread woke and found messages to write
 
     # -- public API (any thread) --------------------------------------------------------------------------------
 
@@ -502,6 +505,7 @@ class McapSink:
         """Ask the writer thread to close the current chunk and flush it to the OS."""
         if not self._closed:
             self._queue.put(_FLUSH)
+            self._wake.set()
 
     def close(self) -> None:
         """Write everything queued, the summary and the footer; close the file. Idempotent."""
@@ -511,6 +515,7 @@ class McapSink:
                 return
             self._closed = True
         self._queue.put(_STOP)
+        self._wake.set()
         if self._thread is not None:
             self._thread.join()
 
@@ -523,44 +528,45 @@ class McapSink:
     # -- writer thread ------------------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        """The writer loop: wake every ``WAKE_INTERVAL`` s (or at once on flush/close) and write what was queued.
+
+        Waking per batch, not per message, matters with one GIL: a thread woken by every ``put`` takes the GIL
+        from the control loop hundreds of times a second, and each hand-over costs that loop more than the
+        message's own encoding (measured: the control thread lost 11 % to a per-message writer, see the
+        recorder benchmark)."""
         cpu0 = time.thread_time()
         next_flush = time.monotonic() + self._flush_interval
         dirty = False
+        stop = False
         try:
-            while True:
-                try:
-                    item = self._queue.get(timeout=max(0.0, next_flush - time.monotonic()))
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                if item is _FLUSH:
-                    next_flush = 0.0
-                elif item is not None:
+            while not stop:
+                self._wake.wait(max(0.0, min(WAKE_INTERVAL, next_flush - time.monotonic())))
+                self._wake.clear()
+                wrote = False
+                while True:
+                    try:
+                        item = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if item is _STOP:  # everything put before close() is ahead of it in the queue
+                        stop = True
+                        break
+                    if item is _FLUSH:
+                        next_flush = 0.0
+                        continue
                     try:
                         self._write(item)
-                        dirty = True
+                        dirty = wrote = True
                     except OSError:  # the file cannot be written: the recording stops (see failed)
                         raise
                     except Exception as e:  # a bad message must not stop the recording
                         self._note_error(e)
-                if time.monotonic() >= next_flush:
+                self.batches += wrote
+                if not stop and time.monotonic() >= next_flush:
                     if dirty:
                         self._writer.flush()
                         dirty = False
                     next_flush = time.monotonic() + self._flush_interval
-            while True:  # drain what was queued before close()
-                try:
-                    item = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if isinstance(item, _Item):
-                    try:
-                        self._write(item)
-                    except OSError:
-                        raise
-                    except Exception as e:
-                        self._note_error(e)
         except BaseException as e:  # pragma: no cover - I/O failure
             self._note_error(e)
         finally:

@@ -120,6 +120,27 @@ def test_scene_update_geometry():
     assert all(abs(s.pose.position.z) < 1e-12 for s in lever.spheres)
 
 
+def test_writer_takes_messages_in_batches_and_flushes_when_asked(tmp_path):
+    """put() only enqueues: a burst of 500 messages is written in a few wake-ups of the writer thread (one per
+    message took the GIL from the control loop hundreds of times a second), and flush() reaches the file at once,
+    not at the next flush interval."""
+    path = tmp_path / "batch.mcap"
+    sink = R.McapSink(path, "aliengo", model=MODEL, flush_interval=60.0).start()
+    try:
+        for i in range(500):
+            sink.put_message("state", _state(i))
+        size0 = os.path.getsize(path)
+        sink.flush()
+        deadline = time.monotonic() + 5.0
+        while os.path.getsize(path) == size0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert os.path.getsize(path) > size0 + 10_000, "flush() did not reach the file"
+    finally:
+        sink.close()
+    assert sink.counts["quadmanip/aliengo/state"] == 500
+    assert 1 <= sink.batches <= 5, sink.batches
+
+
 def test_sink_refuses_bad_settings(tmp_path):
     with pytest.raises(ValueError, match="chunk_size"):
         R.McapSink(tmp_path / "x.mcap", chunk_size=0)
