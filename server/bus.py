@@ -641,17 +641,11 @@ def _base_position_at(t: float, base: list[Keypoint], current: np.ndarray | None
     return ps[-1]
 
 
-def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None) -> KeypointsCmd:
-    """Check a :class:`KeypointsCmd` in place (quaternions normalised) or raise :class:`CommandError`.
-
-    Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`, its tilt within :data:`BASE_TILT_MAX`
-    and its mean speed from the previous one within :data:`BASE_SPEED_MAX`; no gripper keypoint below the
-    floor; every gripper keypoint within
-    :data:`GRIPPER_REACH` of the base position at that time (linear interpolation of the base keypoints,
-    starting from ``base_position`` when given); no coordinate beyond :data:`MAX_COORD`.
-    ``start``, when a number, must be finite, not before ``now - 0.5`` s and not more than
-    :data:`MAX_DURATION` ahead when ``now`` is given.
-    """
+def validate_keypoint_structure(cmd: KeypointsCmd, now: float | None = None) -> KeypointsCmd:
+    """The part of :func:`validate_keypoints` that needs no robot state (a mission file is checked with it when it
+    is read): the number of keypoints, ``start``, times (positive, increasing, at least
+    :data:`MIN_KEYPOINT_GAP` apart, within :data:`MAX_DURATION`), finite coordinates within :data:`MAX_COORD`
+    and unit quaternions (normalised in place). Raises :class:`CommandError`."""
     n = len(cmd.base) + len(cmd.gripper)
     if n > MAX_KEYPOINTS:
         raise CommandError(f"{n} keypoints is more than the limit of {MAX_KEYPOINTS}")
@@ -665,6 +659,21 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
             raise CommandError(f"start = {cmd.start} s is more than {MAX_DURATION:g} s ahead (sim time is {now:.3f} s)")
     _check_keypoints(cmd.base, "base")
     _check_keypoints(cmd.gripper, "gripper")
+    return cmd
+
+
+def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None) -> KeypointsCmd:
+    """Check a :class:`KeypointsCmd` in place (quaternions normalised) or raise :class:`CommandError`.
+
+    Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`, its tilt within :data:`BASE_TILT_MAX`
+    and its mean speed from the previous one within :data:`BASE_SPEED_MAX`; no gripper keypoint below the
+    floor; every gripper keypoint within
+    :data:`GRIPPER_REACH` of the base position at that time (linear interpolation of the base keypoints,
+    starting from ``base_position`` when given); no coordinate beyond :data:`MAX_COORD`.
+    ``start``, when a number, must be finite, not before ``now - 0.5`` s and not more than
+    :data:`MAX_DURATION` ahead when ``now`` is given.
+    """
+    validate_keypoint_structure(cmd, now)
     lo, hi = BASE_Z_RANGE
     prev_t, prev_p = (0.0, np.asarray(base_position, dtype=float)) if base_position is not None else (None, None)
     for i, k in enumerate(cmd.base):
@@ -872,6 +881,19 @@ def speed_argument(text: str) -> float:
         lo, hi = SPEED_RANGE
         raise argparse.ArgumentTypeError(f"a speed must be within {lo:g}..{hi:g} (x real time), got {text}") from None
     return speed
+
+
+def seconds_argument(text: str) -> float:
+    """argparse type of a duration or timeout: a positive, finite number of seconds."""
+    import argparse
+
+    try:
+        seconds = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a number of seconds is needed, got {text!r}") from None
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise argparse.ArgumentTypeError(f"a positive, finite number of seconds is needed, got {text}")
+    return seconds
 
 
 def add_bus_arguments(parser: Any) -> None:

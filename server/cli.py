@@ -144,7 +144,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="run every benchmarks/bench_*.py and print one merged JSON object",
                        description="Run the benchmark scripts and merge their JSON outputs.")
     s.add_argument("--only", action="append", metavar="NAME", help="only bench_NAME.py (repeatable)")
-    s.add_argument("--timeout", type=float, default=1800.0, help="seconds per benchmark (default 1800)")
+    s.add_argument("--timeout", type=bus.seconds_argument, default=1800.0,
+                   help="seconds per benchmark (default 1800)")
     return p
 
 

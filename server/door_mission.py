@@ -1458,8 +1458,9 @@ def main(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as e:
         print(f"quadmanip mission door: {e}", file=sys.stderr)
         return 2
-    if getattr(args, "connect", None):
-        print("quadmanip mission door: runs against an embedded simulation only (no --connect)", file=sys.stderr)
+    if mission_mod._uses_bus(args):
+        print("quadmanip mission door: runs against an embedded simulation only (no --connect, --listen or "
+              "--zenoh-config)", file=sys.stderr)
         return 2
     progress = not getattr(args, "no_progress", False)
     sweep, seed, jobs = getattr(args, "sweep", None), getattr(args, "seed", None), getattr(args, "jobs", None)

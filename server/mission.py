@@ -199,8 +199,12 @@ def _parse_step(s: Any, i: int) -> Step:
             for j, k in enumerate(value.get(lst, [])):
                 if not isinstance(k, dict) or "t" not in k or "position" not in k:
                     raise ValueError(f"{where}: {lst}[{j}] needs t and position")
-                if "quaternion" not in k and not step.relative:
-                    pass  # the current orientation is used
+        # Field types, times, coordinates and quaternions now, against a stand-in pose (a missing quaternion is
+        # the current one); reach and the floor depend on where the robot is and are checked at the step.
+        try:
+            bus.validate_keypoint_structure(_keypoints_cmd(step, _STAND_IN_STATE))
+        except (MissionError, bus.CommandError) as e:
+            raise ValueError(f"{where}: bad keypoints: {str(e).split('bad keypoints: ')[-1]}") from None
     elif action in ("wait_until", "expect"):
         if not isinstance(value, str):
             raise ValueError(f"{where}: {action} must be a condition string")
@@ -513,6 +517,11 @@ class Progress:
         self.stream.flush()
 
 
+_STAND_IN_STATE = bus.State(t=0.0, base=bus.Pose([0.0, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0]),
+                            gripper=bus.Pose([0.5, 0.0, 0.6], [1.0, 0.0, 0.0, 0.0]), door_angle=0.0, handle_angle=0.0,
+                            q=[], v=[], mode="stand")
+
+
 def _keypoints_cmd(step: Step, state: bus.State) -> bus.KeypointsCmd:
     v = step.value
     cur = {"base": state.base, "gripper": state.gripper}
@@ -727,10 +736,13 @@ def main(args: argparse.Namespace) -> int:
         print("quadmanip mission door: the door mission is not available yet (the door-mission work registers it "
               "in server.mission.MISSIONS)", file=sys.stderr)
         return 2
-    for opt in ("plot", "snapshots", "sweep", "jobs"):
+    for opt in ("plot", "snapshots", "sweep", "seed", "jobs"):
         value = getattr(args, opt, None)
-        if (value is not None) if opt in ("sweep", "jobs") else value:
+        if (value is not None) if opt in ("sweep", "seed", "jobs") else value:
             print(f"quadmanip mission: --{opt} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
+    if _uses_bus(args) and getattr(args, "door", None):
+        print("quadmanip mission: --door sets the door of an embedded sim; ignored on the bus (the running sim "
+              "has its own door)", file=sys.stderr)
     try:
         mission = find_mission(args.name)
         if getattr(args, "door", None):

@@ -65,6 +65,24 @@ def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
     assert "no benchmark named nosuch" in refused(capsys, ["bench", "--only", "nosuch"])
     assert "--duration must be a positive" in refused(capsys, ["sim", "--headless", "--duration", "nan"])
     assert "--duration must be a positive" in refused(capsys, ["record", "-o", str(f / "r.mcap"), "--duration", "-1"])
+    assert "positive, finite number of seconds" in refused(capsys, ["bench", "--timeout", "-1"])
+    assert "embedded simulation only" in refused(capsys, ["mission", "door", "--listen", "tcp/127.0.0.1:1"])
+
+
+def test_options_of_the_door_mission_are_named_as_ignored_for_other_missions(capsys, monkeypatch, tmp_path):
+    """--seed (like --sweep, --jobs, --plot) means nothing to a file mission and --door nothing to a sim on the
+    bus: the mission says it ignores them instead of ignoring them silently."""
+    from server import mission
+
+    door = tmp_path / "door.toml"
+    door.write_text("width = 0.9\n")
+    ran = []
+    monkeypatch.setattr(mission, "_run_bus", lambda m, a: ran.append(m.name) or {"success": True, "failure": None})
+    assert cli.main(["mission", "squat", "--seed", "3", "--connect", "tcp/127.0.0.1:1", "--door", str(door)]) == 0
+    err = capsys.readouterr().err
+    assert ran == ["squat"]
+    assert "--seed belongs to the door mission; ignored for squat" in err
+    assert "--door sets the door of an embedded sim; ignored on the bus" in err
 
 
 def test_large_quaternions_are_normalised_not_taken_for_zero():

@@ -110,6 +110,16 @@ def write(tmp_path, text: str):
     ("[[step]]\nkeypoints = { base = 3 }", "keypoints.base must be a list"),
     ("[[step]]\nkeypoints = { base = [] }\nrelative = 'no'", "relative must be true or false"),
     ("[[step]]\nwait = 1\nfatal = 0", "fatal must be true or false"),
+    # keypoint contents are checked when the file is read, not when the step runs
+    ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = [0.1, 0.0] } ] }", "step 1: bad keypoints:.*position"),
+    ("[[step]]\nkeypoints = { base = [ { t = 1.0, position = [0, 0, 0.4] }, { t = 0.5, position = [0, 0, 0.4] } ] }",
+     "step 1: bad keypoints: base\\[1\\].t = 0.5 is not after"),
+    ("[[step]]\nkeypoints = { base = [ { t = 1.0, position = [0, 0, 0.4], quaternion = [0, 0, 0, 0] } ] }",
+     "zero quaternion"),
+    ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = [0.1, 0.0, 0.5] } ], mode = 'warp' }",
+     "Invalid enum value 'warp'"),
+    ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = [0.1, 0.0, 1e6] } ] }\nrelative = true",
+     "out of the workspace"),
 ])
 def test_bad_mission_files_are_refused_with_a_named_problem(tmp_path, body, message):
     with pytest.raises(ValueError, match=message):
