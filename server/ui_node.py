@@ -36,6 +36,7 @@ import argparse
 import asyncio
 import collections
 import logging
+import math
 import mimetypes
 import secrets
 import threading
@@ -167,6 +168,7 @@ def body_meshes(model: bus.ModelDescription) -> dict[str, list[tuple[tuple[int, 
 
 
 STALE_AFTER = 1.5  # s of wall time without a state before the readout says the sim is not connected
+SPEED_HOLD = 2.5  # s after an operator moves the speed slider before it follows the sim's status again
 SEEK_JUMP = 0.5  # s: a playback state this far ahead of the last one is a seek (the metrics start afresh)
 
 
@@ -569,6 +571,7 @@ class _Operator:
         # operator's edit arrives in viser's thread pool and is never muted, even during a refresh.
         self.refresh_lock = threading.RLock()
         self.refresh_thread: int | None = None
+        self.speed_set_at = -math.inf  # monotonic time of this operator's last move of the speed slider
 
     @property
     def refreshing(self) -> bool:
@@ -1297,7 +1300,7 @@ class UiNode:
             h["play"] = g.add_button_group("Sim", ("Play", "Pause", "Step", "Reset"))
             h["play"].on_click(self._ordered(lambda e: self._sim_button(e.target.value)))
             h["speed"] = g.add_slider("Speed", min=0.1, max=4.0, step=0.1, initial_value=1.0)
-            h["speed"].on_update(lambda e: self.publish(bus.SimCmd(action="speed", speed=float(e.target.value))))
+            h["speed"].on_update(lambda e: self._speed_changed(op, float(e.target.value)))
             h["follow"] = g.add_checkbox("Camera follows", initial_value=self.follow)
             h["follow"].on_update(lambda e: self._set_follow(bool(e.target.value)))
             h["grip"] = g.add_button_group("Gripper", ("Open", "Close"))
@@ -1571,9 +1574,38 @@ class UiNode:
                     self._sim_lost = False
                     self._refetch_model()  # the sim came back, perhaps another one: its door may differ
                 self.status = status
+                if status is not None and status.source == "live" and not status.fast:
+                    self._show_speed(status)
             except Exception as e:  # noqa: BLE001 - keep asking
                 self._log_once(e)
             self._stop.wait(max(0.0, 1.0 - (time.monotonic() - t0)))
+
+    def _speed_changed(self, op: _Operator, speed: float) -> None:
+        """The operator moved the speed slider: ask the sim for that pacing (not an echo of :meth:`_show_speed`)."""
+        if op.refreshing:
+            return
+        op.speed_set_at = time.monotonic()
+        self.publish(bus.SimCmd(action="speed", speed=speed))
+
+    def _show_speed(self, status: bus.Status) -> None:
+        """Every operator's speed slider shows the sim's pacing (another operator's, a script's or ``--speed``'s),
+        within the slider's range; not for ``SPEED_HOLD`` s after that operator moved it, since a status asked
+        before the command arrived still carries the old speed."""
+        now = time.monotonic()
+        with self._ops_lock:
+            ops = list(self._ops.values())
+        for op in ops:
+            w = op.h.get("speed")
+            if w is None or now - op.speed_set_at < SPEED_HOLD:
+                continue
+            shown = round(min(max(status.speed, w.min), w.max) / w.step) * w.step
+            if abs(w.value - shown) > 1e-9:
+                with op.refresh_lock:
+                    outer, op.refresh_thread = op.refresh_thread, threading.get_ident()
+                    try:
+                        w.value = shown
+                    finally:
+                        op.refresh_thread = outer
 
     def _refetch_model(self) -> None:
         """Ask ``q/model`` again; if the scene differs (another door, another robot), redraw it and start the

@@ -678,3 +678,38 @@ def test_an_operators_edit_during_a_panel_refresh_is_applied_not_taken_for_an_ec
     assert node.editor.find(kid)[2].duration == 3.0
     node._refresh_operator(op)
     assert op.h["base_dur"].value == 3.0
+
+
+class _Slider(_Widget):
+    def __init__(self, value, lo, hi, step):
+        super().__init__(value)
+        self.min, self.max, self.step = lo, hi, step
+
+
+def test_speed_slider_shows_the_sims_pacing_without_echoing_it_back():
+    """The slider follows the sim's speed (set by another operator, a script or --speed) without sending it back
+    as a command; an operator's own move is sent and not undone by a status asked before it arrived."""
+    from server import ui_node
+    from server.ui_node import _Operator
+
+    node = UiNode()
+    sent: list = []
+    node.publish = sent.append
+    op = _Operator(object(), "a")
+    op.h["speed"] = _Slider(1.0, 0.1, 4.0, 0.1)
+    op.h["speed"].callbacks.append(lambda h: node._speed_changed(op, float(h.value)))
+    node._ops[7] = op
+
+    def status(speed):
+        return bus.Status(robot="aliengo", t=1.0, mode="stand", paused=False, estop=False, speed=speed, fast=False,
+                          physics_hz=1000.0, control_hz=500.0, state_hz=100.0)
+
+    node._show_speed(status(2.0))
+    assert op.h["speed"].value == pytest.approx(2.0) and sent == []  # shown, not echoed
+    op.h["speed"].client_update(3.0)  # the operator's move is a command
+    assert [(c.action, c.speed) for c in sent] == [("speed", 3.0)]
+    node._show_speed(status(2.0))  # a status asked before the command arrived: the slider stays
+    assert op.h["speed"].value == 3.0
+    op.speed_set_at -= ui_node.SPEED_HOLD
+    node._show_speed(status(50.0))  # beyond the slider: its end, still not sent back
+    assert op.h["speed"].value == pytest.approx(4.0) and len(sent) == 1
