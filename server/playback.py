@@ -83,6 +83,7 @@ class Recording:
     complete: bool
     stopped_by: str
     sequences: dict[str, list[int]] = field(default_factory=dict)
+    damaged: list[str] = field(default_factory=list)  # damaged parts skipped when reading (ReadResult.damaged)
 
     def of(self, kind: str) -> list[Entry]:
         """The entries of one kind (state, plan, events, applied, fullstate), in file order."""
@@ -132,7 +133,7 @@ class Recording:
             elif kind in ("plan", "events"):
                 entries.append(Entry(last_tau, kind, m.sim_t, m))
         return cls(os.fspath(path), robot, meta, rec.initial_full_state(res), entries, model, status,
-                   res.complete, res.stopped_by, seqs)
+                   res.complete, res.stopped_by, seqs, list(res.damaged))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -326,7 +327,10 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
             missing = sorted(set(range(seq[0], seq[-1] + 1)) - set(seq))
             problems.append(f"{suffix}: messages missing or out of order (sequence gaps {missing[:5]})")
     notes: list[str] = []
-    if not r.complete:
+    if r.damaged:
+        problems.append(f"the recording is damaged: {'; '.join(r.damaged)} skipped (read around); what is left "
+                        "cannot be re-simulated as recorded")
+    elif not r.complete:
         if cut_short(r.stopped_by):
             notes.append(f"the recording ends early ({r.stopped_by}): it was cut short, e.g. by a crash; what it "
                          f"holds, up to t = {r.t_end:g} s, is verified")
@@ -832,7 +836,10 @@ def main(args: Any = None) -> int:
         print(f"quadmanip play: {args.file} is not a quadmanip recording this version can read: "
               f"{type(e).__name__}: {e}", file=sys.stderr)
         return 2
-    if not recording.complete and recording.of("state"):
+    if recording.damaged:
+        print(f"quadmanip play: warning: {args.file} is damaged; skipped: {'; '.join(recording.damaged)}",
+              file=sys.stderr)
+    elif not recording.complete and recording.of("state"):
         print(f"quadmanip play: warning: {args.file} ends early ({recording.stopped_by}); "
               f"it is read up to t = {recording.t_end:.2f} s", file=sys.stderr)
     if not recording.of("state"):

@@ -57,8 +57,9 @@ from typing import Any, Iterator
 
 import msgspec
 import numpy as np
-from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from server import bus
@@ -981,7 +982,8 @@ class RecordedMessage:
 @dataclass
 class ReadResult:
     """Everything read from a recording: messages in file order, metadata records, the schemas by name,
-    whether the file ended with a valid footer, and the error that stopped reading, if any."""
+    whether the file ended with a valid footer, the error that stopped reading, if any, and the damaged parts
+    that were skipped."""
 
     messages: list[RecordedMessage] = field(default_factory=list)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
@@ -989,6 +991,7 @@ class ReadResult:
     channels: dict[str, str] = field(default_factory=dict)  # topic -> schema name
     complete: bool = False
     stopped_by: str = ""
+    damaged: list[str] = field(default_factory=list)  # what was skipped: damaged chunks, messages lost with them
     _raw: list[Any] = field(default_factory=list, repr=False)
 
     def topic(self, suffix: str) -> list[RecordedMessage]:
@@ -997,37 +1000,102 @@ class ReadResult:
         return [m for m in self.messages if m.topic.endswith(end)]
 
 
-def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadResult:
-    """Read a recording (finished or cut short by a crash): every complete chunk's messages, the metadata
-    and the schemas. A file that ends early or has a damaged chunk is read up to that point and
-    ``stopped_by`` names what stopped the reading; ``complete`` is True only with a valid footer."""
-    out = ReadResult()
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
+def _summary_records(path: str | os.PathLike) -> tuple[dict[int, Schema], dict[int, Channel]]:
+    """The schemas and channels of a finished file's summary section ({} and {} without one)."""
     try:
         with open(path, "rb") as fh:
-            for rec in StreamReader(fh, validate_crcs=True).records:
-                if keep_records:
-                    out._raw.append(rec)
-                if isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        raise ValueError(f"message on unknown channel {rec.channel_id}")
-                    sname = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
-                    out.messages.append(RecordedMessage(ch.topic, rec.log_time, rec.publish_time / 1e9, rec.data, sname,
-                                                        rec.sequence))
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                    out.schemas[rec.name] = (rec.encoding, rec.data)
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                    out.channels[rec.topic] = schemas[rec.schema_id].name if rec.schema_id in schemas else ""
-                elif isinstance(rec, Metadata):
-                    out.metadata[rec.name] = dict(rec.metadata)
-                elif isinstance(rec, Footer):
-                    out.complete = True
-    except Exception as e:  # EndOfFile, struct.error, CRC or zstd errors: the file was cut or damaged here
+            summary = make_reader(fh).get_summary()
+    except Exception:  # no footer, a damaged summary: the data section's own records must do
+        return {}, {}
+    if summary is None:
+        return {}, {}
+    return dict(summary.schemas), dict(summary.channels)
+
+
+def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadResult:
+    """Read a recording (finished or cut short by a crash): every complete chunk's messages, the metadata
+    and the schemas. A damaged chunk (a CRC or decompression error inside it; its framing, the record's length,
+    is outside the compressed data) is skipped and named in ``damaged``, and reading goes on with the next one;
+    channels and schemas also come from the file's summary, when it has one, so that messages whose channel
+    record was in a skipped chunk are still read. A file that ends early or is damaged elsewhere is read up to
+    that point and ``stopped_by`` names what stopped the reading; ``complete`` is True only with a valid footer
+    and nothing skipped."""
+    out = ReadResult()
+    schemas, channels = _summary_records(path)
+    orphans = 0  # messages on a channel whose record was lost with a skipped chunk
+    chunk_no = 0
+
+    raw_ids: set[tuple[str, int]] = set()  # the schemas and channels already in out._raw
+
+    def keep(rec: Any) -> None:
+        """Keep ``rec`` for :func:`recover`, after the schema and channel records it needs (taken from the
+        summary when their own records were in a skipped chunk)."""
+        if isinstance(rec, Message) and ("c", rec.channel_id) not in raw_ids:
+            ch = channels[rec.channel_id]
+            if ("s", ch.schema_id) not in raw_ids and ch.schema_id in schemas:
+                keep(schemas[ch.schema_id])
+            keep(ch)
+        out._raw.append(rec)
+        if isinstance(rec, (Schema, Channel)):
+            raw_ids.add(("s" if isinstance(rec, Schema) else "c", rec.id))
+
+    def take(rec: Any) -> None:
+        nonlocal orphans
+        if isinstance(rec, Message):
+            ch = channels.get(rec.channel_id)
+            if ch is None:
+                if out.damaged:
+                    orphans += 1
+                    return
+                raise ValueError(f"message on unknown channel {rec.channel_id}")
+            if keep_records:
+                keep(rec)
+            sname = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+            out.messages.append(RecordedMessage(ch.topic, rec.log_time, rec.publish_time / 1e9, rec.data, sname,
+                                                rec.sequence))
+        elif keep_records:
+            keep(rec)
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+            out.schemas[rec.name] = (rec.encoding, rec.data)
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+            out.channels[rec.topic] = schemas[rec.schema_id].name if rec.schema_id in schemas else ""
+        elif isinstance(rec, Metadata):
+            out.metadata[rec.name] = dict(rec.metadata)
+        elif isinstance(rec, Footer):
+            out.complete = not out.damaged
+
+    for sch in schemas.values():
+        out.schemas[sch.name] = (sch.encoding, sch.data)
+    for ch in channels.values():
+        out.channels[ch.topic] = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+    try:
+        with open(path, "rb") as fh:
+            for rec in StreamReader(fh, emit_chunks=True, validate_crcs=True).records:
+                if not isinstance(rec, Chunk):
+                    take(rec)
+                    continue
+                chunk_no += 1
+                try:
+                    inner = breakup_chunk(rec, validate_crc=True)
+                except Exception as e:  # CRC, zstd or record errors inside this chunk only
+                    out.damaged.append(f"chunk {chunk_no} ({rec.uncompressed_size} bytes of records): "
+                                       f"{type(e).__name__}: {e}" if str(e) else type(e).__name__)
+                    continue
+                for r in inner:
+                    take(r)
+    except CRCValidationError as e:
+        # The data section's CRC covers the damaged chunks too: expected when some were skipped (the summary
+        # and footer after it are then not read); otherwise damage outside any chunk.
+        if not (out.damaged and isinstance(e.record, DataEnd)):
+            out.stopped_by = f"{type(e).__name__}: {e}"
+    except Exception as e:  # EndOfFile, struct.error, errors outside chunks: the file was cut or damaged here
         out.stopped_by = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    if orphans:
+        out.damaged.append(f"{orphans} later messages on channels defined in a skipped chunk")
+    if out.damaged and not out.stopped_by:
+        out.stopped_by = f"damaged: {len(out.damaged)} part(s) skipped"
     if not out.complete and not out.stopped_by:
         out.stopped_by = "no footer"
     return out
@@ -1042,12 +1110,14 @@ class RecoveryReport:
     metadata: list[str]
     complete: bool
     stopped_by: str
+    damaged: list[str] = field(default_factory=list)  # what was skipped (see ReadResult.damaged)
 
 
 def recover(path: str | os.PathLike, out: str | os.PathLike) -> RecoveryReport:
-    """Rewrite a recording cut short by a crash (no summary, no footer, maybe half a chunk at its end) as a
-    finished, indexed MCAP file ``out``: every schema, channel, metadata record and message of every
-    complete chunk, in the original order with the original times. Works on finished files too (a copy).
+    """Rewrite a recording cut short by a crash (no summary, no footer, maybe half a chunk at its end) or with
+    damaged chunks as a finished, indexed MCAP file ``out``: every schema, channel, metadata record and message
+    of every complete, undamaged chunk, in the original order with the original times (``damaged`` of the
+    report names what was left out). Works on finished files too (a copy).
     ``out`` must differ from ``path``."""
     if os.path.abspath(os.fspath(path)) == os.path.abspath(os.fspath(out)):
         raise ValueError("recover: the output file must differ from the input file")
@@ -1075,7 +1145,7 @@ def recover(path: str | os.PathLike, out: str | os.PathLike) -> RecoveryReport:
                 per_topic[topics[rec.channel_id]] = per_topic.get(topics[rec.channel_id], 0) + 1
                 n += 1
         w.finish()
-    return RecoveryReport(n, per_topic, sorted(res.metadata), res.complete, res.stopped_by)
+    return RecoveryReport(n, per_topic, sorted(res.metadata), res.complete, res.stopped_by, list(res.damaged))
 
 
 def recording_metadata(res: ReadResult) -> dict[str, Any]:

@@ -308,3 +308,43 @@ def test_a_recording_that_cannot_be_written_says_so_and_stops_queueing():
 def test_record_cli_exits_non_zero_when_the_file_cannot_be_written(capsys):
     assert R.main(["--output", "/dev/full", "--duration", "1.5"]) == 1
     assert "writing /dev/full failed" in capsys.readouterr().err
+
+
+def _damage_chunk(data: bytes, k: int) -> bytes:
+    """The file with one byte flipped in the middle of its k-th chunk's compressed records (0-based)."""
+    import io
+
+    summary = make_reader(io.BytesIO(data)).get_summary()
+    ci = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[k]
+    at = ci.chunk_start_offset + ci.chunk_length - ci.compressed_size // 2
+    return data[:at] + bytes([data[at] ^ 0xFF]) + data[at + 1:]
+
+
+@pytest.mark.parametrize("k", [0, 3])
+def test_a_damaged_chunk_is_skipped_and_reading_goes_on(tmp_path, k):
+    """A flipped byte inside one chunk loses that chunk only: the messages of the chunks after it are read (the
+    channels from the summary when the damaged chunk held their records), the damage is named, and recover()
+    writes a clean file of the rest."""
+    path = tmp_path / "many.mcap"
+    with R.McapSink(path, "aliengo", model=MODEL, chunk_size=16 * 1024) as sink:
+        for i in range(300):
+            sink.put_message("state", _state(i), sim_t=i * 0.01)
+    data = path.read_bytes()
+    whole = R.read_recording(path)
+    n_chunks = len(make_reader(open(path, "rb")).get_summary().chunk_indexes)
+    assert n_chunks > 5 and whole.complete and not whole.damaged
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(_damage_chunk(data, k))
+    res = R.read_recording(bad)
+    assert not res.complete and res.damaged and res.damaged[0].startswith(f"chunk {k + 1} ")
+    states = [m for m in res.messages if m.topic.endswith("/state")]
+    all_states = [m for m in whole.messages if m.topic.endswith("/state")]
+    lost = {m.sequence for m in all_states} - {m.sequence for m in states}
+    assert 0 < len(lost) < len(all_states) / n_chunks * 3  # about one chunk's worth
+    assert max(m.sequence for m in states) == 299  # the chunks after the damaged one are read
+    fixed = tmp_path / "fixed.mcap"
+    rep = R.recover(bad, fixed)
+    assert rep.damaged == res.damaged and rep.per_topic["quadmanip/aliengo/state"] == len(states)
+    again = R.read_recording(fixed)
+    assert again.complete and not again.damaged
+    assert [m.data for m in again.messages if m.topic.endswith("/state")] == [m.data for m in states]
