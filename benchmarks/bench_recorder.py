@@ -7,8 +7,8 @@ Prints one JSON object. Figures:
   encoding and compression included). With one GIL, that extra CPU is what the control loop can lose; CPU
   time, unlike wall time, does not depend on what else the machine runs. Goal <= 2 %. ``*_wall_pct`` are the
   same ratios of wall time (noisy on a loaded machine).
-- ``bus_recorder_cpu_pct``: the recorder's own CPU (its writer thread's ``thread_time``; the subscriber
-  callback only enqueues) as a percentage of the node's CPU without recording: the direct measure, stable
+- ``bus_recorder_cpu_pct``: the recorder's own CPU (its writer thread's ``thread_time``, which also empties
+  the subscriber's ring buffer) as a percentage of the node's CPU without recording: the direct measure, stable
   under load, and the one ``meets_goal`` uses. ``inprocess_recorder_cpu_pct`` likewise, plus the time the
   control thread spends in the recorder's hooks.
 - ``inprocess_overhead_pct``: the same A/B for a Simulation driven directly, recorded with

@@ -35,8 +35,11 @@ Recovering a recording after a crash (this text is for the README):
     chunk is lost: at most the last 0.5 s. (The file is not fsync'ed: a machine that loses power may lose
     what the operating system had not yet written.)
 
-Zenoh callbacks never block: :class:`Recorder`'s subscriber callback copies the key and the payload into a
-``queue.SimpleQueue`` and returns; a writer thread does the encoding, the compression and the file I/O.
+Nothing on the bus waits for the recorder, and the recorder runs no Python per sample on zenoh's threads:
+:class:`Recorder`'s subscriber is a zenoh ring buffer that the writer thread empties every 50 ms
+(``WAKE_INTERVAL``); that thread does the encoding, the compression and the file I/O. A state is logged at its
+publication time (its ``wall_time``) when that is less than 1 s before it was taken from the buffer, other
+messages when they were taken.
 """
 
 from __future__ import annotations
@@ -53,7 +56,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import msgspec
 import numpy as np
@@ -67,6 +70,8 @@ from server import bus
 CHUNK_SIZE = 256 * 1024  # bytes of uncompressed records per chunk
 FLUSH_INTERVAL = 0.5  # s of wall time: the longest a message waits before its chunk reaches the file
 WAKE_INTERVAL = 0.05  # s of wall time between two batches of the writer thread
+RECEIVE_CAPACITY = 4096  # bus samples a Recorder holds for the writer between two batches (beyond: oldest dropped)
+STATE_LOG_WINDOW_NS = 1_000_000_000  # a state's wall_time this recent is its log time (else: when it was taken)
 FULLSTATE_PERIOD = 0.1  # s of sim time between two full states
 FORMAT = "quadmanip-mcap/1"
 STATE_SPEC = bus.STATE_SPEC
@@ -393,6 +398,7 @@ class _StateView(msgspec.Struct):
     base: bus.Pose
     gripper: bus.Pose
     body_poses: list[float] = []
+    wall_time: float = 0.0
 
 
 _STATE_VIEW = msgspec.json.Decoder(_StateView)
@@ -446,6 +452,7 @@ class McapSink:
         self._tf_every = tf_every
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._wake = threading.Event()  # set by flush() and close(); put() does not wake the writer
+        self._sources: list[Callable[[], list[tuple[str, bytes]]]] = []
         self._thread: threading.Thread | None = None
         self._closed = False
         self._lock = threading.Lock()
@@ -492,6 +499,18 @@ class McapSink:
         if self._closed or self.failed:  # nothing would write it: a dead writer's queue must not grow
             return
         self._queue.put(_Item(topic, bytes(data), time.time_ns() if log_ns is None else log_ns, sim_t))
+
+    def add_source(self, pull: Callable[[], list[tuple[str, bytes]]]) -> None:
+        """Have the writer thread call ``pull()`` at every batch (and once more on close) and record the
+        ``(topic, JSON bytes)`` it returns: a bus subscription's buffered samples, taken without a callback per
+        sample (each would take the GIL from the control loop). Call before :meth:`start`."""
+        self._sources.append(pull)
+
+    def _pull_sources(self) -> None:
+        now = time.time_ns()
+        for pull in self._sources:
+            for topic, data in pull():
+                self._queue.put(_Item(topic, data, now, None))
 
     @property
     def failed(self) -> bool:
@@ -544,14 +563,15 @@ class McapSink:
                 self._wake.wait(max(0.0, min(WAKE_INTERVAL, next_flush - time.monotonic())))
                 self._wake.clear()
                 wrote = False
+                self._pull_sources()
                 while True:
                     try:
                         item = self._queue.get_nowait()
                     except queue.Empty:
                         break
-                    if item is _STOP:  # everything put before close() is ahead of it in the queue
+                    if item is _STOP:  # put() stops taking messages at close(): what follows are the sources'
                         stop = True
-                        break
+                        continue
                     if item is _FLUSH:
                         next_flush = 0.0
                         continue
@@ -617,6 +637,9 @@ class McapSink:
             name, sdata = _schema_of(typ)
             if suffix == "state":
                 decoded = _STATE_VIEW.decode(item.data)  # only what tf needs: faster than the whole State
+                published = int(decoded.wall_time * 1e9)
+                if 0 <= item.log_ns - published < STATE_LOG_WINDOW_NS:  # log a state at its publication
+                    item.log_ns = published
             elif suffix in ("q/model", "applied", "events") or (suffix == "fullstate" and not self._initial_written):
                 decoded = bus.decode(item.data, typ)
         else:  # an unknown key under quadmanip/{r}/**: recorded with a permissive schema
@@ -664,7 +687,7 @@ class Recorder:
     """Records every sample under ``quadmanip/{robot}/**`` of a Zenoh ``session`` to ``path``.
 
     Usable inside any node (``--record FILE`` of ``run``, ``sim``, ``mission``): ``start()`` declares the
-    subscriber (its callback only enqueues) and, in a helper thread, asks ``q/model`` and ``q/status`` once so
+    subscriber (a ring buffer the sink's writer thread empties at every batch) and, in a helper thread, asks ``q/model`` and ``q/status`` once so
     that the file carries the scene and the node's configuration; ``close()`` undeclares it and finishes the
     file. ``metadata`` goes into the ``quadmanip`` metadata record (door and robot parameters, seeds, ...).
     A sim node that records itself can pass ``initial_state`` (a :class:`FullState`) and ``model``.
@@ -688,13 +711,25 @@ class Recorder:
         """Start recording. With ``handle_sigterm`` (and in the main thread, with SIGTERM at its default action)
         SIGTERM raises ``KeyboardInterrupt`` so the node's Ctrl-C path runs; an ``atexit`` hook closes the file
         in any case."""
+        import zenoh
+
+        # Samples wait in zenoh's ring buffer (no GIL) until the writer thread takes them at its next batch; a
+        # Python callback per sample took the GIL from the node's control loop every time (measured: a fast sim
+        # node recording itself spent 15 % more CPU with callbacks, 4 % with the buffer)
+        sub = self._sub = self.session.declare_subscriber(key(self.robot, "**"),
+                                                          zenoh.handlers.RingChannel(RECEIVE_CAPACITY))
+
+        def pull() -> list[tuple[str, bytes]]:
+            out = []
+            try:
+                while (sample := sub.try_recv()) is not None:
+                    out.append((str(sample.key_expr), sample.payload.to_bytes()))
+            except Exception:  # the subscriber or its session was closed: nothing more will come
+                pass
+            return out
+
+        self.sink.add_source(pull)
         self.sink.start()
-        sink = self.sink
-
-        def callback(sample: Any) -> None:  # zenoh's thread: copy and enqueue, nothing else
-            sink.put(str(sample.key_expr), sample.payload.to_bytes())
-
-        self._sub = self.session.declare_subscriber(key(self.robot, "**"), callback)
         if self._query_model:
             self._asker = threading.Thread(target=self._ask, name="recorder-query", daemon=True)
             self._asker.start()
@@ -724,12 +759,12 @@ class Recorder:
         asker = getattr(self, "_asker", None)
         if asker is not None and asker is not threading.current_thread():
             asker.join(timeout=5.0)  # it may be inside session.get(): the session must outlive it
+        self.sink.close()  # the writer takes the subscriber's last samples first
         if self._sub is not None:
             try:
                 self._sub.undeclare()
             except Exception:
                 pass
-        self.sink.close()
 
     def __enter__(self) -> "Recorder":
         return self.start()

@@ -348,3 +348,29 @@ def test_a_damaged_chunk_is_skipped_and_reading_goes_on(tmp_path, k):
     again = R.read_recording(fixed)
     assert again.complete and not again.damaged
     assert [m.data for m in again.messages if m.topic.endswith("/state")] == [m.data for m in states]
+
+
+def test_bus_recorder_keeps_what_arrived_before_close_and_logs_states_at_publication(tmp_path, monkeypatch):
+    """The Recorder's samples wait in zenoh's buffer for the writer's next batch: with no batch due before
+    close(), everything delivered is still recorded (the writer takes the buffer once more after close), and a
+    state is logged at its own wall_time when that is recent, at the time it was taken otherwise (a replayed
+    old state)."""
+    monkeypatch.setattr(R, "WAKE_INTERVAL", 60.0)
+    path = tmp_path / "bus.mcap"
+    ep = bus.free_endpoint()
+    with bus.open_session(listen=[ep]) as s_pub, bus.open_session(connect=[ep]) as s_rec:
+        rec = R.Recorder(s_rec, "aliengo", path, model=MODEL, flush_interval=60.0).start(handle_sigterm=False)
+        pub = s_pub.declare_publisher(bus.key_state("aliengo"))
+        time.sleep(0.5)  # the route between the two sessions
+        now = time.time()
+        for i in range(60):
+            st = _state(i)
+            st.wall_time = now - 0.2 if i < 30 else 1000.0  # recent, then from long ago
+            pub.put(bus.encode(st))
+        time.sleep(0.3)  # delivered to the subscriber's buffer; the writer sleeps until close()
+        assert rec.sink.counts.get("quadmanip/aliengo/state", 0) == 0
+        rec.close()
+    states = [m for m in R.read_recording(path).messages if m.topic.endswith("/state")]
+    assert [m.sequence for m in states] == list(range(60))
+    assert all(m.log_ns == int((now - 0.2) * 1e9) for m in states[:30])
+    assert all(abs(m.log_ns / 1e9 - now) < 5.0 for m in states[30:])
