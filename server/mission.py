@@ -528,10 +528,15 @@ def _keypoints_cmd(step: Step, state: bus.State) -> bus.KeypointsCmd:
     out: dict[str, Any] = {k: v[k] for k in ("mode", "start", "scaling") if k in v}
     for lst in ("base", "gripper"):
         kps = []
-        for k in v.get(lst, []):
+        for j, k in enumerate(v.get(lst, [])):
             k = dict(k)
             if step.relative:
-                k["position"] = [a + b for a, b in zip(cur[lst].position, k["position"])]
+                p = k["position"]
+                if not (isinstance(p, list) and len(p) == 3
+                        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)):
+                    raise MissionError(f"step {step.name!r}: bad keypoints: {lst}[{j}].position must be 3 numbers "
+                                       f"(an offset, with relative = true), got {p!r}")
+                k["position"] = [a + b for a, b in zip(cur[lst].position, p)]
             k.setdefault("quaternion", list(cur[lst].quaternion))
             kps.append(k)
         out[lst] = kps
@@ -683,7 +688,7 @@ def fail_if_recording_failed(report: dict[str, Any], sink: Any) -> dict[str, Any
     fails: ``success`` False, the write error as its ``failure`` unless it already has one."""
     if sink is not None and sink.failed:
         report["success"] = False
-        report["failure"] = report["failure"] or f"the recording failed: {sink.error}"
+        report["failure"] = report["failure"] or f"the recording failed: {sink.io_error}"
     return report
 
 

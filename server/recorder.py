@@ -459,6 +459,8 @@ class McapSink:
         self._types = message_types()
         self.counts: dict[str, int] = {}
         self.error: BaseException | None = None
+        self._io_error: OSError | None = None  # the first error writing the file (see failed)
+        self._dead = False  # the writer thread has ended (closed, or stopped by an I/O error)
         self._started = False
         self.writer_cpu_s = 0.0  # CPU time the writer thread used (set when closed)
         self.batches = 0  # how many times the writer thread woke and found messages to write
@@ -473,7 +475,8 @@ class McapSink:
             self._started = True
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=self._chunk_size, compression=CompressionType.ZSTD,
+                              enable_data_crcs=True)
         self._writer.start(profile="", library=f"quadmanip/{_package_version()}")
         meta = {"format": FORMAT, "robot": self.robot, "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
                 "software": software_versions()}
@@ -496,7 +499,7 @@ class McapSink:
 
     def put(self, topic: str, data: bytes, log_ns: int | None = None, sim_t: float | None = None) -> None:
         """Queue one message (``topic`` a full key expression, ``data`` its JSON bytes). Never blocks."""
-        if self._closed or self.failed:  # nothing would write it: a dead writer's queue must not grow
+        if self._closed or self._dead:  # nothing would write it: a dead writer's queue must not grow
             return
         self._queue.put(_Item(topic, bytes(data), time.time_ns() if log_ns is None else log_ns, sim_t))
 
@@ -513,9 +516,14 @@ class McapSink:
                 self._queue.put(_Item(topic, data, now, None))
 
     @property
+    def io_error(self) -> OSError | None:
+        """The first error writing the file (a full disk, a removed folder), None while writing works."""
+        return self._io_error
+
+    @property
     def failed(self) -> bool:
         """Whether writing the file failed (an OSError such as a full disk): the recording stopped there."""
-        return isinstance(self.error, OSError)
+        return self._io_error is not None
 
     def put_message(self, suffix: str, msg: Any, sim_t: float | None = None) -> None:
         """Queue a msgspec message on ``quadmanip/{robot}/{suffix}`` (encoded with :func:`server.bus.encode`)."""
@@ -553,17 +561,20 @@ class McapSink:
         Waking per batch, not per message, matters with one GIL: a thread woken by every ``put`` takes the GIL
         from the control loop hundreds of times a second, and each hand-over costs that loop more than the
         message's own encoding (measured: the control thread lost 11 % to a per-message writer, see the
-        recorder benchmark)."""
+        recorder benchmark). A batch ends when the queue is empty, at a ``flush()`` (after the messages ahead
+        of it) or when the flush interval is up, so a writer behind its producers still flushes on time."""
         cpu0 = time.thread_time()
         next_flush = time.monotonic() + self._flush_interval
         dirty = False
         stop = False
+        behind = False  # the last batch ended with messages still queued: no waiting before the next
         try:
-            while not stop:
-                self._wake.wait(max(0.0, min(WAKE_INTERVAL, next_flush - time.monotonic())))
-                self._wake.clear()
-                wrote = False
+            while not (stop and not behind):
+                if not behind:
+                    self._wake.wait(max(0.0, min(WAKE_INTERVAL, next_flush - time.monotonic())))
+                    self._wake.clear()
                 self._pull_sources()
+                wrote = behind = False
                 while True:
                     try:
                         item = self._queue.get_nowait()
@@ -574,7 +585,8 @@ class McapSink:
                         continue
                     if item is _FLUSH:
                         next_flush = 0.0
-                        continue
+                        behind = True
+                        break
                     try:
                         self._write(item)
                         dirty = wrote = True
@@ -582,8 +594,11 @@ class McapSink:
                         raise
                     except Exception as e:  # a bad message must not stop the recording
                         self._note_error(e)
+                    if time.monotonic() >= next_flush:
+                        behind = True
+                        break
                 self.batches += wrote
-                if not stop and time.monotonic() >= next_flush:
+                if time.monotonic() >= next_flush:
                     if dirty:
                         self._writer.flush()
                         dirty = False
@@ -591,6 +606,7 @@ class McapSink:
         except BaseException as e:  # pragma: no cover - I/O failure
             self._note_error(e)
         finally:
+            self._dead = True  # put() stops queueing: nothing would write it
             try:
                 self._writer.finish()
             except OSError as e:
@@ -603,6 +619,11 @@ class McapSink:
                 self.writer_cpu_s = time.thread_time() - cpu0
 
     def _note_error(self, e: BaseException) -> None:
+        """Keep the first error (``error``) and the first I/O error (``failed``), and say each on stderr."""
+        if isinstance(e, OSError) and self._io_error is None:
+            self._io_error = e
+            if self.error is not None:
+                print(f"recorder: {type(e).__name__}: {e}", file=sys.stderr)
         if self.error is None:
             self.error = e
             print(f"recorder: {type(e).__name__}: {e}", file=sys.stderr)
@@ -1035,16 +1056,18 @@ class ReadResult:
         return [m for m in self.messages if m.topic.endswith(end)]
 
 
-def _summary_records(path: str | os.PathLike) -> tuple[dict[int, Schema], dict[int, Channel]]:
-    """The schemas and channels of a finished file's summary section ({} and {} without one)."""
+def _summary_records(path: str | os.PathLike) -> tuple[dict[int, Schema], dict[int, Channel], int | None]:
+    """The schemas, channels and message count of a finished file's summary section ({}, {}, None without
+    one)."""
     try:
         with open(path, "rb") as fh:
             summary = make_reader(fh).get_summary()
     except Exception:  # no footer, a damaged summary: the data section's own records must do
-        return {}, {}
+        return {}, {}, None
     if summary is None:
-        return {}, {}
-    return dict(summary.schemas), dict(summary.channels)
+        return {}, {}, None
+    stats = summary.statistics
+    return dict(summary.schemas), dict(summary.channels), None if stats is None else int(stats.message_count)
 
 
 def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadResult:
@@ -1056,7 +1079,7 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
     that point and ``stopped_by`` names what stopped the reading; ``complete`` is True only with a valid footer
     and nothing skipped."""
     out = ReadResult()
-    schemas, channels = _summary_records(path)
+    schemas, channels, n_summary = _summary_records(path)
     orphans = 0  # messages on a channel whose record was lost with a skipped chunk
     chunk_no = 0
 
@@ -1066,10 +1089,9 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
         """Keep ``rec`` for :func:`recover`, after the schema and channel records it needs (taken from the
         summary when their own records were in a skipped chunk)."""
         if isinstance(rec, Message) and ("c", rec.channel_id) not in raw_ids:
-            ch = channels[rec.channel_id]
-            if ("s", ch.schema_id) not in raw_ids and ch.schema_id in schemas:
-                keep(schemas[ch.schema_id])
-            keep(ch)
+            keep(channels[rec.channel_id])
+        if isinstance(rec, Channel) and ("s", rec.schema_id) not in raw_ids and rec.schema_id in schemas:
+            keep(schemas[rec.schema_id])
         out._raw.append(rec)
         if isinstance(rec, (Schema, Channel)):
             raw_ids.add(("s" if isinstance(rec, Schema) else "c", rec.id))
@@ -1115,8 +1137,8 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
                 try:
                     inner = breakup_chunk(rec, validate_crc=True)
                 except Exception as e:  # CRC, zstd or record errors inside this chunk only
-                    out.damaged.append(f"chunk {chunk_no} ({rec.uncompressed_size} bytes of records): "
-                                       f"{type(e).__name__}: {e}" if str(e) else type(e).__name__)
+                    why = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+                    out.damaged.append(f"chunk {chunk_no} ({rec.uncompressed_size} bytes of records): {why}")
                     continue
                 for r in inner:
                     take(r)
@@ -1129,6 +1151,10 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
         out.stopped_by = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
     if orphans:
         out.damaged.append(f"{orphans} later messages on channels defined in a skipped chunk")
+    if n_summary is not None and not out.damaged and not out.stopped_by and len(out.messages) < n_summary:
+        # e.g. a chunk whose opcode was hit reads as another record: its messages are gone without an error
+        out.damaged.append(f"{n_summary - len(out.messages)} of the summary's {n_summary} messages not found")
+        out.complete = False
     if out.damaged and not out.stopped_by:
         out.stopped_by = f"damaged: {len(out.damaged)} part(s) skipped"
     if not out.complete and not out.stopped_by:
@@ -1159,7 +1185,7 @@ def recover(path: str | os.PathLike, out: str | os.PathLike) -> RecoveryReport:
     res = read_recording(path, keep_records=True)
     per_topic: dict[str, int] = {}
     with open(out, "wb") as fh:
-        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, enable_data_crcs=True)
         w.start(profile="", library=f"quadmanip/{_package_version()} recover")
         sids: dict[int, int] = {}
         cids: dict[int, int] = {}
@@ -1259,7 +1285,7 @@ def main(args: Any = None) -> int:
             rec.close()
             counts = rec.sink.counts
         if rec.sink.failed:
-            print(f"quadmanip record: writing {args.output} failed ({rec.sink.error}): the recording is cut short "
+            print(f"quadmanip record: writing {args.output} failed ({rec.sink.io_error}): the recording is cut short "
                   f"after {sum(counts.values())} messages", file=sys.stderr)
             return 1
         print(json.dumps({"output": args.output, "messages": sum(counts.values()), "per_topic": counts}), flush=True)

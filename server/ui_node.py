@@ -1584,7 +1584,8 @@ class UiNode:
         """The operator moved the speed slider: ask the sim for that pacing (not an echo of :meth:`_show_speed`)."""
         if op.refreshing:
             return
-        op.speed_set_at = time.monotonic()
+        with op.refresh_lock:
+            op.speed_set_at = time.monotonic()
         self.publish(bus.SimCmd(action="speed", speed=speed))
 
     def _show_speed(self, status: bus.Status) -> None:
@@ -1596,16 +1597,17 @@ class UiNode:
             ops = list(self._ops.values())
         for op in ops:
             w = op.h.get("speed")
-            if w is None or now - op.speed_set_at < SPEED_HOLD:
+            if w is None:
                 continue
             shown = round(min(max(status.speed, w.min), w.max) / w.step) * w.step
-            if abs(w.value - shown) > 1e-9:
-                with op.refresh_lock:
-                    outer, op.refresh_thread = op.refresh_thread, threading.get_ident()
-                    try:
-                        w.value = shown
-                    finally:
-                        op.refresh_thread = outer
+            with op.refresh_lock:  # _speed_changed stamps a move under the same lock: checked here, not before
+                if now - op.speed_set_at < SPEED_HOLD or abs(w.value - shown) <= 1e-9:
+                    continue
+                outer, op.refresh_thread = op.refresh_thread, threading.get_ident()
+                try:
+                    w.value = shown
+                finally:
+                    op.refresh_thread = outer
 
     def _refetch_model(self) -> None:
         """Ask ``q/model`` again; if the scene differs (another door, another robot), redraw it and start the

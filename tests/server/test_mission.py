@@ -120,6 +120,11 @@ def write(tmp_path, text: str):
      "Invalid enum value 'warp'"),
     ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = [0.1, 0.0, 1e6] } ] }\nrelative = true",
      "out of the workspace"),
+    ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = ['a', 0, 0] } ] }\nrelative = true",
+     "gripper\\[0\\].position must be 3 numbers"),
+    ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = [0.1, 0, 0, 0] } ] }\nrelative = true",
+     "must be 3 numbers"),
+    ("[[step]]\nkeypoints = { base = [ { t = 1.0, position = 1.0 } ] }\nrelative = true", "must be 3 numbers"),
 ])
 def test_bad_mission_files_are_refused_with_a_named_problem(tmp_path, body, message):
     with pytest.raises(ValueError, match=message):

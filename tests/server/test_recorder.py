@@ -286,10 +286,14 @@ def test_every_command_channel_is_recorded_with_its_messages_schema():
 
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
-def test_a_recording_that_cannot_be_written_says_so_and_stops_queueing():
+@pytest.mark.parametrize("bad_message_first", [False, True])
+def test_a_recording_that_cannot_be_written_says_so_and_stops_queueing(bad_message_first):
+    """Also after a bad message was noted first (the first error is kept; the disk's is what fails the run)."""
     from server.sim_node import JointHoldController, Simulation
 
     rec = R.SimulationRecorder(Simulation(controller=JointHoldController()), "/dev/full").start()
+    if bad_message_first:
+        rec.sink.put("quadmanip/aliengo/q/model", b"{not json")
     for _ in range(30):
         rec.step(50)  # a few chunks' worth: the writer's flush hits the full disk
         time.sleep(0.01)
@@ -297,7 +301,8 @@ def test_a_recording_that_cannot_be_written_says_so_and_stops_queueing():
     while not rec.sink.failed and time.monotonic() < deadline:
         rec.step(10)
         time.sleep(0.05)
-    assert rec.sink.failed and "No space left" in str(rec.sink.error)
+    assert rec.sink.failed and "No space left" in str(rec.sink.io_error)
+    assert ("No space left" in str(rec.sink.error)) != bad_message_first
     queued = rec.sink._queue.qsize()
     rec.step(200)
     assert rec.sink._queue.qsize() == queued  # nothing more is queued for a writer that is gone
@@ -344,6 +349,10 @@ def test_a_damaged_chunk_is_skipped_and_reading_goes_on(tmp_path, k):
     assert max(m.sequence for m in states) == 299  # the chunks after the damaged one are read
     fixed = tmp_path / "fixed.mcap"
     rep = R.recover(bad, fixed)
+    with open(fixed, "rb") as fh:  # every channel keeps its schema, also where its schema record was lost
+        summary = make_reader(fh).get_summary()
+    assert all(ch.schema_id in summary.schemas for ch in summary.channels.values())
+    assert {summary.schemas[ch.schema_id].name for ch in summary.channels.values()} >= {"foxglove.FrameTransforms"}
     assert rep.damaged == res.damaged and rep.per_topic["quadmanip/aliengo/state"] == len(states)
     again = R.read_recording(fixed)
     assert again.complete and not again.damaged
@@ -374,3 +383,30 @@ def test_bus_recorder_keeps_what_arrived_before_close_and_logs_states_at_publica
     assert [m.sequence for m in states] == list(range(60))
     assert all(m.log_ns == int((now - 0.2) * 1e9) for m in states[:30])
     assert all(abs(m.log_ns / 1e9 - now) < 5.0 for m in states[30:])
+
+
+def test_a_writer_behind_its_producer_still_flushes_on_time(tmp_path, monkeypatch):
+    """A batch ends when the flush interval is up, not only when the queue is empty: with a writer slower than
+    what is put, chunks still reach the file every flush interval (a crash then loses at most that much)."""
+    path = tmp_path / "behind.mcap"
+    sink = R.McapSink(path, "aliengo", model=MODEL, flush_interval=0.2, chunk_size=1 << 30).start()
+    write = sink._write
+
+    def slow(item):
+        time.sleep(0.001)
+        write(item)
+
+    monkeypatch.setattr(sink, "_write", slow)
+    st = bus.encode(_state(0))
+    t_end = time.monotonic() + 1.5
+    size_while_busy = 0
+    while time.monotonic() < t_end:
+        for _ in range(20):
+            sink.put("quadmanip/aliengo/state", st)
+        time.sleep(0.002)  # about 10000 messages a second against a writer that takes 1000
+        if time.monotonic() > t_end - 0.3:
+            size_while_busy = max(size_while_busy, os.path.getsize(path))
+    assert sink._queue.qsize() > 1000  # it is behind
+    assert size_while_busy > 10_000, "no chunk reached the file while the writer was behind"
+    sink._queue = type(sink._queue)()  # drop the backlog: close() need not write it all
+    sink.close()
