@@ -213,7 +213,8 @@ class KeypointsCmd(msgspec.Struct, forbid_unknown_fields=True):
     ``start`` a running plan goes on until then and the keypoints follow from where it is at the start; a
     body at rest holds its pose until then. An empty
     ``base`` list holds the base's pose in the world; an empty ``gripper`` list holds the gripper's pose
-    relative to the base. Gripper keypoints are world poses.
+    relative to the base; with a later ``start``, a body whose list is empty and whose plan is running keeps
+    that plan (the command queues only what it names). Gripper keypoints are world poses.
     """
 
     base: list[Keypoint] = []
@@ -236,7 +237,7 @@ class SimCmd(msgspec.Struct, forbid_unknown_fields=True):
 
     action: Literal["pause", "resume", "step", "reset", "speed"]
     n: int = 1
-    speed: float = 1.0
+    speed: float | None = None  # required for "speed"
 
 
 class ControllerCmd(msgspec.Struct, forbid_unknown_fields=True):
@@ -255,8 +256,11 @@ class ControllerCmd(msgspec.Struct, forbid_unknown_fields=True):
     gripper_integral_limit: float | None = None
 
 
-class EstopCmd(msgspec.Struct, forbid_unknown_fields=True):
-    """``cmd/estop``: ``engage`` damps every joint and refuses motion commands until ``clear``."""
+class EstopCmd(msgspec.Struct):
+    """``cmd/estop``: ``engage`` damps every joint and refuses motion commands until ``clear``.
+
+    Unlike the other commands it takes unknown fields (a sender's ``reason``, say) without refusing them, and
+    the simulation engages on a ``cmd/estop`` it cannot read at all: an emergency stop must not fail on form."""
 
     action: Literal["engage", "clear"]
     source: str = ""
@@ -570,7 +574,7 @@ MAX_DURATION = 3600.0  # s: the last keypoint of a command
 MIN_KEYPOINT_GAP = 1e-3  # s: keypoints at least one physics step apart (and after the start)
 MAX_STEP_N = 1_000_000
 SPEED_RANGE = (0.01, 100.0)
-WIDTH_RANGE = (0.0, 0.2)
+WIDTH_RANGE = (0.0, 0.072)  # m between the pads: closed .. fully open (2 x the ViperX finger travel, models.figures)
 MAX_INTEGRAL_LIMIT = 200.0  # m/s^2: the gripper position integral's authority at most (cmd/controller)
 
 
@@ -619,26 +623,16 @@ def _check_keypoints(kps: list[Keypoint], name: str) -> None:
         k.quaternion = _normalise_quat(k.quaternion, f"{where}.quaternion")
 
 
-def _base_position_at(t: float, base: list[Keypoint], current: np.ndarray | None) -> np.ndarray | None:
-    """Base position at keypoint time ``t``: linear interpolation of the base keypoints (with the current base
-    position at t = 0, if known); the last base keypoint after the end."""
-    ts: list[float] = []
-    ps: list[np.ndarray] = []
-    if current is not None:
-        ts.append(0.0)
-        ps.append(np.asarray(current, dtype=float))
-    for k in base:
-        ts.append(k.t)
-        ps.append(np.asarray(k.position, dtype=float))
+def _base_positions_at(times: list[float], base: list[Keypoint], current: np.ndarray | None) -> np.ndarray | None:
+    """Base positions (len(times), 3) at keypoint times: linear interpolation of the base keypoints (with the
+    current base position at t = 0, if known), the first before the start and the last after the end; None
+    without any base position. One pass for all times (a command may hold hundreds of keypoints)."""
+    ts = ([0.0] if current is not None else []) + [k.t for k in base]
     if not ts:
         return None
-    if t <= ts[0]:
-        return ps[0]
-    for i in range(1, len(ts)):
-        if t <= ts[i]:
-            s = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
-            return ps[i - 1] + s * (ps[i] - ps[i - 1])
-    return ps[-1]
+    ps = np.array(([list(np.asarray(current, dtype=float))] if current is not None else []) + [k.position for k in base],
+                  dtype=float)
+    return np.stack([np.interp(times, ts, ps[:, j]) for j in range(3)], axis=1)
 
 
 def validate_keypoint_structure(cmd: KeypointsCmd, now: float | None = None) -> KeypointsCmd:
@@ -693,20 +687,21 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
                 raise CommandError(f"base[{i}] is {speed:.2f} m/s from {where}: faster than the base's "
                                    f"{BASE_SPEED_MAX:g} m/s")
         prev_t, prev_p = k.t, p
+    bases = _base_positions_at([k.t for k in cmd.gripper], cmd.base, base_position) if cmd.gripper else None
     for i, k in enumerate(cmd.gripper):
         if k.position[2] < GRIPPER_Z_MIN:
             raise CommandError(f"gripper[{i}].position z = {k.position[2]:.3f} m is below the floor")
-        pb = _base_position_at(k.t, cmd.base, base_position)
-        if pb is None:
+        if bases is None:
             continue
-        d = float(np.linalg.norm(np.asarray(k.position) - pb))
+        d = float(np.linalg.norm(np.asarray(k.position) - bases[i]))
         if d > GRIPPER_REACH:
             raise CommandError(f"gripper[{i}] is {d:.2f} m from the base: out of reach (at most {GRIPPER_REACH} m)")
     return cmd
 
 
 def validate_gripper(cmd: GripperCmd) -> GripperCmd:
-    """``width`` is required for ``action="width"`` and must be finite within :data:`WIDTH_RANGE`."""
+    """``width`` is required for ``action="width"`` (and refused with open/close) and must be finite within
+    :data:`WIDTH_RANGE`."""
     if cmd.action == "width":
         if cmd.width is None:
             raise CommandError("gripper action 'width' needs a 'width' in metres")
@@ -715,7 +710,7 @@ def validate_gripper(cmd: GripperCmd) -> GripperCmd:
         if not lo <= cmd.width <= hi:
             raise CommandError(f"gripper width {cmd.width} m is out of range ({lo}..{hi} m)")
     elif cmd.width is not None:
-        _finite(cmd.width, "width")
+        raise CommandError(f"gripper action {cmd.action!r} takes no width (got {cmd.width}); use action 'width'")
     return cmd
 
 
@@ -723,8 +718,11 @@ def validate_sim(cmd: SimCmd) -> SimCmd:
     """``n`` in 1..:data:`MAX_STEP_N` for ``step``; ``speed`` finite within :data:`SPEED_RANGE`."""
     if cmd.action == "step" and not 1 <= cmd.n <= MAX_STEP_N:
         raise CommandError(f"step n = {cmd.n} is out of range (1..{MAX_STEP_N})")
-    _finite(cmd.speed, "speed")
+    if cmd.speed is not None:
+        _finite(cmd.speed, "speed")
     if cmd.action == "speed":
+        if cmd.speed is None:
+            raise CommandError("sim action 'speed' needs a 'speed' (sim seconds per wall second)")
         lo, hi = SPEED_RANGE
         if not lo <= cmd.speed <= hi:
             raise CommandError(f"speed {cmd.speed} is out of range ({lo}..{hi})")

@@ -548,8 +548,8 @@ class Client:
         """Engage the e-stop (or clear it)."""
         self.publish(bus.EstopCmd(action="clear" if clear else "engage", source=self.name))
 
-    def sim(self, action: str, n: int = 1, speed: float = 1.0) -> None:
-        """``pause``, ``resume``, ``step`` (n physics steps), ``reset``, ``speed``."""
+    def sim(self, action: str, n: int = 1, speed: float | None = None) -> None:
+        """``pause``, ``resume``, ``step`` (n physics steps), ``reset``, ``speed`` (which needs ``speed``)."""
         self.publish(bus.SimCmd(action=action, n=n, speed=speed))
 
     # ------------------------------------------------------------------------------------------------ lifetime

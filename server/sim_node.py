@@ -441,6 +441,8 @@ class Simulation:
             cmd = bus.parse_command(kind, payload, base_position=self.data.xpos[self._trunk].copy(), now=self.t)
         except bus.CommandError as e:
             self.refuse(kind, str(e))
+            if kind == "estop" and not self.estop:  # fail-safe: whoever sent something to cmd/estop wants it
+                self.apply(bus.EstopCmd(action="engage", source="unreadable cmd/estop"))
             return False
         try:
             self.apply(cmd)
@@ -593,7 +595,7 @@ class Simulation:
             modes.append(k.mode or cmd.mode)
             scalings.append(k.scaling or cmd.scaling)
         later = t0 > self.t + 1e-9
-        active = old is not None and hasattr(old, "replan") and self.t < getattr(old, "t_end", self.plan_end)
+        active = self._running(old)
 
         def per_segment(values: list[str]) -> Any:
             return values[0] if len(set(values)) == 1 else values
@@ -624,15 +626,24 @@ class Simulation:
         return Trajectory.from_keypoints([self.t, *times], [X_now, *poses], mode=per_segment(modes),
                                          scaling=per_segment(scalings), v_start=v_start)
 
+    def _running(self, traj: Any) -> bool:
+        """Whether ``traj`` is a planner trajectory that has not ended (not a hold)."""
+        return traj is not None and hasattr(traj, "replan") and self.t < getattr(traj, "t_end", self.plan_end)
+
     def _apply_keypoints(self, cmd: bus.KeypointsCmd) -> None:
         t0 = self.t if cmd.start == "now" else max(float(cmd.start), self.t)
-        try:
+        later = t0 > self.t + 1e-9
+        keep_base = not cmd.base and later and self._running(self.base_traj)
+        keep_gripper = not cmd.gripper and later and not self.gripper_in_base and self._running(self.gripper_traj)
+        try:  # an empty list holds that body, except with a later start: then its running plan goes on
             if cmd.base:
                 base = self._build("base", t0, cmd.base, cmd)
             else:
-                base = HoldTrajectory(self._reference("base"))
+                base = self.base_traj if keep_base else HoldTrajectory(self._reference("base"))
             if cmd.gripper:
                 gripper, in_base = self._build("gripper", t0, cmd.gripper, cmd, base_plan=base), False
+            elif keep_gripper:
+                gripper, in_base = self.gripper_traj, False
             else:
                 gripper, in_base = self._hold_relative(), True
         except bus.CommandError:
@@ -643,6 +654,8 @@ class Simulation:
         self._set_controller_targets()
         self.holding = False
         ends = [t0 + cmd.base[-1].t if cmd.base else t0, t0 + cmd.gripper[-1].t if cmd.gripper else t0]
+        ends += [base.t_end] if keep_base else []
+        ends += [gripper.t_end] if keep_gripper else []
         self.plan_end = max(ends)
         self.plan_id += 1
         self.plan = self._plan_message(cmd, t0)
@@ -1100,8 +1113,11 @@ class SimNode:
     # --------------------------------------------------------------------------------------- loop
 
     def _resync(self) -> None:
+        """Pace from now (after a resume, a speed change, a reset, a stall); the real-time factor is measured
+        afresh from here too (its window would otherwise span the pause, or sim time that went back)."""
         self._wall0 = time.perf_counter()
         self._sim0 = self.sim.t
+        self._rtf_window.clear()
 
     def stop(self) -> None:
         """Ask :meth:`run` to return after the current tick (thread-safe through the loop)."""
@@ -1184,6 +1200,7 @@ class SimNode:
                     s.step(n)
                     if s.resets != self._seen_resets:  # reset inside the step (physics diverged)
                         self._seen_resets = s.resets
+                        self._rtf_window.clear()
                         self._next_full = s.t  # periodic full states again from the new clock
                         self._last_state_step = s.steps - self._state_every
                     if s.steps - self._last_state_step >= self._state_every:

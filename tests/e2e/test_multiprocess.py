@@ -111,6 +111,11 @@ def test_sim_mission_and_raw_clients_in_separate_processes(tmp_path):
             assert {"t", "base", "gripper", "door_angle", "handle_angle", "q", "v", "mode"} <= set(res["state_keys"])
             assert set(res["base"]) == {"position", "quaternion"} and len(res["base"]["quaternion"]) == 4
             assert res["new_states"] > 0
+            # the unreadable e-stop command engaged the e-stop (fail-safe): clear it and start again standing
+            watch.wait_until("mode == 'estop'", timeout=10)
+            watch.estop(clear=True)
+            watch.sim("reset")
+            watch.wait_until("mode == 'stand' and t < 1.0 and abs(base.position[2] - 0.38) < 0.03", timeout=30)
             # 2. a mission process against the running sim
             report = tmp_path / "squat.json"
             m = subprocess.run([PY, "-m", "server.cli", "mission", "squat", "--connect", ep, "--report", str(report)],

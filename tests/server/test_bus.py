@@ -149,6 +149,9 @@ REFUSALS = [
     ("keypoints", json.dumps({"start": -1.0}).encode(), "negative sim time"),
     ("gripper", b'{"action": "width"}', "needs a 'width'"),
     ("gripper", b'{"action": "width", "width": 5}', "out of range"),
+    ("gripper", b'{"action": "width", "width": 0.2}', "out of range"),  # wider than the fingers open
+    ("gripper", b'{"action": "open", "width": 0.01}', "takes no width"),
+    ("sim", b'{"action": "speed"}', "needs a 'speed'"),
     ("gripper", b'{"action": "squeeze"}', "wrong field"),
     ("gripper", b'{}', "wrong field"),
     ("sim", b'{"action": "step", "n": 0}', "out of range"),
@@ -174,6 +177,15 @@ def test_keypoints_one_millisecond_apart_are_accepted():
 def test_malformed_commands_are_refused_with_a_named_problem(kind, payload, message):
     with pytest.raises(bus.CommandError, match=message):
         bus.parse_command(kind, payload, base_position=np.array([0.0, 0.0, 0.38]), now=0.0)
+
+
+def test_estop_takes_extra_fields_and_the_width_range_is_the_grippers():
+    """An e-stop must not fail on form (a sender's reason is ignored, not refused); the widths the bus takes
+    are the ones the fingers can make."""
+    from server.sim_node import GRIPPER_OPEN_WIDTH
+
+    assert bus.parse_command("estop", b'{"action": "engage", "reason": "x"}').action == "engage"
+    assert bus.WIDTH_RANGE == (0.0, pytest.approx(GRIPPER_OPEN_WIDTH))
 
 
 def test_command_error_is_a_value_error():

@@ -198,7 +198,7 @@ malformed = st.one_of(
     st.builds(lambda f: ("keypoints", (b'{"base": [{"t": %s, "position": [0, 0, 0.4], "quaternion": [1, 0, 0, 0]}]}' % f)),
               st.sampled_from([b"1e999", b"-1e999", b"NaN", b"Infinity"])),
     st.builds(lambda w: ("gripper", json.dumps({"action": "width", "width": w}).encode()),
-              st.floats(-100, -1e-6) | st.floats(0.2001, 100)),
+              st.floats(-100, -1e-6) | st.floats(0.0721, 100)),
     st.builds(lambda n: ("sim", json.dumps({"action": "step", "n": n}).encode()), st.integers(-100, 0)),
     st.builds(lambda v: ("sim", json.dumps({"action": "speed", "speed": v}).encode()),
               st.floats(-10, 0.009) | st.floats(100.1, 1e9)),
@@ -215,13 +215,19 @@ def test_malformed_commands_are_refused_with_error_events_and_time_advances(sim,
     sim.pop_events()
     assert sim.submit(kind, payload) is False
     evs = sim.pop_events()
-    assert len(evs) == 1 and evs[0].level == "error" and evs[0].what == f"refused {kind} command" and evs[0].detail
+    assert evs[0].level == "error" and evs[0].what == f"refused {kind} command" and evs[0].detail
     assert sim.refused == n0 + 1
     applied = sim.pop_applied()
-    assert applied[-1].accepted is False and applied[-1].detail
+    assert applied[0].accepted is False and applied[0].detail
     sim.step(2)
-    assert sim.t == pytest.approx(t0 + 0.002)
-    assert sim.mode == "stand" and np.all(np.isfinite(sim.data.qpos))
+    assert sim.t == pytest.approx(t0 + 0.002) and np.all(np.isfinite(sim.data.qpos))
+    if kind == "estop":  # fail-safe: an unreadable e-stop command engages it
+        assert sim.mode == "estop" and [a.kind for a in applied] == ["estop", "estop"] and applied[1].accepted
+        sim.apply(bus.EstopCmd(action="clear"))
+        sim.pop_events()
+        sim.pop_applied()
+    else:
+        assert len(evs) == 1 and len(applied) == 1 and sim.mode == "stand"
 
 
 def test_too_many_keypoints_and_too_many_bytes_are_refused(sim):
@@ -404,6 +410,35 @@ def test_start_later_during_a_motion_queues_the_keypoints_behind_it(sim):
     sim.step(400)  # a command that arrives before the start replaces the queued keypoints
     assert sim.submit("keypoints", kp_bytes(base=[K(t=0.5, pos=(0.1, 0.0, 0.38))]))
     assert sim.base_traj.sample(sim.t + 0.5)[0][0, 3] == pytest.approx(0.1)
+
+
+def test_a_later_command_for_one_body_leaves_the_others_running_plan_alone(sim):
+    """A gripper-only command with a later start queues the gripper's keypoints; the base's running plan goes
+    on (an empty list holds a body only with start "now"), and likewise the other way round."""
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=2.0, pos=(0.3, 0.0, 0.38))]))
+    sim.step(400)
+    running = sim.base_traj
+    X = sim.gripper_matrix()
+    g = {"t": 1.0, "position": [X[0, 3] + 0.03, X[1, 3], X[2, 3]],
+         "quaternion": bus.pose_from_matrix(X).quaternion}
+    assert sim.submit("keypoints", json.dumps({"gripper": [g], "start": sim.t + 0.5}))
+    t = np.linspace(sim.t, 3.0, 40)
+    assert sim.base_traj is running and np.array_equal(sim.base_traj.sample(t)[0], running.sample(t)[0])
+    assert sim.plan_end == pytest.approx(2.0 + 0.0, abs=0.6) and sim.plan_end >= 2.0
+    gripper = sim.gripper_traj
+    assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.35, 0.0, 0.38))], start=sim.t + 0.2))
+    assert sim.gripper_traj is gripper  # the queued gripper plan stays too
+    assert sim.submit("keypoints", b'{"base": [], "gripper": []}')  # start now: both hold
+    assert isinstance(sim.base_traj, HoldTrajectory) and isinstance(sim.gripper_traj, HoldTrajectory)
+
+
+def test_an_unreadable_estop_command_engages_the_estop(sim):
+    """cmd/estop fails safe: a payload the sim cannot read is refused and engages; extra fields are taken."""
+    assert not sim.submit("estop", b"stop!!")
+    assert sim.estop and sim.mode == "estop"
+    assert any(e.what == "refused estop command" for e in sim.pop_events())
+    assert sim.submit("estop", b'{"action": "clear"}') and not sim.estop
+    assert sim.submit("estop", b'{"action": "engage", "reason": "a person in the doorway"}') and sim.estop
 
 
 def test_a_gripper_plan_starts_with_the_twist_the_walking_base_gives_the_held_gripper():
@@ -598,7 +633,8 @@ def test_malformed_commands_over_the_bus_are_refused_and_the_sim_keeps_stepping(
             time.sleep(0.05)
         assert len(errs) == len(corpus) and all(e.detail for e in errs)
         assert c.status().refused_commands == len(corpus)
-        assert c.wait_state().t > t0 and c.state.mode == "stand"
+        # it keeps stepping; the unreadable e-stop commands (the corpus's last) engaged the e-stop, fail-safe
+        assert c.wait_state().t > t0 and c.state.mode == "estop"
         del since
 
 
@@ -683,6 +719,12 @@ def test_hypothesis_corpus_over_the_real_bus_is_refused_with_error_events(bus_no
     ev = c.wait_event(lambda e: e.level == "error", since=since, timeout=5)
     assert ev.what == f"refused {kind} command" and ev.detail
     assert node.sim.refused == n0 + 1
+    if kind == "estop":  # fail-safe: an unreadable e-stop command engages it; clear it for the next example
+        assert c.wait_state().t > t0 and c.state.mode == "estop"
+        c.estop(clear=True)
+        deadline = time.monotonic() + 5
+        while (c.state is None or c.state.mode == "estop") and time.monotonic() < deadline:
+            time.sleep(0.02)
     assert c.wait_state().t > t0 and node.sim.mode == "stand"
 
 
@@ -885,6 +927,7 @@ def test_node_publishes_in_causal_order_and_states_resume_at_once_after_a_reset(
     assert after[1][0] == "state" and after[1][1]["t"] == 0.0 and after[1][1]["source"] == "live"
     ts = [m["t"] for k, m in after if k == "state"]
     assert np.allclose(ts[:6], [0.0, 0.01, 0.02, 0.03, 0.04, 0.05])
+    assert min(m["rtf"] for k, m in after if k == "state") >= 0.0  # measured afresh: sim time went back
     # the keypoints command: its applied record, event and plan go out at the step it was applied at
     j = next(j for j, (k, m, _) in enumerate(log) if k == "applied" and m["kind"] == "keypoints")
     applied_step = log[j][2]
