@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import pinocchio as pin
@@ -145,6 +145,26 @@ class WbcConfig:
     # without it)
     hand_load_balance: float = 0.5
     hand_load_max_offset: float = 0.12
+
+    def __post_init__(self) -> None:
+        """Refuse gains, weights and rates that are not finite numbers of the right sign, naming the field
+        (a negative weight failed at the first tick as a math domain error, a NaN gain as a level with NaN)."""
+        for f in fields(self):
+            if f.name in ("priorities", "arm_posture", "foothold_keep_out", "gait_phase_slip"):
+                continue
+            value = getattr(self, f.name)
+            values = value if isinstance(value, tuple) else (value,)
+            try:
+                ok = all(not isinstance(v, bool) and math.isfinite(float(v)) for v in values)
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ValueError(f"WbcConfig.{f.name} must be finite numbers, got {value!r}")
+            positive = f.name.endswith("_weight") or f.name in ("mu", "trot_period", "trot_duty", "torque_margin")
+            if positive and min(values) <= 0.0:
+                raise ValueError(f"WbcConfig.{f.name} must be > 0, got {value!r}")
+            if min(values) < 0.0:
+                raise ValueError(f"WbcConfig.{f.name} must be >= 0, got {value!r}")
 
 
 @dataclass
@@ -254,6 +274,9 @@ class WholeBodyController:
         self.arm_stowed = False  # see stow_arm
         self.last_gait: GaitCommand | None = None
         self.hand_force: np.ndarray | None = None  # see set_hand_force
+        # where the feet were when the gait was last bypassed (compute(stance=...) or walking off): the targets
+        # of feet out of stance then; None while the gait runs
+        self._bypass_feet: np.ndarray | None = None
 
     def _gait_scheduler(self, com_offset_b: tuple[float, float]) -> GaitScheduler:
         """A gait scheduler with this controller's options, its foot pattern centred ``com_offset_b`` (trunk xy)
@@ -283,11 +306,17 @@ class WholeBodyController:
         self.ws.external_force = None
         self.hand_force = None
         self.solver = hqp.HierarchicalQP()
+        for task in (*self.tasks.values(), self.arm_stow):  # no wound-up integral pushes the new hold
+            if isinstance(task, FramePose):
+                task.reset_integral()
         com = pin.centerOfMass(self.robot.model, self.ws.data, q)
         com_b = Xb[:3, :3].T @ (com - Xb[:3, 3])
+        old = self.gait  # the operator's gait settings (cmd/controller) outlive the reset
         self.gait = self._gait_scheduler((float(com_b[0]), float(com_b[1])))
+        self.gait.force_gait, self.gait.square_up, self.gait.phase_slip = old.force_gait, old.square_up, old.phase_slip
         self.last_gait = None
         self.stance = np.ones(4, dtype=bool)
+        self._bypass_feet = None
 
     def set_targets(self, base=None, gripper=None, gripper_in_base: bool = True) -> None:
         """Base and gripper trajectories (planner.Trajectory or None to hold).
@@ -484,8 +513,12 @@ class WholeBodyController:
             self.tasks["force_regularization"].load = np.ones(4)
         if stance is None and self.walking:
             self.ws.stance = self.stance  # the Pinocchio terms of this state are already in ws
+            self._bypass_feet = None
         else:
             self.ws.update(q, v, self.stance, t)
+            if self._bypass_feet is None:  # without the gait a foot out of stance stays where it was
+                self._bypass_feet = self.ws.foot_positions.copy()
+                self.tasks["swing_feet"].set_targets(self._bypass_feet, np.zeros((4, 3)), np.zeros((4, 3)))
         base, grip = self.tasks["base"], self.tasks["gripper"]
         base.set_target(Xb, tb, ab, checked=self._targets_checked)
         self.tasks["base_xy"].share_target(base)

@@ -19,8 +19,8 @@ class StanceContact(Task):
     name = "contact"
 
     def __init__(self, kd: float = 0.0) -> None:
-        if kd < 0:
-            raise ValueError(f"contact damping must not be negative, got {kd}")
+        if not kd >= 0 or kd == float("inf"):  # also NaN
+            raise ValueError(f"contact damping must be a finite number >= 0, got {kd}")
         self.kd = kd
 
     def compute(self, ws: Workspace) -> TaskRows:

@@ -68,8 +68,10 @@ class FramePose(Task):
     _gain: tuple = field(default=(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions):
-            raise ValueError(f"frame task directions must be a non-empty subset of 0..5, got {self.directions}")
+        if not self.directions or any(d not in ALL_DIRECTIONS for d in self.directions) \
+                or len(set(self.directions)) != len(self.directions):
+            raise ValueError(f"frame task directions must be a non-empty subset of 0..5 without repeats, "
+                             f"got {self.directions}")
         self.directions = tuple(int(d) for d in self.directions)
 
     def set_target(self, X: np.ndarray, twist: np.ndarray | None = None, accel: np.ndarray | None = None,

@@ -30,7 +30,7 @@ class FrictionCone(Task):
     def __post_init__(self) -> None:
         if not (0 < self.mu < 2):
             raise ValueError(f"friction coefficient mu must be in (0, 2), got {self.mu}")
-        if not (0 <= self.f_min < self.f_max):
+        if not (0 <= self.f_min < self.f_max < float("inf")):
             raise ValueError(f"normal force bounds must satisfy 0 <= f_min < f_max, got {self.f_min}, {self.f_max}")
 
     def compute(self, ws: Workspace) -> TaskRows:

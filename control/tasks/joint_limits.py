@@ -9,6 +9,8 @@ deceleration that brings it back.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from control.description import Workspace
@@ -21,8 +23,11 @@ class JointLimits(Task):
     name = "joint_limits"
 
     def __init__(self, horizon: float = 0.05, velocity_horizon: float = 0.02, margin: float = 0.01) -> None:
-        if horizon <= 0 or velocity_horizon <= 0:
-            raise ValueError("joint-limit horizons must be positive")
+        if not (math.isfinite(horizon) and math.isfinite(velocity_horizon) and horizon > 0 and velocity_horizon > 0):
+            raise ValueError(f"joint-limit horizons must be positive, finite seconds, got {horizon}, {velocity_horizon}")
+        m = np.asarray(margin, dtype=float)
+        if not (np.isfinite(m).all() and (m >= 0).all()):
+            raise ValueError(f"joint-limit margins must be >= 0 and finite, got {margin}")
         self.horizon, self.velocity_horizon, self.margin = horizon, velocity_horizon, margin
 
     def bounds(self, ws: Workspace) -> tuple[np.ndarray, np.ndarray]:

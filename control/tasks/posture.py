@@ -29,15 +29,17 @@ class Posture(Task):
             raise ValueError(f"{self.name}: reference must have one angle per dof ({len(self.dofs)})")
 
     def compute(self, ws: Workspace) -> TaskRows:
-        A, idx, qidx = self._rows(ws.robot.nx)
+        A, idx, qidx = self._rows(ws.robot.nx, ws.robot.nv)
         b = self.kp * (self.reference - ws.q[qidx]) - self.kd * ws.v[idx]
         return TaskRows(A=A, b=b)
 
-    def _rows(self, nx: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _rows(self, nx: int, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(A, v indices, q indices) of the dofs: A selects vdot_j (read-only), kept until dofs or nx change."""
         key = (tuple(self.dofs), nx)
         if self._rows_key != key:
-            idx = np.asarray(self.dofs)
+            idx = np.asarray(self.dofs, dtype=int)
+            if idx.size and (idx.min() < 0 or idx.max() >= nv):
+                raise ValueError(f"{self.name}: dofs {tuple(self.dofs)} are not all velocity indices of the robot")
             A = np.zeros((len(idx), nx))
             A[np.arange(len(idx)), idx] = 1.0
             A.flags.writeable = False

@@ -26,10 +26,15 @@ class SwingFoot(Task):
     last_error: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
     def set_targets(self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> None:
-        """Targets of every foot (world, shape (4, 3)); only swing feet use them."""
-        self.position = np.asarray(position, dtype=float).reshape(4, 3)
-        self.velocity = np.asarray(velocity, dtype=float).reshape(4, 3)
-        self.acceleration = np.asarray(acceleration, dtype=float).reshape(4, 3)
+        """Targets of every foot (world, shape (4, 3), finite); only swing feet use them."""
+        out = []
+        for what, value in (("position", position), ("velocity", velocity), ("acceleration", acceleration)):
+            arr = np.asarray(value, dtype=float)
+            if arr.shape != (4, 3) or not np.isfinite(arr).all():
+                raise ValueError(f"swing foot {what} targets must be a finite (4, 3) array (FL FR RL RR), got "
+                                 f"shape {arr.shape}" + (" with NaN or inf" if arr.shape == (4, 3) else ""))
+            out.append(arr)
+        self.position, self.velocity, self.acceleration = out
 
     def compute(self, ws: Workspace) -> TaskRows:
         n, nv = ws.robot.ncontact, ws.robot.nv

@@ -265,6 +265,38 @@ def test_bad_configuration_refused():
     for bad in ({"hand_load_balance": 1.5}, {"hand_load_balance": math.nan}, {"hand_load_max_offset": -0.1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             WholeBodyController(config=WbcConfig(**bad))
+    # gains, weights and rates: named when built, not a math domain error or a NaN level at the first tick
+    for bad, why in (({"base_xy_weight": -1.0}, "> 0"), ({"gripper_orientation_weight": 0.0}, "> 0"),
+                     ({"base_kp": (math.nan, 150.0)}, "finite"), ({"finger_kp": math.inf}, "finite"),
+                     ({"contact_kd": math.nan}, "finite"), ({"gripper_kd": (-1.0, 35.0)}, ">= 0"),
+                     ({"contact_height": math.nan}, "finite"), ({"posture_kd": -6.0}, ">= 0")):
+        with pytest.raises(ValueError, match=f"WbcConfig.{next(iter(bad))} must be .*{why}"):
+            WbcConfig(**bad)
+
+
+def test_reset_forgets_wound_up_integrals_and_keeps_the_operators_gait_settings():
+    """After an e-stop clear (controller.reset) the hold starts without the old integral's push, and the
+    gait settings of cmd/controller stay."""
+    m, d, c = setup()
+    grip = c.tasks["gripper"]
+    grip.integral[:] = 1.0
+    grip.last_time = 0.5
+    c.gait.force_gait, c.gait.square_up = "crawl", False
+    c.reset(d.qpos, d.qvel)
+    assert not grip.integral.any() and grip.last_time is None
+    assert c.gait.force_gait == "crawl" and c.gait.square_up is False
+
+
+def test_a_foot_out_of_a_forced_stance_holds_where_it_is():
+    """compute(stance=...) with a foot out of stance on a fresh controller: that foot's target is where it
+    stood (it was the world origin: tens of m/s^2 of commanded foot acceleration)."""
+    m, d, c = setup()
+    tau, st = c.compute(0.0, d.qpos, d.qvel, stance=[True, False, True, True])
+    sw = c.tasks["swing_feet"]
+    rows = sw.compute(c.ws)
+    assert st.ok and rows.A is not None
+    np.testing.assert_allclose(sw.position[1], c.ws.foot_positions[1], atol=1e-12)
+    assert np.abs(rows.b).max() < 1.0  # m/s^2: a foot at rest at its target
 
 
 def test_foothold_options_reach_the_gait():
