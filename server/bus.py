@@ -223,6 +223,9 @@ class KeypointsCmd(msgspec.Struct, forbid_unknown_fields=True):
     start: Union[Literal["now"], float] = "now"
     scaling: Scaling = "cubic"
     id: str = ""
+    # the sender's liveliness name under alive/ ("operator/<id>", "mission/<id>"): the plan holds when that token
+    # goes. Empty: when any operator's token goes (hold_on_operator_loss)
+    source: str = ""
 
 
 class GripperCmd(msgspec.Struct, forbid_unknown_fields=True):

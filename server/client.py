@@ -39,6 +39,7 @@ import time
 import uuid
 from typing import Any, Callable, Iterable, Sequence
 
+import msgspec
 import numpy as np
 
 from server import bus
@@ -349,6 +350,7 @@ class Client:
                  role: str | None = "operator", name: str | None = None, max_events: int = 10000) -> None:
         self.robot = bus._check_robot(robot)
         self.name = name or f"client-{uuid.uuid4().hex[:8]}"
+        self.role = role
         if role is not None:
             bus.key_alive(self.robot, role, self.name)  # a bad role or name is refused before a session opens
         self._own = session is None
@@ -524,9 +526,13 @@ class Client:
 
     # ------------------------------------------------------------------------------------------------ commands
 
-    def publish(self, cmd: bus.Command) -> None:
-        """Publish a typed command on its ``cmd/{kind}`` key."""
+    def publish(self, cmd: bus.Command) -> bus.Command:
+        """Publish a typed command on its ``cmd/{kind}`` key and return it. Keypoints without a ``source`` are
+        signed with this client's liveliness name (``role/name``): the sim holds the plan if this client goes."""
+        if isinstance(cmd, bus.KeypointsCmd) and not cmd.source and self.role is not None:
+            cmd = msgspec.structs.replace(cmd, source=f"{self.role}/{self.name}")
         self._pubs[bus.command_kind(cmd)].put(bus.encode(cmd))
+        return cmd
 
     def publish_raw(self, kind: str, payload: bytes) -> None:
         """Publish raw bytes on ``cmd/{kind}`` (for tests of refusals)."""
@@ -536,9 +542,7 @@ class Client:
                        mode: str = "decoupled", start: str | float = "now", scaling: str = "cubic",
                        id: str = "") -> bus.KeypointsCmd:
         """Send base/gripper keypoints (see :func:`keypoint` for the accepted forms) and return the command."""
-        cmd = keypoints_cmd(base, gripper, mode, start, scaling, id)
-        self.publish(cmd)
-        return cmd
+        return self.publish(keypoints_cmd(base, gripper, mode, start, scaling, id))
 
     def gripper(self, action: str = "close", width: float | None = None) -> None:
         """``open``, ``close`` or ``width`` (metres between the fingers)."""

@@ -295,6 +295,7 @@ class Simulation:
         self.gripper_traj: Any = None
         self.gripper_in_base = True
         self.plan: bus.Plan | None = None
+        self.plan_source = ""  # the running plan's sender (KeypointsCmd.source), see operator_lost
         self.plan_id = getattr(self, "plan_id", 0)
         self.plan_end = 0.0
         self.plan_changed = True
@@ -658,6 +659,7 @@ class Simulation:
         ends += [gripper.t_end] if keep_gripper else []
         self.plan_end = max(ends)
         self.plan_id += 1
+        self.plan_source = cmd.source
         self.plan = self._plan_message(cmd, t0)
         self.plan_changed = True
         self.event("info", "plan accepted",
@@ -683,11 +685,19 @@ class Simulation:
         """The active plan (keypoints at absolute sim times, sampled paths), or None."""
         return self.plan
 
-    def operator_lost(self, who: str) -> bool:
-        """An operator's liveliness token vanished: while a plan executes, hold the reference pose reached
-        (if :attr:`hold_on_operator_loss`). Returns whether it now holds."""
+    def operator_lost(self, who: str, role: str = "operator") -> bool:
+        """A liveliness token ``alive/{role}/{who}`` vanished: while a plan executes, hold the reference pose
+        reached (if :attr:`hold_on_operator_loss`), when the plan was sent by that token (its ``source``), or,
+        for a plan that names no sender, when an operator left. Returns whether it now holds."""
+        name = f"{role}/{who}"
+        what = "operator lost" if role == "operator" else f"{role} lost"
         if not self.hold_on_operator_loss or self.mode != "track":
-            self.event("warning", "operator lost", f"{who}; nothing executing" if self.mode != "track" else who)
+            self.event("warning", what, f"{who}; nothing executing" if self.mode != "track" else who)
+            return False
+        # a plan that names no sender is held when any operator leaves
+        mine = self.plan_source == name if self.plan_source else role == "operator"
+        if not mine:
+            self.event("info", what, f"{who}; the executing plan is {self.plan_source}'s")
             return False
         self.base_traj = HoldTrajectory(self._reference("base"))
         self.gripper_traj = self._hold_relative()
@@ -697,7 +707,8 @@ class Simulation:
         self.plan = None
         self.plan_end = self.t
         self.plan_changed = True
-        self.event("warning", "operator lost: holding", f"{who} left during execution; holding the current pose")
+        self.event("warning", f"{what}: holding", f"{who} left during execution; holding the current pose")
+        self.plan_source = ""
         return True
 
     # ---------------------------------------------------------------------------------------------- stepping
@@ -1030,14 +1041,18 @@ class SimNode:
         self.publish_state()
 
     def _on_liveliness(self, key: str, alive: bool) -> None:
-        who = key.rsplit("/", 1)[-1]
-        if alive:
-            if who not in self.operators:
+        """An operator's or a mission's token came or went (``alive/{role}/{name}``); the sim's own is not one."""
+        role, _, who = key.split("/alive/", 1)[-1].partition("/")
+        if role not in ("operator", "mission") or not who:
+            return
+        if role == "operator":
+            if alive and who not in self.operators:
                 self.operators.add(who)
                 self.sim.event("info", "operator joined", who)
-        else:
-            self.operators.discard(who)
-            self.sim.operator_lost(who)
+            elif not alive:
+                self.operators.discard(who)
+        if not alive:
+            self.sim.operator_lost(who, role)
 
     def _on_query(self, query: Any) -> None:
         try:
@@ -1141,7 +1156,7 @@ class SimNode:
             z.declare_queryable(bus.key_q_status(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_model(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_plan(r), bus.query_to_loop(loop, self._on_query)),
-            z.liveliness().declare_subscriber(bus.key_alive_operator(r), bus.liveliness_to_loop(loop, self._on_liveliness),
+            z.liveliness().declare_subscriber(bus.key_alive(r), bus.liveliness_to_loop(loop, self._on_liveliness),
                                               history=True),
             z.liveliness().declare_token(bus.key_alive_sim(r)),
         ]

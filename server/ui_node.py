@@ -801,9 +801,12 @@ class UiNode:
         """Engage the emergency stop."""
         self.publish(bus.EstopCmd(action="engage", source=source))
 
-    def execute(self, source: str = "ui") -> bus.KeypointsCmd:
-        """Send the edited keypoints (start now)."""
+    def execute(self, source: str = "ui", operator: str = "") -> bus.KeypointsCmd:
+        """Send the edited keypoints (start now); ``operator``: the sending operator's ident, whose leaving then
+        holds the plan (empty: any operator's leaving does)."""
         cmd = self.editor.to_command("now", ident=f"{self.node_id}-{source}")
+        if operator:
+            cmd.source = f"operator/{operator}"
         self.publish(cmd)
         return cmd
 
@@ -1107,7 +1110,8 @@ class UiNode:
                 return
             self.replan()
             if self._live_edit(client_id):
-                self.execute(source=f"drag{client_id}")
+                op = self._ops.get(client_id)
+                self.execute(source=f"drag{client_id}", operator=op.ident if op is not None else "")
             self._refresh_operators(pose_only=True)
             if phase == "end":
                 self.editor.unlock(kid, client_id)
@@ -1364,7 +1368,7 @@ class UiNode:
         except ValueError as e:
             op.client.add_notification("Not sent", str(e), color="red", auto_close_seconds=6.0)
             return
-        self.execute(source=f"operator{op.client.client_id}")
+        self.execute(source=f"operator{op.client.client_id}", operator=op.ident)
 
     def _after_edit(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
         """Run an editor mutation, then redraw the gizmos, the preview and every operator's panel."""

@@ -507,6 +507,22 @@ def test_operator_loss_during_execution_holds_the_reference_pose(hold):
     assert sim.mode == "track"
 
 
+def test_a_plan_holds_when_its_own_sender_leaves_not_another(sim):
+    """A plan signed by its sender (KeypointsCmd.source) holds when that sender's token goes, a mission's
+    included, and runs on when someone else (a passive viewer) leaves."""
+    cmd = json.loads(kp_bytes(base=[K(t=2.0, pos=(0.2, 0.0, 0.38))]))
+    assert sim.submit("keypoints", json.dumps({**cmd, "source": "mission/squat-1"}))
+    sim.step(200)
+    assert not sim.operator_lost("viewer-7") and sim.mode == "track"  # another operator left: nothing
+    assert not sim.operator_lost("squat-2", "mission") and sim.mode == "track"
+    assert sim.operator_lost("squat-1", "mission") and sim.mode == "hold"
+    assert any(e.what == "mission lost: holding" for e in sim.pop_events())
+    assert sim.submit("keypoints", json.dumps(cmd))  # no sender named: any operator's leaving holds it
+    sim.step(100)
+    assert not sim.operator_lost("squat-1", "mission") and sim.mode == "track"
+    assert sim.operator_lost("viewer-7") and sim.mode == "hold"
+
+
 def test_operator_loss_when_idle_only_warns(sim):
     sim.operator_lost("ui-1")
     assert sim.mode == "stand"
@@ -682,6 +698,25 @@ def test_operator_liveliness_loss_during_execution_holds():
         assert np.allclose(held, sim.base_traj.sample(s.t + 5.0)[0][:3, 3]) and held[0] < 0.2 - 1e-3
         ev = watcher.wait_event(lambda e: "operator lost" in e.what, since=0)
         assert "ui-test" in ev.detail
+
+
+def test_a_mission_clients_plan_holds_when_the_mission_goes_and_not_when_a_viewer_does():
+    with running_node() as (node, ep), Client(connect=[ep], role=None) as watcher, \
+            Client(connect=[ep], role="operator", name="viewer") as viewer, \
+            Client(connect=[ep], role="mission", name="m-test") as mission:
+        watcher.wait_for_sim()
+        deadline = time.monotonic() + 5
+        while "viewer" not in watcher.status().operators and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sent = mission.send_keypoints(base=[(3.0, [0.2, 0.0, 0.38], [1, 0, 0, 0])])
+        assert sent.source == "mission/m-test"  # signed by the client
+        watcher.wait_until("mode == 'track'", timeout=5)
+        viewer.close()
+        watcher.wait_event(lambda e: e.what == "operator lost", since=0)
+        assert node.sim.mode == "track"  # a viewer leaving does not stop the mission's plan
+        mission.close()
+        watcher.wait_until("mode == 'hold'", timeout=5)
+        assert watcher.wait_event(lambda e: e.what == "mission lost: holding", since=0)
 
 
 def test_two_sims_with_different_robot_names_do_not_cross_talk():

@@ -713,3 +713,15 @@ def test_speed_slider_shows_the_sims_pacing_without_echoing_it_back():
     op.speed_set_at -= ui_node.SPEED_HOLD
     node._show_speed(status(50.0))  # beyond the slider: its end, still not sent back
     assert op.h["speed"].value == pytest.approx(4.0) and len(sent) == 1
+
+
+def test_an_operators_execute_signs_the_plan_with_that_operator():
+    """The plan an operator sends names them (KeypointsCmd.source), so the sim holds it when that operator's
+    tab goes, and not when another one's does."""
+    node = UiNode()
+    sent: list = []
+    node.publish = sent.append
+    node.editor.add("base", pose((0.05, 0.0, 0.38)), duration=1.0)
+    assert node.execute(source="operator3", operator="ui-ab-3").source == "operator/ui-ab-3"
+    assert node.execute(source="hotkey").source == ""  # no operator known: any operator's leaving holds it
+    assert [c.source for c in sent] == ["operator/ui-ab-3", ""]
