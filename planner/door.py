@@ -319,7 +319,7 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     """Key poses of the door mission for ``door`` (DoorParams, or its DoorGeometry; default door if None).
 
     - ``door_angle``: target opening (rad), within [55, 105] deg (the range the key poses are checked for) and
-      below the door's ``hinge_max``.
+      at most the door's ``hinge_max``.
     - ``handle_angle``: handle turn (rad), clamped to [unlatch + 0.15, handle_max - 0.05] (the upper bound wins
       when they cross). With a DoorGeometry the default door's unlatch/stop angles are used.
     - ``grasp_along``: grasp point along the lever from its pivot (m), within the lever.
@@ -327,13 +327,19 @@ def door_plan(door: DoorParams | DoorGeometry | None = None, *, door_angle: floa
     - ``gripper_start``: gripper pose at t = 0 (default: the folded arm on the start trunk pose).
     - ``stance_distance``: horizontal distance trunk centre -> grasp point at the stance;
       ``backoff``: how far the open hand backs straight off the lever at the release (default ``pregrasp``);
-      ``push_reach``: horizontal distance arm mount -> handle, behind it along the approach, at the end of the push;
+      ``push_reach``: horizontal distance arm mount -> handle, behind it along the approach, at the end of the push,
+      before the lane's sideways offset (which changes the actual distance: 0.23-0.50 m measured over 55-105 deg
+      and 0.8-1.0 m doors, the reach staying within 0.61 m);
       ``push_lag``: extra distance the trunk stays back mid-push (added as push_lag * sin(pi * phi / door_angle));
       ``lane_margin``: clearance between the footprint and the free-edge jamb in the lane through the doorway
-      (default 40 % of the slack (width - footprint width) / 2, at most 0.12 m);
+      (default 40 % of the slack (width - footprint width) / 2, at most 0.12 m), as a target for the trunk's
+      keypoints: the footprint enters the doorway before the lane is reached, and the spline and a diagonal
+      ``walk_out_side`` leave it closer on the way (3.6-6 cm measured for 0.8-1.0 m doors);
       ``lane_shift``: the trunk reaches the lane when phi = door_angle / lane_shift;
       ``turn_base``: whether ``rotate_base`` turns the trunk (False: it holds its heading, see above; the door
-      mission passes False for its 80 deg opening, where the turn would be 10 deg).
+      mission passes False for its 80 deg opening, where the turn would be 10 deg). Below about 65 deg without
+      the turn, the straight walk-through crosses where the leaf stood at ``door_angle``: the released leaf
+      then comes to rest on the trunk's side, as it does in the mission.
     - ``footprint``: (length, width) of the robot's outline on the floor, centred on the trunk (default
       ``FOOTPRINT``, the hips-wide stance); the lane keeps it ``lane_margin`` from the free-edge jamb and the
       walk-through end clear of the door's sweep.

@@ -30,7 +30,9 @@ def _bounds(t0: float, t1: float) -> float:
     if not t1 > t0:
         raise ValueError(f"time scaling needs t1 > t0, got t0={t0!r}, t1={t1!r}")
     T = float(t1 - t0)
-    if T * T == 0.0:  # its rates (1/T, 1/T^2) would not be finite numbers
+    if not math.isfinite(T):  # finite bounds whose difference overflows
+        raise ValueError(f"time scaling: t1 - t0 overflows (t0={t0!r}, t1={t1!r})")
+    if T * T == 0.0 or not math.isfinite(30.0 / (T * T)):  # the rates (up to 30/T^2 of the quintic) overflow
         raise ValueError(f"time scaling: t1 - t0 = {T!r} s is too short, its rates overflow")
     return T
 

@@ -85,6 +85,9 @@ class _ClampedRotationSpline(RotationSpline):
     """
 
     _verified = False
+    # scipy stops its solve for the knot rates after 10 iterations, silently: for steps near pi between
+    # keypoints that left jumps of up to 34 % in the angular acceleration at knots; 100 converge (to 3e-8)
+    MAX_ITER = 100
 
     def __init__(self, times: np.ndarray, rotations: Rotation, rate_start: np.ndarray, rate_end: np.ndarray) -> None:
         self._rate_start = np.asarray(rate_start, dtype=float)
@@ -308,8 +311,22 @@ def _check_times(times: Sequence[float] | np.ndarray, what: str = "times") -> np
     return t
 
 
+def _time(value: object, what: str) -> float:
+    """A finite number of seconds as a float, or ValueError naming ``what``."""
+    try:
+        t = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be a number of seconds, got {value!r}") from None
+    if not math.isfinite(t):
+        raise ValueError(f"{what} must be finite, got {value!r}")
+    return t
+
+
 def _check_poses(poses: Sequence[np.ndarray] | np.ndarray, n: int) -> np.ndarray:
-    P = np.asarray(poses, dtype=float)
+    try:
+        P = np.asarray(poses, dtype=float)
+    except (TypeError, ValueError) as e:  # ragged lists, non-numbers
+        raise ValueError(f"poses must be a sequence of 4x4 matrices: {e}") from None
     if P.ndim != 3 or P.shape[1:] != (4, 4):
         raise ValueError(f"poses must be a sequence of 4x4 matrices, got shape {P.shape}")
     if len(P) != n:
@@ -399,7 +416,8 @@ class Trajectory:
     def hold(cls, pose: np.ndarray, t0: float = 0.0, duration: float = 1.0) -> "Trajectory":
         """A trajectory that stays at ``pose`` (zero twist) for all t."""
         X = check_pose(pose)
-        return cls.from_keypoints([t0, t0 + duration], [X, X])
+        t0 = _time(t0, "hold t0")
+        return cls.from_keypoints([t0, t0 + _time(duration, "hold duration")], [X, X])
 
     @property
     def t0(self) -> float:
@@ -488,16 +506,17 @@ class Trajectory:
         non-zero the first segment blends from it (see the module docstring), so pose and velocity
         are continuous at t_now.
         """
-        if not np.isfinite(t_now):
-            raise ValueError(f"t_now must be finite, got {t_now!r}")
+        t_now = _time(t_now, "t_now")
         new_t = np.atleast_1d(np.asarray(times, dtype=float))
         if new_t.ndim != 1:
             raise ValueError(f"replan times must be a scalar or a 1-D sequence, got shape {new_t.shape}")
         if len(new_t) < 1:
             raise ValueError("replan needs at least one new keypoint")
-        P_new = np.asarray(poses, dtype=float)
-        if P_new.ndim == 2:
-            P_new = P_new[None]
+        try:  # one pose may be given as a 4x4 matrix
+            one = np.ndim(poses) == 2
+        except ValueError:  # ragged: _check_poses names it
+            one = False
+        P_new = _check_poses([poses] if one else poses, len(new_t))
         X, V, _ = self.sample(float(t_now))
         t = _check_times(np.concatenate([[float(t_now)], new_t]), "replan times (t_now followed by the new times)")
         P = _check_poses(np.concatenate([X[None], P_new]) if P_new.ndim == 3 else P_new, len(t))
@@ -524,9 +543,7 @@ class QueuedTrajectory:
     def __init__(self, running: "Trajectory | QueuedTrajectory", t_switch: float,
                  times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                  mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> None:
-        if not math.isfinite(t_switch):
-            raise ValueError(f"t_switch must be finite, got {t_switch!r}")
-        t_switch = float(t_switch)
+        t_switch = _time(t_switch, "t_switch")
         if isinstance(running, QueuedTrajectory):
             k = bisect.bisect_left(running.switches, t_switch)  # the parts that start before the new switch
             parts, switches = running.parts[:k + 1], running.switches[:k]

@@ -110,5 +110,9 @@ def test_bad_input_raises(fn) -> None:
     for t in (0.0, np.array([0.0, 1e-200])):  # rates that would not be numbers: refused, scalar and array alike
         with pytest.raises(ValueError, match="too short"):
             fn(0.0, 1e-200, t)
+    with pytest.raises(ValueError, match="too short"):  # 1/T is finite, 1/T^2 is not
+        fn(0.0, 1e-155, 3e-156)
+    with pytest.raises(ValueError, match="overflows"):  # finite bounds, infinite duration
+        fn(-1e308, 1e308, 0.0)
     with pytest.raises(ValueError, match="unknown time scaling"):
         get_scaling("septic")

@@ -238,6 +238,17 @@ def test_bad_input_raises() -> None:
         traj.replan(0.5, [0.4], [X])
     with pytest.raises(ValueError, match="at least one new keypoint"):
         traj.replan(0.5, [], np.zeros((0, 4, 4)))
+    # wrong types and shapes: a ValueError naming the argument, not numpy's TypeError or concatenate message
+    with pytest.raises(ValueError, match="t_now must be a number of seconds"):
+        traj.replan(None, [2.0], X)
+    with pytest.raises(ValueError, match="t_switch must be a number of seconds"):
+        QueuedTrajectory(traj, None, [2.0], [X])
+    with pytest.raises(ValueError, match="hold t0 must be a number of seconds"):
+        Trajectory.hold(X, t0=None)
+    with pytest.raises(ValueError, match="poses must be a sequence of 4x4 matrices"):
+        traj.replan(1.0, [2.0], np.eye(3))
+    with pytest.raises(ValueError, match="poses must be a sequence of 4x4 matrices"):
+        traj.replan(1.0, [2.0, 3.0], [X, np.eye(3)])
     with pytest.raises(ValueError, match="NaN"):
         traj.sample(np.nan)
     for bad in (float("nan"), float("inf"), -float("inf")):  # the control loops' float path
@@ -337,6 +348,27 @@ def test_smooth_rotation_rates_stay_exact_where_the_spline_passes_a_half_turn() 
         _, Vm, _ = traj.sample(t - h)
         np.testing.assert_allclose(A, (Vp - Vm) / (2 * h), atol=1e-5 * (1.0 + np.abs(A).max()))
     assert passed_pi
+
+
+def test_smooth_angular_acceleration_is_continuous_at_knots_for_steps_near_a_half_turn() -> None:
+    """Steps of 2.8-3.1 rad between keypoints: scipy's knot-rate solve needs more than its 10 iterations; the
+    angular acceleration just before and after each inner knot must agree (a jump of 7 % with 10)."""
+    rng = np.random.default_rng(5)
+    poses, R = [], np.eye(3)
+    for _ in range(50):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R = R @ pose_from(axis * rng.uniform(2.8, 3.13), np.zeros(3))[:3, :3]
+        X = np.eye(4)
+        X[:3, :3] = R
+        X[:3, 3] = rng.normal(size=3)
+        poses.append(X)
+    times = np.cumsum(rng.uniform(0.2, 1.0, size=len(poses)))
+    traj = Trajectory.from_keypoints(times - times[0], poses, mode="smooth")
+    h = 1e-9
+    for t in (times - times[0])[1:-1]:
+        a_before, a_after = traj.sample(float(t - h))[2][3:], traj.sample(float(t + h))[2][3:]
+        assert np.abs(a_after - a_before).max() <= 1e-5 * (1.0 + np.abs(a_before).max()), t
 
 
 def test_from_keypoints_with_a_start_twist_is_the_replan_from_that_motion() -> None:
