@@ -227,7 +227,9 @@ class WholeBodyController:
             "contact": StanceContact(kd=c.contact_kd),
             "friction_cone": FrictionCone(mu=c.mu),
             "torque_limits": TorqueLimits(margin=c.torque_margin),
-            "joint_limits": JointLimits(),
+            # the margin in each joint's own unit: 0.01 rad, but 1 mm on the prismatic fingers (0.01 m took 10 mm
+            # off each end of their 36 mm travel: the gripper opened 52 of its 72 mm)
+            "joint_limits": JointLimits(margin=np.where(np.isin(np.arange(6, r.nv), r.finger_dofs), 0.001, 0.01)),
             "base": FramePose(r.base_frame, name="base", kp=c.base_kp, kd=c.base_kd, directions=(2, 3, 4, 5),
                               ki=(0.0, c.base_orientation_ki), integral_limit=c.base_orientation_integral_limit),
             "base_xy": FramePose(r.base_frame, name="base_xy", kp=c.base_kp, kd=c.base_kd, directions=(0, 1),

@@ -467,3 +467,16 @@ def test_a_duck_typed_base_plan_is_checked_each_tick_and_a_bad_twist_leaves_no_t
     c.set_targets()
     tau, status = c.compute(0.004, d.qpos, d.qvel)
     assert status.ok and np.isfinite(tau).all()
+
+
+@pytest.mark.parametrize("width", [0.0, models.figures.FINGER.upper * 2 - models.figures.FINGER.lower * 2])
+def test_the_fingers_reach_their_whole_travel(width: float):
+    """The joint-limit margin is in each joint's unit: 1 mm on the prismatic fingers (0.01 m took 10 mm off
+    each end of their 36 mm travel, so the gripper opened 52 of its 72 mm and closed to 20 mm)."""
+    m, d, c = setup()
+    c.set_gripper(width)
+    run(m, d, c, 0.6)
+    lo, hi = models.figures.FINGER.lower, models.figures.FINGER.upper
+    q = np.asarray([d.qpos[m.jnt_qposadr[m.joint(j).id]] for j in models.FINGER_JOINTS])
+    target = min(max(lo + width / 2.0, lo), hi)
+    assert np.all(np.abs(q - target) <= 0.0015), (q, target)
