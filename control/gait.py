@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from models import figures as robot_figures
+from models.robot import RobotParams
 from planner.se3 import rigid_transform_errors
 from planner.trajectory import Trajectory
 
@@ -38,15 +40,15 @@ GAITS: tuple[str, str, str] = ("stand", "crawl", "trot")
 
 GRAVITY = 9.81
 """Gravity used in the capture-point correction sqrt(h / g), m/s^2."""
-HIP_X = 0.2407
+HIP_X = robot_figures.HIP_ORIGIN[0]
 """Hip joint x from the trunk centre (Aliengo), m."""
-HIP_Y = 0.051
+HIP_Y = robot_figures.HIP_ORIGIN[1]
 """Hip joint |y| from the trunk centre, m."""
-HIP_OFFSET = 0.083
+HIP_OFFSET = robot_figures.HIP_OFFSET
 """Thigh joint offset outward from the hip joint, m: the nominal foot is under (±HIP_X, ±(HIP_Y + HIP_OFFSET))."""
-STAND_HEIGHT = 0.38
-"""Nominal trunk height when standing, m."""
-FOOT_RADIUS = 0.0265
+STAND_HEIGHT = round(RobotParams().standing_height(), 3)
+"""Nominal trunk height when standing, m: the standing keyframe's (0.38005), to the millimetre."""
+FOOT_RADIUS = robot_figures.FOOT_RADIUS
 """Foot sphere radius: the foot centre is this high above the ground in contact, m."""
 
 _SIGNS = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])

@@ -95,6 +95,10 @@ FINGER = JointFigure(0.021, 0.057, 5.0, 0.2)
 ARM_DAMPING = 0.1
 ARM_FRICTION = 0.1
 
+# ---- envelopes for planning (model assumptions, rounded from the figures above) --------------------------
+ARM_REACH = 0.75  # m: shoulder to gripper at full stretch (upper arm, forearm, wrist and gripper, rounded)
+FOOTPRINT = (0.65, 0.30)  # m: trunk and legs standing, length x width, centred on the trunk centre
+
 # ---- contact ------------------------------------------------------------------------------------------
 # Sliding friction of the feet on the floor (and on anything else they touch: the foot geoms have contact
 # priority, so their friction is the contact's). A model assumption: robot-figures.md gives none; every

@@ -46,18 +46,19 @@ import pinocchio as pin
 from models import door as door_model
 from models import figures as robot_figures
 from models.door import DoorGeometry, DoorParams
+from models.robot import RobotParams
 
 from .se3 import check_pose
 from .timescaling import cubic
 from .trajectory import Trajectory
 
 # ---- robot facts used for key poses (trunk frame: x forward, z up) --------------------------------------
-TRUNK_HEIGHT = 0.38
-ARM_MOUNT = np.array([0.15, 0.0, 0.056])  # arm base on the trunk top, forward of the trunk centre
+TRUNK_HEIGHT = round(RobotParams().standing_height(), 3)  # the standing keyframe's (0.38005), to the millimetre
+ARM_MOUNT = np.array(RobotParams().arm_mount)  # arm base on the trunk top, forward of the trunk centre
 SHOULDER = ARM_MOUNT + np.array([0.0, 0.0, robot_figures.ARM[0].origin[2] + robot_figures.ARM[1].origin[2]])
-ARM_REACH = 0.75  # shoulder to gripper at full stretch
+ARM_REACH = robot_figures.ARM_REACH  # shoulder to gripper at full stretch
 REACH_LIMIT = 0.65  # keep gripper targets this close to the shoulder
-FOOTPRINT = (0.65, 0.30)  # trunk + legs, length x width, centred on the trunk centre
+FOOTPRINT = robot_figures.FOOTPRINT  # trunk + legs, length x width, centred on the trunk centre
 
 DOOR_ANGLE_RANGE = (math.radians(55.0), math.radians(105.0))  # target openings the key poses are checked for
 PHASES = ("approach", "grasp", "turn_handle", "push_open", "rotate_base", "release", "walk_through")

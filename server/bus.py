@@ -577,7 +577,9 @@ MAX_DURATION = 3600.0  # s: the last keypoint of a command
 MIN_KEYPOINT_GAP = 1e-3  # s: keypoints at least one physics step apart (and after the start)
 MAX_STEP_N = 1_000_000
 SPEED_RANGE = (0.01, 100.0)
-WIDTH_RANGE = (0.0, 0.072)  # m between the pads: closed .. fully open (2 x the ViperX finger travel, models.figures)
+# m between the pads: closed .. fully open, 2 x the ViperX finger travel of models.figures (a copy, so that a
+# bus client needs no MuJoCo; tests/server/test_bus.py holds it equal to the model's)
+WIDTH_RANGE = (0.0, 0.072)
 MAX_INTEGRAL_LIMIT = 200.0  # m/s^2: the gripper position integral's authority at most (cmd/controller)
 
 

@@ -500,6 +500,12 @@ class Client:
             if self._events_n == seen:
                 self._new.wait(0.02)
 
+    def events_since(self, n: int) -> list[tuple[int, bus.Event]]:
+        """The events kept whose number is above ``n`` (an :attr:`event_count`), with their numbers."""
+        with self._events_lock:
+            raws = [(k, raw) for k, raw in self._events if k > n]
+        return [(k, bus.decode(raw, bus.Event)) for k, raw in raws]
+
     @property
     def event_count(self) -> int:
         """Events received so far (pass as ``since`` to :meth:`wait_event`)."""

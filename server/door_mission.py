@@ -66,7 +66,7 @@ from planner import door as door_planner
 from planner.se3 import level_pose
 from server import bus
 from server import mission as mission_mod
-from server.mission import register
+from server.mission import CLOSE_WINDOW, CLOSED_DEG, FALL_HEIGHT, register  # one definition for all missions
 from server.sim_node import Simulation
 
 GRASP_SETTLE = 0.3  # s after the close command before the weld may engage (fingers closing)
@@ -163,9 +163,6 @@ LEAN_GAP = 0.035  # m: the held leaf stops this far from the robot's trunk or le
 GUIDED_CLOSE_SPEED = 0.15
 GUIDED_CLOSE_MIN = 0.6  # s
 PUSH_MIN_LEAD = 0.5  # s: the walking push after the crack-open skips plan keypoints sooner than this
-FALL_HEIGHT = 0.2  # m: trunk below this is a fall
-CLOSED_DEG = 5.0  # door "closed" below this angle
-CLOSE_WINDOW = 10.0  # s after release within which the door must close
 SUCCESS = {"door_deg": 75.0, "past_m": 0.5, "grip_n": 40.0}
 STANCE_DEFAULT = (0.42, -0.295, 0.0)  # the plan's stance for the default door (start here: no walk to the lever)
 SWEEP_RANGES = {

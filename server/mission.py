@@ -252,10 +252,16 @@ def find_mission(name: str) -> Mission:
 
 
 FALL_HEIGHT = 0.2  # m: a trunk below this has fallen (DESIGN's "no fall")
+CLOSED_DEG = 5.0  # deg: the door counts as closed below this angle
+CLOSE_WINDOW = 10.0  # s after the release within which the door must close
 
 
 class Metrics:
-    """Figures accumulated from the states of a run (DESIGN's mission metrics where a state tells them)."""
+    """DESIGN's mission metrics, accumulated from the states of a run (:meth:`add`) and the sim's events
+    (:meth:`add_event`: the door world's "fall contact" and "grasp released" warnings). ``fell``: the trunk
+    below ``FALL_HEIGHT`` or a body other than a foot or the gripper on the floor; ``base_past_door_m``: where
+    the base centre ends, beyond the door plane; ``door_closed_after_release``: the door below ``CLOSED_DEG``
+    within ``CLOSE_WINDOW`` s of the (last) release, False when nothing was released."""
 
     def __init__(self, door_plane_x: float = 1.0, arm_limits: np.ndarray | None = None) -> None:
         self.door_plane_x = door_plane_x
@@ -277,7 +283,12 @@ class Metrics:
         self.t_first: float | None = None
         self.t_last = 0.0
         self.missed = 0
-        self.t_fell: float | None = None  # the first state with the trunk below FALL_HEIGHT
+        self.t_fell: float | None = None  # the first state with the trunk below FALL_HEIGHT, or body on the floor
+        self.fell_why = ""
+        self.fall_contacts: dict[str, float] = {}  # body -> first time it touched the floor
+        self.base_x_last = math.nan
+        self.release_t: float | None = None
+        self.closed_at: float | None = None  # s after the release
         self.t_damping: float | None = None  # the first state in damping (the controller failed)
 
     def add(self, s: bus.State) -> None:
@@ -289,9 +300,15 @@ class Metrics:
         self.door_max = max(self.door_max, s.door_angle)
         self.handle_max = max(self.handle_max, s.handle_angle)
         self.base_x_max = max(self.base_x_max, s.base.position[0])
+        self.base_x_last = s.base.position[0]
         self.min_height = min(self.min_height, s.base.position[2])
         if self.t_fell is None and s.base.position[2] < FALL_HEIGHT:
             self.t_fell = s.t
+            self.fell_why = f"its trunk was below {FALL_HEIGHT:g} m"
+        r = self.release_t
+        if (r is not None and self.closed_at is None and r <= s.t <= r + CLOSE_WINDOW
+                and math.degrees(s.door_angle) < CLOSED_DEG):
+            self.closed_at = s.t - r
         if self.t_damping is None and s.mode == "damping":
             self.t_damping = s.t
         self.peak_grip = max(self.peak_grip, s.gripper_force)
@@ -303,6 +320,17 @@ class Metrics:
             self.solve_ms.append(s.controller.solve_ms)
         self.missed = s.missed_deadlines
 
+    def add_event(self, e: bus.Event) -> None:
+        """Fold one sim event in: a body on the floor (``fall contact``, "BODY touches GEOM ..."), or the
+        grasp's release (``grasp released``), from which the door's closing is timed."""
+        if e.what == "fall contact" and " touches " in e.detail:
+            body = e.detail.split(" touches ")[0]
+            self.fall_contacts.setdefault(body, float(e.t))
+            if self.t_fell is None:
+                self.t_fell, self.fell_why = float(e.t), f"its {body} touched the floor"
+        elif e.what == "grasp released":
+            self.release_t, self.closed_at = float(e.t), None
+
     def report(self, wall_s: float) -> dict[str, Any]:
         """The metrics as a JSON-ready dict."""
         dur = (self.t_last - self.t_first) if self.t_first is not None else 0.0
@@ -311,8 +339,11 @@ class Metrics:
         return {
             "door_max_angle_deg": math.degrees(self.door_max),
             "handle_max_angle_deg": math.degrees(self.handle_max),
-            "base_past_door_m": (self.base_x_max - self.door_plane_x) if self.n else 0.0,
-            "fell": bool(self.min_height < FALL_HEIGHT),
+            "base_past_door_m": (self.base_x_last - self.door_plane_x) if self.n else 0.0,
+            "door_closed_after_release": self.closed_at is not None,
+            "door_closed_s_after_release": self.closed_at,
+            "fell": self.t_fell is not None,
+            "fall_contacts": dict(self.fall_contacts),
             "min_base_height_m": self.min_height if self.n else 0.0,
             "peak_gripper_force_n": self.peak_grip,
             "peak_arm_torque_ratio": self.peak_arm,
@@ -372,7 +403,11 @@ class EmbeddedBackend:
         self._state = core.state()
 
     def _drain(self) -> None:
-        self.events.extend(self.core.pop_events())
+        events = self.core.pop_events()
+        self.events.extend(events)
+        if self.metrics is not None:
+            for e in events:
+                self.metrics.add_event(e)
 
     def advance(self, until: Callable[[bus.State], bool], sim_timeout: float) -> bus.State:
         """Step until ``until(state)`` (checked every state period) or ``sim_timeout`` s; ``TimeoutError``."""
@@ -408,6 +443,14 @@ class BusBackend:
         self._plan_end = 0.0
         self._n_seen = 0
         self._state = client.wait_state(timeout=20.0)
+        self._events_seen = client.event_count  # events before the mission are not its own
+
+    def _fold_events(self) -> None:
+        """The sim's events since the last call, to the metrics."""
+        for k, e in self.client.events_since(self._events_seen):
+            self._events_seen = k
+            if self.metrics is not None:
+                self.metrics.add_event(e)
 
     def state(self) -> bus.State:
         st = self.client.state
@@ -460,6 +503,7 @@ class BusBackend:
                 st = c.state
                 if st is not None:
                     self._state = st
+                    self._fold_events()
                     if metrics is not None:
                         metrics.add(st)
                     if check(st):
@@ -605,7 +649,7 @@ def run_mission(mission: Mission, backend: Any, progress: Progress | None = None
             break
     wall = time.perf_counter() - wall0
     if failure is None and metrics.t_fell is not None:  # whatever the steps said, a fallen robot fails the run
-        failure = f"the robot fell: its trunk was below {FALL_HEIGHT:g} m at t = {metrics.t_fell:.3f} s"
+        failure = f"the robot fell: {metrics.fell_why} at t = {metrics.t_fell:.3f} s"
     if failure is None and metrics.t_damping is not None:
         failure = f"the controller failed at t = {metrics.t_damping:.3f} s: the sim went into damping"
     report = {"mission": mission.name, "success": failure is None and all(r["ok"] or not s.fatal for r, s in
@@ -663,10 +707,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _run_embedded(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
     import models
-    from server.sim_node import Simulation
+    from server.door_mission import DoorSimulation
 
     door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else models.DoorParams()
-    sim: Any = Simulation(door=door, robot_name=args.robot)
+    sim: Any = DoorSimulation(door, robot_name=args.robot)  # the world `quadmanip sim` runs (build_simulation)
     if getattr(args, "record", None):
         try:
             from server.recorder import SimulationRecorder

@@ -54,3 +54,5 @@ def test_wait_event_sees_every_event_even_when_more_arrive_while_it_reads():
     assert [e.what for e in c.events()] == ["sim started", "noise", "refused"]
     with pytest.raises(TimeoutError):
         c.wait_event(lambda e: e.what == "never", timeout=0.1, since=0)
+    assert [(k, e.what) for k, e in c.events_since(1)] == [(2, "noise"), (3, "refused")]
+    assert c.events_since(c.event_count) == []

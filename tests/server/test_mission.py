@@ -240,3 +240,103 @@ def test_cli_mission_with_the_real_controller_writes_a_report(tmp_path, capsys):
     bad = write(tmp_path, "[[step]]\nexpect = 'base.position[2] > 1'")
     assert cli.main(["mission", str(bad), "--no-progress"]) == 1
     assert cli.main(["mission", "no_such", "--no-progress"]) == 2
+
+
+# ------------------------------------------------------------------------------------------------ metrics
+
+
+def _state(t: float, x: float, z: float = 0.38, door_deg: float = 0.0) -> bus.State:
+    return bus.State(t=t, base=bus.Pose(position=[x, 0.0, z], quaternion=[1.0, 0.0, 0.0, 0.0]), gripper=POSE,
+                     door_angle=math.radians(door_deg), handle_angle=0.0, q=[], v=[], mode="stand")
+
+
+def test_metrics_follow_design_base_past_the_door_where_it_ends_and_the_closing_after_the_release():
+    """DESIGN's metrics: ``base_past_door_m`` is where the base centre ends beyond the door plane (not its
+    furthest point), ``door_closed_after_release`` times the door below 5 deg within 10 s of the release."""
+    m = mission.Metrics(door_plane_x=1.0)
+    for i, (x, deg) in enumerate([(1.2, 60.0), (2.0, 60.0), (1.7, 40.0)]):
+        m.add(_state(0.1 * i, x, door_deg=deg))
+    rep = m.report(1.0)
+    assert rep["base_past_door_m"] == pytest.approx(0.7)  # it went to 2.0 m, and ended at 1.7
+    assert rep["door_closed_after_release"] is False and rep["door_closed_s_after_release"] is None  # no release
+    m.add_event(bus.Event(t=0.3, level="info", what="grasp released", detail="gripper opened"))
+    m.add(_state(5.0, 1.7, door_deg=10.0))
+    assert m.report(1.0)["door_closed_after_release"] is False
+    m.add(_state(6.3, 1.7, door_deg=4.0))
+    rep = m.report(1.0)
+    assert rep["door_closed_after_release"] is True and rep["door_closed_s_after_release"] == pytest.approx(6.0)
+    late = mission.Metrics()
+    late.add_event(bus.Event(t=0.0, level="info", what="grasp released", detail="gripper opened"))
+    late.add(_state(10.5, 0.0, door_deg=1.0))  # closed, but after the 10 s window
+    assert late.report(1.0)["door_closed_after_release"] is False
+
+
+def test_metrics_count_a_body_on_the_floor_as_a_fall():
+    """DESIGN's ``fell``: the trunk below 0.2 m, or any body but a foot or the gripper touching the floor."""
+    m = mission.Metrics()
+    m.add(_state(0.0, 0.0, z=0.3))
+    assert not m.report(1.0)["fell"]
+    m.add_event(bus.Event(t=0.5, level="warning", what="fall contact", detail="FL_thigh touches floor at t=0.500 s"))
+    rep = m.report(1.0)
+    assert rep["fell"] and rep["fall_contacts"] == {"FL_thigh": 0.5}
+    assert m.t_fell == 0.5 and "FL_thigh touched the floor" in m.fell_why
+
+
+def test_an_embedded_mission_runs_the_sim_nodes_world_and_reports_its_fall_contacts(tmp_path, monkeypatch):
+    """The embedded generic mission runs :class:`DoorSimulation`, as ``quadmanip sim`` does, so its report has the
+    door world's events: a limp robot's thighs on the floor fail it as a fall."""
+    from server import cli
+    from server.door_mission import DoorSimulation
+
+    m = mission.Mission.from_toml(write(tmp_path, "[[step]]\nwait = 1.5"))
+    limp = DoorSimulation(controller=JointHoldController(kp=0.0, kd=0.0))
+    rep = mission.run_mission(m, mission.EmbeddedBackend(limp))
+    assert rep["fell"] and rep["fall_contacts"], rep
+    assert not rep["success"] and rep["failure"].startswith("the robot fell")
+    built = []
+    real = DoorSimulation.__init__
+
+    def spy(self, *a, **k):
+        built.append(type(self))
+        real(self, *a, **k)
+
+    monkeypatch.setattr(DoorSimulation, "__init__", spy)
+    assert cli.main(["mission", str(write(tmp_path, "[[step]]\nwait = 0.05")), "--no-progress"]) == 0
+    assert built == [DoorSimulation]
+
+
+def test_a_bus_mission_folds_the_sims_events_into_its_metrics():
+    """Over the bus the events come through the client: the ones since the mission began reach the metrics
+    (a fall contact before it does not)."""
+
+    class Client:
+        def __init__(self):
+            self.n = 0
+            self.events = [(1, bus.Event(t=0.0, level="warning", what="fall contact", detail="trunk touches floor"))]
+
+        def wait_state(self, timeout):
+            return _state(0.0, 0.0)
+
+        @property
+        def event_count(self):
+            return max(k for k, _ in self.events)
+
+        def events_since(self, n):
+            return [(k, e) for k, e in self.events if k > n]
+
+        @property
+        def states_received(self):
+            self.n += 1
+            if self.n == 3:
+                self.events.append((2, bus.Event(t=0.02, level="warning", what="fall contact",
+                                                 detail="RL_calf touches floor at t=0.020 s")))
+            return self.n
+
+        @property
+        def state(self):
+            return _state(0.01 * self.n, 0.0)
+
+    backend = mission.BusBackend(Client())
+    backend.metrics = mission.Metrics()
+    backend.advance(lambda s: s.t >= 0.05, 1.0)
+    assert backend.metrics.fall_contacts == {"RL_calf": 0.02}
