@@ -616,7 +616,10 @@ class UiNode:
         # the door mission's figures over the states seen since the last reset: a server.door_mission.LiveMetrics
         # made when the model (the door's place) arrives, so that start-up imports no simulation code
         self.metrics: Any = None
-        self._metrics_lock = threading.Lock()
+        self._metrics_lock = threading.Lock()  # the UI's own threads only (the loop, viser's handlers, queries)
+        # states and events for the metrics, in arrival order: zenoh's callbacks append (deque.append takes no
+        # lock of ours), the UI loop folds them in (DESIGN: callbacks never block)
+        self._metrics_inbox: collections.deque[tuple[str, Any, bool]] = collections.deque(maxlen=100_000)
         self._plot: collections.deque[tuple] = collections.deque(maxlen=int(PLOT_WINDOW_S * PLOT_HZ))
         self._last_plot_t = -1e9
         self._ops: dict[int, _Operator] = {}
@@ -754,11 +757,7 @@ class UiNode:
         self._state = st
         self._state_seq += 1
         self._state_stamp = time.monotonic()
-        with self._metrics_lock:
-            if self.metrics is not None:
-                if st.t < self.metrics.t_last or jump:  # reset or playback seek: a new run for the metrics
-                    self.metrics.reset()
-                self.metrics.add_state(st)
+        self._metrics_inbox.append(("state", st, jump))
         if st.t < self._last_plot_t:  # reset or playback seek: restart the plots
             self._plot.clear()
         if st.t - self._last_plot_t >= 1.0 / PLOT_HZ or st.t < self._last_plot_t:
@@ -788,9 +787,24 @@ class UiNode:
             return
         self._events.append(ev)
         self._events_seq += 1
+        self._metrics_inbox.append(("event", ev, False))
+
+    def fold_metrics(self) -> None:
+        """UI loop: the states and events received since the last call into the live metrics, in arrival
+        order; a state earlier than the metrics' last (a reset) or a playback seek forward starts them afresh."""
+        inbox = self._metrics_inbox
         with self._metrics_lock:
-            if self.metrics is not None:
-                self.metrics.add_event(ev)
+            while inbox:
+                kind, msg, jump = inbox.popleft()
+                m = self.metrics
+                if m is None:
+                    continue
+                if kind == "event":
+                    m.add_event(msg)
+                    continue
+                if msg.t < m.t_last or jump:
+                    m.reset()
+                m.add_state(msg)
 
     # ---------------------------------------------------------------------------------------------- bus out
     def publish(self, cmd: Any) -> None:
@@ -1649,6 +1663,7 @@ class UiNode:
         while not self._stop.is_set():
             t0 = time.monotonic()
             try:
+                self.fold_metrics()
                 st = self._state
                 if st is not None and self._state_seq != seen_state and self.scene_ready.is_set():
                     seen_state = self._state_seq

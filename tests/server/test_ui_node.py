@@ -519,8 +519,10 @@ def test_readouts_say_when_the_sim_is_silent_space_toggles_a_playback_and_a_forw
         base = ui._state
         for t in (3.0, 3.01, 3.02):
             ui._on_state_sample(Sample(msgspec.structs.replace(base, t=t, source="playback", door_angle=1.2)))
+        ui.fold_metrics()  # the UI loop does this at SCENE_HZ; here at once
         assert math.degrees(ui.metrics.door_max) == pytest.approx(math.degrees(1.2))
         ui._on_state_sample(Sample(msgspec.structs.replace(base, t=8.0, source="playback", door_angle=0.1)))
+        ui.fold_metrics()
         assert ui.metrics.door_max == pytest.approx(0.1)  # seeking forward starts the metrics afresh too
 
 
