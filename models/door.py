@@ -30,7 +30,14 @@ RELATCH_MAX = 0.1  # rad: a latch bolt catches the strike plate in the last few 
 
 @dataclass(frozen=True)
 class DoorParams:
-    """Door parameters. Field names are the keys of a ``--door FILE.toml``."""
+    """Door parameters. Field names are the keys of a ``--door FILE.toml``.
+
+    The defaults are DESIGN's (width, height, mass, distance, the hinge's and the handle's springs, damping,
+    stop and unlatch angle). The others are model assumptions, since neither DESIGN nor the building codes of
+    robot-figures.md give them: a 40 mm leaf; the leaf's stop at 2 rad (115 deg) past closed; the lever 60 mm
+    off the leaf, 22 mm thick, with 0.02 N·m·s/rad of damping; the latch catching again within 0.01 rad of
+    closed. In ``add_door`` the lever's mass (0.3 kg), its rose and the frame's walls are assumptions too.
+    """
 
     width: float = 0.9
     height: float = 2.0

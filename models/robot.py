@@ -39,7 +39,7 @@ class RobotParams:
     name: str = "aliengo"
     arm_mount: tuple[float, float, float] = (0.15, 0.0, F.TRUNK_SIZE[2] / 2)  # arm base from trunk centre
     foot_friction: float = F.FOOT_FRICTION
-    finger_open: float = 0.045
+    finger_open: float = 0.045  # m: the fingers' travel in the standing keyframe (48 mm apart), a choice
     arm_friction: float = F.ARM_FRICTION  # dry friction (N m) of the arm joints, published 0.1
 
     def __post_init__(self) -> None:
@@ -102,7 +102,14 @@ def _inertial(body, mass, com, diag, full=None):
 
 
 def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0.0)) -> None:
-    """Add the robot (free-floating trunk, legs, arm, gripper) and its torque motors to ``spec``."""
+    """Add the robot (free-floating trunk, legs, arm, gripper) and its torque motors to ``spec``.
+
+    Masses, centres of mass, inertias, joint origins, ranges and limits are the published figures of
+    ``models.figures``. The collision shapes are not published (the descriptions carry meshes): their sizes
+    below are model assumptions, capsules and cylinders that cover the links of the published lengths, and so
+    are the contact settings other than the feet's sliding friction. Where the arm's sources give a mass but no
+    centre of mass or inertia, the link's capsule gives them (its centroid, a solid cylinder's inertia).
+    """
     G = mujoco.mjtGeom
     trunk = parent.add_body(name="trunk", pos=list(pos))
     trunk.add_freejoint(name="root")
@@ -115,6 +122,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
         hip = trunk.add_body(name=f"{leg}_hip", pos=[sx * F.HIP_ORIGIN[0], sy * F.HIP_ORIGIN[1], 0.0])
         _inertial(hip, F.HIP_MASS, (sx * F.HIP_COM[0], sy * F.HIP_COM[1], F.HIP_COM[2]), F.HIP_INERTIA)
         hip.add_joint(name=f"{leg}_hip_joint", axis=[1, 0, 0], range=[F.HIP.lower, F.HIP.upper])
+        # collision shapes (model assumptions, see the docstring): hip motor housing, thigh and calf capsules
         _geom(hip, G.mjGEOM_CYLINDER, [0.046, 0.03], pos=[0, sy * 0.04, 0], rgba=DARK_RGBA,
               quat=[math.sqrt(0.5), math.sqrt(0.5), 0, 0])
 
@@ -130,9 +138,9 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
               rgba=DARK_RGBA)
 
         foot = calf.add_body(name=f"{leg}_foot_link", pos=[0.0, 0.0, -F.CALF_LENGTH])
-        _inertial(foot, F.FOOT_MASS, (0, 0, 0), [0.4 * F.FOOT_MASS * F.FOOT_RADIUS**2] * 3)
+        _inertial(foot, F.FOOT_MASS, (0, 0, 0), [0.4 * F.FOOT_MASS * F.FOOT_RADIUS**2] * 3)  # a solid sphere
         fg = _geom(foot, G.mjGEOM_SPHERE, [F.FOOT_RADIUS], name=f"{leg}_foot", rgba=DARK_RGBA)
-        fg.friction = [params.foot_friction, 0.02, 0.001]
+        fg.friction = [params.foot_friction, 0.02, 0.001]  # torsional and rolling: model assumptions
         fg.condim = 3
         fg.priority = 1  # the foot's friction is the contact's (MuJoCo would otherwise take the larger of the two)
         foot.add_site(name=f"{leg}_foot", pos=[0, 0, 0])
@@ -141,7 +149,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
     arm_base = trunk.add_body(name="arm_base_link", pos=list(params.arm_mount))
     _inertial(arm_base, F.ARM_BASE_MASS, (0, 0, 0.035), _cylinder_inertia(F.ARM_BASE_MASS, 0.05, 0.07, 2))
     _geom(arm_base, G.mjGEOM_CYLINDER, [0.05, 0.035], pos=[0, 0, 0.035], rgba=ARM_RGBA)
-    link_shapes = {  # (radius, fromto in the link's own frame) of each link's capsule
+    link_shapes = {  # (radius, fromto in the link's own frame) of each link's capsule; radii: model assumptions
         "shoulder_link": (0.04, (0, 0, 0.0, 0, 0, 0.04)),
         "upper_arm_link": (0.03, (0, 0, 0.0, F.ARM[2].origin[0], 0, F.ARM[2].origin[2])),
         "forearm_link": (0.028, (0.0, 0, 0, F.ARM[3].origin[0], 0, 0)),
@@ -155,7 +163,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
         length = float(np.linalg.norm(np.subtract(fromto[3:], fromto[:3])))
         centroid = tuple(0.5 * (a + b) for a, b in zip(fromto[:3], fromto[3:]))
         long_axis = int(np.argmax(np.abs(np.subtract(fromto[3:], fromto[:3]))))
-        com = link.com if link.com is not None else centroid
+        com = link.com if link.com is not None else centroid  # unpublished: the capsule's centroid
         mass = link.mass
         if link.link == "gripper_link":
             # gripper bar (without the fingers, which are bodies of their own) rigidly on the last link
@@ -168,7 +176,7 @@ def add_robot(parent, params: RobotParams, spec: mujoco.MjSpec, pos=(0.0, 0.0, 0
         _geom(body, G.mjGEOM_CAPSULE, [radius], fromto=fromto, rgba=ARM_RGBA)
         parent_body = body
     gripper_link = parent_body
-    bar_x = F.EE_ARM_OFFSET + 0.01
+    bar_x = F.EE_ARM_OFFSET + 0.01  # the gripper bar and the finger pads below: model assumptions in size
     _geom(gripper_link, G.mjGEOM_BOX, [0.01, 0.065, 0.02], pos=[bar_x, 0, 0], rgba=ARM_RGBA, name="gripper_bar")
     finger_x = F.EE_ARM_OFFSET + F.FINGER_START + F.FINGER_LENGTH / 2
     gripper_link.add_site(name="gripper", pos=[finger_x, 0, 0])
