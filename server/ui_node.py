@@ -1238,7 +1238,7 @@ class UiNode:
 
         self._plots: dict[str, Any] = {}
         t = np.zeros(2)
-        axes = (uplot.Axis(), uplot.Axis(size=46))
+        axes = (uplot.Axis(), uplot.Axis(size=60))  # room for labels like -0.0015
         scales = {"x": uplot.Scale(time=False, auto=True)}
 
         def series(*labels: str) -> tuple:
@@ -1250,8 +1250,8 @@ class UiNode:
         # headless Chromium): they live in a folder at the bottom of the control panel instead.
         with g.add_folder("Plots", order=1000):
             specs = {
-                "error": ("Tracking error (m)", ("gripper", "base")),
-                "door": ("Door / handle (rad)", ("door", "handle")),
+                "error": ("Tracking error (mm)", ("gripper", "base")),  # mm: standing, metres read 0
+                "door": ("Door / handle (deg)", ("door", "handle")),  # as the readouts and the metrics
                 "gripper_force": ("Gripper force (N)", ("force",)),
                 "feet": ("Foot normal forces (N)", FOOT_ORDER),
             }
@@ -1761,11 +1761,13 @@ class UiNode:
         if len(data) < 2:
             return
         a = np.asarray(data, dtype=float)
-        cols = {"error": (1, 2), "door": (3, 4), "gripper_force": (5,), "feet": (6, 7, 8, 9)}
-        # the error plot's series are (gripper, base)
-        cols["error"] = (2, 1)
+        # columns of a plot sample (see _on_state_sample): t, base error, gripper error (m), door, handle (rad),
+        # gripper force, four foot forces (N); the error plot's series are (gripper, base), in mm, the door's in deg
+        cols = {"error": (2, 1), "door": (3, 4), "gripper_force": (5,), "feet": (6, 7, 8, 9)}
+        scale = {"error": 1e3, "door": math.degrees(1.0)}
         for key, idx in cols.items():
-            self._plots[key].data = tuple([a[:, 0]] + [a[:, i] for i in idx])
+            k = scale.get(key, 1.0)
+            self._plots[key].data = tuple([a[:, 0]] + [k * a[:, i] for i in idx])
 
     def _update_timeline(self) -> None:
         """Show the timeline while a playback publishes its status (``quadmanip/{r}/playback``), at its time."""

@@ -373,10 +373,16 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         assert np.all(np.diff(t_feet[0]) > 0) and len(t_feet) == 5
         # the latest samples (the first ones may fall in the start-up transient, feet still settling)
         np.testing.assert_allclose(np.sum(t_feet[1:], axis=0)[-3:], [sum(ui._state.foot_forces)] * 3, rtol=0.2)
-        door = ui._plots["door"].data
-        assert np.max(np.abs(door[1])) < 0.01 and np.max(np.abs(door[2])) < 0.05
-        err = ui._plots["error"].data
+        door = ui._plots["door"].data  # deg
+        assert np.max(np.abs(door[1])) < 0.5 and np.max(np.abs(door[2])) < 3.0
+        err = ui._plots["error"].data  # (t, gripper, base) in mm
         assert np.all(np.asarray(err[1:]) >= 0)
+        rows = {r[0]: r for r in list(ui._plot)}  # the samples by time (more may have come since)
+        for plot, unit, cols in ((err, 1e3, (2, 1)), (door, math.degrees(1.0), (3, 4))):  # m -> mm, rad -> deg
+            same = [(i, rows[tk]) for i, tk in enumerate(plot[0]) if tk in rows]
+            assert same
+            for i, r in same:
+                assert plot[1][i] == pytest.approx(unit * r[cols[0]]) and plot[2][i] == pytest.approx(unit * r[cols[1]])
         # the help page is up on its port
         assert _get(ui.help_port, "/help.html")[0] == 200
 
