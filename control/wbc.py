@@ -403,12 +403,16 @@ class WholeBodyController:
         return d if n <= c.hand_load_max_offset else d * (c.hand_load_max_offset / n)
 
     def set_gripper(self, width: float) -> None:
-        """Finger opening (distance between the finger pads, m), clamped to the finger travel."""
+        """Finger opening (distance between the finger pads, m): each finger's target lo + width / 2, clamped
+        to its travel less the joint-limit task's margin, so that the fingers' task (level 2) never asks for a
+        position that the joint limits (level 1) forbid (fully open, the fingers pushed 1 mm against that
+        margin for ever and the motion level was always relaxed)."""
         if not math.isfinite(width):
             raise ValueError("gripper width must be finite")
         lo, hi = models.figures.FINGER.lower, models.figures.FINGER.upper
-        q = min(max(lo + width / 2.0, lo), hi)
-        self.tasks["fingers"].reference = np.array([q, q])
+        dofs = np.asarray(self.robot.finger_dofs) - 6  # actuated-joint indices of the fingers
+        margin = np.broadcast_to(np.asarray(self.tasks["joint_limits"].margin, dtype=float), (self.robot.nv - 6,))[dofs]
+        self.tasks["fingers"].reference = np.clip(lo + width / 2.0, lo + margin, hi - margin)
 
     def base_target(self, t: float):
         """(X, twist, accel) of the base at time t."""

@@ -480,3 +480,20 @@ def test_the_fingers_reach_their_whole_travel(width: float):
     q = np.asarray([d.qpos[m.jnt_qposadr[m.joint(j).id]] for j in models.FINGER_JOINTS])
     target = min(max(lo + width / 2.0, lo), hi)
     assert np.all(np.abs(q - target) <= 0.0015), (q, target)
+
+
+@pytest.mark.parametrize("width", [0.0, 0.072])
+def test_a_gripper_at_either_end_of_its_travel_leaves_the_motion_level_unrelaxed(width: float):
+    """The fingers' target stays inside the joint limits' margin: fully open (or shut on nothing) the fingers
+    settle at it, and the motion level (base, gripper, swing feet, fingers) is met exactly standing still.
+    (With the target at the travel's end, 1 mm beyond the margin, the fingers pushed against level 1 for ever
+    and level 2 was relaxed on every tick.)"""
+    m, d, c = setup()
+    c.set_gripper(width)
+    out = run(m, d, c, 0.8)
+    motion = "+".join(DEFAULT_PRIORITIES[2])
+    assert not any(motion in st.relaxed for st in out.statuses[-50:]), out.statuses[-1].relaxed
+    lo, hi = models.figures.FINGER.lower, models.figures.FINGER.upper
+    target = min(max(lo + width / 2.0, lo + 0.001), hi - 0.001)
+    q = np.asarray([d.qpos[m.jnt_qposadr[m.joint(j).id]] for j in models.FINGER_JOINTS])
+    np.testing.assert_allclose(q, target, atol=2e-4)
