@@ -409,10 +409,9 @@ class WholeBodyController:
         margin for ever and the motion level was always relaxed)."""
         if not math.isfinite(width):
             raise ValueError("gripper width must be finite")
-        lo, hi = models.figures.FINGER.lower, models.figures.FINGER.upper
         dofs = np.asarray(self.robot.finger_dofs) - 6  # actuated-joint indices of the fingers
-        margin = np.broadcast_to(np.asarray(self.tasks["joint_limits"].margin, dtype=float), (self.robot.nv - 6,))[dofs]
-        self.tasks["fingers"].reference = np.clip(lo + width / 2.0, lo + margin, hi - margin)
+        qmin, qmax = self.tasks["joint_limits"].position_range(self.robot)
+        self.tasks["fingers"].reference = np.clip(self.robot.q_lower[dofs] + width / 2.0, qmin[dofs], qmax[dofs])
 
     def base_target(self, t: float):
         """(X, twist, accel) of the base at time t."""

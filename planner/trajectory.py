@@ -519,7 +519,7 @@ class Trajectory:
         P_new = _check_poses([poses] if one else poses, len(new_t))
         X, V, _ = self.sample(float(t_now))
         t = _check_times(np.concatenate([[float(t_now)], new_t]), "replan times (t_now followed by the new times)")
-        P = _check_poses(np.concatenate([X[None], P_new]) if P_new.ndim == 3 else P_new, len(t))
+        P = _check_poses(np.concatenate([X[None], P_new]), len(t))
         modes = _per_segment(mode, len(t) - 1, MODES, "mode")
         scalings = _per_segment(scaling, len(t) - 1, tuple(SCALINGS), "scaling")
         return Trajectory(t, P, modes, scalings, v_start=V)

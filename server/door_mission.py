@@ -465,19 +465,18 @@ class LiveMetrics:
         tau = c.tau_demand_peak if len(c.tau_demand_peak) >= 17 else c.tau_demand if len(c.tau_demand) >= 17 else s.tau
         if len(tau) >= 17:
             self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(tau[12:17])) / self._arm_limits)))
-        r = self.release_t
-        if (r is not None and self.closed_at is None and r <= s.t <= r + CLOSE_WINDOW
-                and math.degrees(s.door_angle) < CLOSED_DEG):
-            self.closed_at = s.t - r
+        if self.closed_at is None:
+            self.closed_at = mission_mod.closing_time(self.release_t, s)
 
     def add_event(self, e: bus.Event) -> None:
         """A sim event: the release, or a body touching the floor, the door or its frame (first time per body)."""
         seen = {"fall contact": self.fall_contacts, "door contact": self.door_contacts,
                 "frame contact": self.frame_contacts}
+        body = mission_mod.touching_body(e)
         if e.what == "grasp released":
             self.release_t, self.closed_at = float(e.t), None
-        elif e.what in seen and " touches " in e.detail:
-            seen[e.what].setdefault(e.detail.split(" touches ")[0], float(e.t))
+        elif e.what in seen and body is not None:
+            seen[e.what].setdefault(body, float(e.t))
 
     @property
     def fell(self) -> bool:

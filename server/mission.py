@@ -256,6 +256,20 @@ CLOSED_DEG = 5.0  # deg: the door counts as closed below this angle
 CLOSE_WINDOW = 10.0  # s after the release within which the door must close
 
 
+def closing_time(release_t: float | None, s: bus.State) -> float | None:
+    """Seconds from the release (``release_t``, None before one) to state ``s`` when ``s`` shows the door
+    closed (below ``CLOSED_DEG``) within ``CLOSE_WINDOW`` s of it; else None."""
+    if release_t is None or not (release_t <= s.t <= release_t + CLOSE_WINDOW
+                                 and math.degrees(s.door_angle) < CLOSED_DEG):
+        return None
+    return s.t - release_t
+
+
+def touching_body(e: bus.Event) -> str | None:
+    """The robot body a contact event names (its detail reads "BODY touches GEOM ..."), else None."""
+    return e.detail.split(" touches ")[0] if " touches " in e.detail else None
+
+
 class Metrics:
     """DESIGN's mission metrics, accumulated from the states of a run (:meth:`add`) and the sim's events
     (:meth:`add_event`: the door world's "fall contact" and "grasp released" warnings). ``fell``: the trunk
@@ -305,10 +319,8 @@ class Metrics:
         if self.t_fell is None and s.base.position[2] < FALL_HEIGHT:
             self.t_fell = s.t
             self.fell_why = f"its trunk was below {FALL_HEIGHT:g} m"
-        r = self.release_t
-        if (r is not None and self.closed_at is None and r <= s.t <= r + CLOSE_WINDOW
-                and math.degrees(s.door_angle) < CLOSED_DEG):
-            self.closed_at = s.t - r
+        if self.closed_at is None:
+            self.closed_at = closing_time(self.release_t, s)
         if self.t_damping is None and s.mode == "damping":
             self.t_damping = s.t
         self.peak_grip = max(self.peak_grip, s.gripper_force)
@@ -323,8 +335,8 @@ class Metrics:
     def add_event(self, e: bus.Event) -> None:
         """Fold one sim event in: a body on the floor (``fall contact``, "BODY touches GEOM ..."), or the
         grasp's release (``grasp released``), from which the door's closing is timed."""
-        if e.what == "fall contact" and " touches " in e.detail:
-            body = e.detail.split(" touches ")[0]
+        body = touching_body(e)
+        if e.what == "fall contact" and body is not None:
             self.fall_contacts.setdefault(body, float(e.t))
             if self.t_fell is None:
                 self.t_fell, self.fell_why = float(e.t), f"its {body} touched the floor"

@@ -1096,6 +1096,15 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
         if isinstance(rec, (Schema, Channel)):
             raw_ids.add(("s" if isinstance(rec, Schema) else "c", rec.id))
 
+    def index(rec: Schema | Channel) -> None:
+        """Note a schema or channel record: the names its messages are read with."""
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+            out.schemas[rec.name] = (rec.encoding, rec.data)
+        else:
+            channels[rec.id] = rec
+            out.channels[rec.topic] = schemas[rec.schema_id].name if rec.schema_id in schemas else ""
+
     def take(rec: Any) -> None:
         nonlocal orphans
         if isinstance(rec, Message):
@@ -1112,21 +1121,15 @@ def read_recording(path: str | os.PathLike, keep_records: bool = False) -> ReadR
                                                 rec.sequence))
         elif keep_records:
             keep(rec)
-        if isinstance(rec, Schema):
-            schemas[rec.id] = rec
-            out.schemas[rec.name] = (rec.encoding, rec.data)
-        elif isinstance(rec, Channel):
-            channels[rec.id] = rec
-            out.channels[rec.topic] = schemas[rec.schema_id].name if rec.schema_id in schemas else ""
+        if isinstance(rec, (Schema, Channel)):
+            index(rec)
         elif isinstance(rec, Metadata):
             out.metadata[rec.name] = dict(rec.metadata)
         elif isinstance(rec, Footer):
             out.complete = not out.damaged
 
-    for sch in schemas.values():
-        out.schemas[sch.name] = (sch.encoding, sch.data)
-    for ch in channels.values():
-        out.channels[ch.topic] = schemas[ch.schema_id].name if ch.schema_id in schemas else ""
+    for rec in (*schemas.values(), *channels.values()):  # the summary's, before the data section's own
+        index(rec)
     try:
         with open(path, "rb") as fh:
             for rec in StreamReader(fh, emit_chunks=True, validate_crcs=True).records:

@@ -36,7 +36,7 @@ class JointLimits(Task):
         qa = ws.q[7:]
         va = ws.v[6:]
         dt, dv = self.horizon, self.velocity_horizon
-        qmin, qmax = self._range(r)
+        qmin, qmax = self.position_range(r)
         upper = np.minimum((r.speed - va) / dv, 2 * (qmax - qa - va * dt) / dt**2)
         lower = np.maximum((-r.speed - va) / dv, 2 * (qmin - qa - va * dt) / dt**2)
         crossed = lower > upper
@@ -45,12 +45,15 @@ class JointLimits(Task):
         upper = np.where(crossed, mid, upper)
         return lower, upper
 
-    def _range(self, robot) -> tuple[np.ndarray, np.ndarray]:
-        """(q_min + margin, q_max - margin) of the actuated joints, kept until the robot or the margin change."""
+    def position_range(self, robot) -> tuple[np.ndarray, np.ndarray]:
+        """(q_min + margin, q_max - margin) of the actuated joints (read-only), kept until the robot or the margin
+        change: the positions this task lets them reach."""
         cached = getattr(self, "_range_cache", None)
         if cached is None or cached[0] is not robot or not np.array_equal(cached[1], self.margin):
             margin = np.array(self.margin, dtype=float)  # a copy: a margin array changed in place is seen
-            cached = self._range_cache = (robot, margin, robot.q_lower + margin, robot.q_upper - margin)
+            qmin, qmax = robot.q_lower + margin, robot.q_upper - margin
+            qmin.flags.writeable = qmax.flags.writeable = False
+            cached = self._range_cache = (robot, margin, qmin, qmax)
         return cached[2], cached[3]
 
     def compute(self, ws: Workspace) -> TaskRows:
