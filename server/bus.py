@@ -312,6 +312,10 @@ class State(msgspec.Struct):
     joints, door joints); ``tau`` the 19 actuator commands. ``rtf`` is sim seconds per wall second over the
     last ~0.4 s; ``steps`` the physics step count; ``wall_time`` Unix seconds at publication. ``source`` is
     ``"live"`` from a sim node and ``"playback"`` when ``quadmanip play`` republishes a recorded state.
+    ``gripper_reference`` is the pose the controller tracks for the gripper now (world frame; None when it
+    cannot say). In the door world (``DoorSimulation``): ``grasped`` whether the grasp weld holds the lever, and
+    ``body_door_force_peak`` the largest total normal force (N) of robot bodies other than the feet and the hand
+    on the door over the control ticks since the previous state.
     """
 
     t: float
@@ -340,6 +344,9 @@ class State(msgspec.Struct):
     steps: int = 0
     wall_time: float = 0.0
     source: str = "live"
+    gripper_reference: Pose | None = None
+    grasped: bool = False
+    body_door_force_peak: float = 0.0
 
 
 class Plan(msgspec.Struct):
@@ -806,6 +813,18 @@ def _check_endpoint(ep: str) -> str:
     if not isinstance(ep, str) or "/" not in ep or not ep.split("/", 1)[1]:
         raise ValueError(f"not a Zenoh endpoint (expected e.g. tcp/127.0.0.1:7447): {ep!r}")
     return ep
+
+
+def undeclare_all(handles: Any) -> None:
+    """Undeclare Zenoh publishers, subscribers, queryables and tokens, last declared first; one that fails (its
+    session closing) does not stop the others. None entries are skipped."""
+    for h in reversed(list(handles)):
+        if h is None:
+            continue
+        try:
+            h.undeclare()
+        except Exception:  # noqa: BLE001 - the session may be closing
+            pass
 
 
 def make_config(listen: list[str] | str | None = None, connect: list[str] | str | None = None,

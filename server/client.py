@@ -370,7 +370,8 @@ class Client:
         try:
             # commands are never dropped on congestion: the put waits instead
             self._pubs = {k: self.session.declare_publisher(bus.key_cmd(self.robot, k),
-                                                            congestion_control=zenoh.CongestionControl.BLOCK)
+                                                            congestion_control=zenoh.CongestionControl.BLOCK,
+                                                            express=True)
                           for k in bus.COMMAND_TYPES}
             self._handles += list(self._pubs.values())
             self._handles.append(self.session.declare_subscriber(bus.key_state(self.robot), self._on_state))
@@ -569,11 +570,7 @@ class Client:
         if self._closed:
             return
         self._closed = True
-        for h in reversed(self._handles):
-            try:
-                h.undeclare()
-            except Exception:
-                pass
+        bus.undeclare_all(self._handles)
         if self._own:
             self.session.close()
 

@@ -67,10 +67,13 @@ from planner.se3 import level_pose
 from server import bus
 from server import mission as mission_mod
 from server.mission import CLOSE_WINDOW, CLOSED_DEG, FALL_HEIGHT, register  # one definition for all missions
-from server.sim_node import Simulation
+from server.sim_node import Simulation, _PeakWindow
 
 GRASP_SETTLE = 0.3  # s after the close command before the weld may engage (fingers closing)
 GRASP_BREAK_N = 80.0  # N: a weld force above this means the grasp slipped: the weld lets go
+# grasp_log kinds -> the events DoorSimulation publishes for them (a mission on the bus rebuilds its log from these)
+GRASP_EVENTS = {"engaged": "grasp engaged", "slipped": "grasp slipped", "released": "grasp released",
+                "missed": "grasp not engaged"}
 STATE_HZ = 100.0
 # The mission's robot: the published one (arm joints with their 0.1 N m dry friction).
 MISSION_ROBOT = models.RobotParams()
@@ -204,8 +207,8 @@ class DoorSimulation(Simulation):
         self.fall_contacts: dict[str, float] = {}  # body -> first time it touched the floor (a fall)
         self.door_contacts: dict[str, float] = {}  # body -> first time it touched the door
         self.frame_contacts: dict[str, float] = {}  # body -> first time it touched the door frame
-        self.door_contact_log: list[tuple[float, float]] = []
-        self.grasp_log: list[tuple[float, str, str]] = []
+        self.grasp_log: list[tuple[float, str, str]] = []  # (t, engaged|slipped|released|missed, its event's detail)
+        self._door_force_window = _PeakWindow(max)  # the body's force on the door, every control tick
         self._closed_since: float | None = None
         self._checked_fail = False
         self.hand_force = np.zeros(models.NV)
@@ -237,6 +240,7 @@ class DoorSimulation(Simulation):
         self._closed_since = None
         self._checked_fail = False
         self.hand_force = np.zeros(models.NV)
+        self._door_force_window.clear()
 
     def set_full_state(self, state: np.ndarray, *, reset_controller: bool = True) -> None:
         """:meth:`Simulation.set_full_state`; the lever's contacts follow the restored weld activation (only the
@@ -285,8 +289,7 @@ class DoorSimulation(Simulation):
             self._checked_fail = False
             if engaged:
                 models.release_grasp(m, d)
-                self.grasp_log.append((self.t, "released", "gripper opened"))
-                self.event("info", "grasp released", "gripper opened")
+                self._grasp_event("info", "released", "gripper opened")
             return
         if self._closed_since is None:
             self._closed_since = self.t
@@ -294,24 +297,26 @@ class DoorSimulation(Simulation):
             f = models.weld_force(m, d, self.door_index)
             if f > GRASP_BREAK_N:
                 models.release_grasp(m, d)
-                self.grasp_log.append((self.t, "slipped", f"{f:.0f} N"))
-                self.event("warning", "grasp slipped", f"weld force {f:.0f} N above {GRASP_BREAK_N:.0f} N")
+                self._grasp_event("warning", "slipped", f"weld force {f:.0f} N above {GRASP_BREAK_N:.0f} N")
             return
         if self.t - self._closed_since >= GRASP_SETTLE and not self._checked_fail:
             chk = models.grasp_check(m, d)
             if chk["ok"] and models.engage_grasp(m, d):
-                self.grasp_log.append((self.t, "engaged", f"{chk['axis_distance'] * 1e3:.1f} mm from the axis"))
-                self.event("info", "grasp engaged", f"gripper {chk['axis_distance'] * 1e3:.1f} mm from the lever axis, "
-                           f"{chk['pad_contacts']} pad contacts")
+                self._grasp_event("info", "engaged", f"gripper {chk['axis_distance'] * 1e3:.1f} mm from the lever "
+                                  f"axis, {chk['pad_contacts']} pad contacts")
             elif self.t - self._closed_since >= GRASP_SETTLE + 0.5:
                 self._checked_fail = True
-                self.grasp_log.append((self.t, "missed", chk["reason"]))
-                self.event("warning", "grasp not engaged", chk["reason"])
+                self._grasp_event("warning", "missed", chk["reason"])
+
+    def _grasp_event(self, level: str, kind: str, detail: str) -> None:
+        """A change of the grasp: in :attr:`grasp_log` and as the event ``GRASP_EVENTS[kind]`` (same detail)."""
+        self.grasp_log.append((self.t, kind, detail))
+        self.event(level, GRASP_EVENTS[kind], detail)
 
     def _contact_tick(self) -> None:
         """Record robot bodies other than the feet and the hand touching the floor (:attr:`fall_contacts`, a
-        fall) or the door (:attr:`door_contacts`, first time per body; :attr:`door_contact_log`, (t, total
-        normal force) of every control tick with such a contact), and any robot body touching the door frame
+        fall) or the door (:attr:`door_contacts`, first time per body; their total normal force at every control
+        tick goes to the states' ``body_door_force_peak``), and any robot body touching the door frame
         (:attr:`frame_contacts`, first time per body)."""
         m, d = self.model, self.data
         door_force = 0.0
@@ -341,7 +346,7 @@ class DoorSimulation(Simulation):
                     seen[body] = self.t
                     self.event("warning", what, f"{body} touches {m.geom(b).name} at t={self.t:.3f} s")
         if door_force > 0.0:
-            self.door_contact_log.append((self.t, door_force))
+            self._door_force_window.add(door_force)
 
     def step(self, n: int = 1) -> None:
         """Physics steps; the grasp and the contacts are checked before every control tick."""
@@ -387,6 +392,13 @@ class DoorSimulation(Simulation):
     def grasped(self) -> bool:
         """Whether the weld holds the lever."""
         return bool(self.data.eq_active[self._weld])
+
+    def state(self, rtf: float = 0.0, wall_time: float | None = None) -> bus.State:
+        """:meth:`Simulation.state` with the door world's ``grasped`` and ``body_door_force_peak``."""
+        st = super().state(rtf, wall_time)
+        st.grasped = self.grasped
+        st.body_door_force_peak = float(self._door_force_window.close(self.steps) or 0.0)
+        return st
 
 
 # ==============================================================================================================
@@ -540,17 +552,17 @@ class LiveMetrics:
 def metrics_from_states(states: list[bus.State], door: models.DoorParams, release_t: float | None,
                         fall_contacts: dict[str, float] | None = None, wall_s: float = 0.0,
                         door_contacts: dict[str, float] | None = None,
-                        door_contact_log: list[tuple[float, float]] | None = None,
                         frame_contacts: dict[str, float] | None = None) -> dict[str, Any]:
     """DESIGN's mission metrics from the 100 Hz states (and the time the gripper let go), through
     :class:`LiveMetrics` (maxima, last position, the close after the release, the criteria), plus:
 
     - ``fell`` (DESIGN): trunk below ``FALL_HEIGHT`` in some state, or a body other than a foot or the gripper
       touching the floor (``fall_contacts``);
-    - door contacts of bodies other than the feet and the gripper (``door_contacts``, first time per body;
-      ``door_contact_log``, (t, N)): before ``release_t`` they fail the mission (the robot bumped the door while
-      opening it); after it they are the leaf resting on the trunk's side as the robot walks through (the
-      paper's way; see the README), reported with their peak force;
+    - door contacts of bodies other than the feet and the gripper (``door_contacts``, first time per body):
+      before ``release_t`` they fail the mission (the robot bumped the door while opening it); after it they are
+      the leaf resting on the trunk's side as the robot walks through (the paper's way; see the README),
+      reported with their peak force (the states' ``body_door_force_peak``: a state at t holds the control
+      ticks in [t - 1/STATE_HZ, t), so those of states up to ``release_t`` are the ones before it);
     - ``frame_contacts``: robot bodies (feet and hand included) that touched the door frame, first time per body
       (no criterion of its own: a leg caught on a jamb is what makes a narrow doorway fail, by a fall or by not
       getting through);
@@ -568,7 +580,6 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
         live.add_state(s)
     out = live.summary()
     t_rel = math.inf if release_t is None else release_t
-    log = door_contact_log or []
     ms = np.array([s.controller.solve_ms for s in states if s.controller.solve_ms > 0] or [0.0])
     dur = out["duration_s"]
     out.update({
@@ -576,8 +587,10 @@ def metrics_from_states(states: list[bus.State], door: models.DoorParams, releas
         "door_body_contacts": dict(live.door_contacts),
         "door_body_contacts_before_release": live.early_contacts(),
         "frame_contacts": dict(live.frame_contacts),
-        "peak_body_door_force_before_release_n": float(max((f for t, f in log if t < t_rel), default=0.0)),
-        "peak_body_door_force_after_release_n": float(max((f for t, f in log if t >= t_rel), default=0.0)),
+        "peak_body_door_force_before_release_n": float(max((s.body_door_force_peak for s in states
+                                                             if s.t <= t_rel), default=0.0)),
+        "peak_body_door_force_after_release_n": float(max((s.body_door_force_peak for s in states
+                                                            if s.t > t_rel), default=0.0)),
         "gripper_rmse_m": float(math.sqrt(np.mean([s.gripper_error ** 2 for s in states]))),
         "base_rmse_m": float(math.sqrt(np.mean([s.base_error ** 2 for s in states]))),
         "wall_s": float(wall_s),
@@ -613,6 +626,11 @@ class MissionFailed(Exception):
     """A phase's condition did not hold in time (after its retries)."""
 
 
+class LockstepLost(MissionFailed):
+    """On the bus: the sim node stopped following the mission's steps (resumed, stepped or reset by another
+    client, or gone)."""
+
+
 def _matrix(p: bus.Pose) -> np.ndarray:
     return bus.matrix_from_pose(p.position, p.quaternion)
 
@@ -625,14 +643,22 @@ class DoorMission:
     ``grace``: seconds of sim time each phase may take beyond its plan; ``stop_after``: a phase name after
     which the mission stops (for partial runs and tests); ``plan_kwargs``: passed to ``door_plan``;
     ``standing_push``: instead of the plan's walking push, push the door to this angle (rad) with the base
-    standing, and stop there (the part of the task that needs no stepping).
+    standing, and stop there (the part of the task that needs no stepping). ``remote``: instead of an embedded
+    simulation, a sim node's door world on the bus (a :class:`server.door_bus.LockstepDoorWorld`; its door,
+    start and robot are the node's, and ``record`` is refused: a bus recorder records the node).
     """
 
     def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
                  record: str | None = None, snapshots: str | None = None, progress: bool = False,
                  retries: int = 2, grace: float = 3.0, stop_after: str | None = None,
                  plan_kwargs: dict[str, Any] | None = None, robot_name: str | None = None,
-                 robot: models.RobotParams | None = None, standing_push: float | None = None) -> None:
+                 robot: models.RobotParams | None = None, standing_push: float | None = None,
+                 remote: Any = None) -> None:
+        self.remote = remote
+        if remote is not None:
+            if record:
+                raise ValueError("record: on the bus a recorder of the node's messages records the mission")
+            door, start, robot = remote.door, remote.start, remote.robot
         self.door = door or models.DoorParams()
         self.standing_push = standing_push
         self.turn_tolerance = TURN_TOLERANCE
@@ -645,7 +671,8 @@ class DoorMission:
             raise ValueError(f"stop_after must be one of {door_planner.PHASES}, got {stop_after!r}")
         if retries < 0:
             raise ValueError(f"retries must not be negative, got {retries}")
-        self.core = DoorSimulation(self.door, self.start, self.robot, robot_name=robot_name)
+        self.core: Any = remote if remote is not None else DoorSimulation(self.door, self.start, self.robot,
+                                                                          robot_name=robot_name)
         self.sim: Any = self.core
         self.recorder = None
         if record:
@@ -674,22 +701,36 @@ class DoorMission:
 
     # ---- driving the sim ---------------------------------------------------------------------------------
     def send(self, kind: str, cmd: Any) -> None:
-        """Validate like the bus does, then apply (recorded when recording)."""
+        """Validate like the bus does, then apply (recorded when recording); on the bus, publish and wait for the
+        node's ``applied`` record. A refusal raises :class:`server.bus.CommandError` either way."""
+        if self.remote is not None:
+            self.remote.send(kind, cmd)
+            return
         core = self.core
         typed = bus.parse_command(kind, bus.encode(cmd), base_position=core.data.xpos[core._trunk].copy(), now=core.t)
         self.sim.apply(typed)
         core.pop_events()
 
-    def advance(self, until: Callable[[bus.State], bool], timeout: float) -> bool:
+    def advance(self, until: Callable[[bus.State], bool], timeout: float, horizon: float | None = None) -> bool:
         """Step (one state period at a time) until ``until(state)`` or ``timeout`` s of sim time; returns whether
-        the condition held."""
+        the condition held. ``horizon``: a sim time before which ``until`` cannot hold (a wait for a time); on
+        the bus the periods up to it go in one step command (the same states, fewer round trips)."""
         t_end = self.core.t + timeout
+        period = self.every / self.core.physics_hz
         while True:
             st = self.states[-1]
             if until(st):
                 return True
             if self.core.t >= t_end - 1e-9:
                 return False
+            if self.remote is not None:
+                # periods whose states end at least one period before the horizon (and the timeout): none of
+                # them can meet a condition that waits for the horizon; the last ones go one at a time
+                k = 1 if horizon is None else max(1, math.floor((min(horizon, t_end) - st.t) / period) - 1)
+                for s in self.remote.step(k * self.every, self.every):
+                    self.states.append(s)
+                    self._show()
+                continue
             self.sim.step(self.every)
             self.core.pop_events()
             self.states.append(self.core.state())
@@ -698,7 +739,7 @@ class DoorMission:
     def wait(self, seconds: float) -> None:
         """Step ``seconds`` of sim time."""
         t1 = self.core.t + seconds
-        self.advance(lambda s: s.t >= t1 - 1e-9, seconds + 1.0)
+        self.advance(lambda s: s.t >= t1 - 1e-9, seconds + 1.0, horizon=t1)
 
     def _show(self) -> None:
         if not self.progress or len(self.states) % 25:
@@ -732,12 +773,17 @@ class DoorMission:
             return self.core.t
         if out["base"] and not out["gripper"] and not self.arm_in_base:
             # keep the gripper where it is in the world (it holds a lever, or waits in front of it)
-            Xg = self.core._reference("gripper")
-            p = bus.pose_from_matrix(Xg)
+            p = self._gripper_reference()
             out["gripper"] = [bus.Keypoint(t=out["base"][-1].t, position=p.position, quaternion=p.quaternion)]
         cmd = bus.KeypointsCmd(base=out["base"], gripper=out["gripper"], mode="decoupled")
         self.send("keypoints", cmd)
         return self.core.t + max(k.t for k in out["base"] + out["gripper"])
+
+    def _gripper_reference(self) -> bus.Pose:
+        """The pose the controller tracks for the gripper now (to repeat it as a keypoint)."""
+        if self.remote is not None:
+            return self.remote.gripper_reference()
+        return bus.pose_from_matrix(self.core._reference("gripper"))
 
     def _send_gripper(self, X: np.ndarray, t: float, mode: str | None = None) -> None:
         """One gripper keypoint: world pose ``X`` in ``t`` s (segment ``mode``, default the command's); the base
@@ -771,7 +817,7 @@ class DoorMission:
     def _follow(self, t0: float, t1: float, cond: Callable[[bus.State], bool] | None = None, **kw: Any) -> bool:
         """Send (t0, t1] and step to its end; then up to ``grace`` s more until ``cond``."""
         end = self.keypoints(t0, t1, **kw)
-        self.advance(lambda s: s.t >= end - 1e-9, end - self.core.t + 1.0)
+        self.advance(lambda s: s.t >= end - 1e-9, end - self.core.t + 1.0, horizon=end)
         if cond is None:
             return True
         return self.advance(cond, self.grace)
@@ -891,7 +937,7 @@ class DoorMission:
             self._end(ph, False, f"the door did not move ({math.degrees(st.door_angle):.1f} deg after "
                       f"{st.t - ph.t_start:.1f} s; still latched, or the hand does not push), grasp "
                       f"{'held' if self.core.grasped else 'lost'}")
-        self.advance(lambda s: s.t >= end - 1e-9, end - self.core.t + 1.0)
+        self.advance(lambda s: s.t >= end - 1e-9, end - self.core.t + 1.0, horizon=end)
         ok = self.advance(lambda s: s.door_angle >= goal and self.core.grasped, self.grace)
         st = self.states[-1]
         self._end(ph, ok, f"door at {math.degrees(st.door_angle):.1f} deg (plan {math.degrees(P.door_angle):.0f}), "
@@ -974,7 +1020,7 @@ class DoorMission:
         """Hold the measured base pose (level, at its heading) on four feet; the gripper keeps its reference."""
         X = level_pose(_matrix(self.states[-1].base))
         p = bus.pose_from_matrix(X)
-        g = bus.pose_from_matrix(self.core._reference("gripper"))
+        g = self._gripper_reference()
         self.send("keypoints", bus.KeypointsCmd(base=[bus.Keypoint(t=0.3, position=p.position, quaternion=p.quaternion)],
                                                 gripper=[bus.Keypoint(t=0.3, position=g.position, quaternion=g.quaternion)]))
         self._gait("stand", square_up=False)  # measured: squaring steps (a trot) with the door held tipped it over
@@ -1172,14 +1218,17 @@ class DoorMission:
                 self.finish()
         except MissionFailed as e:
             failure = str(e)
-            self.wait(1.0)  # let the outcome show (e.g. the door swinging back)
+            if not isinstance(e, LockstepLost):
+                self.wait(1.0)  # let the outcome show (e.g. the door swinging back)
         except bus.CommandError as e:
             failure = f"command refused: {e}"
         wall = time.perf_counter() - wall0
+        if self.remote is not None:
+            self.remote.settle()  # the node's last events
         if self.progress:
             sys.stderr.write("\n")
         report = metrics_from_states(self.states, self.door, self.release_t, self.core.fall_contacts, wall,
-                                     self.core.door_contacts, self.core.door_contact_log, self.core.frame_contacts)
+                                     self.core.door_contacts, self.core.frame_contacts)
         complete = failure is None and self.stop_after is None and self.standing_push is None
         report["success"] = bool(report["success"] and complete)
         report.update({
@@ -1449,17 +1498,22 @@ def plot_sweep(rows: list[dict], path: str) -> None:
 def main(args: argparse.Namespace) -> int:
     """``quadmanip mission door [--door F.toml] [--report F.json] [--record F.mcap] [--plot F.png]
     [--snapshots DIR] [--sweep N --seed S [--jobs J]]``: 0 on success, 1 on failure, 2 when it cannot start."""
+    on_bus = mission_mod._uses_bus(args)
+    progress = not getattr(args, "no_progress", False)
+    sweep, seed, jobs = getattr(args, "sweep", None), getattr(args, "seed", None), getattr(args, "jobs", None)
     try:
+        if on_bus and sweep is not None:
+            raise ValueError("--sweep runs its random doors on embedded simulations (two processes); it takes no "
+                             "--connect, --listen or --zenoh-config")
+        if on_bus and getattr(args, "door", None):
+            raise ValueError("--door sets the door of an embedded sim; on the bus the sim node has its own door "
+                             "(start it with `quadmanip sim --door FILE.toml`)")
+        if getattr(args, "no_reset", False) and not on_bus:
+            raise ValueError("--no-reset is for a mission on the bus (an embedded sim starts at the start)")
         door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else models.DoorParams()
     except (ValueError, OSError) as e:
         print(f"quadmanip mission door: {e}", file=sys.stderr)
         return 2
-    if mission_mod._uses_bus(args):
-        print("quadmanip mission door: runs against an embedded simulation only (no --connect, --listen or "
-              "--zenoh-config)", file=sys.stderr)
-        return 2
-    progress = not getattr(args, "no_progress", False)
-    sweep, seed, jobs = getattr(args, "sweep", None), getattr(args, "seed", None), getattr(args, "jobs", None)
     try:
         if sweep is not None:
             if jobs is not None and jobs < 1:
@@ -1494,13 +1548,21 @@ def main(args: argparse.Namespace) -> int:
         written = mission_mod.write_report(summary, args.report) if args.report else True
         print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
         return 0 if summary["succeeded"] == summary["n"] and written else 1
+    if on_bus:
+        from server.door_bus import run_on_bus
+
+        return run_on_bus(args, progress, lambda mission, report: _outputs(mission, report, args, progress))
     try:
         mission = DoorMission(door, record=getattr(args, "record", None), snapshots=getattr(args, "snapshots", None),
                               progress=progress, robot_name=getattr(args, "robot", None))
     except ValueError as e:  # e.g. a door the planner cannot plan for (narrower than the robot)
         print(f"quadmanip mission door: cannot plan this door: {e}", file=sys.stderr)
         return 2
-    report = mission.run()
+    return _outputs(mission, mission.run(), args, progress)
+
+
+def _outputs(mission: DoorMission, report: dict[str, Any], args: argparse.Namespace, progress: bool) -> int:
+    """After a run: the plot, the snapshots, the report file and the summary line; the exit status."""
     rc = 0 if report["success"] else 1
     if getattr(args, "plot", None):
         try:

@@ -714,6 +714,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="S", help="(door mission) random seed of the sweep (default 0)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
                    help="(door mission) parallel processes of the sweep (default 2)")
+    p.add_argument("--no-reset", action="store_true",
+                   help="(door mission on the bus) start from where the robot is, without resetting the sim node")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
@@ -797,10 +799,10 @@ def main(args: argparse.Namespace) -> int:
         print("quadmanip mission door: the door mission is not available yet (the door-mission work registers it "
               "in server.mission.MISSIONS)", file=sys.stderr)
         return 2
-    for opt in ("plot", "snapshots", "sweep", "seed", "jobs"):
+    for opt in ("plot", "snapshots", "sweep", "seed", "jobs", "no_reset"):
         value = getattr(args, opt, None)
         if (value is not None) if opt in ("sweep", "seed", "jobs") else value:
-            print(f"quadmanip mission: --{opt} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
+            print(f"quadmanip mission: --{opt.replace('_', '-')} belongs to the door mission; ignored for {args.name}", file=sys.stderr)
     if _uses_bus(args) and getattr(args, "door", None):
         print("quadmanip mission: --door sets the door of an embedded sim; ignored on the bus (the running sim "
               "has its own door)", file=sys.stderr)

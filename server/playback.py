@@ -141,13 +141,48 @@ class Recording:
 # ----------------------------------------------------------------------------------------------------------------
 
 
+def simulation_from_metadata(meta: dict[str, Any], where: str = "the simulation metadata") -> Any:
+    """A fresh simulation built as a :func:`server.recorder.simulation_metadata` entry describes it (a
+    recording's, or a sim node's ``q/model`` ``simulation``): its class (only quadmanip's), start, door and robot
+    parameters, rates, safety settings and controller class. ``where`` names the source in errors."""
+    import importlib
+
+    import models
+    from server.sim_node import Simulation
+
+    rp = {k: tuple(v) if isinstance(v, list) else v for k, v in meta.get("robot", {}).items()}
+    robot = models.RobotParams(**rp) if rp else None
+    door = models.DoorParams(**meta["door"]) if meta.get("door") else None
+
+    def named_class(what: str, name: str, packages: tuple[str, ...]) -> Any:
+        """The class ``module:qualname`` a recording names; a recording is data: only quadmanip's code."""
+        mod, _, qual = name.partition(":")
+        if not mod.startswith(packages):
+            raise ValueError(f"{where}: {what} class {name!r} is not one of quadmanip's")
+        return getattr(importlib.import_module(mod), qual)
+
+    cls: Any = Simulation
+    name = str(meta.get("class", ""))
+    if name and name != "server.sim_node:Simulation":
+        cls = named_class("simulation", name, ("server.",))
+    kw: dict[str, Any] = {}
+    if "start" in meta:
+        kw["start"] = tuple(float(v) for v in meta["start"])
+    path = str(meta.get("controller", ""))
+    if path and not path.startswith("control.wbc:"):
+        kw["controller"] = named_class("controller", path, ("server.", "control."))(robot)
+    return cls(door=door, robot=robot, physics_hz=float(meta.get("physics_hz", 1000.0)),
+               control_every=int(meta.get("control_every", 2)), robot_name=meta.get("robot_name"),
+               max_failed_ticks=int(meta.get("max_failed_ticks", 3)),
+               hold_on_operator_loss=bool(meta.get("hold_on_operator_loss", True)), **kw)
+
+
 def make_simulation(recording: Recording) -> Any:
     """A fresh ``server.sim_node.Simulation`` configured as the recorded one: from the ``simulation`` entry of
     the ``quadmanip`` metadata (its class, e.g. the door mission's ``DoorSimulation`` with its grasp weld and
     its controller options, and start; door and robot parameters, rates, controller class), else from the
     recorded ``q/model`` (door parameters, rates) and ``q/status`` with default robot parameters."""
     import dataclasses
-    import importlib
 
     import models
     from server.sim_node import Simulation
@@ -156,30 +191,7 @@ def make_simulation(recording: Recording) -> Any:
     if not isinstance(meta, dict) and recording.model is not None and recording.model.simulation:
         meta = recording.model.simulation  # a bus recording: the sim node describes itself in q/model
     if isinstance(meta, dict):
-        rp = {k: tuple(v) if isinstance(v, list) else v for k, v in meta.get("robot", {}).items()}
-        robot = models.RobotParams(**rp) if rp else None
-        door = models.DoorParams(**meta["door"]) if meta.get("door") else None
-        def named_class(what: str, name: str, packages: tuple[str, ...]) -> Any:
-            """The class ``module:qualname`` a recording names; a recording is data: only quadmanip's code."""
-            mod, _, qual = name.partition(":")
-            if not mod.startswith(packages):
-                raise ValueError(f"{recording.path}: {what} class {name!r} is not one of quadmanip's")
-            return getattr(importlib.import_module(mod), qual)
-
-        cls: Any = Simulation
-        name = str(meta.get("class", ""))
-        if name and name != "server.sim_node:Simulation":
-            cls = named_class("simulation", name, ("server.",))
-        kw: dict[str, Any] = {}
-        if "start" in meta:
-            kw["start"] = tuple(float(v) for v in meta["start"])
-        path = str(meta.get("controller", ""))
-        if path and not path.startswith("control.wbc:"):
-            kw["controller"] = named_class("controller", path, ("server.", "control."))(robot)
-        return cls(door=door, robot=robot, physics_hz=float(meta.get("physics_hz", 1000.0)),
-                   control_every=int(meta.get("control_every", 2)), robot_name=meta.get("robot_name"),
-                   max_failed_ticks=int(meta.get("max_failed_ticks", 3)),
-                   hold_on_operator_loss=bool(meta.get("hold_on_operator_loss", True)), **kw)
+        return simulation_from_metadata(meta, str(recording.path))
     m = recording.model
     if m is None:
         raise ValueError(f"{recording.path}: neither simulation metadata nor a q/model message: cannot rebuild the simulation")
@@ -528,11 +540,7 @@ class Player:
         self._inbox.put(("stop", "", None))
         if self._thread is not None:
             self._thread.join(timeout=5)
-        for d in self._decls + list(getattr(self, "_pubs", {}).values()):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+        bus.undeclare_all(self._decls + list(getattr(self, "_pubs", {}).values()))
         self._decls = []
         self._pubs = {}
 

@@ -857,6 +857,7 @@ class Simulation:
             tau=self.tau.tolist(), plan_id=self.plan_id, plan_progress=progress,
             missed_deadlines=self.missed_deadlines, rtf=rtf, steps=self.steps,
             wall_time=time.time() if wall_time is None else wall_time,
+            gripper_reference=bus.pose_from_matrix(self._reference("gripper")),
         )
 
     def _tau_demand(self, status: Any) -> list[float]:
@@ -975,6 +976,7 @@ class SimNode:
         self.operators: set[str] = set()
         self.on_state = on_state
         self._stopping = False
+        self._wake: asyncio.Event | None = None  # set by every command while run() loops
         self._rtf_window: collections.deque[tuple[float, float]] = collections.deque(maxlen=200)
         self.rtf = 0.0
         self._handles: list[Any] = []
@@ -987,6 +989,8 @@ class SimNode:
     # --------------------------------------------------------------------------------------- bus handlers
 
     def _on_command(self, key: str, payload: bytes) -> None:
+        if self._wake is not None:
+            self._wake.set()  # a paused loop answers a step N at once (a mission in lock step sends one per state)
         kind = key.rsplit("/", 1)[-1]
         if kind == "playback":
             return  # cmd/playback (server.bus.PlaybackCmd) is for a player (quadmanip play), not for the sim
@@ -1167,16 +1171,13 @@ class SimNode:
         if self._remove_listener is not None:
             self._remove_listener()
             self._remove_listener = None
-        for h in reversed(self._handles):
-            try:
-                h.undeclare()
-            except Exception:
-                pass
+        bus.undeclare_all(self._handles)
         self._handles.clear()
 
     async def run(self, duration: float | None = None) -> None:
         """Step, pace and publish until :meth:`stop` (or until ``duration`` sim seconds have passed)."""
         loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
         self.declare(loop)
         s = self.sim
         t_end = None if duration is None else s.t + duration
@@ -1203,7 +1204,11 @@ class SimNode:
                     except Exception as e:  # never out of the loop, paused or not
                         log.exception("sim loop (paused)")
                         s.event("error", "sim loop error", f"{type(e).__name__}: {e}")
-                    await asyncio.sleep(0.01)
+                    self._wake.clear()  # a command (a step N) wakes the loop at once; else it looks again in 10 ms
+                    try:
+                        await asyncio.wait_for(self._wake.wait(), 0.01)
+                    except asyncio.TimeoutError:
+                        pass
                     self._resync()
                     continue
                 n = s.control_every

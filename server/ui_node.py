@@ -705,19 +705,9 @@ class UiNode:
                     except Exception:  # noqa: BLE001 - session may be closing
                         pass
             self._ops.clear()
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        bus.undeclare_all(self._subs)
         self._subs.clear()
-        for p in list(self._pubs.values()) + [getattr(self, "_pub_playback", None)]:
-            if p is None:
-                continue
-            try:
-                p.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        bus.undeclare_all(list(self._pubs.values()) + [getattr(self, "_pub_playback", None)])
         self._pubs.clear()
         if self.server is not None:
             self.server.stop()

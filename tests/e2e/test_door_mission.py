@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import mujoco
 import numpy as np
 import pytest
@@ -233,11 +234,12 @@ def test_snapshots_render_or_say_why(standing_push, tmp_path):
 # ---------------------------------------------------------------------------------------------- metrics and sweep
 
 
-def _state(t, door=0.0, z=0.38, x=0.0, force=0.0, tau_arm=0.0, force_peak=0.0):
+def _state(t, door=0.0, z=0.38, x=0.0, force=0.0, tau_arm=0.0, force_peak=0.0, door_force=0.0):
     return bus.State(t=t, base=bus.Pose(position=[x, 0.0, z], quaternion=[1, 0, 0, 0]),
                      gripper=bus.Pose(position=[0, 0, 0], quaternion=[1, 0, 0, 0]), door_angle=door,
                      handle_angle=0.0, q=[], v=[], mode="track", gripper_force=force,
-                     gripper_force_peak=max(force, force_peak), tau=[0.0] * 12 + [tau_arm] + [0.0] * 6)
+                     gripper_force_peak=max(force, force_peak), tau=[0.0] * 12 + [tau_arm] + [0.0] * 6,
+                     body_door_force_peak=door_force)
 
 
 def test_live_metrics_follow_the_events_of_the_stream():
@@ -353,12 +355,17 @@ def test_metrics_success_rules():
     short = [ok[0], _state(1.0, door=math.radians(74), x=1.6), ok[2]]
     assert not metrics_from_states(short, d, 1.0)["success"]
     # a body touching the door before the release fails; after it (the leaf on the trunk's side) it is reported
-    bump = metrics_from_states(ok, d, 1.0, door_contacts={"FL_calf": 0.5}, door_contact_log=[(0.5, 12.0)])
+    # (the force from the states' body_door_force_peak: a state at t holds the ticks before t, so the state at the
+    # release time holds the last ticks before it)
+    bumped = [ok[0], _state(0.5, door_force=12.0), msgspec.structs.replace(ok[1], body_door_force_peak=7.0), ok[2]]
+    bump = metrics_from_states(bumped, d, 1.0, door_contacts={"FL_calf": 0.5})
     assert not bump["success"] and bump["door_body_contacts_before_release"] == {"FL_calf": 0.5}
-    assert bump["peak_body_door_force_before_release_n"] == 12.0
-    rest = metrics_from_states(ok, d, 1.0, door_contacts={"trunk": 1.5}, door_contact_log=[(1.5, 30.0)])
+    assert bump["peak_body_door_force_before_release_n"] == 12.0 and bump["peak_body_door_force_after_release_n"] == 0
+    rested = [ok[0], ok[1], _state(1.5, door=math.radians(60), x=1.6, door_force=30.0), ok[2]]
+    rest = metrics_from_states(rested, d, 1.0, door_contacts={"trunk": 1.5})
     assert rest["success"] and not rest["only_feet_and_gripper_touch_door"]
     assert rest["peak_body_door_force_after_release_n"] == 30.0 and not rest["fell"]
+    assert rest["peak_body_door_force_before_release_n"] == 0.0
     with pytest.raises(ValueError):
         metrics_from_states([], d, None)
 

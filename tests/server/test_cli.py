@@ -66,7 +66,10 @@ def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
     assert "--duration must be a positive" in refused(capsys, ["sim", "--headless", "--duration", "nan"])
     assert "--duration must be a positive" in refused(capsys, ["record", "-o", str(f / "r.mcap"), "--duration", "-1"])
     assert "positive, finite number of seconds" in refused(capsys, ["bench", "--timeout", "-1"])
-    assert "embedded simulation only" in refused(capsys, ["mission", "door", "--listen", "tcp/127.0.0.1:1"])
+    bus_opt = ["--connect", "tcp/127.0.0.1:1"]
+    assert "--sweep runs its random doors on embedded" in refused(capsys, ["mission", "door", *bus_opt, "--sweep", "2"])
+    assert "the sim node has its own door" in refused(capsys, ["mission", "door", *bus_opt, "--door", "x.toml"])
+    assert "--no-reset is for a mission on the bus" in refused(capsys, ["mission", "door", "--no-reset"])
 
 
 def test_options_of_the_door_mission_are_named_as_ignored_for_other_missions(capsys, monkeypatch, tmp_path):

@@ -1,0 +1,324 @@
+"""The door mission against a simulation node on the bus, in lock step.
+
+``quadmanip mission door --connect EP`` runs :class:`server.door_mission.DoorMission`'s phase logic against
+the door world of a running ``quadmanip sim`` (or ``quadmanip run``) instead of an embedded one. The mission
+drives the node's clock through ``cmd/sim``: it pauses the node, resets it to the start (unless told not
+to), and then asks for one state period of physics steps at a time (``step`` N), waiting for the state at
+the end of each before it looks at it and sends the next commands. So the mission sees every state the node
+publishes, its commands reach the same control ticks as in an embedded run, and the run is the embedded
+run's bit for bit (a test holds them to it), at whatever pacing the node had; every other node (the browser,
+a recorder) watches it happen. At the end the node is resumed if it was running before.
+
+Everything the mission reads comes from the node's messages: the states (``grasped``, the controller's
+``gripper_reference`` and ``body_door_force_peak`` are fields of the door world's state), the events (the
+grasp's, and the floor, door and door-frame contacts), ``applied`` (a refused command fails the mission as
+an embedded refusal does), and ``q/model``, whose ``simulation`` entry rebuilds the node's world here as a
+mirror: the robot's link geometry (how close the leaf is to the body) and the full states of the snapshots
+come from it, set to each state's ``q``. The mission holds an ``alive/mission/<name>`` token; its own
+progress goes out as events (source ``mission/<name>``).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from typing import Any
+
+import mujoco
+import numpy as np
+
+import models
+from server import bus
+from server import mission as mission_mod
+from server.door_mission import GRASP_EVENTS, LockstepLost
+
+CONTACT_EVENTS = ("fall contact", "door contact", "frame contact")
+
+
+class LockstepDoorWorld:
+    """What :class:`server.door_mission.DoorMission` reads of its ``DoorSimulation`` (``core``) and does with it
+    (``sim``: ``step``, ``send``), for a node on the bus driven in lock step.
+
+    ``client``: a :class:`server.client.Client` (role ``mission``) connected to the node; ``reset``: start from
+    the node's start (a ``cmd/sim reset``) rather than from where the robot is; ``timeout``: wall seconds to wait
+    for any one answer of the node. Raises :class:`mission_mod.MissionError` when the node is not the door world
+    or does not answer."""
+
+    def __init__(self, client: Any, *, reset: bool = True, timeout: float = 30.0) -> None:
+        self.client = client
+        self.timeout = float(timeout)
+        model = client.model(timeout=self.timeout)
+        meta = model.simulation or {}
+        if not str(meta.get("class", "")).endswith(":DoorSimulation"):
+            raise mission_mod.MissionError(
+                f"the sim node runs {meta.get('class') or 'an unknown simulation'}, not the door world "
+                "(server.door_mission:DoorSimulation, what `quadmanip sim` runs)")
+        if not str(meta.get("controller", "")).startswith("control.wbc:"):
+            raise mission_mod.MissionError(f"the sim node's controller is {meta.get('controller')!r}; the door "
+                                           "mission needs the whole-body controller (not --controller joint-hold)")
+        from server.playback import simulation_from_metadata
+
+        self.mirror = simulation_from_metadata(meta, "the sim node's q/model")
+        self.door: models.DoorParams = self.mirror.door
+        self.robot: models.RobotParams = self.mirror.robot
+        self.start: tuple[float, float, float] = tuple(self.mirror.start)
+        self.physics_hz = float(self.mirror.physics_hz)
+        self.source = f"{client.role}/{client.name}"
+        self.grasp_log: list[tuple[float, str, str]] = []
+        self.fall_contacts: dict[str, float] = {}
+        self.door_contacts: dict[str, float] = {}
+        self.frame_contacts: dict[str, float] = {}
+        self._seen = {"fall contact": self.fall_contacts, "door contact": self.door_contacts,
+                      "frame contact": self.frame_contacts}
+        self._kinds = {v: k for k, v in GRASP_EVENTS.items()}
+        self._applied: collections.deque[bytes] = collections.deque()
+        self._applied_lock = threading.Lock()
+        self._applied_new = threading.Event()
+        self._keypoints_since_state = False
+        self._closed = False
+        import zenoh
+
+        z, r = client.session, client.robot
+        self._states: collections.deque[bytes] = collections.deque()
+        self._states_new = threading.Event()
+        self._handles = [z.declare_subscriber(bus.key_applied(r), self._on_applied),
+                         z.declare_subscriber(bus.key_state(r), self._on_state)]
+        self._pub_events = z.declare_publisher(bus.key_events(r), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._handles.append(self._pub_events)
+        try:
+            self._was_running = not client.status(timeout=self.timeout).paused
+            self._events_seen = client.event_count
+            client.sim("pause")
+            self._state = self._wait_state(lambda s: s.paused, "to pause")
+            if reset:
+                client.sim("reset")
+                self._state = self._wait_state(lambda s: s.paused and s.steps == 0, "to reset")
+            self._events_seen = client.event_count  # what happened before the start is not the mission's
+        except BaseException:
+            self.close()
+            raise
+
+    # ---- what the node tells ----------------------------------------------------------------------------
+    def _on_applied(self, sample: Any) -> None:  # zenoh's thread: copy, flag, nothing else
+        with self._applied_lock:
+            self._applied.append(sample.payload.to_bytes())
+        self._applied_new.set()
+
+    def _on_state(self, sample: Any) -> None:  # zenoh's thread: every state, kept until a step takes it
+        self._states.append(sample.payload.to_bytes())
+        self._states_new.set()
+
+    def _wait_state(self, ok: Any, what: str) -> bus.State:
+        """The first state received (the latest one included) for which ``ok(state)``; :class:`LockstepLost`
+        after ``timeout``."""
+        try:
+            return self.client.wait_until(ok, timeout=self.timeout)
+        except TimeoutError:
+            raise LockstepLost(f"the sim node did not answer {what} within {self.timeout:g} s") from None
+
+    def _fold_events(self) -> None:
+        """The node's events since the last call: the grasp's to :attr:`grasp_log`, first contacts per body."""
+        for k, e in self.client.events_since(self._events_seen):
+            self._events_seen = k
+            if e.source != "sim":
+                continue
+            kind = self._kinds.get(e.what)
+            if kind is not None:
+                self.grasp_log.append((float(e.t), kind, e.detail))
+            elif e.what in self._seen:
+                body = mission_mod.touching_body(e)
+                if body is not None:
+                    self._seen[e.what].setdefault(body, float(e.t))
+
+    @property
+    def t(self) -> float:
+        return float(self._state.t)
+
+    @property
+    def grasped(self) -> bool:
+        return bool(self._state.grasped)
+
+    @property
+    def missed_deadlines(self) -> int:
+        return int(self._state.missed_deadlines)
+
+    def state(self) -> bus.State:
+        """The state at the end of the last step."""
+        return self._state
+
+    def pop_events(self) -> list[bus.Event]:
+        """Nothing to pop: the node publishes its events (they are folded at each step)."""
+        return []
+
+    def gripper_reference(self) -> bus.Pose:
+        """The controller's gripper reference now (the state's ``gripper_reference``). A keypoints command sent
+        since that state would have changed it: asking then is a mistake of the mission's (RuntimeError)."""
+        if self._keypoints_since_state:
+            raise RuntimeError("the gripper reference of the last state is stale: keypoints were sent since")
+        p = self._state.gripper_reference
+        if p is None:
+            raise LockstepLost("the sim node's state has no gripper_reference (an older quadmanip?)")
+        return p
+
+    def _mirror_at(self) -> Any:
+        """The mirror world at the last state's q, v (forward kinematics, the weld as the state says)."""
+        m, d = self.mirror.model, self.mirror.data
+        st = self._state
+        d.time = st.t
+        d.qpos[:] = st.q
+        d.qvel[:] = st.v
+        d.eq_active[self.mirror._weld] = 1 if st.grasped else 0
+        mujoco.mj_kinematics(m, d)
+        return self.mirror
+
+    def body_spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`DoorSimulation.body_spheres` of the last state (in the mirror)."""
+        return self._mirror_at().body_spheres()
+
+    def get_full_state(self) -> np.ndarray:
+        """The mirror's full state at the last state (q, v, time and the weld: what a snapshot draws)."""
+        return self._mirror_at().get_full_state()
+
+    # ---- what the mission does ----------------------------------------------------------------------------
+    def step(self, n: int, every: int | None = None) -> list[bus.State]:
+        """``n`` physics steps on the node in one command; returns the states it published on the way, one every
+        ``every`` steps (default ``n``: the last), in order, and keeps the last as :meth:`state`. The node
+        publishes them as it steps, so the mission reads one while the node computes the next."""
+        n = int(n)
+        every = n if every is None else int(every)
+        if n <= 0 or every <= 0 or n % every:
+            raise ValueError(f"step: n ({n}) must be a positive multiple of every ({every})")
+        s0 = self._state.steps
+        target = s0 + n
+        want = list(range(s0 + every, target + 1, every))
+        got: dict[int, bus.State] = {}
+        self._states.clear()
+        self.client.sim("step", n=n)
+        deadline = time.monotonic() + self.timeout * max(1.0, n / 1000.0)
+        while target not in got:
+            self._states_new.clear()
+            while self._states:
+                st = bus.decode(self._states.popleft(), bus.State)
+                if not st.paused or st.steps > target or st.steps < s0:
+                    raise LockstepLost(f"the sim node left lock step (paused {st.paused}, step {st.steps}, "
+                                       f"expected {s0 + every}..{target}): another client resumed, stepped or "
+                                       "reset it")
+                got.setdefault(st.steps, st)
+            if target in got:
+                break
+            if time.monotonic() > deadline:
+                raise LockstepLost(f"the sim node did not step to {target} within {self.timeout:g} s")
+            self._states_new.wait(0.005)
+        missing = [k for k in want if k not in got]
+        if missing:
+            raise LockstepLost(f"{len(missing)} of the node's states were lost on the bus (the first at step "
+                               f"{missing[0]}): the mission would not see them")
+        out = [got[k] for k in want]
+        self._state = out[-1]
+        self._keypoints_since_state = False
+        self._fold_events()
+        return out
+
+    def send(self, kind: str, cmd: Any) -> None:
+        """Publish a typed command and wait for the node's ``applied`` record of it; a refusal raises
+        :class:`server.bus.CommandError` with the node's reason (as an embedded refusal does)."""
+        with self._applied_lock:
+            self._applied.clear()
+        cmd = self.client.publish(cmd)
+        if kind == "keypoints":
+            self._keypoints_since_state = True
+        deadline = time.monotonic() + self.timeout
+        while True:
+            with self._applied_lock:
+                raws = list(self._applied)
+                self._applied.clear()
+            for raw in raws:
+                a = bus.decode(raw, bus.AppliedCmd)
+                if a.kind != kind:
+                    continue
+                if not a.accepted:
+                    raise bus.CommandError(a.detail)
+                return
+            if time.monotonic() > deadline:
+                raise LockstepLost(f"the sim node did not apply the {kind} command within {self.timeout:g} s")
+            self._applied_new.clear()
+            self._applied_new.wait(0.005)
+
+    def apply(self, cmd: Any) -> None:
+        """:meth:`send` by the command's kind."""
+        self.send(bus.command_kind(cmd), cmd)
+
+    def event(self, level: str, what: str, detail: str = "") -> bus.Event:
+        """Publish the mission's own event (its progress) on ``events``."""
+        ev = bus.Event(t=self.t, level=level, what=what, detail=detail, source=self.source, step=self._state.steps)
+        self._pub_events.put(bus.encode(ev))
+        return ev
+
+    def settle(self, seconds: float = 0.2) -> None:
+        """Fold events that may still be on their way (before the report is made)."""
+        time.sleep(seconds)
+        self._fold_events()
+
+    def close(self) -> None:
+        """Resume the node if it was running before the mission; undeclare what this world declared."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if getattr(self, "_was_running", False):
+                self.client.sim("resume")
+        except Exception:
+            pass
+        bus.undeclare_all(self._handles)
+        self._handles.clear()
+
+
+def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
+    """``quadmanip mission door --connect EP ...``: the mission against the node on the bus in lock step;
+    ``outputs(mission, report)`` writes the plot, snapshots and report (as for an embedded run) and gives the
+    exit status. 2 when it cannot start (no session, no sim node, not the door world, no plan)."""
+    import sys
+    import uuid
+
+    from server.client import Client
+    from server.door_mission import DoorMission
+
+    def fail(msg: str) -> int:
+        print(f"quadmanip mission door: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        client = Client(args.robot, connect=args.connect, listen=args.listen,
+                        config_file=getattr(args, "zenoh_config", None), role="mission",
+                        name=f"door-{uuid.uuid4().hex[:6]}")
+    except Exception as e:  # a bad endpoint, a port in use, a bad config file
+        return fail(f"cannot open the Zenoh session: {e}")
+    with client:
+        try:
+            client.wait_for_sim(timeout=20.0)
+        except TimeoutError as e:
+            return fail(str(e))
+        rec = None
+        world = None
+        try:
+            if getattr(args, "record", None):
+                from server.recorder import Recorder
+
+                rec = Recorder(client.session, args.robot, args.record,
+                               {"mission": "door", "lockstep": True}).start(handle_sigterm=False)
+            try:
+                world = LockstepDoorWorld(client, reset=not getattr(args, "no_reset", False))
+                mission = DoorMission(remote=world, snapshots=getattr(args, "snapshots", None), progress=progress)
+            except (mission_mod.MissionError, LockstepLost) as e:
+                return fail(str(e))
+            except ValueError as e:  # e.g. a door the planner cannot plan for
+                return fail(f"cannot plan this door: {e}")
+            report = mission.run()
+        finally:
+            if rec is not None:
+                rec.close()  # before the node is resumed: the recording ends with the mission
+            if world is not None:
+                world.close()
+        report = mission_mod.fail_if_recording_failed(report, None if rec is None else rec.sink)
+        return outputs(mission, report)
