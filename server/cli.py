@@ -9,6 +9,7 @@ that are imported only when their command runs; a command whose implementation i
     quadmanip ui --connect tcp/127.0.0.1:7447 [--port 8080 --host 127.0.0.1]
     quadmanip mission squat [--connect tcp/127.0.0.1:7447] [--report FILE.json]
     quadmanip mission door --report FILE.json --record FILE.mcap --plot FILE.png --snapshots DIR
+    quadmanip mission door --connect tcp/127.0.0.1:7447 [--no-reset] [--report FILE.json]   # in lock step
     quadmanip record --connect tcp/127.0.0.1:7447 --output FILE.mcap
     quadmanip play FILE.mcap [--speed 2] [--verify]
     quadmanip plan door --plot FILE.png

@@ -40,6 +40,10 @@ trunk leans against the held door instead of being pushed towards the jamb (``HA
 
 The report holds DESIGN's "Mission metrics", computed by :func:`metrics_from_states` from the 100 Hz states,
 the very states that ``--record`` writes, so a recording reproduces the report's figures.
+
+:class:`DoorMission` drives an embedded :class:`DoorSimulation` by default; with ``remote`` (``quadmanip mission
+door --connect EP``), a sim node's door world on the bus, in lock step (:mod:`server.door_bus`): the same
+commands at the same ticks, the same states, the same report.
 """
 
 from __future__ import annotations

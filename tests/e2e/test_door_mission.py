@@ -5,7 +5,9 @@ re-grasp after a crack-open that met the latch).
 
 from __future__ import annotations
 
+import json
 import math
+import signal
 
 import msgspec
 import mujoco
@@ -403,15 +405,21 @@ def _contacts_from_events(events: list, what: str) -> dict[str, float]:
     return out
 
 
+@pytest.fixture(scope="module")
+def default_door_run(tmp_path_factory):
+    """The default door mission, embedded and recorded: (mission, report, recording path)."""
+    path = tmp_path_factory.mktemp("default_door") / "door.mcap"
+    mission = DoorMission(record=str(path))
+    return mission, mission.run(), path
+
+
 @pytest.mark.slow
-def test_full_mission_default_door_succeeds(tmp_path):
+def test_full_mission_default_door_succeeds(default_door_run):
     """The default door from the DESIGN start (1 m in front of the closed, latched door), headless, recorded;
     the report's figures recomputed from the recorded states and events."""
     from server.recorder import read_recording
 
-    path = tmp_path / "door.mcap"
-    mission = DoorMission(record=str(path))
-    rep = mission.run()
+    mission, rep, path = default_door_run
     assert rep["success"], (rep["failure"], rep["success_criteria"])
     assert rep["completed_phases"] == list(PHASES)
     assert rep["door_max_angle_deg"] >= 75.0 and rep["base_past_door_m"] >= 0.5
@@ -427,7 +435,8 @@ def test_full_mission_default_door_succeeds(tmp_path):
     assert falls == {} and touches.keys() == rep["door_body_contacts"].keys()
     again = metrics_from_states(states, mission.door, rep["release_t"], falls, rep["wall_s"], touches)
     for k in ("door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m", "door_closed_s_after_release",
-              "peak_gripper_force_n", "peak_arm_torque_ratio", "min_base_height_m", "gripper_rmse_m", "base_rmse_m"):
+              "peak_gripper_force_n", "peak_arm_torque_ratio", "min_base_height_m", "gripper_rmse_m", "base_rmse_m",
+              "peak_body_door_force_before_release_n", "peak_body_door_force_after_release_n"):
         assert again[k] == pytest.approx(rep[k], rel=1e-6, abs=1e-6), k
     assert again["success_criteria"] == rep["success_criteria"]
     # the browser's live figures: the recorded bus stream (states and events in file order) through LiveMetrics
@@ -453,6 +462,70 @@ def test_full_mission_default_door_succeeds(tmp_path):
     clear = lever_distance(models.door_geometry(mission.door), end.door_angle, end.handle_angle,
                            np.asarray(end.gripper.position))
     assert clear >= RELEASE_CLEARANCE and f"{clear * 100:.1f} cm from the lever" in release["detail"]
+
+
+# the report's fields a run decides (not its wall time or its host's timing)
+PHYSICS_FIELDS = ("success", "failure", "door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m",
+                  "door_closed_after_release", "door_closed_s_after_release", "fell", "min_base_height_m",
+                  "peak_gripper_force_n", "peak_arm_torque_ratio", "duration_s", "gripper_rmse_m", "base_rmse_m",
+                  "success_criteria", "fall_contacts", "door_body_contacts", "frame_contacts",
+                  "peak_body_door_force_before_release_n", "peak_body_door_force_after_release_n", "phases",
+                  "grasp_log", "release_t", "states", "completed_phases", "door", "start", "plan")
+
+
+@pytest.mark.slow
+def test_the_door_mission_on_the_bus_is_the_embedded_run(default_door_run, tmp_path):
+    """``quadmanip mission door --connect`` against a running ``quadmanip sim`` (paced at 1x, not paused) in
+    another process: the mission pauses and resets the node, steps it in lock step, and its report is the
+    embedded run's, field for field; the bus recording holds the same states; the node runs on afterwards."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from server.client import Client
+    from server.recorder import read_recording
+
+    _, embedded, _ = default_door_run
+    repo = Path(__file__).resolve().parents[2]
+    ep = bus.free_endpoint()
+    sim = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep], cwd=repo,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        with Client(connect=[ep], role=None) as watch:
+            watch.wait_for_sim(timeout=60)
+            watch.wait_until(lambda s: s.t > 0.5, timeout=30)  # it has been running: the mission resets it
+            report, rec = tmp_path / "bus.json", tmp_path / "bus.mcap"
+            m = subprocess.run([sys.executable, "-m", "server.cli", "mission", "door", "--connect", ep, "--report",
+                                str(report), "--record", str(rec), "--no-progress"], cwd=repo, capture_output=True,
+                               text=True, timeout=400)
+            assert m.returncode == 0, m.stderr[-3000:]
+            rep = json.loads(report.read_text())
+            for k in PHYSICS_FIELDS:
+                assert rep[k] == embedded[k], k
+            # the node was running before: it runs on (not paused) from where the mission left it
+            after = watch.wait_until(lambda s: not s.paused and s.t > rep["duration_s"] + 0.2, timeout=30)
+            assert after.mode in ("stand", "hold", "track")
+    finally:
+        sim.send_signal(signal.SIGINT)
+        sim.communicate(timeout=30)
+    res = read_recording(rec)
+    assert res.complete
+    states: dict[int, bus.State] = {}  # the mission's: from the reset (step 0) while paused, once per step count
+    for msg in res.topic("state"):
+        s = bus.decode(msg.data, bus.State)
+        if s.paused and (states or s.steps == 0):
+            states.setdefault(s.steps, s)
+        elif states and not s.paused:
+            break
+    events = [bus.decode(msg.data, bus.Event) for msg in res.topic("events")]
+    ordered = [states[k] for k in sorted(states)]
+    again = metrics_from_states(ordered, models.DoorParams(), rep["release_t"])
+    for k in ("door_max_angle_deg", "base_past_door_m", "peak_gripper_force_n", "peak_arm_torque_ratio",
+              "door_closed_s_after_release", "peak_body_door_force_after_release_n"):
+        assert again[k] == rep[k], k
+    mine = [e for e in events if e.source.startswith("mission/door-")]
+    assert [e.detail for e in mine if e.what == "phase" and "starts" in e.detail][:2] == ["approach starts",
+                                                                                          "grasp starts"]
 
 
 STIFF_NARROW = models.DoorParams(width=0.8, hinge_stiffness=12.0, hinge_preload=5.0, handle_preload=0.45,

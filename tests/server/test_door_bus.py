@@ -1,0 +1,114 @@
+"""The door mission's lock step with a sim node on the bus (server/door_bus.py): what it refuses, how it steps,
+and that it fails cleanly, naming the cause, when another client takes the node's clock away. (The whole
+mission on the bus against the embedded run: tests/e2e/test_door_mission.py.)"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from server import bus
+from server.client import Client
+from server.door_bus import LockstepDoorWorld
+from server.door_mission import DoorMission, LockstepLost
+from server.mission import MissionError
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _sim(*extra: str) -> tuple[subprocess.Popen, str]:
+    ep = bus.free_endpoint()
+    p = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep, *extra], cwd=REPO,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return p, ep
+
+
+def _stop(p: subprocess.Popen) -> None:
+    p.send_signal(signal.SIGINT)
+    try:
+        p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+
+
+@pytest.fixture(scope="module")
+def node():
+    p, ep = _sim()
+    try:
+        with Client(connect=[ep], role=None) as c:
+            c.wait_for_sim(timeout=60)
+            c.wait_state(timeout=30)
+        yield ep
+    finally:
+        _stop(p)
+
+
+def test_steps_are_the_nodes_states_in_order_and_bad_counts_are_refused(node):
+    with Client(connect=[node], role="mission", name="lockstep-test") as c:
+        world = LockstepDoorWorld(c, reset=False)
+        try:
+            s0 = world.state()
+            assert s0.paused and s0.t > 0  # not reset: where the node was
+            states = world.step(30, 10)
+            assert [s.steps for s in states] == [s0.steps + 10, s0.steps + 20, s0.steps + 30]
+            assert world.state() is states[-1] and world.t == pytest.approx(s0.t + 0.03, abs=1e-9)
+            assert all(s.gripper_reference is not None for s in states) and not world.grasped
+            pts, rad = world.body_spheres()  # the mirror at the last state: the trunk is where the state says
+            assert pts.shape[1] == 3 and len(rad) == len(pts)
+            assert abs(pts[:, 0].mean() - states[-1].base.position[0]) < 0.3
+            for n, every in ((15, 10), (0, 10), (10, 0)):
+                with pytest.raises(ValueError, match="multiple"):
+                    world.step(n, every)
+            with pytest.raises(bus.CommandError, match="width"):  # a refusal comes back from the node's applied
+                world.send("gripper", bus.GripperCmd(action="width", width=0.5))
+        finally:
+            world.close()
+        assert not c.wait_until(lambda s: not s.paused, timeout=10).paused  # it ran before: resumed
+
+
+def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
+    with Client(connect=[node], role="mission", name="lockstep-lost") as c, Client(connect=[node], role=None) as other:
+        world = LockstepDoorWorld(c)
+        assert world.state().steps == 0 and world.t == 0.0  # reset to the start
+        mission = DoorMission(remote=world, stop_after="approach")
+
+        def resume_midway() -> None:
+            deadline = time.monotonic() + 60
+            while len(mission.states) < 60 and time.monotonic() < deadline:  # into the approach
+                time.sleep(0.002)
+            other.sim("resume")
+
+        t = threading.Thread(target=resume_midway, daemon=True)
+        t.start()
+        try:
+            rep = mission.run()
+        finally:
+            world.close()
+        t.join(timeout=10)
+        assert not rep["success"] and "left lock step" in rep["failure"] and "resumed" in rep["failure"]
+        assert 0.5 < rep["duration_s"] < 6.0  # the states up to the resume, then no more
+
+
+def test_a_node_without_the_door_worlds_controller_is_refused():
+    p, ep = _sim("--controller", "joint-hold")
+    try:
+        with Client(connect=[ep], role="mission", name="refused") as c:
+            c.wait_for_sim(timeout=60)
+            with pytest.raises(MissionError, match="whole-body controller"):
+                LockstepDoorWorld(c)
+            assert not c.wait_until(lambda s: True, timeout=10).paused  # refused before it paused anything
+    finally:
+        _stop(p)
+
+
+def test_lockstep_lost_is_a_mission_failure():
+    from server.door_mission import MissionFailed
+
+    assert issubclass(LockstepLost, MissionFailed)
