@@ -159,6 +159,12 @@ def key_alive(r: str = DEFAULT_ROBOT, role: str = "**", ident: str | None = None
     return base
 
 
+def alive_name(role: str, ident: str) -> str:
+    """A liveliness token's name below ``alive/``, ``role/ident`` (``operator/<id>``, ``mission/<id>``): what a
+    ``cmd/keypoints`` ``source`` names and what a sim matches against the tokens that go."""
+    return f"{role}/{ident}"
+
+
 def key_alive_sim(r: str = DEFAULT_ROBOT) -> str:
     """``quadmanip/{r}/alive/sim``: held by the simulation node while it runs."""
     return key_alive(r, "sim")

@@ -537,7 +537,7 @@ class Client:
         """Publish a typed command on its ``cmd/{kind}`` key and return it. Keypoints without a ``source`` are
         signed with this client's liveliness name (``role/name``): the sim holds the plan if this client goes."""
         if isinstance(cmd, bus.KeypointsCmd) and not cmd.source and self.role is not None:
-            cmd = msgspec.structs.replace(cmd, source=f"{self.role}/{self.name}")
+            cmd = msgspec.structs.replace(cmd, source=bus.alive_name(self.role, self.name))
         self._pubs[bus.command_kind(cmd)].put(bus.encode(cmd))
         return cmd
 

@@ -1,4 +1,4 @@
-"""The door mission against a simulation node on the bus, in lock step.
+"""The door mission against a simulation node on the bus, in lock step (or following its clock).
 
 ``quadmanip mission door --connect EP`` runs :class:`server.door_mission.DoorMission`'s phase logic against
 the door world of a running ``quadmanip sim`` (or ``quadmanip run``) instead of an embedded one. The mission
@@ -8,6 +8,11 @@ the end of each before it looks at it and sends the next commands. So the missio
 publishes, its commands reach the same control ticks as in an embedded run, and the run is the embedded
 run's bit for bit (a test holds them to it), at whatever pacing the node had; every other node (the browser,
 a recorder) watches it happen. At the end the node is resumed if it was running before.
+
+With ``--follow`` the mission does not touch the node's clock: it takes the states as the node publishes them
+at its own pacing (paced at 1x, ``--fast``, paused by an operator) and answers each; its commands then reach
+the node some milliseconds after the state they answer, a tick or more later than in an embedded run, as on
+a real robot with a network in between.
 
 Everything the mission reads comes from the node's messages: the states (``grasped``, the controller's
 ``gripper_reference`` and ``body_door_force_peak`` are fields of the door world's state), the events (the
@@ -33,20 +38,20 @@ from server import bus
 from server import mission as mission_mod
 from server.door_mission import GRASP_EVENTS, LockstepLost
 
-CONTACT_EVENTS = ("fall contact", "door contact", "frame contact")
-
-
-class LockstepDoorWorld:
+class BusDoorWorld:
     """What :class:`server.door_mission.DoorMission` reads of its ``DoorSimulation`` (``core``) and does with it
-    (``sim``: ``step``, ``send``), for a node on the bus driven in lock step.
+    (``sim``: ``step``, ``send``), for a node on the bus.
 
     ``client``: a :class:`server.client.Client` (role ``mission``) connected to the node; ``reset``: start from
-    the node's start (a ``cmd/sim reset``) rather than from where the robot is; ``timeout``: wall seconds to wait
-    for any one answer of the node. Raises :class:`mission_mod.MissionError` when the node is not the door world
-    or does not answer."""
+    the node's start (a ``cmd/sim reset``) rather than from where the robot is; ``lockstep``: drive the node's
+    clock (pause it, step it; the embedded run's ticks), else follow it as it runs (its pacing, other clients'
+    pauses; each command reaches the node a few milliseconds after the state it answers, so the run is not the
+    embedded one); ``timeout``: wall seconds to wait for any one answer of the node. Raises
+    :class:`mission_mod.MissionError` when the node is not the door world or does not answer."""
 
-    def __init__(self, client: Any, *, reset: bool = True, timeout: float = 30.0) -> None:
+    def __init__(self, client: Any, *, reset: bool = True, lockstep: bool = True, timeout: float = 30.0) -> None:
         self.client = client
+        self.lockstep = bool(lockstep)
         self.timeout = float(timeout)
         model = client.model(timeout=self.timeout)
         meta = model.simulation or {}
@@ -64,7 +69,7 @@ class LockstepDoorWorld:
         self.robot: models.RobotParams = self.mirror.robot
         self.start: tuple[float, float, float] = tuple(self.mirror.start)
         self.physics_hz = float(self.mirror.physics_hz)
-        self.source = f"{client.role}/{client.name}"
+        self.source = bus.alive_name(client.role, client.name)
         self.grasp_log: list[tuple[float, str, str]] = []
         self.fall_contacts: dict[str, float] = {}
         self.door_contacts: dict[str, float] = {}
@@ -87,13 +92,18 @@ class LockstepDoorWorld:
         self._pub_events = z.declare_publisher(bus.key_events(r), congestion_control=zenoh.CongestionControl.BLOCK)
         self._handles.append(self._pub_events)
         try:
-            self._was_running = not client.status(timeout=self.timeout).paused
+            paused = client.status(timeout=self.timeout).paused
+            self._was_running = self.lockstep and not paused
             self._events_seen = client.event_count
-            client.sim("pause")
-            self._state = self._wait_state(lambda s: s.paused, "to pause")
+            if self.lockstep:
+                client.sim("pause")
+                self._state = self._wait_state(lambda s: s.paused, "to pause")
+            else:
+                self._states.clear()
+                self._state = self._wait_state(lambda s: True, "with a state")
             if reset:
                 client.sim("reset")
-                self._state = self._wait_state(lambda s: s.paused and s.steps == 0, "to reset")
+                self._state = self._wait_state(lambda s: s.steps == 0 and (s.paused or not self.lockstep), "to reset")
             self._events_seen = client.event_count  # what happened before the start is not the mission's
         except BaseException:
             self.close()
@@ -110,12 +120,18 @@ class LockstepDoorWorld:
         self._states_new.set()
 
     def _wait_state(self, ok: Any, what: str) -> bus.State:
-        """The first state received (the latest one included) for which ``ok(state)``; :class:`LockstepLost`
-        after ``timeout``."""
-        try:
-            return self.client.wait_until(ok, timeout=self.timeout)
-        except TimeoutError:
-            raise LockstepLost(f"the sim node did not answer {what} within {self.timeout:g} s") from None
+        """The first state received (kept since the last step) for which ``ok(state)``, dropping those before
+        it; :class:`LockstepLost` after ``timeout``."""
+        deadline = time.monotonic() + self.timeout
+        while True:
+            self._states_new.clear()
+            while self._states:
+                st = bus.decode(self._states.popleft(), bus.State)
+                if ok(st):
+                    return st
+            if time.monotonic() > deadline:
+                raise LockstepLost(f"the sim node did not answer {what} within {self.timeout:g} s")
+            self._states_new.wait(0.005)
 
     def _fold_events(self) -> None:
         """The node's events since the last call: the grasp's to :attr:`grasp_log`, first contacts per body."""
@@ -182,39 +198,59 @@ class LockstepDoorWorld:
 
     # ---- what the mission does ----------------------------------------------------------------------------
     def step(self, n: int, every: int | None = None) -> list[bus.State]:
-        """``n`` physics steps on the node in one command; returns the states it published on the way, one every
-        ``every`` steps (default ``n``: the last), in order, and keeps the last as :meth:`state`. The node
-        publishes them as it steps, so the mission reads one while the node computes the next."""
+        """``n`` physics steps on the node (in lock step: one command; else: as the node runs them); returns the
+        states it published on the way, one every ``every`` steps (default ``n``: the last), in order, and keeps
+        the last as :meth:`state`. The node publishes them as it steps, so the mission reads one while the node
+        computes the next. A followed node's states are whatever it published up to the step count reached
+        (another client may have paused it off the grid)."""
         n = int(n)
         every = n if every is None else int(every)
         if n <= 0 or every <= 0 or n % every:
             raise ValueError(f"step: n ({n}) must be a positive multiple of every ({every})")
         s0 = self._state.steps
         target = s0 + n
-        want = list(range(s0 + every, target + 1, every))
         got: dict[int, bus.State] = {}
-        self._states.clear()
-        self.client.sim("step", n=n)
+        if self.lockstep:
+            self._states.clear()
+            self.client.sim("step", n=n)
         deadline = time.monotonic() + self.timeout * max(1.0, n / 1000.0)
         while target not in got:
             self._states_new.clear()
+            beyond = None
             while self._states:
-                st = bus.decode(self._states.popleft(), bus.State)
-                if not st.paused or st.steps > target or st.steps < s0:
-                    raise LockstepLost(f"the sim node left lock step (paused {st.paused}, step {st.steps}, "
-                                       f"expected {s0 + every}..{target}): another client resumed, stepped or "
+                raw = self._states.popleft()
+                st = bus.decode(raw, bus.State)
+                if st.steps < s0:
+                    raise LockstepLost(f"the sim node went back to step {st.steps} from {s0}: another client "
                                        "reset it")
-                got.setdefault(st.steps, st)
+                if self.lockstep and (not st.paused or st.steps > target):
+                    raise LockstepLost(f"the sim node left lock step (paused {st.paused}, step {st.steps}, "
+                                       f"expected {s0 + every}..{target}): another client resumed or stepped it")
+                if st.steps > target:  # a followed node ran past: this state belongs to the next step
+                    beyond = (raw, st)
+                    break
+                if st.steps > s0:
+                    got.setdefault(st.steps, st)
             if target in got:
                 break
+            if beyond is not None:
+                if got:
+                    self._states.appendleft(beyond[0])
+                else:
+                    got[beyond[1].steps] = beyond[1]
+                break
             if time.monotonic() > deadline:
-                raise LockstepLost(f"the sim node did not step to {target} within {self.timeout:g} s")
+                raise LockstepLost(f"the sim node did not reach step {target} within {self.timeout:g} s (stopped, "
+                                   "or paused by another client)")
             self._states_new.wait(0.005)
-        missing = [k for k in want if k not in got]
-        if missing:
-            raise LockstepLost(f"{len(missing)} of the node's states were lost on the bus (the first at step "
-                               f"{missing[0]}): the mission would not see them")
-        out = [got[k] for k in want]
+        if self.lockstep:
+            missing = [k for k in range(s0 + every, target + 1, every) if k not in got]
+            if missing:
+                raise LockstepLost(f"{len(missing)} of the node's states were lost on the bus (the first at step "
+                                   f"{missing[0]}): the mission would not see them")
+            out = [got[k] for k in range(s0 + every, target + 1, every)]
+        else:
+            out = [got[k] for k in sorted(got)]
         self._state = out[-1]
         self._keypoints_since_state = False
         self._fold_events()
@@ -308,7 +344,8 @@ def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
                 rec = Recorder(client.session, args.robot, args.record,
                                {"mission": "door", "lockstep": True}).start(handle_sigterm=False)
             try:
-                world = LockstepDoorWorld(client, reset=not getattr(args, "no_reset", False))
+                world = BusDoorWorld(client, reset=not getattr(args, "no_reset", False),
+                                     lockstep=not getattr(args, "follow", False))
                 mission = DoorMission(remote=world, snapshots=getattr(args, "snapshots", None), progress=progress)
             except (mission_mod.MissionError, LockstepLost) as e:
                 return fail(str(e))

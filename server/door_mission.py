@@ -473,14 +473,10 @@ class LiveMetrics:
         self.handle_max = max(self.handle_max, s.handle_angle)
         self.min_z = min(self.min_z, s.base.position[2])
         self.past = float(s.base.position[0] - self.door_distance)
-        self.peak_gripper = max(self.peak_gripper, s.gripper_force, s.gripper_force_peak)  # every physics step
-        # the torques the controller asked for (before its clip to the limits) at every control tick since the
-        # previous state, else at this tick, else the applied ones: a saturated arm fails the criterion instead
-        # of reading as exactly 100 %, and a saturation between two states counts
-        c = s.controller
-        tau = c.tau_demand_peak if len(c.tau_demand_peak) >= 17 else c.tau_demand if len(c.tau_demand) >= 17 else s.tau
-        if len(tau) >= 17:
-            self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(tau[12:17])) / self._arm_limits)))
+        self.peak_gripper = max(self.peak_gripper, mission_mod.peak_gripper_force(s))  # every physics step
+        ratio = mission_mod.peak_arm_torque_ratio(s, self._arm_limits)  # the demanded torques, every tick
+        if ratio is not None:
+            self.peak_arm = max(self.peak_arm, ratio)
         if self.closed_at is None:
             self.closed_at = mission_mod.closing_time(self.release_t, s)
 
@@ -648,7 +644,7 @@ class DoorMission:
     which the mission stops (for partial runs and tests); ``plan_kwargs``: passed to ``door_plan``;
     ``standing_push``: instead of the plan's walking push, push the door to this angle (rad) with the base
     standing, and stop there (the part of the task that needs no stepping). ``remote``: instead of an embedded
-    simulation, a sim node's door world on the bus (a :class:`server.door_bus.LockstepDoorWorld`; its door,
+    simulation, a sim node's door world on the bus (a :class:`server.door_bus.BusDoorWorld`; its door,
     start and robot are the node's, and ``record`` is refused: a bus recorder records the node).
     """
 
@@ -1512,8 +1508,10 @@ def main(args: argparse.Namespace) -> int:
         if on_bus and getattr(args, "door", None):
             raise ValueError("--door sets the door of an embedded sim; on the bus the sim node has its own door "
                              "(start it with `quadmanip sim --door FILE.toml`)")
-        if getattr(args, "no_reset", False) and not on_bus:
-            raise ValueError("--no-reset is for a mission on the bus (an embedded sim starts at the start)")
+        for opt in ("no_reset", "follow"):
+            if getattr(args, opt, False) and not on_bus:
+                raise ValueError(f"--{opt.replace('_', '-')} is for a mission on the bus (--connect, --listen or "
+                                 "--zenoh-config)")
         door = models.DoorParams.from_toml(args.door) if getattr(args, "door", None) else models.DoorParams()
     except (ValueError, OSError) as e:
         print(f"quadmanip mission door: {e}", file=sys.stderr)

@@ -270,6 +270,24 @@ def touching_body(e: bus.Event) -> str | None:
     return e.detail.split(" touches ")[0] if " touches " in e.detail else None
 
 
+def peak_gripper_force(s: bus.State) -> float:
+    """The largest hand force a state reports: its own and the largest over every physics step since the
+    previous state (``gripper_force_peak``), so that a spike between two states counts."""
+    return max(s.gripper_force, s.gripper_force_peak)
+
+
+def peak_arm_torque_ratio(s: bus.State, arm_limits: np.ndarray) -> float | None:
+    """max |tau_arm| / limit of a state: the torques the controller asked for (before its clip to the limits) at
+    every control tick since the previous state (``controller.tau_demand_peak``), else at this tick
+    (``tau_demand``), else the applied ones (``tau``); None when the state has none. A saturated arm reads above
+    1 instead of exactly 1, and a saturation between two states counts."""
+    c = s.controller
+    tau = c.tau_demand_peak if len(c.tau_demand_peak) >= 17 else c.tau_demand if len(c.tau_demand) >= 17 else s.tau
+    if len(tau) < 17:
+        return None
+    return float(np.max(np.abs(np.asarray(tau[12:17])) / arm_limits))
+
+
 class Metrics:
     """DESIGN's mission metrics, accumulated from the states of a run (:meth:`add`) and the sim's events
     (:meth:`add_event`: the door world's "fall contact" and "grasp released" warnings). ``fell``: the trunk
@@ -323,9 +341,10 @@ class Metrics:
             self.closed_at = closing_time(self.release_t, s)
         if self.t_damping is None and s.mode == "damping":
             self.t_damping = s.t
-        self.peak_grip = max(self.peak_grip, s.gripper_force)
-        if len(s.tau) >= 17:
-            self.peak_arm = max(self.peak_arm, float(np.max(np.abs(np.asarray(s.tau[12:17])) / self.arm_limits)))
+        self.peak_grip = max(self.peak_grip, peak_gripper_force(s))
+        ratio = peak_arm_torque_ratio(s, self.arm_limits)
+        if ratio is not None:
+            self.peak_arm = max(self.peak_arm, ratio)
         self.base_se += s.base_error ** 2
         self.grip_se += s.gripper_error ** 2
         if s.controller.solve_ms > 0:
@@ -714,6 +733,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="S", help="(door mission) random seed of the sweep (default 0)")
     p.add_argument("--jobs", type=int, default=None, metavar="J",
                    help="(door mission) parallel processes of the sweep (default 2)")
+    p.add_argument("--follow", action="store_true",
+                   help="(door mission on the bus) follow the sim node's clock as it runs instead of stepping it "
+                        "in lock step (its pacing; not the embedded run's ticks)")
     p.add_argument("--no-reset", action="store_true",
                    help="(door mission on the bus) start from where the robot is, without resetting the sim node")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -799,7 +821,7 @@ def main(args: argparse.Namespace) -> int:
         print("quadmanip mission door: the door mission is not available yet (the door-mission work registers it "
               "in server.mission.MISSIONS)", file=sys.stderr)
         return 2
-    for opt in ("plot", "snapshots", "sweep", "seed", "jobs", "no_reset"):
+    for opt in ("plot", "snapshots", "sweep", "seed", "jobs", "no_reset", "follow"):
         value = getattr(args, opt, None)
         if (value is not None) if opt in ("sweep", "seed", "jobs") else value:
             print(f"quadmanip mission: --{opt.replace('_', '-')} belongs to the door mission; ignored for {args.name}", file=sys.stderr)

@@ -689,7 +689,7 @@ class Simulation:
         """A liveliness token ``alive/{role}/{who}`` vanished: while a plan executes, hold the reference pose
         reached (if :attr:`hold_on_operator_loss`), when the plan was sent by that token (its ``source``), or,
         for a plan that names no sender, when an operator left. Returns whether it now holds."""
-        name = f"{role}/{who}"
+        name = bus.alive_name(role, who)
         what = "operator lost" if role == "operator" else f"{role} lost"
         if not self.hold_on_operator_loss or self.mode != "track":
             self.event("warning", what, f"{who}; nothing executing" if self.mode != "track" else who)

@@ -810,7 +810,7 @@ class UiNode:
         holds the plan (empty: any operator's leaving does)."""
         cmd = self.editor.to_command("now", ident=f"{self.node_id}-{source}")
         if operator:
-            cmd.source = f"operator/{operator}"
+            cmd.source = bus.alive_name("operator", operator)
         self.publish(cmd)
         return cmd
 

@@ -8,6 +8,9 @@ from __future__ import annotations
 import json
 import math
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import msgspec
 import mujoco
@@ -21,6 +24,7 @@ from server.door_mission import (RELEASE_CLEARANCE, STANCE_DEFAULT, SWEEP_RANGES
                                  metrics_from_states, print_table, random_door, random_start, sweep_row)
 
 pytestmark = pytest.mark.e2e
+REPO = Path(__file__).resolve().parents[2]
 
 # the plan's stance for the default door (start there: no walking needed to reach the lever)
 STANCE = (*(float(v) for v in door_plan(models.DoorParams()).base.poses[1][:2, 3]), 0.0)
@@ -464,6 +468,18 @@ def test_full_mission_default_door_succeeds(default_door_run):
     assert clear >= RELEASE_CLEARANCE and f"{clear * 100:.1f} cm from the lever" in release["detail"]
 
 
+def _node() -> tuple[subprocess.Popen, str]:
+    """A ``quadmanip sim --headless`` process (paced at 1x) listening on a free endpoint."""
+    ep = bus.free_endpoint()
+    return subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), ep
+
+
+def _cli(*argv: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "server.cli", *argv], cwd=REPO, capture_output=True, text=True,
+                          timeout=400)
+
+
 # the report's fields a run decides (not its wall time or its host's timing)
 PHYSICS_FIELDS = ("success", "failure", "door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m",
                   "door_closed_after_release", "door_closed_s_after_release", "fell", "min_base_height_m",
@@ -478,26 +494,18 @@ def test_the_door_mission_on_the_bus_is_the_embedded_run(default_door_run, tmp_p
     """``quadmanip mission door --connect`` against a running ``quadmanip sim`` (paced at 1x, not paused) in
     another process: the mission pauses and resets the node, steps it in lock step, and its report is the
     embedded run's, field for field; the bus recording holds the same states; the node runs on afterwards."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     from server.client import Client
     from server.recorder import read_recording
 
     _, embedded, _ = default_door_run
-    repo = Path(__file__).resolve().parents[2]
-    ep = bus.free_endpoint()
-    sim = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep], cwd=repo,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim, ep = _node()
     try:
         with Client(connect=[ep], role=None) as watch:
             watch.wait_for_sim(timeout=60)
             watch.wait_until(lambda s: s.t > 0.5, timeout=30)  # it has been running: the mission resets it
             report, rec = tmp_path / "bus.json", tmp_path / "bus.mcap"
-            m = subprocess.run([sys.executable, "-m", "server.cli", "mission", "door", "--connect", ep, "--report",
-                                str(report), "--record", str(rec), "--no-progress"], cwd=repo, capture_output=True,
-                               text=True, timeout=400)
+            m = _cli("mission", "door", "--connect", ep, "--report", str(report), "--record", str(rec),
+                     "--no-progress")
             assert m.returncode == 0, m.stderr[-3000:]
             rep = json.loads(report.read_text())
             for k in PHYSICS_FIELDS:
@@ -526,6 +534,27 @@ def test_the_door_mission_on_the_bus_is_the_embedded_run(default_door_run, tmp_p
     mine = [e for e in events if e.source.startswith("mission/door-")]
     assert [e.detail for e in mine if e.what == "phase" and "starts" in e.detail][:2] == ["approach starts",
                                                                                           "grasp starts"]
+
+
+@pytest.mark.slow
+def test_the_door_mission_follows_a_running_node_on_its_clock(tmp_path):
+    """``--follow``: the mission leaves a node paced at 1x running and answers its states as they come (its
+    commands a few ms late, as with a network in between); the door still opens, the robot walks through."""
+    from server.client import Client
+
+    sim, ep = _node()
+    try:
+        with Client(connect=[ep], role=None) as watch:
+            watch.wait_for_sim(timeout=60)
+            report = tmp_path / "follow.json"
+            m = _cli("mission", "door", "--connect", ep, "--follow", "--report", str(report), "--no-progress")
+            rep = json.loads(report.read_text())
+            assert m.returncode == 0 and rep["success"], (rep["failure"], m.stderr[-3000:])
+            assert rep["completed_phases"] == list(PHASES) and rep["door_max_angle_deg"] >= 75.0
+            assert not watch.state.paused  # never paused
+    finally:
+        sim.send_signal(signal.SIGINT)
+        sim.communicate(timeout=30)
 
 
 STIFF_NARROW = models.DoorParams(width=0.8, hinge_stiffness=12.0, hinge_preload=5.0, handle_preload=0.45,

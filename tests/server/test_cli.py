@@ -70,6 +70,7 @@ def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
     assert "--sweep runs its random doors on embedded" in refused(capsys, ["mission", "door", *bus_opt, "--sweep", "2"])
     assert "the sim node has its own door" in refused(capsys, ["mission", "door", *bus_opt, "--door", "x.toml"])
     assert "--no-reset is for a mission on the bus" in refused(capsys, ["mission", "door", "--no-reset"])
+    assert "--follow is for a mission on the bus" in refused(capsys, ["mission", "door", "--follow"])
 
 
 def test_options_of_the_door_mission_are_named_as_ignored_for_other_missions(capsys, monkeypatch, tmp_path):

@@ -15,7 +15,7 @@ import pytest
 
 from server import bus
 from server.client import Client
-from server.door_bus import LockstepDoorWorld
+from server.door_bus import BusDoorWorld
 from server.door_mission import DoorMission, LockstepLost
 from server.mission import MissionError
 
@@ -52,7 +52,7 @@ def node():
 
 def test_steps_are_the_nodes_states_in_order_and_bad_counts_are_refused(node):
     with Client(connect=[node], role="mission", name="lockstep-test") as c:
-        world = LockstepDoorWorld(c, reset=False)
+        world = BusDoorWorld(c, reset=False)
         try:
             s0 = world.state()
             assert s0.paused and s0.t > 0  # not reset: where the node was
@@ -75,7 +75,7 @@ def test_steps_are_the_nodes_states_in_order_and_bad_counts_are_refused(node):
 
 def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
     with Client(connect=[node], role="mission", name="lockstep-lost") as c, Client(connect=[node], role=None) as other:
-        world = LockstepDoorWorld(c)
+        world = BusDoorWorld(c)
         assert world.state().steps == 0 and world.t == 0.0  # reset to the start
         mission = DoorMission(remote=world, stop_after="approach")
 
@@ -102,7 +102,7 @@ def test_a_node_without_the_door_worlds_controller_is_refused():
         with Client(connect=[ep], role="mission", name="refused") as c:
             c.wait_for_sim(timeout=60)
             with pytest.raises(MissionError, match="whole-body controller"):
-                LockstepDoorWorld(c)
+                BusDoorWorld(c)
             assert not c.wait_until(lambda s: True, timeout=10).paused  # refused before it paused anything
     finally:
         _stop(p)

@@ -6,6 +6,7 @@ import json
 import math
 import textwrap
 
+import msgspec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -280,6 +281,33 @@ def test_metrics_count_a_body_on_the_floor_as_a_fall():
     rep = m.report(1.0)
     assert rep["fell"] and rep["fall_contacts"] == {"FL_thigh": 0.5}
     assert m.t_fell == 0.5 and "FL_thigh touched the floor" in m.fell_why
+
+
+def test_metrics_peaks_read_the_demanded_torques_and_every_physics_steps_force():
+    """A generic mission's peaks are the door mission's: the arm's torque the controller asked for (a saturated
+    joint reads above its limit, though the applied torque is clipped to it) at every tick between states, and
+    the hand force at every physics step between states."""
+    import models
+    from server.door_mission import LiveMetrics
+
+    limits = models.effort_limits()
+    tau = [0.0] * 19
+    tau[12] = float(limits[12])  # applied: clipped to the shoulder's limit
+    demand = list(tau)
+    demand[12] = 1.5 * float(limits[12])
+    s = msgspec.structs.replace(_state(0.0, 0.0), tau=tau, gripper_force=10.0, gripper_force_peak=45.0,
+                                controller=bus.ControllerStatus(tau_demand=tau, tau_demand_peak=demand))
+    m = mission.Metrics()
+    m.add(s)
+    rep = m.report(1.0)
+    assert rep["peak_arm_torque_ratio"] == pytest.approx(1.5) and rep["peak_gripper_force_n"] == 45.0
+    live = LiveMetrics()
+    live.add_state(s)
+    assert live.summary()["peak_arm_torque_ratio"] == rep["peak_arm_torque_ratio"]
+    assert live.summary()["peak_gripper_force_n"] == rep["peak_gripper_force_n"]
+    bare = msgspec.structs.replace(_state(0.1, 0.0), tau=tau)  # no demanded torques: the applied ones
+    assert mission.peak_arm_torque_ratio(bare, limits[12:17]) == pytest.approx(1.0)
+    assert mission.peak_arm_torque_ratio(_state(0.2, 0.0), limits[12:17]) is None
 
 
 def test_an_embedded_mission_runs_the_sim_nodes_world_and_reports_its_fall_contacts(tmp_path, monkeypatch):
