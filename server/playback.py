@@ -350,25 +350,39 @@ def verify(path: str | os.PathLike | Recording, tolerance: float = 0.0,
             problems.append(f"the recording is damaged ({r.stopped_by}): only what precedes the damage, up to "
                             f"t = {r.t_end:g} s, could be read")
     start = _start_index(r)
+    segments = _segments(r.entries[start:])
+    sim = (simulation_factory or make_simulation)(r)
+    n_states = n_fs = n_cmd = 0
+    mid_session = False
     if start:
         first = r.entries[start - 1].obj
         d, i = _diff(first.state, r.initial.state)
         if d != 0.0 or first.t != r.initial.t:
             problems.append(f"the first full state differs from the initial_state metadata (index {i}, by {d:g})")
-        if getattr(first, "reason", "") == "periodic":
+        mid_session = getattr(first, "reason", "") == "periodic"
+    if mid_session and len(segments) > 1:
+        # a reset later on (a mission on the bus resets the node it joined): from there the run is defined
+        reset = segments[0][-1]
+        notes.append(f"the recording starts mid-session (at t = {first.t:g} s); verified from its first reset on "
+                     f"(the {_reset_time(segments[0]) - first.t:g} s of sim time before it are not: the "
+                     "controller's state then is not in the recording)")
+        _apply(sim, reset.obj)
+        n_cmd += 1
+        segments = segments[1:]
+    else:
+        if mid_session:
             problems.append(f"the recording starts mid-session (its first full state, at t = {first.t:g} s, is a "
                             "periodic one): the controller's state at that time is not in it, so it cannot be "
                             "re-simulated exactly; start the recorder before the sim, or branch with exact=False")
-    sim = (simulation_factory or make_simulation)(r)
-    sim.set_full_state(np.asarray(r.initial.state, dtype=float))
+        sim.set_full_state(np.asarray(r.initial.state, dtype=float))
+        if rec.sim_time(sim) != r.initial.t:
+            problems.append(f"restored sim time {rec.sim_time(sim)} differs from the recorded initial time "
+                            f"{r.initial.t}")
     t_init = rec.sim_time(sim)
-    if t_init != r.initial.t:
-        problems.append(f"restored sim time {t_init} differs from the recorded initial time {r.initial.t}")
     worst, worst_t, worst_field = 0.0, None, ""
     fs_worst = 0.0
-    n_states = n_fs = n_cmd = 0
     stop = False
-    for seg in _segments(r.entries[start:]):
+    for seg in segments:
         for e in seg:
             when = _reset_time(seg) if _is_reset(e) else e.t  # must be a step time of the simulation
             try:

@@ -531,6 +531,11 @@ def test_the_door_mission_on_the_bus_is_the_embedded_run(default_door_run, tmp_p
     for k in ("door_max_angle_deg", "base_past_door_m", "peak_gripper_force_n", "peak_arm_torque_ratio",
               "door_closed_s_after_release", "peak_body_door_force_after_release_n"):
         assert again[k] == rep[k], k
+    from server.playback import verify
+
+    exact = verify(rec)  # the node's clock was the mission's: re-simulated bit for bit from the reset on
+    assert exact.ok and exact.max_divergence == 0.0, exact.problems
+    assert exact.states_compared >= rep["states"] and "from its first reset on" in exact.notes[0]
     mine = [e for e in events if e.source.startswith("mission/door-")]
     assert [e.detail for e in mine if e.what == "phase" and "starts" in e.detail][:2] == ["approach starts",
                                                                                           "grasp starts"]

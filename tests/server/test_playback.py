@@ -195,6 +195,26 @@ def _run_driven(node: SimNode, sim: Simulation, session, duration: float, comman
     th.join()
 
 
+def _wait_for(cond, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.002)
+
+
+def _run_operated(node: SimNode, operator) -> None:
+    """Run ``node`` until ``operator`` (in a thread, a second peer's doings) returns, then stop it."""
+    def run() -> None:
+        try:
+            operator()
+        finally:
+            node.stop()
+
+    th = threading.Thread(target=run)
+    th.start()
+    asyncio.run(node.run())
+    th.join()
+
+
 @pytest.mark.e2e
 def test_bus_recording_of_a_sim_node_verifies(tmp_path):
     """A sim node (fast) with --record, driven by a second peer: keypoints, a refused command, e-stop."""
@@ -274,29 +294,18 @@ def test_bus_recording_across_a_reset_verifies(tmp_path):
         recorder = R.start_embedded(s1, "aliengo", path, sim=sim)
         node = SimNode(sim, s1, "aliengo", fast=True)
 
-        def wait(cond) -> None:
-            deadline = time.monotonic() + 60
-            while not cond() and time.monotonic() < deadline:
-                time.sleep(0.002)
-
         def operator() -> None:
-            try:
-                wait(lambda: sim.t >= 0.05)
-                s2.put(bus.key_cmd_keypoints(), bus.encode(first))
-                wait(lambda: sim.t >= 0.15)
-                s2.put(bus.key_cmd_sim(), b'{"action": "reset"}')
-                # after the reset the clock restarts: wait until it is past 0.05 s again (and below the
-                # pre-reset 0.15 s, so a not-yet-rewound clock does not satisfy it)
-                wait(lambda: sim.resets >= 1 and 0.05 <= sim.t < 0.15)
-                s2.put(bus.key_cmd_keypoints(), bus.encode(second))
-                wait(lambda: sim.resets >= 1 and sim.plan_id >= 2 and sim.t >= 0.2)
-            finally:
-                node.stop()
+            _wait_for(lambda: sim.t >= 0.05)
+            s2.put(bus.key_cmd_keypoints(), bus.encode(first))
+            _wait_for(lambda: sim.t >= 0.15)
+            s2.put(bus.key_cmd_sim(), b'{"action": "reset"}')
+            # after the reset the clock restarts: wait until it is past 0.05 s again (and below the
+            # pre-reset 0.15 s, so a not-yet-rewound clock does not satisfy it)
+            _wait_for(lambda: sim.resets >= 1 and 0.05 <= sim.t < 0.15)
+            s2.put(bus.key_cmd_keypoints(), bus.encode(second))
+            _wait_for(lambda: sim.resets >= 1 and sim.plan_id >= 2 and sim.t >= 0.2)
 
-        th = threading.Thread(target=operator)
-        th.start()
-        asyncio.run(node.run())
-        th.join()
+        _run_operated(node, operator)
         time.sleep(0.3)
         recorder.close()
     r = P.Recording.load(path)
@@ -312,6 +321,46 @@ def test_bus_recording_across_a_reset_verifies(tmp_path):
     rep = P.verify(r)
     assert rep.ok, rep.problems
     assert rep.max_divergence == 0.0 and rep.commands_applied == 3
+
+
+@pytest.mark.e2e
+def test_a_recording_joined_mid_session_verifies_from_its_first_reset(tmp_path):
+    """A recorder that joins a running node (its first full state a periodic one) cannot re-simulate what came
+    before a reset, but from a reset on (as a door mission on the bus does: pause, reset, steps) the run is
+    defined: verify is exact from there and says what it left out. Without a reset it stays a problem."""
+    plan = _reach_cmd(Simulation(), 0.04, 0.03, 0.2)
+
+    def record(path: str, reset: bool) -> P.Recording:
+        ep = bus.free_endpoint()
+        sim = Simulation()
+        with bus.open_session(listen=[ep]) as s1, bus.open_session(connect=[ep]) as s2:
+            node = SimNode(sim, s1, "aliengo", fast=True)
+            recorder = None
+
+            def operator() -> None:
+                nonlocal recorder
+                _wait_for(lambda: sim.t >= 0.3)
+                recorder = R.Recorder(s2, "aliengo", path, {}).start(handle_sigterm=False)
+                _wait_for(lambda: sim.t >= 0.55)
+                if reset:
+                    s2.put(bus.key_cmd_sim(), b'{"action": "reset"}')
+                    _wait_for(lambda: sim.resets >= 1 and 0.05 <= sim.t < 0.3)
+                s2.put(bus.key_cmd_keypoints(), bus.encode(plan))
+                _wait_for(lambda: sim.plan_id >= 1 and sim.t >= (0.3 if reset else 0.85))
+
+            _run_operated(node, operator)
+            time.sleep(0.3)
+            recorder.close()
+        return P.Recording.load(path)
+
+    r = record(str(tmp_path / "joined_reset.mcap"), reset=True)
+    assert r.of("fullstate")[0].obj.reason == "periodic"
+    rep = P.verify(r)
+    assert rep.ok, rep.problems
+    assert rep.max_divergence == 0.0 and rep.commands_applied == 2 and rep.states_compared >= 20
+    assert "verified from its first reset on" in rep.notes[0]
+    rep = P.verify(record(str(tmp_path / "joined.mcap"), reset=False))
+    assert not rep.ok and "starts mid-session" in rep.problems[0]
 
 
 # -- branching -----------------------------------------------------------------------------------------------
