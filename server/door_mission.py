@@ -56,6 +56,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -626,6 +627,10 @@ class MissionFailed(Exception):
     """A phase's condition did not hold in time (after its retries)."""
 
 
+class MissionStopped(MissionFailed):
+    """:attr:`DoorMission.stop_requested` was set (an operator pressed Stop)."""
+
+
 class LockstepLost(MissionFailed):
     """On the bus: the sim node stopped following the mission's steps (resumed, stepped or reset by another
     client, or gone)."""
@@ -655,6 +660,7 @@ class DoorMission:
                  robot: models.RobotParams | None = None, standing_push: float | None = None,
                  remote: Any = None) -> None:
         self.remote = remote
+        self.stop_requested = threading.Event()  # set from another thread (the browser's Stop): fails the run
         if remote is not None:
             if record:
                 raise ValueError("record: on the bus a recorder of the node's messages records the mission")
@@ -718,6 +724,8 @@ class DoorMission:
         t_end = self.core.t + timeout
         period = self.every / self.core.physics_hz
         while True:
+            if self.stop_requested.is_set():
+                raise MissionStopped("stopped by the operator")
             st = self.states[-1]
             if until(st):
                 return True
@@ -1218,7 +1226,13 @@ class DoorMission:
                 self.finish()
         except MissionFailed as e:
             failure = str(e)
-            if not isinstance(e, LockstepLost):
+            if isinstance(e, MissionStopped):
+                if self.remote is not None:  # hold where it is: the running plan stops with the mission
+                    try:
+                        self.send("keypoints", bus.KeypointsCmd())
+                    except (bus.CommandError, LockstepLost):
+                        pass  # e-stopped, or the node is gone: nothing moves it on anyway
+            elif not isinstance(e, LockstepLost):
                 self.wait(1.0)  # let the outcome show (e.g. the door swinging back)
         except bus.CommandError as e:
             failure = f"command refused: {e}"

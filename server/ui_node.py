@@ -620,6 +620,11 @@ class UiNode:
         # states and events for the metrics, in arrival order: zenoh's callbacks append (deque.append takes no
         # lock of ours), the UI loop folds them in (DESIGN: callbacks never block)
         self._metrics_inbox: collections.deque[tuple[str, Any, bool]] = collections.deque(maxlen=100_000)
+        # the door mission's phase logic run from the browser (run_door_mission): its thread, mission and outcome
+        self._mission_thread: threading.Thread | None = None
+        self._mission: Any = None
+        self.mission_report: dict[str, Any] | None = None
+        self.mission_status = ""
         self._plot: collections.deque[tuple] = collections.deque(maxlen=int(PLOT_WINDOW_S * PLOT_HZ))
         self._last_plot_t = -1e9
         self._ops: dict[int, _Operator] = {}
@@ -692,7 +697,11 @@ class UiNode:
         return self
 
     def stop(self) -> None:
-        """Stop the update thread, the servers, the operators' tokens and (if owned) the session."""
+        """Stop a door mission run from here, the update thread, the servers, the operators' tokens and (if
+        owned) the session."""
+        self.stop_door_mission()
+        if self._mission_thread is not None:
+            self._mission_thread.join(10)
         self._stop.set()
         for th in (self._thread, self._qthread):
             if th is not None:
@@ -1211,6 +1220,13 @@ class UiNode:
             self._metrics_md = g.add_markdown("no states yet", order=0)
             self._metrics_reset = g.add_button("Reset metrics", color="gray", order=1)
             self._metrics_reset.on_click(lambda e: self.reset_metrics())
+            # the headless mission's phase logic against this sim node, in lock step (server/door_bus.py)
+            self._mission_run = g.add_button("Run door mission", color="green", order=2,
+                                             hint="reset the sim and run `quadmanip mission door`'s phases: "
+                                                  "conditions, retries, release; Stop, E-STOP or play ends it")
+            self._mission_run.on_click(lambda e: self.run_door_mission())
+            self._mission_stop = g.add_button("Stop mission", color="gray", order=3)
+            self._mission_stop.on_click(lambda e: self.stop_door_mission())
         safety.float(x=15, y=-15, width=320)
         # hotkeys (also in the command palette); the help page lists them
 
@@ -1730,6 +1746,63 @@ class UiNode:
         st = self._state
         self.publish(bus.SimCmd(action="resume" if st is not None and st.paused else "pause"))
 
+    def run_door_mission(self, stop_after: str | None = None) -> threading.Thread | None:
+        """Run the door mission's phase logic (:class:`server.door_mission.DoorMission`, as ``quadmanip mission
+        door --connect`` does) against the sim node in lock step, in a thread of this node: it resets the sim,
+        every operator watches, and the Mission tab shows its phase and outcome (:attr:`mission_report`). Stop
+        (:meth:`stop_door_mission`), the e-stop, or resuming the sim ends it. ``stop_after``: a phase name to
+        stop after. Returns the thread, or None (with the reason in :attr:`mission_status`) while one runs."""
+        if self._mission_thread is not None and self._mission_thread.is_alive():
+            self.mission_status = "a door mission is running already (Stop ends it)"
+            return None
+        self.mission_status = "door mission: starting (resetting the sim)"
+        self.mission_report = None
+
+        def job() -> None:
+            from server.client import Client
+            from server.door_bus import BusDoorWorld
+            from server.door_mission import DoorMission
+
+            try:
+                with Client(self.robot, session=self.session, role="mission", name=f"ui-{self.node_id}") as c:
+                    world = BusDoorWorld(c)
+                    try:
+                        self._mission = DoorMission(remote=world, stop_after=stop_after)
+                        report = self._mission.run()
+                    finally:
+                        world.close()
+                self.mission_report = report
+                if report["success"]:
+                    self.mission_status = "door mission succeeded"
+                elif report["failure"]:
+                    self.mission_status = f"door mission failed: {report['failure']}"
+                elif stop_after is not None:
+                    self.mission_status = f"door mission ran to the end of {stop_after}: every phase held"
+                else:
+                    missed = [k for k, ok in report["success_criteria"].items() if not ok]
+                    self.mission_status = f"door mission failed: {', '.join(missed)}"
+            except Exception as e:  # no sim node, not the door world, no plan: say so in the tab
+                self.mission_status = f"the door mission could not run: {e}"
+            finally:
+                self._mission = None
+
+        self._mission_thread = threading.Thread(target=job, name="door-mission", daemon=True)
+        self._mission_thread.start()
+        return self._mission_thread
+
+    def stop_door_mission(self) -> None:
+        """End a door mission run from the browser at its next state (the robot holds where it is)."""
+        m = self._mission
+        if m is not None:
+            m.stop_requested.set()
+
+    def _mission_line(self) -> str:
+        m = self._mission
+        if m is not None and m.phases:
+            ph = m.phases[-1]
+            return f"door mission: phase **{ph.name}** (attempt {ph.attempts}) since t = {ph.t_start:.1f} s"
+        return self.mission_status
+
     def reset_metrics(self) -> None:
         """Start the live mission metrics afresh (e.g. before running the door preset)."""
         with self._metrics_lock:
@@ -1739,6 +1812,9 @@ class UiNode:
     def _update_metrics(self) -> None:
         with self._metrics_lock:
             text = self.metrics.markdown() if self.metrics is not None else "waiting for the sim node..."
+        line = self._mission_line()
+        if line:
+            text = f"{line}  \n{text}"
         if self._metrics_md.content != text:
             self._metrics_md.content = text
 

@@ -397,3 +397,15 @@ def test_stop_ends_the_motion_and_grabbing_a_gizmo_selects_its_keypoint(stack, p
     # the plan arrives on its own topic: a state can reach the watcher before it (seen once on a loaded machine)
     wait(lambda: watcher.plans[-1][1].source_id.endswith("-stop"), what="the Stop's plan")
     assert watcher.plans[-1][1].gripper == [] and watcher.plans[-1][1].base == []
+
+
+def test_the_mission_tab_runs_the_door_mission_or_says_why_it_cannot(stack, page):
+    """The Mission tab's "Run door mission" button: this stack's sim is a plain Simulation with a joint-space
+    controller, not the door world, and the tab says so (the run itself: tests/server/test_ui_node.py)."""
+    node, ui, watcher, _ = stack
+    page.get_by_role("tab", name="Mission").click(no_wait_after=True)
+    click(page, "Run door mission")
+    wait(lambda: "could not run" in ui.mission_status, timeout=60, what="the refusal")
+    page.get_by_text("not the door world").first.wait_for()
+    assert not watcher.state.paused  # refused before it touched the sim's clock
+    page.get_by_role("tab", name="Safety").click(no_wait_after=True)

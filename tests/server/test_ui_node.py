@@ -733,3 +733,32 @@ def test_an_operators_execute_signs_the_plan_with_that_operator():
     assert node.execute(source="operator3", operator="ui-ab-3").source == "operator/ui-ab-3"
     assert node.execute(source="hotkey").source == ""  # no operator known: any operator's leaving holds it
     assert [c.source for c in sent] == ["operator/ui-ab-3", ""]
+
+
+def test_the_door_mission_runs_from_the_browser_and_stops_on_request():
+    """"Run door mission" runs the headless mission's phase logic against the sim node in lock step (here up to
+    the approach's end), the Mission tab shows its phase and outcome; a second run is refused while one runs;
+    "Stop mission" ends a run at its next state, failing it with that cause, the robot holding."""
+    from server.door_mission import DoorSimulation
+
+    with sim_and_ui(DoorSimulation()) as (node, ui, s_ui):
+        wait(lambda: ui.scene_ready.is_set() and ui._state is not None, timeout=30, what="model, state")
+        th = ui.run_door_mission(stop_after="approach")
+        assert th is not None and ui.run_door_mission() is None and "running already" in ui.mission_status
+        wait(lambda: ui._mission is not None and ui._mission.phases, timeout=60, what="the first phase")
+        ui._update_metrics()
+        assert "phase **approach**" in ui._metrics_md.content
+        th.join(120)
+        assert ui.mission_report is not None and "end of approach: every phase held" in ui.mission_status, \
+            ui.mission_status
+        assert ui.mission_report["completed_phases"] == ["approach"] and not ui.mission_report["success"]
+        ui._update_metrics()
+        assert "every phase held" in ui._metrics_md.content
+        th = ui.run_door_mission()
+        wait(lambda: ui._mission is not None and len(ui._mission.states) > 30, timeout=60, what="a running mission")
+        ui.stop_door_mission()
+        th.join(60)
+        assert "stopped by the operator" in ui.mission_status
+        s = wait(lambda: ui._state if ui._state is not None and not ui._state.paused else None, timeout=30,
+                 what="the sim resumed")
+        assert s.mode in ("stand", "hold")
