@@ -220,6 +220,8 @@ class BusDoorWorld:
             while self._states:
                 raw = self._states.popleft()
                 st = bus.decode(raw, bus.State)
+                if not self.lockstep:  # a followed node may be paused for as long as it likes: it is alive
+                    deadline = time.monotonic() + self.timeout
                 if st.steps < s0:
                     raise LockstepLost(f"the sim node went back to step {st.steps} from {s0}: another client "
                                        "reset it")
@@ -241,7 +243,8 @@ class BusDoorWorld:
                 break
             if time.monotonic() > deadline:
                 raise LockstepLost(f"the sim node did not reach step {target} within {self.timeout:g} s (stopped, "
-                                   "or paused by another client)")
+                                   "or paused by another client)" if self.lockstep else
+                                   f"no state from the sim node for {self.timeout:g} s: is it running?")
             self._states_new.wait(0.005)
         if self.lockstep:
             missing = [k for k in range(s0 + every, target + 1, every) if k not in got]
@@ -347,7 +350,7 @@ def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
                 world = BusDoorWorld(client, reset=not getattr(args, "no_reset", False),
                                      lockstep=not getattr(args, "follow", False))
                 mission = DoorMission(remote=world, snapshots=getattr(args, "snapshots", None), progress=progress)
-            except (mission_mod.MissionError, LockstepLost) as e:
+            except (mission_mod.MissionError, LockstepLost, TimeoutError) as e:  # not the door world; no answer
                 return fail(str(e))
             except ValueError as e:  # e.g. a door the planner cannot plan for
                 return fail(f"cannot plan this door: {e}")

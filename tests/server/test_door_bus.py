@@ -112,3 +112,31 @@ def test_lockstep_lost_is_a_mission_failure():
     from server.door_mission import MissionFailed
 
     assert issubclass(LockstepLost, MissionFailed)
+
+
+def test_a_followed_node_is_waited_for_while_an_operator_pauses_it(node):
+    """``lockstep=False``: the mission takes the states as the node runs and never pauses it; a pause by
+    someone else is waited out (the node still answers), not taken for a lost node."""
+    with Client(connect=[node], role="mission", name="follower") as c, Client(connect=[node], role=None) as other:
+        world = BusDoorWorld(c, reset=False, lockstep=False, timeout=1.0)
+        try:
+            s0 = world.state()
+            assert not s0.paused
+            states = world.step(50, 10)
+            assert [s.steps for s in states] == [s0.steps + 10 * k for k in range(1, 6)]
+            other.sim("pause")
+            other.wait_until(lambda s: s.paused, timeout=10)
+            done: list = []
+            th = threading.Thread(target=lambda: done.append(world.step(10, 10)), daemon=True)
+            th.start()
+            th.join(2.5)  # longer than the timeout: paused, yet alive
+            assert th.is_alive() and not done
+            other.sim("resume")
+            th.join(10)
+            # (a pause lands between two states: the paused node's state is then off the 10-step grid)
+            assert done and states[-1].steps < done[0][-1].steps <= states[-1].steps + 10
+            more = world.step(20, 10)  # and the mission goes on from there
+            assert more[-1].steps > done[0][-1].steps
+        finally:
+            world.close()
+        assert not other.wait_until(lambda s: True, timeout=5).paused
