@@ -4,6 +4,9 @@ Prints one JSON object:
 - ``mission``: the default door from the default start (outcome, the phase it reached, sim s, wall s,
   realtime factor (goal >= 3), HQP median/p99 ms);
 - ``standing``: the part that needs no walking (start at the stance; grasp, turn, push to 15 deg standing);
+- ``bus_lockstep``: the same mission on the bus against a ``quadmanip sim`` process, in lock step
+  (``quadmanip mission door --connect``): its wall time, ``same_as_embedded`` (every figure of the report
+  equal) and ``bus_over_embedded_wall`` (the two wall times' ratio, from this one run);
 - ``sweep``: ``--sweep N`` random doors (default 0: skipped, since 40 doors take long on 2 shared cores) in 2
   processes; its wall time and success rate; ``sweep_40_estimate_s`` extrapolates 40 doors from the mission's
   wall time on 2 processes (goal <= 600 s).
@@ -27,11 +30,42 @@ def _summary(rep: dict) -> dict:
     return {k: rep.get(k) for k in keys}
 
 
+FIGURES = ("success", "failure", "door_max_angle_deg", "handle_max_angle_deg", "base_past_door_m",
+           "door_closed_s_after_release", "peak_gripper_force_n", "peak_arm_torque_ratio", "gripper_rmse_m",
+           "base_rmse_m", "duration_s", "phases", "grasp_log")
+
+
+def _on_the_bus() -> dict:
+    """The default door mission against a ``quadmanip sim`` process (paced at 1x) on a free loopback endpoint,
+    in lock step; its report."""
+    import signal
+    import subprocess
+    import tempfile
+
+    from server import bus
+
+    ep = bus.free_endpoint()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sim = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep], cwd=root,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            path = os.path.join(d, "bus.json")
+            subprocess.run([sys.executable, "-m", "server.cli", "mission", "door", "--connect", ep, "--report", path,
+                            "--no-progress"], cwd=root, capture_output=True, timeout=900)
+            with open(path) as f:
+                return json.load(f)
+    finally:
+        sim.send_signal(signal.SIGINT)
+        sim.wait(30)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--sweep", type=int, default=int(os.environ.get("QUADMANIP_BENCH_SWEEP", "0")))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-mission", action="store_true", help="only the standing part (quicker)")
+    p.add_argument("--skip-bus", action="store_true", help="no run of the mission on the bus")
     a = p.parse_args()
     from server.door_mission import STANCE_DEFAULT, DoorMission, run_sweep
 
@@ -42,6 +76,11 @@ def main() -> int:
         rep = DoorMission().run()
         out["mission"] = _summary(rep)
         out["sweep_40_estimate_s"] = rep["wall_s"] * 40 / 2
+        if not a.skip_bus:
+            bus_rep = _on_the_bus()
+            out["bus_lockstep"] = _summary(bus_rep) | {
+                "same_as_embedded": all(bus_rep[k] == rep[k] for k in FIGURES),
+                "bus_over_embedded_wall": bus_rep["wall_s"] / rep["wall_s"]}
     if a.sweep > 0:
         s = run_sweep(a.sweep, a.seed, None, progress=False)
         out["sweep"] = {"n": s["n"], "succeeded": s["succeeded"], "success_rate": s["success_rate"], "wall_s": s["wall_s"],
