@@ -1213,7 +1213,10 @@ class SimNode:
                     continue
                 n = s.control_every
                 if self.paused:
-                    n = min(n, self.pending_steps)
+                    # a step N (a mission in lock step) runs up to the next state in one go: the same physics
+                    # steps and states, fewer turns of this loop (commands still come in between states)
+                    to_state = self._state_every - (s.steps - self._last_state_step)
+                    n = min(max(n, to_state), self.pending_steps)
                     self.pending_steps -= n
                 missed0 = s.missed_deadlines
                 try:

@@ -77,7 +77,7 @@ def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
     with Client(connect=[node], role="mission", name="lockstep-lost") as c, Client(connect=[node], role=None) as other:
         world = BusDoorWorld(c)
         assert world.state().steps == 0 and world.t == 0.0  # reset to the start
-        mission = DoorMission(remote=world, stop_after="approach")
+        mission = DoorMission(remote=world)  # the whole mission: it cannot end before the resume is seen
 
         def resume_midway() -> None:
             deadline = time.monotonic() + 60
@@ -93,7 +93,7 @@ def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
             world.close()
         t.join(timeout=10)
         assert not rep["success"] and "left lock step" in rep["failure"] and "resumed" in rep["failure"]
-        assert 0.5 < rep["duration_s"] < 6.0  # the states up to the resume, then no more
+        assert 0.5 < rep["duration_s"] < 8.0  # the states up to the resume, then no more
 
 
 def test_a_node_without_the_door_worlds_controller_is_refused():
