@@ -28,8 +28,10 @@ from __future__ import annotations
 import collections
 import threading
 import time
+import uuid
 from typing import Any
 
+import msgspec
 import mujoco
 import numpy as np
 
@@ -37,6 +39,15 @@ import models
 from server import bus
 from server import mission as mission_mod
 from server.door_mission import GRASP_EVENTS, LockstepLost
+
+def _decoded(a: bus.AppliedCmd, typ: type, field: str) -> Any:
+    """``field`` of an applied record's command decoded as ``typ``; None when it holds none (bytes that did not
+    decode) or another type."""
+    try:
+        return getattr(bus.decode(a.cmd, typ), field)
+    except (msgspec.ValidationError, msgspec.DecodeError, TypeError):
+        return None
+
 
 class BusDoorWorld:
     """What :class:`server.door_mission.DoorMission` reads of its ``DoorSimulation`` (``core``) and does with it
@@ -82,6 +93,8 @@ class BusDoorWorld:
         self._applied_new = threading.Event()
         self._keypoints_since_state = False
         self._closed = False
+        self._steps_sent = self._steps_applied = 0  # the mission's step commands, and the node's records of them
+        self.stop_requested: threading.Event | None = None  # DoorMission's: ends a long step early
         import zenoh
 
         z, r = client.session, client.robot
@@ -105,6 +118,9 @@ class BusDoorWorld:
                 client.sim("reset")
                 self._state = self._wait_state(lambda s: s.steps == 0 and (s.paused or not self.lockstep), "to reset")
             self._events_seen = client.event_count  # what happened before the start is not the mission's
+            with self._applied_lock:  # nor the records of its own pause and reset
+                self._applied.clear()
+            self._missed0 = self._state.missed_deadlines
         except BaseException:
             self.close()
             raise
@@ -157,7 +173,8 @@ class BusDoorWorld:
 
     @property
     def missed_deadlines(self) -> int:
-        return int(self._state.missed_deadlines)
+        """The node's missed deadlines since the mission began."""
+        return int(self._state.missed_deadlines) - self._missed0
 
     def state(self) -> bus.State:
         """The state at the end of the last step."""
@@ -197,12 +214,40 @@ class BusDoorWorld:
         return self._mirror_at().get_full_state()
 
     # ---- what the mission does ----------------------------------------------------------------------------
+    def _take_applied(self) -> list[bus.AppliedCmd]:
+        """The node's ``applied`` records received since the last call; ``cmd/sim`` ones are checked at once: in
+        lock step only the mission's own step may move the node's clock."""
+        with self._applied_lock:
+            raws = list(self._applied)
+            self._applied.clear()
+        out = [bus.decode(raw, bus.AppliedCmd) for raw in raws]
+        if self.lockstep:
+            for a in out:
+                action = _decoded(a, bus.SimCmd, "action") if a.kind == "sim" else None
+                if action == "step" and not a.accepted:
+                    raise LockstepLost(f"the sim node refused a step: {a.detail} (another client resumed it?)")
+                if action == "step":
+                    self._steps_applied += 1
+                    if self._steps_applied > self._steps_sent:
+                        raise LockstepLost("another client stepped the sim node: the mission's clock is not its own")
+                elif action in ("resume", "reset") and a.accepted:
+                    raise LockstepLost(f"another client sent {action} to the sim node: the mission's clock is not "
+                                       "its own")
+        return out
+
+    def _check_stop(self) -> None:
+        ev = self.stop_requested
+        if ev is not None and ev.is_set():
+            from server.door_mission import MissionStopped
+
+            raise MissionStopped("stopped by the operator")
+
     def step(self, n: int, every: int | None = None) -> list[bus.State]:
         """``n`` physics steps on the node (in lock step: one command; else: as the node runs them); returns the
         states it published on the way, one every ``every`` steps (default ``n``: the last), in order, and keeps
         the last as :meth:`state`. The node publishes them as it steps, so the mission reads one while the node
         computes the next. A followed node's states are whatever it published up to the step count reached
-        (another client may have paused it off the grid)."""
+        (another client may have paused it off the grid). :attr:`stop_requested` ends a long one early."""
         n = int(n)
         every = n if every is None else int(every)
         if n <= 0 or every <= 0 or n % every:
@@ -211,11 +256,16 @@ class BusDoorWorld:
         target = s0 + n
         got: dict[int, bus.State] = {}
         if self.lockstep:
+            self._take_applied()  # anything another client did since the last step
             self._states.clear()
+            self._steps_sent += 1
             self.client.sim("step", n=n)
-        deadline = time.monotonic() + self.timeout * max(1.0, n / 1000.0)
+        deadline = time.monotonic() + self.timeout * max(1.0, n / self.physics_hz)
         while target not in got:
             self._states_new.clear()
+            if self.lockstep:
+                self._take_applied()
+            self._check_stop()
             beyond = None
             while self._states:
                 raw = self._states.popleft()
@@ -233,13 +283,13 @@ class BusDoorWorld:
                     break
                 if st.steps > s0:
                     got.setdefault(st.steps, st)
-            if target in got:
-                break
             if beyond is not None:
                 if got:
-                    self._states.appendleft(beyond[0])
+                    self._states.appendleft(beyond[0])  # the next step's first state
                 else:
                     got[beyond[1].steps] = beyond[1]
+                break
+            if target in got:
                 break
             if time.monotonic() > deadline:
                 raise LockstepLost(f"the sim node did not reach step {target} within {self.timeout:g} s (stopped, "
@@ -260,22 +310,23 @@ class BusDoorWorld:
         return out
 
     def send(self, kind: str, cmd: Any) -> None:
-        """Publish a typed command and wait for the node's ``applied`` record of it; a refusal raises
-        :class:`server.bus.CommandError` with the node's reason (as an embedded refusal does)."""
-        with self._applied_lock:
-            self._applied.clear()
+        """Publish a typed command and wait for the node's ``applied`` record of it (keypoints: the one with its
+        ``id``, given one here); a refusal raises :class:`server.bus.CommandError` with the node's reason (as an
+        embedded refusal does)."""
+        self._take_applied()
+        if isinstance(cmd, bus.KeypointsCmd) and not cmd.id:
+            cmd = msgspec.structs.replace(cmd, id=uuid.uuid4().hex[:12])
         cmd = self.client.publish(cmd)
+        mine = getattr(cmd, "id", "")
         if kind == "keypoints":
             self._keypoints_since_state = True
         deadline = time.monotonic() + self.timeout
         while True:
-            with self._applied_lock:
-                raws = list(self._applied)
-                self._applied.clear()
-            for raw in raws:
-                a = bus.decode(raw, bus.AppliedCmd)
+            for a in self._take_applied():
                 if a.kind != kind:
                     continue
+                if mine and _decoded(a, bus.KeypointsCmd, "id") not in (None, mine):
+                    continue  # another client's keypoints (a record without a readable command may be ours)
                 if not a.accepted:
                     raise bus.CommandError(a.detail)
                 return
@@ -314,7 +365,8 @@ class BusDoorWorld:
 
 
 def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
-    """``quadmanip mission door --connect EP ...``: the mission against the node on the bus in lock step;
+    """``quadmanip mission door --connect EP ...``: the mission against the node on the bus, in lock step (or
+    following its clock with ``--follow``);
     ``outputs(mission, report)`` writes the plot, snapshots and report (as for an embedded run) and gives the
     exit status. 2 when it cannot start (no session, no sim node, not the door world, no plan)."""
     import sys
@@ -345,15 +397,16 @@ def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
                 from server.recorder import Recorder
 
                 rec = Recorder(client.session, args.robot, args.record,
-                               {"mission": "door", "lockstep": True}).start(handle_sigterm=False)
+                               {"mission": "door", "lockstep": not getattr(args, "follow", False)}
+                               ).start(handle_sigterm=False)
             try:
                 world = BusDoorWorld(client, reset=not getattr(args, "no_reset", False),
                                      lockstep=not getattr(args, "follow", False))
                 mission = DoorMission(remote=world, snapshots=getattr(args, "snapshots", None), progress=progress)
             except (mission_mod.MissionError, LockstepLost, TimeoutError) as e:  # not the door world; no answer
                 return fail(str(e))
-            except ValueError as e:  # e.g. a door the planner cannot plan for
-                return fail(f"cannot plan this door: {e}")
+            except ValueError as e:  # the node's door: one the planner cannot plan for, or bad parameters
+                return fail(f"cannot run on the sim node's door: {e}")
             report = mission.run()
         finally:
             if rec is not None:

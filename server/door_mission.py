@@ -247,6 +247,18 @@ class DoorSimulation(Simulation):
         self.hand_force = np.zeros(models.NV)
         self._door_force_window.clear()
 
+    def _apply(self, cmd: bus.Command) -> None:
+        """:meth:`Simulation._apply`; a commanded reset (``cmd/sim`` reset: a new run, e.g. a mission on the bus)
+        also forgets this run's records: the first contacts per body (so a new run's are reported again), the
+        grasp log and the low-passed hand load, as in a fresh simulation. (A reset after diverged physics keeps
+        them: they are the run's history.)"""
+        super()._apply(cmd)
+        if isinstance(cmd, bus.SimCmd) and cmd.action == "reset":
+            for seen in (self.fall_contacts, self.door_contacts, self.frame_contacts):
+                seen.clear()
+            self.grasp_log.clear()
+            self.hand_load_force = np.zeros(3)
+
     def set_full_state(self, state: np.ndarray, *, reset_controller: bool = True) -> None:
         """:meth:`Simulation.set_full_state`; the lever's contacts follow the restored weld activation (only the
         finger pads while welded, see :func:`models.engage_grasp`)."""
@@ -650,7 +662,8 @@ class DoorMission:
     ``standing_push``: instead of the plan's walking push, push the door to this angle (rad) with the base
     standing, and stop there (the part of the task that needs no stepping). ``remote``: instead of an embedded
     simulation, a sim node's door world on the bus (a :class:`server.door_bus.BusDoorWorld`; its door,
-    start and robot are the node's, and ``record`` is refused: a bus recorder records the node).
+    start and robot are the node's, and ``record`` is refused: a bus recorder records the node). ``stop``: an
+    Event that, once set (from any thread), ends the run at its next state (:class:`MissionStopped`).
     """
 
     def __init__(self, door: models.DoorParams | None = None, start: tuple[float, float, float] = (0.0, 0.0, 0.0), *,
@@ -658,10 +671,12 @@ class DoorMission:
                  retries: int = 2, grace: float = 3.0, stop_after: str | None = None,
                  plan_kwargs: dict[str, Any] | None = None, robot_name: str | None = None,
                  robot: models.RobotParams | None = None, standing_push: float | None = None,
-                 remote: Any = None) -> None:
+                 remote: Any = None, stop: threading.Event | None = None) -> None:
         self.remote = remote
-        self.stop_requested = threading.Event()  # set from another thread (the browser's Stop): fails the run
+        # set from another thread (the browser's Stop): the run fails at its next state (MissionStopped)
+        self.stop_requested = stop if stop is not None else threading.Event()
         if remote is not None:
+            remote.stop_requested = self.stop_requested  # also inside one long step N
             if record:
                 raise ValueError("record: on the bus a recorder of the node's messages records the mission")
             door, start, robot = remote.door, remote.start, remote.robot
@@ -1233,7 +1248,10 @@ class DoorMission:
                     except (bus.CommandError, LockstepLost):
                         pass  # e-stopped, or the node is gone: nothing moves it on anyway
             elif not isinstance(e, LockstepLost):
-                self.wait(1.0)  # let the outcome show (e.g. the door swinging back)
+                try:
+                    self.wait(1.0)  # let the outcome show (e.g. the door swinging back)
+                except MissionFailed:  # stopped meanwhile, or the node went: the report is made all the same
+                    pass
         except bus.CommandError as e:
             failure = f"command refused: {e}"
         wall = time.perf_counter() - wall0

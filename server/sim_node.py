@@ -1151,8 +1151,10 @@ class SimNode:
         self._pub_state = z.declare_publisher(bus.key_state(r), congestion_control=zenoh.CongestionControl.DROP,
                                               express=True)  # 100 Hz: the latest one matters; no batching delay
         self._pub_plan = z.declare_publisher(bus.key_plan(r), congestion_control=block)
-        self._pub_events = z.declare_publisher(bus.key_events(r), congestion_control=block)
-        self._pub_applied = z.declare_publisher(bus.key_applied(r), congestion_control=block)
+        # express as the states are (rare messages: no batching to gain), so that an event or an applied record
+        # reaches a subscriber before the state that follows it, as it was published
+        self._pub_events = z.declare_publisher(bus.key_events(r), congestion_control=block, express=True)
+        self._pub_applied = z.declare_publisher(bus.key_applied(r), congestion_control=block, express=True)
         self._pub_full = z.declare_publisher(bus.key_fullstate(r), congestion_control=block)
         self._handles += [
             self._pub_state, self._pub_plan, self._pub_events, self._pub_applied, self._pub_full,

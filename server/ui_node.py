@@ -622,6 +622,8 @@ class UiNode:
         self._metrics_inbox: collections.deque[tuple[str, Any, bool]] = collections.deque(maxlen=100_000)
         # the door mission's phase logic run from the browser (run_door_mission): its thread, mission and outcome
         self._mission_thread: threading.Thread | None = None
+        self._mission_lock = threading.Lock()  # two clicks start one run
+        self._mission_stop_event = threading.Event()  # Stop, before the mission object exists too
         self._mission: Any = None
         self.mission_report: dict[str, Any] | None = None
         self.mission_status = ""
@@ -700,8 +702,8 @@ class UiNode:
         """Stop a door mission run from here, the update thread, the servers, the operators' tokens and (if
         owned) the session."""
         self.stop_door_mission()
-        if self._mission_thread is not None:
-            self._mission_thread.join(10)
+        if self._mission_thread is not None:  # it ends at its next state and resumes the sim if it ran
+            self._mission_thread.join(60)
         self._stop.set()
         for th in (self._thread, self._qthread):
             if th is not None:
@@ -1752,13 +1754,8 @@ class UiNode:
         every operator watches, and the Mission tab shows its phase and outcome (:attr:`mission_report`). Stop
         (:meth:`stop_door_mission`), the e-stop, or resuming the sim ends it. ``stop_after``: a phase name to
         stop after. Returns the thread, or None (with the reason in :attr:`mission_status`) while one runs."""
-        if self._mission_thread is not None and self._mission_thread.is_alive():
-            self.mission_status = "a door mission is running already (Stop ends it)"
-            return None
-        self.mission_status = "door mission: starting (resetting the sim)"
-        self.mission_report = None
 
-        def job() -> None:
+        def job(stop: threading.Event) -> None:
             from server.client import Client
             from server.door_bus import BusDoorWorld
             from server.door_mission import DoorMission
@@ -1766,8 +1763,8 @@ class UiNode:
             try:
                 with Client(self.robot, session=self.session, role="mission", name=f"ui-{self.node_id}") as c:
                     world = BusDoorWorld(c)
-                    try:
-                        self._mission = DoorMission(remote=world, stop_after=stop_after)
+                    try:  # a Stop that came during the pause and reset ends the run at its first state
+                        self._mission = DoorMission(remote=world, stop_after=stop_after, stop=stop)
                         report = self._mission.run()
                     finally:
                         world.close()
@@ -1786,15 +1783,20 @@ class UiNode:
             finally:
                 self._mission = None
 
-        self._mission_thread = threading.Thread(target=job, name="door-mission", daemon=True)
-        self._mission_thread.start()
-        return self._mission_thread
+        with self._mission_lock:
+            if self._mission_thread is not None and self._mission_thread.is_alive():
+                self.mission_status = "a door mission is running already (Stop ends it)"
+                return None
+            self.mission_status = "door mission: starting (resetting the sim)"
+            self.mission_report = None
+            stop = self._mission_stop_event = threading.Event()
+            self._mission_thread = threading.Thread(target=lambda: job(stop), name="door-mission", daemon=True)
+            self._mission_thread.start()
+            return self._mission_thread
 
     def stop_door_mission(self) -> None:
         """End a door mission run from the browser at its next state (the robot holds where it is)."""
-        m = self._mission
-        if m is not None:
-            m.stop_requested.set()
+        self._mission_stop_event.set()
 
     def _mission_line(self) -> str:
         m = self._mission

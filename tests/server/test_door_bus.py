@@ -92,8 +92,56 @@ def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
         finally:
             world.close()
         t.join(timeout=10)
-        assert not rep["success"] and "left lock step" in rep["failure"] and "resumed" in rep["failure"]
+        assert not rep["success"] and "another client" in rep["failure"] and "resume" in rep["failure"]
         assert 0.5 < rep["duration_s"] < 8.0  # the states up to the resume, then no more
+
+
+def test_a_followed_node_that_ran_ahead_loses_no_state(node):
+    """The mission lags (it planned, it sent a command) and the node's states queue up: each step takes its own
+    states and leaves the next ones for the next step."""
+    with Client(connect=[node], role="mission", name="lagging") as c:
+        world = BusDoorWorld(c, reset=False, lockstep=False)
+        try:
+            s0 = world.state().steps
+            time.sleep(0.5)  # 50 states queue up at 1x
+            seen = [s.steps for _ in range(4) for s in world.step(10, 10)]
+            assert seen == [s0 + 10, s0 + 20, s0 + 30, s0 + 40]
+        finally:
+            world.close()
+
+
+def test_another_client_stepping_the_node_is_caught(node):
+    """In lock step only the mission's own step commands move the node's clock: another client's step shows up
+    in the node's applied records and fails the mission's next step (the states alone could not tell)."""
+    with Client(connect=[node], role="mission", name="stepped") as c, Client(connect=[node], role=None) as other:
+        world = BusDoorWorld(c, reset=False)
+        try:
+            world.step(10, 10)
+            other.sim("step", n=10)
+            other.wait_until(lambda s: s.steps == world.state().steps + 10, timeout=10)
+            with pytest.raises(LockstepLost, match="another client stepped"):
+                world.step(10, 10)
+        finally:
+            world.close()
+
+
+def test_a_reset_node_reports_a_new_runs_contacts_again():
+    """A commanded reset starts a new run in the door world: the first contacts per body, the grasp log and
+    the hand load are forgotten (a second mission on the same node would otherwise not hear of a body that
+    touched the floor or the door in the first)."""
+    from server.door_mission import DoorSimulation
+
+    sim = DoorSimulation()
+    sim.fall_contacts["trunk"] = 1.0
+    sim.door_contacts["FL_calf"] = 2.0
+    sim.frame_contacts["FR_foot"] = 3.0
+    sim.grasp_log.append((4.0, "engaged", "x"))
+    sim.hand_load_force[:] = 5.0
+    sim.reset()  # (physics diverged): the run goes on, its history kept
+    assert sim.fall_contacts and sim.grasp_log
+    sim.apply(bus.SimCmd(action="reset"))
+    assert not (sim.fall_contacts or sim.door_contacts or sim.frame_contacts or sim.grasp_log)
+    assert not sim.hand_load_force.any()
 
 
 def test_a_node_without_the_door_worlds_controller_is_refused():
@@ -125,7 +173,10 @@ def test_a_followed_node_is_waited_for_while_an_operator_pauses_it(node):
             states = world.step(50, 10)
             assert [s.steps for s in states] == [s0.steps + 10 * k for k in range(1, 6)]
             other.sim("pause")
-            other.wait_until(lambda s: s.paused, timeout=10)
+            p = other.wait_until(lambda s: s.paused, timeout=10).steps  # (a pause may land off the 10-step grid)
+            if p > world.state().steps:
+                world.step(p - world.state().steps)  # up to where the node stands, the paused state included
+            assert world.state().steps == p
             done: list = []
             th = threading.Thread(target=lambda: done.append(world.step(10, 10)), daemon=True)
             th.start()
@@ -133,10 +184,9 @@ def test_a_followed_node_is_waited_for_while_an_operator_pauses_it(node):
             assert th.is_alive() and not done
             other.sim("resume")
             th.join(10)
-            # (a pause lands between two states: the paused node's state is then off the 10-step grid)
-            assert done and states[-1].steps < done[0][-1].steps <= states[-1].steps + 10
-            more = world.step(20, 10)  # and the mission goes on from there
-            assert more[-1].steps > done[0][-1].steps
+            assert done and [s.steps for s in done[0]] == [p + 10]
+            more = world.step(20, 10)  # and the mission goes on from there, every state seen
+            assert [s.steps for s in more] == [p + 20, p + 30]
         finally:
             world.close()
         assert not other.wait_until(lambda s: True, timeout=5).paused
