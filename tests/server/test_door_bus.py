@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from server import bus
@@ -123,6 +124,32 @@ def test_another_client_stepping_the_node_is_caught(node):
                 world.step(10, 10)
         finally:
             world.close()
+
+
+def test_phases_on_the_bus_end_in_snapshots_of_the_mirror(node, tmp_path):
+    """Up to the grasp on the bus: the grasp engages on the node (its state's ``grasped``, its event in the grasp
+    log), and the phases' snapshots are the mirror's full states at the node's q: the hand at the lever."""
+    with Client(connect=[node], role="mission", name="snapshots") as c:
+        world = BusDoorWorld(c)
+        try:
+            mission = DoorMission(remote=world, snapshots=str(tmp_path / "snaps"), stop_after="grasp")
+            rep = mission.run()
+        finally:
+            world.close()
+    assert rep["completed_phases"] == ["approach", "grasp"] and rep["failure"] is None
+    assert [k for _, k, _ in rep["grasp_log"]] == ["engaged"] and mission.states[-1].grasped
+    name, t, full = mission.snapshot_states[-1]
+    assert name == "grasp" and t == mission.states[-1].t
+    sim = world.mirror  # the full state puts the mirror's hand where the node's state has it
+    sim.set_full_state(np.asarray(full))
+    # (a state's poses are MuJoCo's kinematics at the start of the step that ended at its q: 1 ms behind it)
+    np.testing.assert_allclose(sim.gripper_matrix()[:3, 3], mission.states[-1].gripper.position, atol=1e-4)
+    try:
+        files = mission.write_snapshots()
+    except RuntimeError as e:
+        assert "cannot render" in str(e)
+        pytest.skip(f"no offscreen GL here: {e}")
+    assert [Path(f).name for f in files] == ["00_approach.png", "01_grasp.png"]
 
 
 def test_a_reset_node_reports_a_new_runs_contacts_again():
