@@ -142,6 +142,12 @@ def key_q_plan(r: str = DEFAULT_ROBOT) -> str:
     return f"{PREFIX}/{_check_robot(r)}/q/plan"
 
 
+def key_q_body_spheres(r: str = DEFAULT_ROBOT) -> str:
+    """``quadmanip/{r}/q/body_spheres``: queryable of the door world answering :class:`BodySpheres` now (a
+    mission on the bus asks it for the leaf's clearance to the robot's body)."""
+    return f"{PREFIX}/{_check_robot(r)}/q/body_spheres"
+
+
 def key_q_model(r: str = DEFAULT_ROBOT) -> str:
     """``quadmanip/{r}/q/model``: queryable answering :class:`ModelDescription`."""
     return f"{PREFIX}/{_check_robot(r)}/q/model"
@@ -436,6 +442,17 @@ class ModelDescription(msgspec.Struct):
 
 
 STATE_SPEC = "mjSTATE_INTEGRATION"
+
+
+class BodySpheres(msgspec.Struct):
+    """``q/body_spheres``: the robot's trunk and legs as spheres from the door world's link geometry at step
+    ``steps`` (``DoorSimulation.body_spheres``: the node's own kinematics of that step): ``points`` flat, 3 per
+    sphere, world frame; ``radii`` one per sphere (m)."""
+
+    t: float
+    steps: int
+    points: list[float]
+    radii: list[float]
 
 
 class FullState(msgspec.Struct):

@@ -206,8 +206,21 @@ class BusDoorWorld:
         return self.mirror
 
     def body_spheres(self) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`DoorSimulation.body_spheres` of the last state (in the mirror)."""
-        return self._mirror_at().body_spheres()
+        """:meth:`DoorSimulation.body_spheres` at the last state. In lock step the node's own (``q/body_spheres``:
+        its kinematics of that step, as the embedded run reads them, while the node waits); following a node
+        that runs on, the mirror's at the state's q (MuJoCo's kinematics of a step are those of its start, so
+        these are 1 ms ahead of the node's: the clearance differs by the body's motion in 1 ms)."""
+        if not self.lockstep:
+            return self._mirror_at().body_spheres()
+        try:
+            b = bus.query_one(self.client.session, bus.key_q_body_spheres(self.client.robot), bus.BodySpheres,
+                              self.timeout)
+        except TimeoutError:
+            raise LockstepLost("the sim node did not answer q/body_spheres (not the door world, or gone)") from None
+        if b.steps != self._state.steps:
+            raise LockstepLost(f"the sim node's body spheres are of step {b.steps}, not {self._state.steps}: "
+                               "another client moved its clock")
+        return np.asarray(b.points, dtype=float).reshape(-1, 3), np.asarray(b.radii, dtype=float)
 
     def get_full_state(self) -> np.ndarray:
         """The mirror's full state at the last state (q, v, time and the weld: what a snapshot draws)."""

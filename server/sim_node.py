@@ -1065,6 +1065,13 @@ class SimNode:
                 payload = bus.encode(self.sim.describe())
             elif key.endswith("/q/plan"):
                 payload = bus.encode(self.plan_message())
+            elif key.endswith("/q/body_spheres"):
+                spheres = getattr(self.sim, "body_spheres", None)
+                if spheres is None:  # not the door world: no answer (the asker's query times out, saying so)
+                    return
+                pts, rad = spheres()
+                payload = bus.encode(bus.BodySpheres(t=self.sim.t, steps=self.sim.steps,
+                                                     points=pts.ravel().tolist(), radii=rad.tolist()))
             else:
                 payload = bus.encode(self.status())
             query.reply(query.key_expr, payload)
@@ -1162,6 +1169,7 @@ class SimNode:
             z.declare_queryable(bus.key_q_status(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_model(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_plan(r), bus.query_to_loop(loop, self._on_query)),
+            z.declare_queryable(bus.key_q_body_spheres(r), bus.query_to_loop(loop, self._on_query)),
             z.liveliness().declare_subscriber(bus.key_alive(r), bus.liveliness_to_loop(loop, self._on_liveliness),
                                               history=True),
             z.liveliness().declare_token(bus.key_alive_sim(r)),

@@ -152,6 +152,41 @@ def test_phases_on_the_bus_end_in_snapshots_of_the_mirror(node, tmp_path):
     assert [Path(f).name for f in files] == ["00_approach.png", "01_grasp.png"]
 
 
+def test_in_lock_step_the_body_spheres_are_the_nodes_own():
+    """The leaf's clearance to the body (the release's lean) reads the node's own link geometry in lock step,
+    exactly what the embedded mission reads (the kinematics of the step's start), not the mirror's at the
+    state's q; following a running node it is the mirror's, within the body's motion in 1 ms."""
+    import asyncio
+
+    from server.door_mission import DoorSimulation
+    from server.sim_node import SimNode
+
+    ep = bus.free_endpoint()
+    sim = DoorSimulation()
+    with bus.open_session(listen=[ep]) as s_sim:
+        node = SimNode(sim, s_sim, "aliengo")
+        th = threading.Thread(target=lambda: asyncio.run(node.run()), daemon=True)
+        th.start()
+        try:
+            with Client(connect=[ep], role="mission", name="spheres") as c:
+                c.wait_for_sim(timeout=30)
+                world = BusDoorWorld(c)
+                try:
+                    world.step(300, 10)  # the robot settles on its feet: its links move
+                    pts, rad = world.body_spheres()
+                    ref_pts, ref_rad = sim.body_spheres()  # the paused node's, at the same step
+                    assert sim.steps == world.state().steps
+                    assert np.array_equal(pts, ref_pts) and np.array_equal(rad, ref_rad)
+                    mirror_pts, _ = world._mirror_at().body_spheres()
+                    assert not np.array_equal(mirror_pts, ref_pts)  # 1 ms ahead ...
+                    np.testing.assert_allclose(mirror_pts, ref_pts, atol=1e-3)  # ... by a little
+                finally:
+                    world.close()
+        finally:
+            node.stop()
+            th.join(10)
+
+
 def test_a_reset_node_reports_a_new_runs_contacts_again():
     """A commanded reset starts a new run in the door world: the first contacts per body, the grasp log and
     the hand load are forgotten (a second mission on the same node would otherwise not hear of a body that
