@@ -7,6 +7,8 @@ Prints one JSON object:
 - ``bus_lockstep``: the same mission on the bus against a ``quadmanip sim`` process, in lock step
   (``quadmanip mission door --connect``): its wall time, ``same_as_embedded`` (every figure of the report
   equal) and ``bus_over_embedded_wall`` (the two wall times' ratio, from this one run);
+- ``bus_follow``: the same mission following a node paced at 1x (``--follow``): its outcome depends on how
+  late the commands reach the node on the day's machine;
 - ``sweep``: ``--sweep N`` random doors (default 0: skipped, since 40 doors take long on 2 shared cores) in 2
   processes; its wall time and success rate; ``sweep_40_estimate_s`` extrapolates 40 doors from the mission's
   wall time on 2 processes (goal <= 600 s).
@@ -35,9 +37,9 @@ FIGURES = ("success", "failure", "door_max_angle_deg", "handle_max_angle_deg", "
            "base_rmse_m", "duration_s", "phases", "grasp_log")
 
 
-def _on_the_bus() -> dict:
+def _on_the_bus(*options: str) -> dict:
     """The default door mission against a ``quadmanip sim`` process (paced at 1x) on a free loopback endpoint,
-    in lock step; its report."""
+    in lock step (``options``: e.g. ``--follow``); its report."""
     import signal
     import subprocess
     import tempfile
@@ -52,7 +54,7 @@ def _on_the_bus() -> dict:
         with tempfile.TemporaryDirectory() as d:
             path = os.path.join(d, "bus.json")
             subprocess.run([sys.executable, "-m", "server.cli", "mission", "door", "--connect", ep, "--report", path,
-                            "--no-progress"], cwd=root, capture_output=True, timeout=900)
+                            "--no-progress", *options], cwd=root, capture_output=True, timeout=900)
             with open(path) as f:
                 return json.load(f)
     finally:
@@ -81,6 +83,7 @@ def main() -> int:
             out["bus_lockstep"] = _summary(bus_rep) | {
                 "same_as_embedded": all(bus_rep[k] == rep[k] for k in FIGURES),
                 "bus_over_embedded_wall": bus_rep["wall_s"] / rep["wall_s"]}
+            out["bus_follow"] = _summary(_on_the_bus("--follow"))
     if a.sweep > 0:
         s = run_sweep(a.sweep, a.seed, None, progress=False)
         out["sweep"] = {"n": s["n"], "succeeded": s["succeeded"], "success_rate": s["success_rate"], "wall_s": s["wall_s"],

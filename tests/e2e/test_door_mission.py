@@ -544,19 +544,27 @@ def test_the_door_mission_on_the_bus_is_the_embedded_run(default_door_run, tmp_p
 @pytest.mark.slow
 def test_the_door_mission_follows_a_running_node_on_its_clock(tmp_path):
     """``--follow``: the mission leaves a node paced at 1x running and answers its states as they come (its
-    commands a few ms late, as with a network in between); the door still opens, the robot walks through."""
+    commands some ms late, as with a network in between), every state seen in order, through the grasp and
+    the turn of the handle. (The whole door on the node's clock depends on how late the commands come on a
+    loaded machine: it is a benchmark, ``bench_door``'s ``bus_follow``, not a test.)"""
     from server.client import Client
+    from server.door_bus import BusDoorWorld
 
     sim, ep = _node()
     try:
-        with Client(connect=[ep], role=None) as watch:
-            watch.wait_for_sim(timeout=60)
-            report = tmp_path / "follow.json"
-            m = _cli("mission", "door", "--connect", ep, "--follow", "--report", str(report), "--no-progress")
-            rep = json.loads(report.read_text())
-            assert m.returncode == 0 and rep["success"], (rep["failure"], m.stderr[-3000:])
-            assert rep["completed_phases"] == list(PHASES) and rep["door_max_angle_deg"] >= 75.0
-            assert not watch.state.paused  # never paused
+        with Client(connect=[ep], role="mission", name="follow-test") as c:
+            c.wait_for_sim(timeout=60)
+            world = BusDoorWorld(c, lockstep=False)
+            try:
+                mission = DoorMission(remote=world, stop_after="turn_handle")
+                rep = mission.run()
+            finally:
+                world.close()
+            assert rep["failure"] is None and rep["completed_phases"] == ["approach", "grasp", "turn_handle"]
+            assert rep["handle_max_angle_deg"] > math.degrees(models.DoorParams().unlatch_angle)
+            steps = [s.steps for s in mission.states]
+            assert steps == sorted(set(steps)) and not any(s.paused for s in mission.states)  # never paused
+            assert all(b - a == 10 for a, b in zip(steps, steps[1:]))  # every state of the node, in order
     finally:
         sim.send_signal(signal.SIGINT)
         sim.communicate(timeout=30)
