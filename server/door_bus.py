@@ -38,7 +38,8 @@ import numpy as np
 import models
 from server import bus
 from server import mission as mission_mod
-from server.door_mission import GRASP_EVENTS, LockstepLost
+from server.door_mission import GRASP_EVENTS, LockstepLost, MissionStopped
+
 
 def _decoded(a: bus.AppliedCmd, typ: type, field: str) -> Any:
     """``field`` of an applied record's command decoded as ``typ``; None when it holds none (bytes that did not
@@ -180,10 +181,6 @@ class BusDoorWorld:
         """The state at the end of the last step."""
         return self._state
 
-    def pop_events(self) -> list[bus.Event]:
-        """Nothing to pop: the node publishes its events (they are folded at each step)."""
-        return []
-
     def gripper_reference(self) -> bus.Pose:
         """The controller's gripper reference now (the state's ``gripper_reference``). A keypoints command sent
         since that state would have changed it: asking then is a mistake of the mission's (RuntimeError)."""
@@ -251,8 +248,6 @@ class BusDoorWorld:
     def _check_stop(self) -> None:
         ev = self.stop_requested
         if ev is not None and ev.is_set():
-            from server.door_mission import MissionStopped
-
             raise MissionStopped("stopped by the operator")
 
     def step(self, n: int, every: int | None = None) -> list[bus.State]:
@@ -347,10 +342,6 @@ class BusDoorWorld:
                 raise LockstepLost(f"the sim node did not apply the {kind} command within {self.timeout:g} s")
             self._applied_new.clear()
             self._applied_new.wait(0.005)
-
-    def apply(self, cmd: Any) -> None:
-        """:meth:`send` by the command's kind."""
-        self.send(bus.command_kind(cmd), cmd)
 
     def event(self, level: str, what: str, detail: str = "") -> bus.Event:
         """Publish the mission's own event (its progress) on ``events``."""
