@@ -159,10 +159,8 @@ class BusDoorWorld:
             kind = self._kinds.get(e.what)
             if kind is not None:
                 self.grasp_log.append((float(e.t), kind, e.detail))
-            elif e.what in self._seen:
-                body = mission_mod.touching_body(e)
-                if body is not None:
-                    self._seen[e.what].setdefault(body, float(e.t))
+            else:
+                mission_mod.note_first_contact(self._seen, e)
 
     @property
     def t(self) -> float:

@@ -495,13 +495,11 @@ class LiveMetrics:
 
     def add_event(self, e: bus.Event) -> None:
         """A sim event: the release, or a body touching the floor, the door or its frame (first time per body)."""
-        seen = {"fall contact": self.fall_contacts, "door contact": self.door_contacts,
-                "frame contact": self.frame_contacts}
-        body = mission_mod.touching_body(e)
         if e.what == "grasp released":
             self.release_t, self.closed_at = float(e.t), None
-        elif e.what in seen and body is not None:
-            seen[e.what].setdefault(body, float(e.t))
+        else:
+            mission_mod.note_first_contact({"fall contact": self.fall_contacts, "door contact": self.door_contacts,
+                                            "frame contact": self.frame_contacts}, e)
 
     @property
     def fell(self) -> bool:

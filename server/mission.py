@@ -270,6 +270,16 @@ def touching_body(e: bus.Event) -> str | None:
     return e.detail.split(" touches ")[0] if " touches " in e.detail else None
 
 
+def note_first_contact(seen: dict[str, dict[str, float]], e: bus.Event) -> str | None:
+    """A contact event into ``seen`` (event kind, e.g. "fall contact", -> {body: first time}): the body it
+    names, the first time per body; returns that body, or None when ``e`` is none of ``seen``'s kinds."""
+    body = touching_body(e)
+    if e.what not in seen or body is None:
+        return None
+    seen[e.what].setdefault(body, float(e.t))
+    return body
+
+
 def peak_gripper_force(s: bus.State) -> float:
     """The largest hand force a state reports: its own and the largest over every physics step since the
     previous state (``gripper_force_peak``), so that a spike between two states counts."""
@@ -354,11 +364,9 @@ class Metrics:
     def add_event(self, e: bus.Event) -> None:
         """Fold one sim event in: a body on the floor (``fall contact``, "BODY touches GEOM ..."), or the
         grasp's release (``grasp released``), from which the door's closing is timed."""
-        body = touching_body(e)
-        if e.what == "fall contact" and body is not None:
-            self.fall_contacts.setdefault(body, float(e.t))
-            if self.t_fell is None:
-                self.t_fell, self.fell_why = float(e.t), f"its {body} touched the floor"
+        body = note_first_contact({"fall contact": self.fall_contacts}, e)
+        if body is not None and self.t_fell is None:
+            self.t_fell, self.fell_why = float(e.t), f"its {body} touched the floor"
         elif e.what == "grasp released":
             self.release_t, self.closed_at = float(e.t), None
 
