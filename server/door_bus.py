@@ -372,9 +372,7 @@ def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
     ``outputs(mission, report)`` writes the plot, snapshots and report (as for an embedded run) and gives the
     exit status. 2 when it cannot start (no session, no sim node, not the door world, no plan)."""
     import sys
-    import uuid
 
-    from server.client import Client
     from server.door_mission import DoorMission
 
     def fail(msg: str) -> int:
@@ -382,11 +380,9 @@ def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
         return 2
 
     try:
-        client = Client(args.robot, connect=args.connect, listen=args.listen,
-                        config_file=getattr(args, "zenoh_config", None), role="mission",
-                        name=f"door-{uuid.uuid4().hex[:6]}")
-    except Exception as e:  # a bad endpoint, a port in use, a bad config file
-        return fail(f"cannot open the Zenoh session: {e}")
+        client = mission_mod.mission_client(args, "door")
+    except mission_mod.BusUnavailable as e:
+        return fail(str(e))
     with client:
         try:
             client.wait_for_sim(timeout=20.0)
@@ -395,12 +391,8 @@ def run_on_bus(args: Any, progress: bool, outputs: Any) -> int:
         rec = None
         world = None
         try:
-            if getattr(args, "record", None):
-                from server.recorder import Recorder
-
-                rec = Recorder(client.session, args.robot, args.record,
-                               {"mission": "door", "lockstep": not getattr(args, "follow", False)}
-                               ).start(handle_sigterm=False)
+            rec = mission_mod.start_bus_recorder(client, args, {"mission": "door",
+                                                                "lockstep": not getattr(args, "follow", False)})
             try:
                 world = BusDoorWorld(client, reset=not getattr(args, "no_reset", False),
                                      lockstep=not getattr(args, "follow", False))

@@ -789,22 +789,33 @@ def _uses_bus(args: argparse.Namespace) -> bool:
     return bool(args.connect or getattr(args, "listen", None) or getattr(args, "zenoh_config", None))
 
 
-def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
+def mission_client(args: argparse.Namespace, name: str) -> Any:
+    """A mission's :class:`server.client.Client` from the bus options (role ``mission``, named ``name-<random>``);
+    :class:`BusUnavailable` when its session cannot open (a bad endpoint, a port in use, a bad config file)."""
     from server.client import Client
 
     try:
-        client = Client(args.robot, connect=args.connect, listen=args.listen,
-                        config_file=getattr(args, "zenoh_config", None), role="mission",
-                        name=f"{mission.name}-{uuid.uuid4().hex[:6]}")
-    except Exception as e:  # a bad endpoint, a port in use, a bad config file
+        return Client(args.robot, connect=args.connect, listen=args.listen,
+                      config_file=getattr(args, "zenoh_config", None), role="mission",
+                      name=f"{name}-{uuid.uuid4().hex[:6]}")
+    except Exception as e:
         raise BusUnavailable(f"cannot open the Zenoh session: {e}") from e
-    with client as c:
-        c.wait_for_sim(timeout=20.0)
-        rec = None
-        if getattr(args, "record", None):
-            from server.recorder import Recorder
 
-            rec = Recorder(c.session, args.robot, args.record, {"mission": mission.name}).start(handle_sigterm=False)
+
+def start_bus_recorder(client: Any, args: argparse.Namespace, metadata: dict[str, Any]) -> Any:
+    """``--record FILE``: a started :class:`server.recorder.Recorder` of the robot's bus on the mission's session;
+    None without ``--record``."""
+    if not getattr(args, "record", None):
+        return None
+    from server.recorder import Recorder
+
+    return Recorder(client.session, args.robot, args.record, metadata).start(handle_sigterm=False)
+
+
+def _run_bus(mission: Mission, args: argparse.Namespace) -> dict[str, Any]:
+    with mission_client(args, mission.name) as c:
+        c.wait_for_sim(timeout=20.0)
+        rec = start_bus_recorder(c, args, {"mission": mission.name})
         try:
             model = c.model()
             door_x = float(model.door.get("distance", 1.0))
