@@ -20,8 +20,6 @@ import argparse
 import asyncio
 import json
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -33,6 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from server import bus  # noqa: E402
+from server.cli import spawn_sim, stop_process  # noqa: E402
 from server.client import Client  # noqa: E402
 
 
@@ -43,24 +42,9 @@ def _pct(x: list[float]) -> dict[str, float]:
     return {"n": int(a.size), "median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def start_sim(ep: str, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep, *extra],
-                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def stop(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.communicate()
-
-
 def state_and_command_latency(seconds: float) -> dict:
     ep = bus.free_endpoint()
-    sim = start_sim(ep, "--controller", "joint-hold")
+    sim = spawn_sim(ep, "--controller", "joint-hold")
     try:
         with bus.open_session(connect=[ep]) as z, Client(session=z, role=None) as c:
             c.wait_for_sim(timeout=60)
@@ -93,7 +77,7 @@ def state_and_command_latency(seconds: float) -> dict:
             return {"state_latency_ms": _pct(lat), "states_per_s": len(raw) / seconds,
                     "command_publish_to_applied_ms": _pct(cmd_lat)}
     finally:
-        stop(sim)
+        stop_process(sim, 10.0)
 
 
 def ticks_to_first_affected() -> dict:
@@ -152,7 +136,7 @@ def rtf(seconds_wbc: float, seconds_hold: float) -> dict:
 
 def flood(seconds: float, rate: float = 1000.0) -> dict:
     ep = bus.free_endpoint()
-    sim = start_sim(ep, "--controller", "joint-hold")
+    sim = spawn_sim(ep, "--controller", "joint-hold")
     try:
         with Client(connect=[ep], role=None) as c:
             c.wait_for_sim(timeout=60)
@@ -186,7 +170,7 @@ def flood(seconds: float, rate: float = 1000.0) -> dict:
                     "rtf_before": base["rtf"], "missed_before": base["missed"],
                     "held_500hz": bool((s2.t - t_sim0) / wall > 0.97)}
     finally:
-        stop(sim)
+        stop_process(sim, 10.0)
 
 
 def main() -> None:

@@ -40,16 +40,15 @@ FIGURES = ("success", "failure", "door_max_angle_deg", "handle_max_angle_deg", "
 def _on_the_bus(*options: str) -> dict:
     """The default door mission against a ``quadmanip sim`` process (paced at 1x) on a free loopback endpoint,
     in lock step (``options``: e.g. ``--follow``); its report."""
-    import signal
     import subprocess
     import tempfile
 
     from server import bus
+    from server.cli import spawn_sim, stop_process
 
     ep = bus.free_endpoint()
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    sim = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep], cwd=root,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sim = spawn_sim(ep)
     try:
         with tempfile.TemporaryDirectory() as d:
             path = os.path.join(d, "bus.json")
@@ -58,8 +57,7 @@ def _on_the_bus(*options: str) -> dict:
             with open(path) as f:
                 return json.load(f)
     finally:
-        sim.send_signal(signal.SIGINT)
-        sim.wait(30)
+        stop_process(sim)
 
 
 def main() -> int:

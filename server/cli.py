@@ -236,6 +236,29 @@ def cmd_sim(args: argparse.Namespace, with_ui: bool) -> int:
     return 0
 
 
+def spawn_sim(listen: str, *extra: str, robot: str | None = None, connect: str | None = None) -> subprocess.Popen:
+    """``quadmanip sim --headless --listen EP [--robot R] [EXTRA...] [--connect EP2]`` in a child process of this
+    Python, stdout and stderr piped as text: a node in another process, for tests and benchmarks."""
+    cmd = [sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", listen]
+    cmd += ["--robot", robot] if robot else []
+    cmd += list(extra) + (["--connect", connect] if connect else [])
+    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def stop_process(p: subprocess.Popen, timeout: float = 30.0) -> tuple[str, str]:
+    """Stop a child node as Ctrl-C would (SIGINT, if it still runs) and return its (stdout, stderr); killed if
+    it has not ended within ``timeout`` s."""
+    import signal
+
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    try:
+        return p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.communicate()
+
+
 def _default_connect(args: argparse.Namespace) -> None:
     """Nodes that watch a sim connect to the sim's default endpoint when no endpoint or config is given."""
     if not args.listen and not args.connect and not getattr(args, "zenoh_config", None):

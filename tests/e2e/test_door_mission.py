@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +18,7 @@ import pytest
 
 import models
 from server import bus
+from server.cli import spawn_sim, stop_process
 from planner.door import PHASES, door_plan, lever_distance
 from server.door_mission import (RELEASE_CLEARANCE, STANCE_DEFAULT, SWEEP_RANGES, DoorMission, DoorSimulation, LiveMetrics, first_contacts,
                                  metrics_from_states, print_table, random_door, random_start, sweep_row)
@@ -471,8 +471,7 @@ def test_full_mission_default_door_succeeds(default_door_run):
 def _node() -> tuple[subprocess.Popen, str]:
     """A ``quadmanip sim --headless`` process (paced at 1x) listening on a free endpoint."""
     ep = bus.free_endpoint()
-    return subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), ep
+    return spawn_sim(ep), ep
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess:
@@ -514,8 +513,7 @@ def test_the_door_mission_on_the_bus_is_the_embedded_run(default_door_run, tmp_p
             after = watch.wait_until(lambda s: not s.paused and s.t > rep["duration_s"] + 0.2, timeout=30)
             assert after.mode in ("stand", "hold", "track")
     finally:
-        sim.send_signal(signal.SIGINT)
-        sim.communicate(timeout=30)
+        stop_process(sim)
     res = read_recording(rec)
     assert res.complete
     states: dict[int, bus.State] = {}  # the mission's: from the reset (step 0) while paused, once per step count
@@ -566,8 +564,7 @@ def test_the_door_mission_follows_a_running_node_on_its_clock(tmp_path):
             assert steps == sorted(set(steps)) and not any(s.paused for s in mission.states)  # never paused
             assert all(b - a == 10 for a, b in zip(steps, steps[1:]))  # every state of the node, in order
     finally:
-        sim.send_signal(signal.SIGINT)
-        sim.communicate(timeout=30)
+        stop_process(sim)
 
 
 STIFF_NARROW = models.DoorParams(width=0.8, hinge_stiffness=12.0, hinge_preload=5.0, handle_preload=0.45,

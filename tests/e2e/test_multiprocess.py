@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import textwrap
@@ -18,29 +17,12 @@ from pathlib import Path
 import pytest
 
 from server import bus
+from server.cli import spawn_sim, stop_process
 from server.client import Client
 
 pytestmark = pytest.mark.e2e
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
-
-
-def start_sim(ep: str, robot: str = "aliengo", *extra: str, connect: str | None = None) -> subprocess.Popen:
-    cmd = [PY, "-m", "server.cli", "sim", "--headless", "--listen", ep, "--robot", robot, *extra]
-    if connect:
-        cmd += ["--connect", connect]
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def stop(p: subprocess.Popen, timeout: float = 10.0) -> tuple[str, str]:
-    if p.poll() is None:
-        p.send_signal(signal.SIGINT)
-    try:
-        out, err = p.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        out, err = p.communicate()
-    return out, err
 
 
 RAW_CLIENT = textwrap.dedent(r'''
@@ -98,7 +80,7 @@ def wait_sim(c: Client, timeout: float = 60.0) -> bus.Status:
 
 def test_sim_mission_and_raw_clients_in_separate_processes(tmp_path):
     ep = bus.free_endpoint()
-    sim = start_sim(ep)
+    sim = spawn_sim(ep, robot="aliengo")
     try:
         with Client(connect=[ep], role=None) as watch:
             wait_sim(watch)
@@ -136,7 +118,7 @@ def test_sim_mission_and_raw_clients_in_separate_processes(tmp_path):
             st = watch.status()
             assert st.refused_commands == 7 and st.robot == "aliengo"
     finally:
-        out, err = stop(sim)
+        out, err = stop_process(sim, 10.0)
     assert sim.returncode == 0, err[-3000:]
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["steps"] > 0 and summary["refused_commands"] == 7
@@ -144,8 +126,8 @@ def test_sim_mission_and_raw_clients_in_separate_processes(tmp_path):
 
 def test_two_sim_processes_with_different_robot_names_do_not_cross_talk():
     ep_a, ep_b = bus.free_endpoint(), bus.free_endpoint()
-    a = start_sim(ep_a, "alpha", "--controller", "joint-hold")
-    b = start_sim(ep_b, "beta", "--controller", "joint-hold", connect=ep_a)
+    a = spawn_sim(ep_a, "--controller", "joint-hold", robot="alpha")
+    b = spawn_sim(ep_b, "--controller", "joint-hold", robot="beta", connect=ep_a)
     try:
         with Client("alpha", connect=[ep_b], role=None) as ca, Client("beta", connect=[ep_b], role=None) as cb:
             wait_sim(ca)
@@ -159,5 +141,5 @@ def test_two_sim_processes_with_different_robot_names_do_not_cross_talk():
             assert (sb.mode, sb.refused_commands, sb.estop) == ("stand", 0, False)
             assert cb.wait_state().mode == "stand" and not cb.events("error")
     finally:
-        stop(a)
-        stop(b)
+        stop_process(a, 10.0)
+        stop_process(b, 10.0)

@@ -4,9 +4,7 @@ mission on the bus against the embedded run: tests/e2e/test_door_mission.py.)"""
 
 from __future__ import annotations
 
-import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -15,28 +13,16 @@ import numpy as np
 import pytest
 
 from server import bus
+from server.cli import spawn_sim, stop_process
 from server.client import Client
 from server.door_bus import BusDoorWorld
 from server.door_mission import DoorMission, LockstepLost
 from server.mission import MissionError
 
-REPO = Path(__file__).resolve().parents[2]
-
 
 def _sim(*extra: str) -> tuple[subprocess.Popen, str]:
     ep = bus.free_endpoint()
-    p = subprocess.Popen([sys.executable, "-m", "server.cli", "sim", "--headless", "--listen", ep, *extra], cwd=REPO,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return p, ep
-
-
-def _stop(p: subprocess.Popen) -> None:
-    p.send_signal(signal.SIGINT)
-    try:
-        p.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.communicate()
+    return spawn_sim(ep, *extra), ep
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +34,7 @@ def node():
             c.wait_state(timeout=30)
         yield ep
     finally:
-        _stop(p)
+        stop_process(p)
 
 
 def test_steps_are_the_nodes_states_in_order_and_bad_counts_are_refused(node):
@@ -215,7 +201,7 @@ def test_a_node_without_the_door_worlds_controller_is_refused():
                 BusDoorWorld(c)
             assert not c.wait_until(lambda s: True, timeout=10).paused  # refused before it paused anything
     finally:
-        _stop(p)
+        stop_process(p)
 
 
 def test_lockstep_lost_is_a_mission_failure():
