@@ -95,6 +95,7 @@ class BusDoorWorld:
         self._keypoints_since_state = False
         self._closed = False
         self._steps_sent = self._steps_applied = 0  # the mission's step commands, and the node's records of them
+        self._preamble: str | None = None  # the mission's own opening sim action, its record not seen yet
         self.stop_requested: threading.Event | None = None  # DoorMission's: ends a long step early
         import zenoh
 
@@ -119,8 +120,10 @@ class BusDoorWorld:
                 client.sim("reset")
                 self._state = self._wait_state(lambda s: s.steps == 0 and (s.paused or not self.lockstep), "to reset")
             self._events_seen = client.event_count  # what happened before the start is not the mission's
-            with self._applied_lock:  # nor the records of its own pause and reset
-                self._applied.clear()
+            # Nor the node's records up to its own pause or reset. Those may reach us after the state that
+            # followed them (zenoh runs each subscriber's callbacks on its own thread), so they are skipped as
+            # they come, in the order the node published them, rather than cleared here.
+            self._preamble = "reset" if reset else "pause" if self.lockstep else None
             self._missed0 = self._state.missed_deadlines
         except BaseException:
             self.close()
@@ -229,6 +232,8 @@ class BusDoorWorld:
             raws = list(self._applied)
             self._applied.clear()
         out = [bus.decode(raw, bus.AppliedCmd) for raw in raws]
+        if self._preamble is not None:
+            out = self._skip_preamble(out)
         if self.lockstep:
             for a in out:
                 action = _decoded(a, bus.SimCmd, "action") if a.kind == "sim" else None
@@ -242,6 +247,20 @@ class BusDoorWorld:
                     raise LockstepLost(f"another client sent {action} to the sim node: the mission's clock is not "
                                        "its own")
         return out
+
+    def _skip_preamble(self, records: list[bus.AppliedCmd]) -> list[bus.AppliedCmd]:
+        """``records`` less those up to and including the node's record of the mission's opening pause or
+        reset (one stream keeps the node's order). A step's record also ends the opening: only the mission
+        steps a node it paused, after its opening."""
+        for i, a in enumerate(records):
+            action = _decoded(a, bus.SimCmd, "action") if a.kind == "sim" else None
+            if action == self._preamble:
+                self._preamble = None
+                return records[i + 1:]
+            if action == "step":
+                self._preamble = None
+                return records[i:]
+        return []
 
     def _check_stop(self) -> None:
         ev = self.stop_requested

@@ -1130,7 +1130,9 @@ class SimNode:
         """Publish the state now (also called at ``state_hz`` by the loop)."""
         st = self.sim.state(rtf=self.rtf)
         st.paused = self.paused
-        self._pub_state.put(bus.encode(st))
+        # a paused node's states are the ones a lock-step mission steps through, each one read: they block
+        # rather than drop when the link is congested (a running node's next state would replace a lost one)
+        (self._pub_stepped_state if self.paused else self._pub_state).put(bus.encode(st))
         self.published_states += 1
         if self.on_state is not None:
             self.on_state(st)
@@ -1157,6 +1159,7 @@ class SimNode:
         block = zenoh.CongestionControl.BLOCK  # never lose an event, a plan or a re-simulation record
         self._pub_state = z.declare_publisher(bus.key_state(r), congestion_control=zenoh.CongestionControl.DROP,
                                               express=True)  # 100 Hz: the latest one matters; no batching delay
+        self._pub_stepped_state = z.declare_publisher(bus.key_state(r), congestion_control=block, express=True)
         self._pub_plan = z.declare_publisher(bus.key_plan(r), congestion_control=block)
         # express as the states are (rare messages: no batching to gain), so that an event or an applied record
         # reaches a subscriber before the state that follows it, as it was published
@@ -1164,7 +1167,8 @@ class SimNode:
         self._pub_applied = z.declare_publisher(bus.key_applied(r), congestion_control=block, express=True)
         self._pub_full = z.declare_publisher(bus.key_fullstate(r), congestion_control=block)
         self._handles += [
-            self._pub_state, self._pub_plan, self._pub_events, self._pub_applied, self._pub_full,
+            self._pub_state, self._pub_stepped_state, self._pub_plan, self._pub_events, self._pub_applied,
+            self._pub_full,
             z.declare_subscriber(bus.key_cmd_all(r), bus.to_loop(loop, self._on_command)),
             z.declare_queryable(bus.key_q_status(r), bus.query_to_loop(loop, self._on_query)),
             z.declare_queryable(bus.key_q_model(r), bus.query_to_loop(loop, self._on_query)),

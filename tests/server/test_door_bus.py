@@ -112,6 +112,34 @@ def test_another_client_stepping_the_node_is_caught(node):
             world.close()
 
 
+def test_the_missions_own_reset_record_arriving_late_is_not_another_clients(node, monkeypatch):
+    """zenoh runs each subscriber's callbacks on its own thread, so the node's record of the mission's own reset
+    can reach the mission after the reset's state (seen in CI). Here every record is held back 0.1 s: the
+    mission still steps, and another client's reset afterwards is still caught."""
+    original = BusDoorWorld._on_applied
+
+    def late(self, sample):
+        time.sleep(0.1)
+        original(self, sample)
+
+    monkeypatch.setattr(BusDoorWorld, "_on_applied", late)
+    with Client(connect=[node], role="mission", name="late-records") as c, Client(connect=[node], role=None) as other:
+        world = BusDoorWorld(c)
+        try:
+            assert world.state().steps == 0
+            for _ in range(3):
+                world.step(10, 10)
+            time.sleep(1.0)  # the pause, reset and step records are in now
+            world.step(10, 10)
+            assert world.state().steps == 40
+            other.sim("reset")
+            time.sleep(1.0)
+            with pytest.raises(LockstepLost, match="another client"):
+                world.step(10, 10)
+        finally:
+            world.close()
+
+
 def test_phases_on_the_bus_end_in_snapshots_of_the_mirror(node, tmp_path):
     """Up to the grasp on the bus: the grasp engages on the node (its state's ``grasped``, its event in the grasp
     log), and the phases' snapshots are the mirror's full states at the node's q: the hand at the lever."""
