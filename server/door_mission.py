@@ -1314,11 +1314,32 @@ class DoorMission:
 # ==============================================================================================================
 
 
+def _gl_env(gl: str) -> dict[str, str]:
+    return dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl)
+
+
+def _last_line(r: subprocess.CompletedProcess) -> str:
+    return (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
+
+
+def gl_context_error(gl: str) -> str | None:
+    """None when MuJoCo makes an offscreen GL context with ``MUJOCO_GL=gl``, else why not (the last line of
+    the error). It runs in a child process: mujoco reads MUJOCO_GL when it is imported."""
+    probe = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
+    try:
+        r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=_gl_env(gl),
+                           timeout=120)
+    except subprocess.TimeoutExpired:
+        return "no GL context within 120 s"
+    return None if r.returncode == 0 else _last_line(r)
+
+
 def render_snapshots(door: models.DoorParams, start: tuple[float, float, float],
                      states: list[tuple[str, float, list[float]]], folder: str, width: int = 640,
                      height: int = 480, robot: models.RobotParams | None = None) -> list[str]:
     """PNG per (phase, t, full state) under ``folder``, rendered by a child process with MUJOCO_GL=egl, else
-    osmesa. Raises RuntimeError naming why when neither works."""
+    osmesa (or the environment's MUJOCO_GL). Raises RuntimeError naming why: "cannot render" when no backend
+    gives a GL context (missing libraries), "rendering ... failed" when one does and the render itself fails."""
     Path(folder).mkdir(parents=True, exist_ok=True)
     job = {"door": dataclasses.asdict(door), "robot": dataclasses.asdict(robot or MISSION_ROBOT), "start": list(start), "states": states, "folder": str(folder),
            "width": width, "height": height}
@@ -1328,13 +1349,17 @@ def render_snapshots(door: models.DoorParams, start: tuple[float, float, float],
     try:
         backends = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]
         for gl in backends:
-            env = dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl)
+            why = gl_context_error(gl)
+            if why is not None:
+                errors.append(f"MUJOCO_GL={gl}: {why}")
+                continue
             r = subprocess.run([sys.executable, "-m", "server.door_mission", "--render-job", str(job_path)],
-                               capture_output=True, text=True, env=env, timeout=600,
+                               capture_output=True, text=True, env=_gl_env(gl), timeout=600,
                                cwd=str(Path(__file__).resolve().parent.parent))
             if r.returncode == 0:
                 return json.loads(r.stdout.strip().splitlines()[-1])
-            errors.append(f"MUJOCO_GL={gl}: {(r.stderr.strip().splitlines() or ['exit ' + str(r.returncode)])[-1]}")
+            raise RuntimeError(f"rendering snapshots failed with MUJOCO_GL={gl}, which gives a GL context: "
+                               f"{_last_line(r)}")
     finally:
         job_path.unlink(missing_ok=True)
     raise RuntimeError("cannot render snapshots with MuJoCo's offscreen renderer (" + "; ".join(errors) +

@@ -435,7 +435,8 @@ def test_shape_change_resets_and_still_solves() -> None:
     x2, _ = solver.solve(_moving_problem(0.1, n=6))
     x3, _ = solver.solve(_moving_problem(0.1, n=8))
     np.testing.assert_allclose(x1, x3, atol=1e-8)
-    assert x2.shape == (6,)
+    # the resized problem is solved afresh, not from the 8-variable warm start: a new solver's answer
+    np.testing.assert_allclose(x2, HierarchicalQP().solve(_moving_problem(0.1, n=6))[0], atol=1e-8)
 
 
 def test_naive_baseline_agrees() -> None:

@@ -140,7 +140,8 @@ def test_constant_gripper_force_error_settles():
 
     out = run(m, d, c, 3.0, disturb=push)
     late = [e for t, e in zip(out.t, out.gripper_error) if t > 2.0]
-    assert max(late) < 0.015  # the integral term works the unknown load off
+    # the integral term works the unknown load off: 0.55 mm measured, against 55 mm with gripper_ki=0
+    assert max(late) < 0.003
     assert max(late) - min(late) < 0.002  # settled: neither drifting nor oscillating
     assert out.min_trunk_z > 0.3 and out.max_torque_ratio <= 1.0
 

@@ -220,6 +220,14 @@ def test_plot_of_planned_and_tracked(standing_push, tmp_path):
     assert out.stat().st_size > 10_000
 
 
+def test_a_gl_backend_that_cannot_make_a_context_says_why():
+    """Snapshots are skipped only where no backend gives a GL context; a render that fails with one that
+    does is an error of its own ("rendering ... failed"), never taken for missing libraries."""
+    from server.door_mission import gl_context_error
+
+    assert "MUJOCO_GL" in gl_context_error("no-such-backend")
+
+
 def test_snapshots_render_or_say_why(standing_push, tmp_path):
     mission, _, _ = standing_push
     mission.snapshots = str(tmp_path / "snaps")

@@ -66,10 +66,14 @@ def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
         assert world.state().steps == 0 and world.t == 0.0  # reset to the start
         mission = DoorMission(remote=world)  # the whole mission: it cannot end before the resume is seen
 
+        at_resume: dict[str, float] = {}
+
         def resume_midway() -> None:
             deadline = time.monotonic() + 60
             while len(mission.states) < 60 and time.monotonic() < deadline:  # into the approach
                 time.sleep(0.002)
+            st = other.state  # the node's latest state: it is at least where the mission is
+            at_resume["t"] = st.t if st is not None else float("inf")
             other.sim("resume")
 
         t = threading.Thread(target=resume_midway, daemon=True)
@@ -80,7 +84,9 @@ def test_another_client_resuming_the_node_fails_the_mission_and_says_why(node):
             world.close()
         t.join(timeout=10)
         assert not rep["success"] and "another client" in rep["failure"] and "resume" in rep["failure"]
-        assert 0.5 < rep["duration_s"] < 8.0  # the states up to the resume, then no more
+        # the states up to the resume, then no more: the mission failed within the step it was in (its states
+        # are the node's up to the latest one published when the resume went out, and one step after it)
+        assert 0.5 < rep["duration_s"] <= at_resume["t"] + 0.05
 
 
 def test_a_followed_node_that_ran_ahead_loses_no_state(node):

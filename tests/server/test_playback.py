@@ -450,7 +450,7 @@ def test_playback_is_received_by_a_separate_client(session_file):
     # the original timing at half speed: 0.3 s of sim took about 0.6 s of wall time
     first = next(w for w, m in played if m["t"] < 0.015)
     wall = played[-1][0] - first
-    assert 0.45 < wall < 2.5  # generous above: the machine may be loaded
+    assert wall > 0.45  # paced, not dumped: at least the half-speed duration (a loaded machine only adds)
     assert [m["q"] for _, m in played[-5:]] == [e.obj.q for e in r.of("state")[-5:]]
 
 

@@ -421,10 +421,13 @@ def test_a_later_command_for_one_body_leaves_the_others_running_plan_alone(sim):
     X = sim.gripper_matrix()
     g = {"t": 1.0, "position": [X[0, 3] + 0.03, X[1, 3], X[2, 3]],
          "quaternion": bus.pose_from_matrix(X).quaternion}
-    assert sim.submit("keypoints", json.dumps({"gripper": [g], "start": sim.t + 0.5}))
+    t_sent = sim.t
+    assert sim.submit("keypoints", json.dumps({"gripper": [g], "start": t_sent + 0.5}))
     t = np.linspace(sim.t, 3.0, 40)
     assert sim.base_traj is running and np.array_equal(sim.base_traj.sample(t)[0], running.sample(t)[0])
-    assert sim.plan_end == pytest.approx(2.0 + 0.0, abs=0.6) and sim.plan_end >= 2.0
+    # the plan ends with the later of the two: the base's running plan, or the queued gripper's 0.5 + 1.0 s
+    assert sim.plan_end == pytest.approx(max(running.t_end, t_sent + 1.5), abs=1e-9)
+    assert running.t_end > t_sent + 1.5  # (here the base's: the check above is not the gripper's alone)
     gripper = sim.gripper_traj
     assert sim.submit("keypoints", kp_bytes(base=[K(t=1.0, pos=(0.35, 0.0, 0.38))], start=sim.t + 0.2))
     assert sim.gripper_traj is gripper  # the queued gripper plan stays too
@@ -610,13 +613,20 @@ def test_node_answers_queries_and_publishes_state_at_100_hz():
         assert status.robot == "aliengo" and status.control_hz == 500.0 and status.state_hz == 100.0
         model = c.model()
         assert model.bodies == node.sim.describe().bodies
-        ts = []
-        c.wait_state()
-        deadline = time.monotonic() + 3.0
-        while len(ts) < 60 and time.monotonic() < deadline:
-            ts.append(c.wait_state().t)
-        steps = np.round(np.diff(ts) / 0.01, 6)
-        assert len(ts) >= 60 and np.all(steps == np.round(steps)) and np.median(steps) == 1.0
+        ts: list[float] = []  # every state's sim time, as the subscriber gets them
+        sub = c.session.declare_subscriber(bus.key_state(), lambda smp: ts.append(
+            bus.decode(smp.payload.to_bytes(), bus.State).t))
+        try:
+            deadline = time.monotonic() + 60  # a hang guard, not a speed target
+            while len(ts) < 100 and time.monotonic() < deadline:
+                time.sleep(0.02)
+        finally:
+            sub.undeclare()
+        got = list(ts)
+        steps = np.round(np.diff(got) / 0.01, 6)
+        assert len(got) >= 100 and np.all(steps == np.round(steps)) and np.all(steps >= 1)
+        # one state every 10 ms of sim time: a node publishing at 50 Hz, or dropping a state in twenty, fails
+        assert len(got) - 1 >= 0.95 * round((got[-1] - got[0]) / 0.01)
 
 
 BUS_CORPUS = [

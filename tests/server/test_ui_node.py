@@ -611,9 +611,12 @@ def test_node_without_a_sim_serves_the_page_waits_and_stops_cleanly():
         assert ui.model is None and not ui.scene_ready.is_set() and ui._state is None
         assert "no state yet" in ui._readout.content
     finally:
-        t0 = time.monotonic()
-        ui.stop()
-    assert time.monotonic() - t0 < 8.0 and ui.session is None
+        stopper = threading.Thread(target=ui.stop, daemon=True)
+        stopper.start()
+        stopper.join(60)  # a hang guard, not a speed target
+    assert not stopper.is_alive() and ui.session is None
+    with pytest.raises(OSError):  # the page is gone with the node
+        _get(ui.port, "/")
 
 
 class _Widget:

@@ -251,9 +251,12 @@ def test_swing_foot_rows_only_for_swing_feet(ws):
         block = rows.A[3 * i:3 * i + 3]
         if ws.stance[i]:
             assert not block.any()
-        else:
+        else:  # J_i vdot = a - Jdot_i v: the foot's linear Jacobian on vdot, nothing on the contact forces
             a = 100.0 * (target[i] - ws.foot_positions[i]) - 10.0 * ws.foot_velocities[i]
             np.testing.assert_allclose(rows.b[3 * i:3 * i + 3], a - ws.foot_drift[i])
+            np.testing.assert_array_equal(block[:, :ws.robot.nv], ws.foot_jacobians[i])
+            assert not block[:, ws.robot.nv:].any()
+    assert not ws.stance.all()  # the fixture has a swing foot: the rows above were checked
 
 
 def test_posture_is_joint_pd(ws):
@@ -262,6 +265,9 @@ def test_posture_is_joint_pd(ws):
     rows = Posture(dofs, ref, kp=10.0, kd=2.0).compute(ws)
     idx = np.asarray(dofs)
     np.testing.assert_allclose(rows.b, 10.0 * (ref - ws.q[idx + 1]) - 2.0 * ws.v[idx])
+    expected = np.zeros((3, ws.robot.nx))  # each row selects one dof's acceleration, nothing else
+    expected[[0, 1, 2], list(dofs)] = 1.0
+    np.testing.assert_array_equal(rows.A, expected)
     with pytest.raises(ValueError):
         Posture(dofs, np.zeros(2))
 
@@ -272,6 +278,8 @@ def test_force_regularisation_shares_the_weight(ws):
     share = ws.robot.mass * 9.81 / ws.stance.sum()
     np.testing.assert_allclose(b[ws.stance, 2], share)
     assert not b[~ws.stance].any()
+    nv = ws.robot.nv  # the rows select the 12 contact forces, nothing of vdot
+    np.testing.assert_array_equal(rows.A, np.hstack([np.zeros((12, nv)), np.eye(12)]))
 
 
 def test_workspace_frame_terms_are_kept_per_update_read_only_and_renewed(robot):
