@@ -216,6 +216,14 @@ def test_plot_of_planned_and_tracked(standing_push, tmp_path):
     mission, _, _ = standing_push
     tr = mission.tracked()
     assert tr["base"].shape == (len(tr["t"]), 4, 4) and np.all(np.diff(tr["t"]) >= -1e-9)
+    # the tracked poses are the simulated states' from the (last attempt of the) first phase on, on the plan's
+    # clock: inside the plan's span
+    last = {p.name: p for p in mission.phases}
+    kept = [st for st in mission.states if st.t >= min(p.t_start for p in last.values()) - 1e-9]
+    assert len(kept) == len(tr["t"]) > 100
+    np.testing.assert_allclose(tr["base"][:, :3, 3], [st.base.position for st in kept], atol=1e-12)
+    np.testing.assert_allclose(tr["gripper"][:, :3, 3], [st.gripper.position for st in kept], atol=1e-12)
+    assert tr["t"][0] >= -1e-9 and tr["t"][-1] <= mission.plan.duration + 1e-9
     out = mission.plot(str(tmp_path / "fig3.png"))
     assert out.stat().st_size > 10_000
 

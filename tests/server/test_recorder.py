@@ -126,6 +126,7 @@ def test_writer_takes_messages_in_batches_and_flushes_when_asked(tmp_path):
     not at the next flush interval."""
     path = tmp_path / "batch.mcap"
     sink = R.McapSink(path, "aliengo", model=MODEL, flush_interval=60.0).start()
+    t0 = time.monotonic()
     try:
         for i in range(500):
             sink.put_message("state", _state(i))
@@ -135,10 +136,12 @@ def test_writer_takes_messages_in_batches_and_flushes_when_asked(tmp_path):
         while os.path.getsize(path) == size0 and time.monotonic() < deadline:
             time.sleep(0.01)
         assert os.path.getsize(path) > size0 + 10_000, "flush() did not reach the file"
+        elapsed = time.monotonic() - t0
     finally:
         sink.close()
     assert sink.counts["quadmanip/aliengo/state"] == 500
-    assert 1 <= sink.batches <= 5, sink.batches
+    # one batch per wake-up at most, however slow the machine: a writer woken per message would have 500
+    assert 1 <= sink.batches <= 2 + elapsed / R.WAKE_INTERVAL and sink.batches < 100, (sink.batches, elapsed)
 
 
 def test_sink_refuses_bad_settings(tmp_path):
@@ -393,7 +396,7 @@ def test_a_writer_behind_its_producer_still_flushes_on_time(tmp_path, monkeypatc
     write = sink._write
 
     def slow(item):
-        time.sleep(0.001)
+        time.sleep(0.003)  # at most 333 messages a second, whatever the machine
         write(item)
 
     monkeypatch.setattr(sink, "_write", slow)
@@ -403,7 +406,7 @@ def test_a_writer_behind_its_producer_still_flushes_on_time(tmp_path, monkeypatc
     while time.monotonic() < t_end:
         for _ in range(20):
             sink.put("quadmanip/aliengo/state", st)
-        time.sleep(0.002)  # about 10000 messages a second against a writer that takes 1000
+        time.sleep(0.002)  # up to 10000 messages a second against a writer that takes 333 at most
         if time.monotonic() > t_end - 0.3:
             size_while_busy = max(size_while_busy, os.path.getsize(path))
     assert sink._queue.qsize() > 1000  # it is behind
