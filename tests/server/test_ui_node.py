@@ -349,12 +349,17 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         model = node.sim.describe()
         drawn = {g.body for g in model.geoms if g.type in ("box", "sphere", "capsule", "cylinder", "plane")}
         assert set(ui._body_handles) == drawn
-        # body poses in the scene are the state's (scene is updated at 30 Hz; compare with a recent state)
-        time.sleep(0.2)
+        # body poses in the scene are the latest state's: with the node paused, the scene (redrawn at 30 Hz,
+        # sending what moved more than POSE_EPS) shows the paused state (the e-stop below moves the robot)
+        from server.ui_node import POSE_EPS
+
+        trunk = model.bodies.index("trunk")
+        s_ui.put(bus.key_cmd_sim(), b'{"action": "pause"}')
+        wait(lambda: ui._state.paused, what="the paused state")
+        time.sleep(0.3)
         st = ui._state
         bp = np.asarray(st.body_poses).reshape(-1, 7)
-        i = model.bodies.index("trunk")
-        np.testing.assert_allclose(ui._body_handles["trunk"].position, bp[i, :3], atol=0.02)
+        np.testing.assert_allclose(ui._body_handles["trunk"].position, bp[trunk, :3], atol=POSE_EPS + 1e-7)
         # foot-force arrows start at the feet and are FORCE_SCALE m per newton of normal force, pointing up
         from server.ui_node import FORCE_SCALE
 
@@ -366,6 +371,8 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         total = sum(ui._state.foot_forces)
         assert total > 100.0  # the robot (~25 kg) stands on its feet
         np.testing.assert_allclose(lengths.sum(), total, rtol=0.1)
+        s_ui.put(bus.key_cmd_sim(), b'{"action": "resume"}')  # the plots below need states again
+        wait(lambda: not ui._state.paused, what="a running state")
         # plots: time increasing, door closed, feet carrying the weight, errors not negative
         wait(lambda: len(ui._plot) > 5, what="plot samples")
         ui._update_plots()
@@ -425,9 +432,19 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
         ui.on_drag(kid, 1, "end", FakeHandle(moved))
         assert ui.editor.locks == {}
 
-        # e-stop through the node's publisher: the sim's state says so
+        # e-stop through the node's publisher: the sim's state says so; the damped robot sinks, and the scene
+        # follows it down to where the paused node holds it
+        standing = np.asarray(ui._state.body_poses).reshape(-1, 7)[trunk, :3].copy()
         ui.estop()
         wait(lambda: ui._state.mode == "estop", what="estop mode")
+        wait(lambda: ui._state.base.position[2] < standing[2] - 0.01, what="the damped robot sinking")
+        s_ui.put(bus.key_cmd_sim(), b'{"action": "pause"}')
+        wait(lambda: ui._state.paused, what="the paused state")
+        time.sleep(0.3)
+        sunk = np.asarray(ui._state.body_poses).reshape(-1, 7)[trunk, :3]
+        np.testing.assert_allclose(ui._body_handles["trunk"].position, sunk, atol=POSE_EPS + 1e-7)
+        assert standing[2] - sunk[2] > 0.01
+        s_ui.put(bus.key_cmd_sim(), b'{"action": "resume"}')
         ui.publish(bus.EstopCmd(action="clear"))
         wait(lambda: ui._state.mode != "estop", what="estop cleared")
         sub.undeclare()
