@@ -395,6 +395,7 @@ def test_node_draws_the_model_follows_the_state_and_sends_commands():
 
         plans: list[bus.Plan] = []
         sub = s_ui.declare_subscriber(bus.key_plan(), lambda s: plans.append(bus.decode(s.payload.to_bytes(), bus.Plan)))
+        st = ui._state  # the latest: the plan starts from where the gripper is now
         g0 = bus.matrix_from_pose(st.gripper.position, st.gripper.quaternion)
         goal = g0.copy()
         goal[:3, 3] += [0.05, 0.0, 0.03]
