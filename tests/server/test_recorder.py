@@ -125,7 +125,8 @@ def test_writer_takes_messages_in_batches_and_flushes_when_asked(tmp_path):
     message took the GIL from the control loop hundreds of times a second), and flush() reaches the file at once,
     not at the next flush interval."""
     path = tmp_path / "batch.mcap"
-    sink = R.McapSink(path, "aliengo", model=MODEL, flush_interval=60.0).start()
+    # no chunk fills up (1 GiB): only flush() can bring the messages to the file before the 60 s interval
+    sink = R.McapSink(path, "aliengo", model=MODEL, flush_interval=60.0, chunk_size=1 << 30).start()
     t0 = time.monotonic()
     try:
         for i in range(500):
