@@ -1349,17 +1349,16 @@ def render_snapshots(door: models.DoorParams, start: tuple[float, float, float],
     try:
         backends = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else ["egl", "osmesa"]
         for gl in backends:
-            why = gl_context_error(gl)
-            if why is not None:
-                errors.append(f"MUJOCO_GL={gl}: {why}")
-                continue
             r = subprocess.run([sys.executable, "-m", "server.door_mission", "--render-job", str(job_path)],
                                capture_output=True, text=True, env=_gl_env(gl), timeout=600,
                                cwd=str(Path(__file__).resolve().parent.parent))
             if r.returncode == 0:
                 return json.loads(r.stdout.strip().splitlines()[-1])
-            raise RuntimeError(f"rendering snapshots failed with MUJOCO_GL={gl}, which gives a GL context: "
-                               f"{_last_line(r)}")
+            why = gl_context_error(gl)  # only after a failure: a missing backend, or a render that broke?
+            if why is None:
+                raise RuntimeError(f"rendering snapshots failed with MUJOCO_GL={gl}, which gives a GL context: "
+                                   f"{_last_line(r)}")
+            errors.append(f"MUJOCO_GL={gl}: {why}")
     finally:
         job_path.unlink(missing_ok=True)
     raise RuntimeError("cannot render snapshots with MuJoCo's offscreen renderer (" + "; ".join(errors) +
