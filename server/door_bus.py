@@ -41,6 +41,11 @@ from server import mission as mission_mod
 from server.door_mission import GRASP_EVENTS, LockstepLost, MissionStopped
 
 
+def _sim_action(a: bus.AppliedCmd) -> str | None:
+    """The ``cmd/sim`` action an applied record holds (pause, step, ...); None for other kinds."""
+    return _decoded(a, bus.SimCmd, "action") if a.kind == "sim" else None
+
+
 def _decoded(a: bus.AppliedCmd, typ: type, field: str) -> Any:
     """``field`` of an applied record's command decoded as ``typ``; None when it holds none (bytes that did not
     decode) or another type."""
@@ -236,7 +241,7 @@ class BusDoorWorld:
             out = self._skip_preamble(out)
         if self.lockstep:
             for a in out:
-                action = _decoded(a, bus.SimCmd, "action") if a.kind == "sim" else None
+                action = _sim_action(a)
                 if action == "step" and not a.accepted:
                     raise LockstepLost(f"the sim node refused a step: {a.detail} (another client resumed it?)")
                 if action == "step":
@@ -253,7 +258,7 @@ class BusDoorWorld:
         reset (one stream keeps the node's order). A step's record also ends the opening: only the mission
         steps a node it paused, after its opening."""
         for i, a in enumerate(records):
-            action = _decoded(a, bus.SimCmd, "action") if a.kind == "sim" else None
+            action = _sim_action(a)
             if action == self._preamble:
                 self._preamble = None
                 return records[i + 1:]
