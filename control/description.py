@@ -114,6 +114,9 @@ class Workspace:
     external_force: np.ndarray | None = None
     # per-tick memo of the frame quantities and derived rows (read-only arrays), emptied by update()
     cache: dict = field(default_factory=dict, repr=False)
+    # the tasks build their rows with the compiled kernels (control._task_kernels) where built; False: with
+    # their numpy reference (the same rows, bit for bit)
+    native: bool = True
 
     @classmethod
     def create(cls, robot: RobotDescription) -> "Workspace":

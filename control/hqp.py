@@ -82,6 +82,7 @@ except ImportError:  # pragma: no cover - a source tree whose extension was not 
 NATIVE_AVAILABLE = _kernels is not None
 """Whether the compiled kernels of the hot start (control._hqp_kernels) are importable."""
 
+_F64 = np.dtype(np.float64)
 _geqp3 = _lapack.dgeqp3
 _geqrf = _lapack.dgeqrf
 _orgqr = _lapack.dorgqr
@@ -163,13 +164,14 @@ class Level:
         are taken as they are, and their entries are checked for NaN and inf by whatever solves the level
         (:meth:`HierarchicalQP.solve`, in its compiled loop as it reads them; :func:`naive_solve`), with the
         constructor's ValueError. Anything else goes through the constructor's conversions and checks."""
-        ok = all(v is None or (type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == k)
-                 for v, k in ((A, 2), (b, 1), (C, 2), (d, 1)))
-        ok = ok and (A is None) == (b is None) and (C is None) == (d is None)
-        if ok and A is not None:
-            ok = A.shape[0] == b.shape[0] and (C is None or C.shape[1] == A.shape[1])
-        if ok and C is not None:
-            ok = C.shape[0] == d.shape[0]
+        ok = True  # written out: a controller builds five of these a tick
+        if A is not None or b is not None:
+            ok = (type(A) is np.ndarray and type(b) is np.ndarray and A.dtype == _F64 and b.dtype == _F64
+                  and A.ndim == 2 and b.ndim == 1 and A.shape[0] == b.shape[0])
+        if ok and (C is not None or d is not None):
+            ok = (type(C) is np.ndarray and type(d) is np.ndarray and C.dtype == _F64 and d.dtype == _F64
+                  and C.ndim == 2 and d.ndim == 1 and C.shape[0] == d.shape[0]
+                  and (A is None or C.shape[1] == A.shape[1]))
         if not ok:
             return cls(A, b, C, d, name)
         lev = cls.__new__(cls)

@@ -78,6 +78,7 @@ from planner.se3 import level_pose
 from planner.trajectory import QueuedTrajectory, Trajectory
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
+from control.tasks.base import native as task_kernels
 
 DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
     ("floating_base", "torque_limits"),
@@ -145,12 +146,15 @@ class WbcConfig:
     # without it)
     hand_load_balance: float = 0.5
     hand_load_max_offset: float = 0.12
+    # the compiled kernels of the HQP (control._hqp_kernels) and of the task rows (control._task_kernels) where
+    # they are built; False: the Python reference of both (the same rows bit for bit, the same solution to rounding)
+    native: bool = True
 
     def __post_init__(self) -> None:
         """Refuse gains, weights and rates that are not finite numbers of the right sign, naming the field
         (a negative weight failed at the first tick as a math domain error, a NaN gain as a level with NaN)."""
         for f in fields(self):
-            if f.name in ("priorities", "arm_posture", "foothold_keep_out", "gait_phase_slip"):
+            if f.name in ("priorities", "arm_posture", "foothold_keep_out", "gait_phase_slip", "native"):
                 continue
             value = getattr(self, f.name)
             values = value if isinstance(value, tuple) else (value,)
@@ -220,6 +224,8 @@ class WholeBodyController:
         self.config = config or WbcConfig()
         self.robot = RobotDescription.build(robot)
         self.ws = Workspace.create(self.robot)
+        self.ws.native = bool(self.config.native)
+        self._level_names: dict[tuple[str, ...], str] = {}
         r, c = self.robot, self.config
         stand = models.standing_qpos(r.params, arm=c.arm_posture)
         self.tasks: dict[str, Task] = {
@@ -262,7 +268,7 @@ class WholeBodyController:
             raise ValueError(f"WbcConfig.hand_load_balance must be within [0, 1], got {c.hand_load_balance!r}")
         if not (math.isfinite(c.hand_load_max_offset) and c.hand_load_max_offset >= 0.0):
             raise ValueError(f"WbcConfig.hand_load_max_offset must be >= 0 (m), got {c.hand_load_max_offset!r}")
-        self.solver = hqp.HierarchicalQP()
+        self.solver = hqp.HierarchicalQP(native=self.config.native)
         self.base_trajectory = None
         self.gripper_trajectory = None
         self.gripper_in_base = True
@@ -307,7 +313,7 @@ class WholeBodyController:
         self.arm_stowed = False
         self.ws.external_force = None
         self.hand_force = None
-        self.solver = hqp.HierarchicalQP()
+        self.solver = hqp.HierarchicalQP(native=self.config.native)
         for task in (*self.tasks.values(), self.arm_stow):  # no wound-up integral pushes the new hold
             if isinstance(task, FramePose):
                 task.reset_integral()
@@ -433,18 +439,33 @@ class WholeBodyController:
 
     # ---- the control tick ------------------------------------------------------------------------
     def levels(self) -> list[hqp.Level]:
-        """Stack the tasks of each priority into one HQP level."""
+        """Stack the tasks of each priority into one HQP level: equality rows scaled by sqrt(weight)."""
         out = []
+        kernels = task_kernels(self.ws)
         for names in self.config.priorities:
-            As, bs, Cs, ds = [], [], [], []
+            tasks = []
             for name in names:
                 if self.arm_stowed and name in ARM_POSE_TASKS:
                     if name != "gripper":
                         continue
-                    task = self.arm_stow  # the stowing arm in joint space, where the gripper's position was
+                    tasks.append(self.arm_stow)  # the stowing arm in joint space, where the gripper's position was
                 else:
-                    task = self.tasks[name]
-                rows = task.compute(self.ws)
+                    tasks.append(self.tasks[name])
+            task_rows = [task.compute(self.ws) for task in tasks]
+            label = self._level_names.get(names)
+            if label is None:
+                label = self._level_names[names] = "+".join(names)
+            if kernels is not None:
+                try:
+                    A, b, C, d = kernels.stack(task_rows, [1.0 if t.weight == 1.0 else math.sqrt(t.weight)
+                                                          for t in tasks])
+                except TypeError:  # a task's rows other than float64 arrays: numpy's concatenation converts them
+                    pass
+                else:
+                    out.append(hqp.Level.stacked(A=A, b=b, C=C, d=d, name=label))
+                    continue
+            As, bs, Cs, ds = [], [], [], []
+            for task, rows in zip(tasks, task_rows):
                 if rows.A is not None:
                     if task.weight == 1.0:
                         As.append(rows.A)
@@ -458,7 +479,7 @@ class WholeBodyController:
                     ds.append(rows.d)
             out.append(hqp.Level.stacked(  # its entries are checked for NaN and inf as the solver reads them
                 A=np.concatenate(As) if As else None, b=np.concatenate(bs) if bs else None,
-                C=np.concatenate(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name="+".join(names)))
+                C=np.concatenate(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name=label))
         return out
 
     def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray, stance=None,

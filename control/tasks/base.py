@@ -9,6 +9,20 @@ import numpy as np
 
 from control.description import Workspace
 
+try:  # the compiled twin of the tasks' rows (control/_task_kernels.pyx, built on install)
+    from control import _task_kernels as kernels
+except ImportError:  # pragma: no cover - an unbuilt checkout runs the reference
+    kernels = None
+
+NATIVE_AVAILABLE = kernels is not None
+"""Whether the compiled task rows (control._task_kernels) are importable."""
+
+
+def native(ws: Workspace):
+    """The compiled kernels of the task rows when ``ws.native`` asks for them and they are built, else None:
+    a task's ``compute`` then runs its own numpy, the reference that the kernels are tested against."""
+    return kernels if ws.native else None
+
 
 @dataclass
 class TaskRows:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 _EYE3 = np.eye(3)
 _EYE3.flags.writeable = False
@@ -24,6 +24,10 @@ class StanceContact(Task):
         self.kd = kd
 
     def compute(self, ws: Workspace) -> TaskRows:
+        k = native(ws)
+        if k is not None:
+            A, b = k.contact(ws.foot_jacobians, ws.foot_drift, ws.foot_velocities, ws.stance, self.kd, ws.robot.nx)
+            return TaskRows(A=A, b=b)
         nv, n = ws.robot.nv, ws.robot.ncontact
         A = np.zeros((3 * n, ws.robot.nx))
         b = np.zeros(3 * n)

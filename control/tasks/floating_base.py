@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 
 class FloatingBaseDynamics(Task):
@@ -17,6 +17,10 @@ class FloatingBaseDynamics(Task):
     name = "floating_base"
 
     def compute(self, ws: Workspace) -> TaskRows:
+        k = native(ws)
+        if k is not None:
+            A, b = k.floating_base(ws.M, ws.foot_jacobians, ws.h, ws.robot.nx)
+            return TaskRows(A=A, b=b)
         nv, n = ws.robot.nv, ws.robot.ncontact
         A = np.zeros((6, ws.robot.nx))
         A[:, :nv] = ws.M[:6]

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 GRAVITY = 9.81
 
@@ -24,6 +24,12 @@ class ForceRegularization(Task):
     def compute(self, ws: Workspace) -> TaskRows:
         n, nv = ws.robot.ncontact, ws.robot.nv
         A = _force_rows(nv, ws.robot.nx)
+        k = native(ws)
+        if k is not None:
+            load = self.load
+            if type(load) is not np.ndarray or load.dtype != np.float64:
+                load = np.asarray(load, dtype=float)
+            return TaskRows(A=A, b=k.force_regularization(ws.stance, load, ws.robot.mass))
         b = np.zeros(3 * n)
         share = np.where(ws.stance, np.clip(self.load, 0.0, 1.0), 0.0)
         total = float(share.sum())

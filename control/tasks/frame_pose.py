@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 from planner.se3 import ROTATION_TOL, rigid_transform_errors
 
 ALL_DIRECTIONS = (0, 1, 2, 3, 4, 5)
@@ -111,20 +111,29 @@ class FramePose(Task):
         return out
 
     def desired_acceleration(self, ws: Workspace) -> np.ndarray:
-        """a* = a_ff + Kp e + Kd (twist_ff - twist), world-aligned."""
+        """a* = a_ff + Kp e + Kd (twist_ff - twist) (+ the integral term), world-aligned."""
         e = self._error(ws)
         self.last_error = e
-        kp, kd, ki, integrating, on, ki_div = self._gains()
+        gains = self._gains()
+        kp, kd = gains[0], gains[1]
         a = self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
+        term = self._integral_term(ws, e, gains)
+        return a if term is None else a + term
+
+    def _integral_term(self, ws: Workspace, e: np.ndarray, gains: tuple) -> np.ndarray | None:
+        """K_i integral(e) dt, clamped to ``integral_limit`` (anti-windup: the integral keeps what the clamp
+        lets through), after adding e over the time since the last tick (at most 10 ms); None without an
+        integral gain."""
+        _, _, ki, integrating, on, ki_div = gains
+        term = None
         if integrating:
             dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
             self.integral += e * dt
             lim = self.integral_limit
             term = np.minimum(np.maximum(ki * self.integral, -lim), lim)  # np.clip's values, without its overhead
             self.integral = np.where(on, term / ki_div, 0.0)
-            a = a + term
         self.last_time = ws.t
-        return a
+        return term
 
     def _error(self, ws: Workspace) -> np.ndarray:
         """pose_error of the frame against the target (read-only), computed once per workspace update for tasks
@@ -156,6 +165,15 @@ class FramePose(Task):
 
     def compute(self, ws: Workspace) -> TaskRows:
         J = ws.frame_jacobian(self.frame)
+        k = native(ws)
+        if k is not None:  # desired_acceleration's terms, each row built in the kernel
+            e = self._error(ws)
+            self.last_error = e
+            gains = self._gains()
+            term = self._integral_term(ws, e, gains)
+            A, b = k.frame_pose(J, ws.frame_drift(self.frame), self.accel, self.twist, ws.frame_twist(self.frame), e,
+                                gains[0], gains[1], term, self.directions, ws.robot.nx)
+            return TaskRows(A=A, b=b)
         b = self.desired_acceleration(ws) - ws.frame_drift(self.frame)
         if self.directions != ALL_DIRECTIONS:
             sel = _rows_of(self.directions)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 GRAVITY = 9.81
 
@@ -35,6 +35,13 @@ class FrictionCone(Task):
 
     def compute(self, ws: Workspace) -> TaskRows:
         nv, n = ws.robot.nv, ws.robot.ncontact
+        k = native(ws)
+        if k is not None:
+            load = self.load
+            if type(load) is not np.ndarray or load.dtype != np.float64:
+                load = np.asarray(load, dtype=float)
+            C, d = k.friction_cone(ws.stance, load, self.mu, self.f_min, self.f_max, ws.robot.mass, nv, ws.robot.nx)
+            return TaskRows(C=C, d=d)
         face = np.array([[1.0, 0.0, -self.mu], [-1.0, 0.0, -self.mu], [0.0, 1.0, -self.mu], [0.0, -1.0, -self.mu],
                          [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
         C = np.zeros((6 * n, ws.robot.nx))

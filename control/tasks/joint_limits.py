@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 
 class JointLimits(Task):
@@ -57,6 +57,12 @@ class JointLimits(Task):
         return cached[2], cached[3]
 
     def compute(self, ws: Workspace) -> TaskRows:
+        k = native(ws)
+        if k is not None:
+            r = ws.robot
+            qmin, qmax = self.position_range(r)
+            d = k.joint_limits(ws.q, ws.v, r.speed, qmin, qmax, self.horizon, self.velocity_horizon, self.horizon**2)
+            return TaskRows(C=_selection(r.nv, r.nx), d=d)
         lower, upper = self.bounds(ws)
         return TaskRows(C=_selection(ws.robot.nv, ws.robot.nx), d=np.concatenate([upper, -lower]))
 

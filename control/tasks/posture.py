@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 
 @dataclass
@@ -30,6 +30,9 @@ class Posture(Task):
 
     def compute(self, ws: Workspace) -> TaskRows:
         A, idx, qidx = self._rows(ws.robot.nx, ws.robot.nv)
+        k = native(ws)
+        if k is not None:
+            return TaskRows(A=A, b=k.posture(self.reference, ws.q, ws.v, idx, self.kp, self.kd))
         b = self.kp * (self.reference - ws.q[qidx]) - self.kd * ws.v[idx]
         return TaskRows(A=A, b=b)
 

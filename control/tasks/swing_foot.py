@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 
 @dataclass
@@ -37,6 +37,12 @@ class SwingFoot(Task):
         self.position, self.velocity, self.acceleration = out
 
     def compute(self, ws: Workspace) -> TaskRows:
+        k = native(ws)
+        if k is not None:
+            A, b = k.swing_feet(ws.foot_jacobians, ws.foot_drift, ws.foot_positions, ws.foot_velocities, ws.stance,
+                                self.position, self.velocity, self.acceleration, self.kp, self.kd, self.last_error,
+                                ws.robot.nx)
+            return TaskRows(A=A, b=b)
         n, nv = ws.robot.ncontact, ws.robot.nv
         A = np.zeros((3 * n, ws.robot.nx))
         b = np.zeros(3 * n)

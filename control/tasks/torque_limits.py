@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from control.description import Workspace
-from control.tasks.base import Task, TaskRows
+from control.tasks.base import Task, TaskRows, native
 
 
 def actuated_rows(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
@@ -16,6 +16,9 @@ def actuated_rows(ws: Workspace) -> tuple[np.ndarray, np.ndarray]:
 
 def _actuated_matrix(ws: Workspace) -> np.ndarray:
     """T = [M_a, -J_{c,a}^T] of eq (5): the actuated rows of M and of the feet's Jacobians."""
+    k = native(ws)
+    if k is not None:
+        return k.actuated_matrix(ws.M, ws.foot_jacobians, ws.robot.nx)
     nv, n = ws.robot.nv, ws.robot.ncontact
     T = np.zeros((nv - 6, ws.robot.nx))
     T[:, :nv] = ws.M[6:]
@@ -36,5 +39,9 @@ class TorqueLimits(Task):
 
     def compute(self, ws: Workspace) -> TaskRows:
         T, t0 = actuated_rows(ws)
+        k = native(ws)
+        if k is not None:
+            C, d = k.torque_limits(T, t0, ws.robot.effort, self.margin)
+            return TaskRows(C=C, d=d)
         limit = self.margin * ws.robot.effort
         return TaskRows(C=np.concatenate((T, -T)), d=np.concatenate((limit - t0, limit + t0)))

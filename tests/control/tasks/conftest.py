@@ -27,10 +27,14 @@ def random_state(robot: RobotDescription, seed: int) -> tuple[np.ndarray, np.nda
     return q, v
 
 
-@pytest.fixture(params=[0, 1, 2])
+@pytest.fixture(params=[(seed, native) for seed in (0, 1, 2) for native in (True, False)],
+                ids=lambda p: f"{p[0]}-{'native' if p[1] else 'reference'}")
 def ws(robot, request) -> Workspace:
+    """Each task's rows from its compiled kernels and from its numpy reference (control._task_kernels)."""
+    seed, native = request.param
     w = Workspace.create(robot)
-    q, v = random_state(robot, request.param)
+    w.native = native
+    q, v = random_state(robot, seed)
     stance = np.array([True, False, True, True])
     w.update(q, v, stance, 0.0)
     return w
