@@ -847,7 +847,12 @@ class GaitScheduler:
 
     @load_offset.setter
     def load_offset(self, value: np.ndarray) -> None:
-        self._load_offset = _array("load_offset", value, (2,)).copy()
+        self.set_load_offset(value)
+
+    def set_load_offset(self, value: np.ndarray, checked: bool = False) -> None:
+        """Set :attr:`load_offset`. ``checked``: ``value`` is a finite float (2,) array that the caller hands
+        over (the whole-body controller's own, new each tick); it is kept as given, not checked or copied."""
+        self._load_offset = value if checked else _array("load_offset", value, (2,)).copy()
 
     # ------------------------------------------------------------------ base prediction
     def _base(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -519,12 +519,12 @@ class WholeBodyController:
                 if contact.shape != (self.robot.ncontact,):
                     raise ValueError(f"foot_contact must give one flag per foot ({self.robot.ncontact}), "
                                      f"got shape {contact.shape}")
-            self.gait.load_offset = self._load_offset()
+            self.gait.set_load_offset(self._load_offset(), checked=True)
             cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured,
                                    checked=self._targets_checked)
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)
-            self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc)
+            self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc, checked=True)
             self.tasks["friction_cone"].load = cmd.load
             self.tasks["force_regularization"].load = cmd.load
             if np.any(cmd.base_shift):

@@ -25,8 +25,14 @@ class SwingFoot(Task):
     acceleration: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
     last_error: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
-    def set_targets(self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray) -> None:
-        """Targets of every foot (world, shape (4, 3), finite); only swing feet use them."""
+    def set_targets(self, position: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray,
+                    checked: bool = False) -> None:
+        """Targets of every foot (world, shape (4, 3), finite); only swing feet use them. ``checked``: they are
+        finite float (4, 3) arrays already (the gait's command, as the whole-body controller passes it), kept as
+        given."""
+        if checked:
+            self.position, self.velocity, self.acceleration = position, velocity, acceleration
+            return
         out = []
         for what, value in (("position", position), ("velocity", velocity), ("acceleration", acceleration)):
             arr = np.asarray(value, dtype=float)
