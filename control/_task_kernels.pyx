@@ -6,7 +6,8 @@ reference's arithmetic, operation for operation: the same products, sums and com
 built without fused multiply-adds (setup.py: -ffp-contract=off). So the rows are the reference's bit for bit
 (one exception, a diagnostic: the swing feet's error norm sums its three squares in order, where numpy's dot
 may not). What it saves is numpy's overhead per call on arrays of 3 to 37 entries, which was most of a task's
-cost: the default controller's rows took 0.3 ms a tick, about a fifth of the tick.
+cost: on the default door the rows and their stacking into levels took 0.39 ms a tick with numpy and take 0.2
+ms with these kernels; what is left is mostly Pinocchio's frame terms and the tasks' own Python.
 
 A task calls its kernel when its workspace says ``native`` (control.description.Workspace, set from
 ``WbcConfig.native``) and this module is built; tests/control/test_task_kernels.py holds every kernel against

@@ -78,6 +78,7 @@ from planner.se3 import level_pose
 from planner.trajectory import QueuedTrajectory, Trajectory
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
+from control.tasks.base import TaskRows
 from control.tasks.base import native as task_kernels
 
 DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
@@ -187,6 +188,18 @@ class WbcStatus:
     vdot: np.ndarray = field(default_factory=lambda: np.zeros(0))
     forces: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
     tau_demand: np.ndarray = field(default_factory=lambda: np.zeros(0))  # eq (5)'s torques before the clip
+
+
+def stack_rows(rows: list[TaskRows], scales: list[float]) -> tuple[np.ndarray | None, ...]:
+    """(A, b, C, d) of one level: its tasks' equality rows scaled by ``scales`` (1: as they are) and their
+    inequality rows, each stacked in task order (None for a part no task has). The numpy reference of
+    ``control._task_kernels.stack``."""
+    As = [r.A if s == 1.0 else s * r.A for r, s in zip(rows, scales) if r.A is not None]
+    bs = [r.b if s == 1.0 else s * r.b for r, s in zip(rows, scales) if r.A is not None]
+    Cs = [r.C for r in rows if r.C is not None]
+    ds = [r.d for r in rows if r.C is not None]
+    return (np.concatenate(As) if As else None, np.concatenate(bs) if bs else None,
+            np.concatenate(Cs) if Cs else None, np.concatenate(ds) if ds else None)
 
 
 def compose_relative(base: tuple[np.ndarray, np.ndarray, np.ndarray], X_rel: np.ndarray,
@@ -443,44 +456,30 @@ class WholeBodyController:
         out = []
         kernels = task_kernels(self.ws)
         for names in self.config.priorities:
-            tasks = []
-            for name in names:
-                if self.arm_stowed and name in ARM_POSE_TASKS:
-                    if name != "gripper":
-                        continue
-                    tasks.append(self.arm_stow)  # the stowing arm in joint space, where the gripper's position was
-                else:
-                    tasks.append(self.tasks[name])
-            task_rows = [task.compute(self.ws) for task in tasks]
+            tasks = self._level_tasks(names)
+            rows = [task.compute(self.ws) for task in tasks]
+            scales = [1.0 if task.weight == 1.0 else math.sqrt(task.weight) for task in tasks]
+            parts = None
+            if kernels is not None:
+                try:
+                    parts = kernels.stack(rows, scales)
+                except TypeError:  # a task's rows other than float64 arrays: numpy's concatenation converts them
+                    pass
+            if parts is None:
+                parts = stack_rows(rows, scales)
             label = self._level_names.get(names)
             if label is None:
                 label = self._level_names[names] = "+".join(names)
-            if kernels is not None:
-                try:
-                    A, b, C, d = kernels.stack(task_rows, [1.0 if t.weight == 1.0 else math.sqrt(t.weight)
-                                                          for t in tasks])
-                except TypeError:  # a task's rows other than float64 arrays: numpy's concatenation converts them
-                    pass
-                else:
-                    out.append(hqp.Level.stacked(A=A, b=b, C=C, d=d, name=label))
-                    continue
-            As, bs, Cs, ds = [], [], [], []
-            for task, rows in zip(tasks, task_rows):
-                if rows.A is not None:
-                    if task.weight == 1.0:
-                        As.append(rows.A)
-                        bs.append(rows.b)
-                    else:
-                        w = math.sqrt(task.weight)
-                        As.append(w * rows.A)
-                        bs.append(w * rows.b)
-                if rows.C is not None:
-                    Cs.append(rows.C)
-                    ds.append(rows.d)
-            out.append(hqp.Level.stacked(  # its entries are checked for NaN and inf as the solver reads them
-                A=np.concatenate(As) if As else None, b=np.concatenate(bs) if bs else None,
-                C=np.concatenate(Cs) if Cs else None, d=np.concatenate(ds) if ds else None, name=label))
+            # its entries are checked for NaN and inf as the solver reads them
+            out.append(hqp.Level.stacked(*parts, name=label))
         return out
+
+    def _level_tasks(self, names: tuple[str, ...]) -> list[Task]:
+        """The tasks of one priority level, the stowing arm's posture in the gripper's place while it is stowed."""
+        if not self.arm_stowed:
+            return [self.tasks[name] for name in names]
+        return [self.arm_stow if name == "gripper" else self.tasks[name]
+                for name in names if name == "gripper" or name not in ARM_POSE_TASKS]
 
     def compute(self, t: float, qpos: np.ndarray, qvel: np.ndarray, stance=None,
                 foot_contact=None) -> tuple[np.ndarray, WbcStatus]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -18,7 +19,7 @@ NATIVE_AVAILABLE = kernels is not None
 """Whether the compiled task rows (control._task_kernels) are importable."""
 
 
-def native(ws: Workspace):
+def native(ws: Workspace) -> ModuleType | None:
     """The compiled kernels of the task rows when ``ws.native`` asks for them and they are built, else None:
     a task's ``compute`` then runs its own numpy, the reference that the kernels are tested against."""
     return kernels if ws.native else None

@@ -16,7 +16,7 @@ from control.description import RobotDescription, Workspace
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits, Posture,
                            StanceContact, SwingFoot, TorqueLimits, actuated_rows)
 from control.tasks.base import NATIVE_AVAILABLE, TaskRows, native
-from control.wbc import WbcConfig, WholeBodyController
+from control.wbc import WbcConfig, WholeBodyController, stack_rows
 from planner import Trajectory
 
 from .tasks.conftest import random_state
@@ -170,6 +170,21 @@ def test_stack_refuses_rows_that_do_not_fit() -> None:
     assert kernels.stack([TaskRows()], [1.0]) == (None, None, None, None)
 
 
+def test_stack_is_the_numpy_reference() -> None:
+    rng = np.random.default_rng(9)
+    for _ in range(50):
+        rows, scales = [], []
+        for _ in range(int(rng.integers(1, 5))):
+            m, k = (int(v) for v in rng.integers(0, 7, 2))
+            A = rng.normal(size=(m, 9)) if rng.random() < 0.7 else None
+            C = np.asfortranarray(rng.normal(size=(k, 9))) if rng.random() < 0.5 else None
+            rows.append(TaskRows(A=A, b=None if A is None else rng.normal(size=m),
+                                 C=C, d=None if C is None else rng.normal(size=k)[::-1]))
+            scales.append(1.0 if rng.random() < 0.5 else float(rng.uniform(0.01, 4.0)))
+        for got, want in zip(kernels.stack(rows, scales), stack_rows(rows, scales)):
+            assert same_bits(got, want)
+
+
 def test_levels_with_rows_of_other_dtypes_go_through_numpy() -> None:
     """A task of the caller's whose rows are integer arrays: the kernel's stack refuses them and the level is
     numpy's concatenation, converted by Level.stacked, as without the kernels."""
@@ -220,6 +235,9 @@ def test_controller_levels_are_the_references_in_closed_loop() -> None:
     ticks = walked = 0
     worst = 0.0
     for k in range(1400):
+        if k == 1100:  # the last 0.3 s with the arm stowed: the gripper's level takes the arm's posture
+            for c in ctrl.values():
+                c.stow_arm()
         if k % 2 == 0:
             contact = models.foot_contact_forces(m, d) > 1.0
             tau = {flag: c.compute(d.time, d.qpos, d.qvel, foot_contact=contact)[0] for flag, c in ctrl.items()}
@@ -233,5 +251,6 @@ def test_controller_levels_are_the_references_in_closed_loop() -> None:
         d.ctrl[:] = tau[True]
         models.sim_step(m, d)
     assert ticks == 700 and walked > 50  # the feet did step
+    assert captured[True][-1][2].A.shape[0] == 4 + 5 + 12 + 2  # the stowed arm's five joints in the gripper's place
     assert d.qpos[2] > 0.3 and d.qpos[0] > 0.15  # upright, and it went forward
     assert worst < 1e-9  # N m (6.6e-13 measured)
