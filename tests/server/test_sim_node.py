@@ -185,10 +185,10 @@ malformed = st.one_of(
               st.floats(-10, 0.199) | st.floats(0.601, 50)),
     # beyond 100 m
     st.builds(lambda x: ("keypoints", kp_bytes(base=[K(pos=(x, 0, 0.4))])), st.floats(100.001, 1e6) | st.floats(-1e6, -100.001)),
-    # gripper out of reach of the base (bus.GRIPPER_REACH 0.95 m from the measured trunk, which drifts by some
-    # millimetres over the examples that share this sim: 0.96 m from the origin was once accepted at 0.95 m)
-    st.builds(lambda d, a: ("keypoints", kp_bytes(gripper=[K(pos=(d * math.cos(a), d * math.sin(a), 0.38))])),
-              st.floats(1.0, 50), st.floats(0, 2 * math.pi)),
+    # gripper out of reach of the base (bus.GRIPPER_REACH 0.95 m from the measured trunk): (d, angle) from the
+    # trunk where the example finds it. The examples share this sim, and its trunk moves by centimetres over them
+    # (the e-stop examples let it sag): 1.0 m from the origin was once accepted
+    st.builds(lambda d, a: ("keypoints", ("from the trunk", d, a)), st.floats(1.0, 50), st.floats(0, 2 * math.pi)),
     # wrong types in each field
     st.builds(lambda f, v: ("keypoints", kp_bytes(base=[{**K(), f: v}])),
               st.sampled_from(["t", "position", "quaternion"]),
@@ -211,6 +211,10 @@ malformed = st.one_of(
 @given(cmd=malformed)
 def test_malformed_commands_are_refused_with_error_events_and_time_advances(sim, cmd):
     kind, payload = cmd
+    if isinstance(payload, tuple):  # a gripper keypoint d m from the trunk, horizontally, where the trunk is now
+        _, d, a = payload
+        p = sim.data.xpos[sim.model.body("trunk").id]
+        payload = kp_bytes(gripper=[K(pos=(p[0] + d * math.cos(a), p[1] + d * math.sin(a), 0.38))])
     t0, n0 = sim.t, sim.refused
     sim.pop_events()
     assert sim.submit(kind, payload) is False
