@@ -4,7 +4,9 @@ Each control tick:
 1. Pinocchio terms once (control.description.Workspace.update): M(q), h(q, v) = C(q, v) v + g(q) + D v - tau_ext
    (the model's joint damping, a measured external force if any), frame placements, Jacobians and drifts.
 2. Tasks write rows over x = [vdot; lambda]; tasks of one priority are stacked (equality rows scaled by
-   sqrt(weight)) into one control.hqp.Level, levels ordered by ``WbcConfig.priorities``.
+   sqrt(weight)) into one control.hqp.Level, levels ordered by ``WbcConfig.priorities``. Where it is built,
+   control._task_kernels computes those rows and stacks them: the tasks' own numpy arithmetic, compiled, with
+   the same rows bit for bit (``WbcConfig.native=False``: the numpy reference).
 3. The strict-priority QP of eq (4) gives x* = [vdot*; lambda*].
 4. Eq (5), the actuated rows of the equations of motion:
        tau = M_a(q) vdot* + h_a(q, v) - J_{c,a}(q)^T lambda*.
