@@ -207,14 +207,20 @@ malformed = st.one_of(
 )
 
 
+def payload_at(payload: bytes | tuple, trunk: np.ndarray) -> bytes:
+    """A corpus payload's bytes: a ("from the trunk", d, angle) example becomes a gripper keypoint d m from the
+    trunk's position ``trunk``, horizontally."""
+    if not isinstance(payload, tuple):
+        return payload
+    _, d, a = payload
+    return kp_bytes(gripper=[K(pos=(trunk[0] + d * math.cos(a), trunk[1] + d * math.sin(a), 0.38))])
+
+
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(cmd=malformed)
 def test_malformed_commands_are_refused_with_error_events_and_time_advances(sim, cmd):
     kind, payload = cmd
-    if isinstance(payload, tuple):  # a gripper keypoint d m from the trunk, horizontally, where the trunk is now
-        _, d, a = payload
-        p = sim.data.xpos[sim.model.body("trunk").id]
-        payload = kp_bytes(gripper=[K(pos=(p[0] + d * math.cos(a), p[1] + d * math.sin(a), 0.38))])
+    payload = payload_at(payload, sim.data.xpos[sim.model.body("trunk").id])
     t0, n0 = sim.t, sim.refused
     sim.pop_events()
     assert sim.submit(kind, payload) is False
@@ -762,9 +768,10 @@ def test_hypothesis_corpus_over_the_real_bus_is_refused_with_error_events(bus_no
     node, c = bus_node
     kind, payload = cmd
     n0 = node.sim.refused
-    t0 = c.wait_state().t
+    st = c.wait_state()
+    t0 = st.t
     since = c.event_count
-    c.publish_raw(kind, payload)
+    c.publish_raw(kind, payload_at(payload, st.base.position))
     ev = c.wait_event(lambda e: e.level == "error", since=since, timeout=5)
     assert ev.what == f"refused {kind} command" and ev.detail
     assert node.sim.refused == n0 + 1
