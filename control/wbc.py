@@ -79,8 +79,7 @@ from control.gait import (HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitSchedu
 from planner.se3 import level_pose
 from planner.trajectory import QueuedTrajectory, Trajectory
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
-                           Posture, StanceContact, SwingFoot, Task, TorqueLimits, actuated_rows)
-from control.tasks.base import TaskRows
+                           Posture, StanceContact, SwingFoot, Task, TaskRows, TorqueLimits, actuated_rows)
 from control.tasks.base import native as task_kernels
 
 DEFAULT_PRIORITIES: tuple[tuple[str, ...], ...] = (
