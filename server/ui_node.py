@@ -13,7 +13,7 @@ active plan from the bus in grey.
 
 Controls: play / pause / step / reset / speed (``cmd/sim``), gripper open/close, a red E-STOP in its own
 floating panel (and the Esc hotkey), readouts of the mode, real-time factor, controller status and missed
-deadlines, recent events, uPlot plots, and a timeline slider while a playback publishes
+deadlines (the count, and the share of the last 10 s of ticks: :class:`LateTicks`), recent events, uPlot plots, and a timeline slider while a playback publishes
 ``quadmanip/{r}/playback`` (seeking with ``cmd/playback``).
 
 Keypoints: an editor (:class:`KeypointEditor`) holds the base and gripper keypoints; every keypoint is a
@@ -168,8 +168,39 @@ def body_meshes(model: bus.ModelDescription) -> dict[str, list[tuple[tuple[int, 
 
 
 STALE_AFTER = 1.5  # s of wall time without a state before the readout says the sim is not connected
+LATE_SPAN = 10.0  # s of sim time over which the readout gives the share of control ticks that ended late
 SPEED_HOLD = 2.5  # s after an operator moves the speed slider before it follows the sim's status again
 SEEK_JUMP = 0.5  # s: a playback state this far ahead of the last one is a seek (the metrics start afresh)
+
+
+class LateTicks:
+    """The share of control ticks that ended late (the states' cumulative ``missed_deadlines``) over the last
+    ``span`` s of sim time. A paced node catches a late tick up, so a high share with an RTF of 1 is a machine
+    at its limit, not a fault; the count alone only ever grows."""
+
+    def __init__(self, span: float = LATE_SPAN) -> None:
+        self.span = float(span)
+        self._samples: collections.deque[tuple[float, int]] = collections.deque()
+
+    def add(self, t: float, missed: int) -> None:
+        """One state's sim time and count; a reset or a seek back (time or count going down) starts afresh."""
+        s = self._samples
+        if s and (t < s[-1][0] or missed < s[-1][1]):
+            s.clear()
+        if s and t == s[-1][0]:
+            s[-1] = (t, missed)
+        else:
+            s.append((t, missed))
+        while len(s) > 2 and t - s[1][0] >= self.span:
+            s.popleft()
+
+    def share(self, control_hz: float) -> float | None:
+        """Late ticks over ticks since the oldest sample kept (within [0, 1]); None before a tick has passed."""
+        if len(self._samples) < 2 or not control_hz > 0:
+            return None
+        (t0, m0), (t1, m1) = self._samples[0], self._samples[-1]
+        ticks = (t1 - t0) * control_hz
+        return None if ticks < 1.0 else min(1.0, max(0.0, (m1 - m0) / ticks))
 
 
 @dataclass
@@ -604,6 +635,7 @@ class UiNode:
         self.server: Any = None
         self.static: StaticFileServer | None = None
         self.model: bus.ModelDescription | None = None
+        self._late = LateTicks()
         self.status: bus.Status | None = None
         self._state: bus.State | None = None
         self._state_seq = 0
@@ -1721,10 +1753,13 @@ class UiNode:
             relaxed = f", relaxed: {', '.join(c.relaxed)}" if c.relaxed else ""
             pb = self._playback
             source = pb.source if pb is not None and time.monotonic() - self._playback_stamp < 2.0 else "live"
+            self._late.add(st.t, st.missed_deadlines)
+            share = self._late.share(self.model.control_hz if self.model is not None else 500.0)
+            late = "" if share is None else f", {100.0 * share:.0f} % of the ticks of the last {self._late.span:.0f} s"
             text = (f"**mode:** {st.mode}{' (paused)' if st.paused else ''}{' · **E-STOP**' if st.estop else ''}  \n"
                     f"**t:** {st.t:.2f} s · **RTF:** {st.rtf:.2f} · **source:** {source}  \n"
                     f"**controller:** {ctrl} ({c.solve_ms:.2f} ms{relaxed})  \n"
-                    f"**missed deadlines:** {st.missed_deadlines}  \n"
+                    f"**missed deadlines:** {st.missed_deadlines}{late}  \n"
                     f"**door / handle:** {np.degrees(st.door_angle):.1f}° / {np.degrees(st.handle_angle):.1f}°  \n"
                     f"**operators:** {len(self._ops)} here"
                     + (f", {len(stat.operators)} on the bus" if stat is not None else ""))

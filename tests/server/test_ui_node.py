@@ -18,7 +18,8 @@ from scipy.spatial.transform import Rotation
 
 from server import bus
 from server.sim_node import JointHoldController, SimNode, Simulation
-from server.ui_node import (BODIES, STATIC_DIR, KeypointEditor, StaticFileServer, UiNode, _door_plan_to_command,
+from server.ui_node import (BODIES, STATIC_DIR, KeypointEditor, LateTicks, StaticFileServer, UiNode,
+                            _door_plan_to_command,
                             body_meshes, geom_mesh)
 
 
@@ -783,3 +784,26 @@ def test_the_door_mission_runs_from_the_browser_and_stops_on_request():
         s = wait(lambda: ui._state if ui._state is not None and not ui._state.paused else None, timeout=30,
                  what="the sim resumed")
         assert s.mode in ("stand", "hold")
+
+
+def test_late_ticks_give_the_share_of_the_last_ten_seconds_and_start_afresh_on_a_reset() -> None:
+    """The readout's share of late control ticks: half of them late gives 50 %; ten seconds on time later the
+    late past is forgotten; a reset (time going back) starts again; no share before a tick has passed."""
+    late = LateTicks(span=10.0)
+    assert late.share(500.0) is None
+    missed = 0
+    for k in range(1, 51):  # 10 s of states at 5 Hz, half of the 100 ticks between two of them late
+        missed += 50
+        late.add(0.2 * k, missed)
+    assert late.share(500.0) == pytest.approx(0.5)
+    for k in range(51, 111):  # 12 s more, every tick on time
+        late.add(0.2 * k, missed)
+    assert late.share(500.0) == pytest.approx(0.0, abs=0.02)
+    late.add(0.1, missed + 3)  # a reset: the node's clock restarts, its counters do not
+    assert late.share(500.0) is None
+    late.add(0.1 + 1e-4, missed + 3)  # a twentieth of a tick: still nothing to share
+    assert late.share(500.0) is None
+    late.add(1.1, missed + 3 + 500)  # every tick of a second late (the count cannot say more than every one)
+    assert late.share(500.0) == pytest.approx(1.0)
+    late.add(1.1, missed + 3 + 2000)  # the same state again with a larger count: kept within [0, 1]
+    assert late.share(500.0) == 1.0
