@@ -20,6 +20,8 @@ from libc.string cimport memcpy, memset
 import numpy as np
 import scipy.linalg.cython_lapack as _cython_lapack
 
+from control._arrays cimport _d, _empty1, _empty2, _iempty, _zeros1, _zeros2
+
 cnp.import_array()
 
 ctypedef void (*geqp3_t)(int *m, int *n, double *a, int *lda, int *jpvt, double *tau, double *work, int *lwork,
@@ -103,39 +105,6 @@ cdef inline Py_ssize_t* _idx(object a) except NULL:
 
 
 cdef Py_ssize_t _dummy_idx = 0
-
-
-cdef inline object _empty1(Py_ssize_t n):
-    cdef cnp.npy_intp d = n
-    return cnp.PyArray_EMPTY(1, &d, cnp.NPY_DOUBLE, 0)
-
-
-cdef inline object _zeros1(Py_ssize_t n):
-    cdef cnp.npy_intp d = n
-    return cnp.PyArray_ZEROS(1, &d, cnp.NPY_DOUBLE, 0)
-
-
-cdef inline object _empty2(Py_ssize_t m, Py_ssize_t n, int fortran):
-    cdef cnp.npy_intp d[2]
-    d[0] = m
-    d[1] = n
-    return cnp.PyArray_EMPTY(2, d, cnp.NPY_DOUBLE, fortran)
-
-
-cdef inline object _zeros2(Py_ssize_t m, Py_ssize_t n, int fortran):
-    cdef cnp.npy_intp d[2]
-    d[0] = m
-    d[1] = n
-    return cnp.PyArray_ZEROS(2, d, cnp.NPY_DOUBLE, fortran)
-
-
-cdef inline object _iempty(Py_ssize_t n):
-    cdef cnp.npy_intp d = n
-    return cnp.PyArray_EMPTY(1, &d, cnp.NPY_INTP, 0)
-
-
-cdef inline double* _d(object a):
-    return <double*>cnp.PyArray_DATA(<cnp.ndarray>a)
 
 
 cdef inline double _absmax_m(Mat A) noexcept:

@@ -19,6 +19,8 @@ from libc.math cimport isnan, sqrt
 
 import numpy as np
 
+from control._arrays cimport _d, _empty1, _zeros1, _zeros2
+
 cnp.import_array()
 
 cdef double GRAVITY = 9.81  # control.tasks.friction_cone.GRAVITY and force_regularization.GRAVITY
@@ -50,27 +52,6 @@ cdef Arr _arr(object a, int ndim) except *:
         else:
             r.n2, r.s2 = cnp.PyArray_DIMS(x)[2], s // 8
     return r
-
-
-cdef inline object _zeros2(Py_ssize_t m, Py_ssize_t n):
-    cdef cnp.npy_intp d[2]
-    d[0] = m
-    d[1] = n
-    return cnp.PyArray_ZEROS(2, d, cnp.NPY_DOUBLE, 0)
-
-
-cdef inline object _zeros1(Py_ssize_t n):
-    cdef cnp.npy_intp d = n
-    return cnp.PyArray_ZEROS(1, &d, cnp.NPY_DOUBLE, 0)
-
-
-cdef inline object _empty1(Py_ssize_t n):
-    cdef cnp.npy_intp d = n
-    return cnp.PyArray_EMPTY(1, &d, cnp.NPY_DOUBLE, 0)
-
-
-cdef inline double* _d(object a):
-    return <double*>cnp.PyArray_DATA(<cnp.ndarray>a)
 
 
 cdef enum:
@@ -119,7 +100,7 @@ def floating_base(M, Jf, h, Py_ssize_t nx):
     """(A, b) of FloatingBaseDynamics.compute: [M_u, -J_{c,u}^T] and -h_u."""
     cdef Arr m = _arr(M, 2), j = _arr(Jf, 3), hv = _arr(h, 1)
     cdef Py_ssize_t nv = m.n1, r, c, i, k
-    A = _zeros2(6, nx)
+    A = _zeros2(6, nx, 0)
     b = _empty1(6)
     cdef double *a = _d(A)
     cdef double *bp = _d(b)
@@ -137,7 +118,7 @@ def actuated_matrix(M, Jf, Py_ssize_t nx):
     """T = [M_a, -J_{c,a}^T] of eq (5) (control.tasks.torque_limits._actuated_matrix)."""
     cdef Arr m = _arr(M, 2), j = _arr(Jf, 3)
     cdef Py_ssize_t nv = m.n1, nu = m.n0 - 6, r, c, i, k
-    T = _zeros2(nu, nx)
+    T = _zeros2(nu, nx, 0)
     cdef double *t = _d(T)
     for r in range(nu):
         for c in range(nv):
@@ -153,7 +134,7 @@ def torque_limits(T, t0, effort, double margin):
     cdef Arr tm = _arr(T, 2), tv = _arr(t0, 1), ev = _arr(effort, 1)
     cdef Py_ssize_t nu = tm.n0, nx = tm.n1, r, c
     cdef double lim, x
-    C = _zeros2(2 * nu, nx)
+    C = _zeros2(2 * nu, nx, 0)
     d = _empty1(2 * nu)
     cdef double *cp = _d(C)
     cdef double *dp = _d(d)
@@ -174,7 +155,7 @@ def contact(Jf, drift, velocity, stance, double kd, Py_ssize_t nx):
     cdef Py_ssize_t n = j.n0, nv = j.n2, i, k, c
     cdef bint st[MAX_CONTACTS]
     _flags(stance, n, st)
-    A = _zeros2(3 * n, nx)
+    A = _zeros2(3 * n, nx, 0)
     b = _zeros1(3 * n)
     cdef double *a = _d(A)
     cdef double *bp = _d(b)
@@ -197,7 +178,7 @@ def friction_cone(stance, load, double mu, double f_min, double f_max, double ma
     cdef bint st[MAX_CONTACTS]
     cdef double l, cap, fmx, fmn
     _flags(stance, n, st)
-    C = _zeros2(6 * n, nx)
+    C = _zeros2(6 * n, nx, 0)
     d = _zeros1(6 * n)
     cdef double *cp = _d(C)
     cdef double *dp = _d(d)
@@ -258,7 +239,7 @@ def swing_feet(Jf, drift, positions, velocities, stance, target_p, target_v, tar
     cdef double e[3]
     cdef double acc
     _flags(stance, n, st)
-    A = _zeros2(3 * n, nx)
+    A = _zeros2(3 * n, nx, 0)
     b = _zeros1(3 * n)
     cdef double *a = _d(A)
     cdef double *bp = _d(b)
@@ -332,7 +313,7 @@ def frame_pose(J, drift, accel, twist, frame_twist, e, kp, kd, term, tuple direc
     cdef Arr tm = _arr(term, 1) if integrating else ev
     cdef Py_ssize_t m = len(directions), nv = jm.n1, r, c, k
     cdef double a
-    A = _zeros2(m, nx)
+    A = _zeros2(m, nx, 0)
     b = _empty1(m)
     cdef double *ap = _d(A)
     cdef double *bp = _d(b)
@@ -412,11 +393,11 @@ def stack(list rows, list scales):
     cdef double *cp = NULL
     cdef double *dp = NULL
     if n >= 0:
-        A = _zeros2(ma, n)
+        A = _zeros2(ma, n, 0)
         b = _empty1(ma)
         ap, bp = _d(A), _d(b)
     if nc >= 0:
-        C = _zeros2(mc, nc)
+        C = _zeros2(mc, nc, 0)
         d = _empty1(mc)
         cp, dp = _d(C), _d(d)
     for t in range(nt):
