@@ -73,6 +73,22 @@ cdef bint* _flags(object a, Py_ssize_t n, bint *out) except NULL:
     return out
 
 
+cdef inline void _foot_rows(Arr j, Py_ssize_t i, double *a, Py_ssize_t nx) noexcept:
+    """Foot i's Jacobian (3 x nv of the (n, 3, nv) ``j``) into rows 3i..3i+2 of the C-order ``a`` (nx columns)."""
+    cdef Py_ssize_t k, c
+    for k in range(3):
+        for c in range(j.n2):
+            a[(3 * i + k) * nx + c] = j.p[i * j.s0 + k * j.s1 + c * j.s2]
+
+
+cdef object _float_array(object a):
+    """``a`` itself when it is a float64 array, else converted as numpy would (the feet's load factors may be
+    a list); the caller keeps the result alive while it reads it through :func:`_arr`."""
+    if type(a) is np.ndarray and (<cnp.ndarray>a).dtype == np.float64:
+        return a
+    return np.asarray(a, dtype=float)
+
+
 cdef inline double _minimum(double a, double b) noexcept:
     """np.minimum of two floats (NaN propagates)."""
     return a if (a <= b or isnan(a)) else b
@@ -96,37 +112,37 @@ cdef inline double _clip(double x, double lo, double hi) noexcept:
 # the tasks (each function names the reference it twins)
 # ---------------------------------------------------------------------------------------------------------------
 
-def floating_base(M, Jf, h, Py_ssize_t nx):
-    """(A, b) of FloatingBaseDynamics.compute: [M_u, -J_{c,u}^T] and -h_u."""
-    cdef Arr m = _arr(M, 2), j = _arr(Jf, 3), hv = _arr(h, 1)
+cdef object _dynamics_rows(object M, object Jf, Py_ssize_t r0, Py_ssize_t r1, Py_ssize_t nx):
+    """Rows r0..r1 of [M, -J_c^T] over x = [vdot; lambda]: the equations of motion's rows of the generalised
+    coordinates r0..r1 (the first six: unactuated; the rest: eq (5))."""
+    cdef Arr m = _arr(M, 2), j = _arr(Jf, 3)
     cdef Py_ssize_t nv = m.n1, r, c, i, k
-    A = _zeros2(6, nx, 0)
-    b = _empty1(6)
-    cdef double *a = _d(A)
-    cdef double *bp = _d(b)
-    for r in range(6):
+    out = _zeros2(r1 - r0, nx, 0)
+    cdef double *a = _d(out)
+    for r in range(r1 - r0):
         for c in range(nv):
-            a[r * nx + c] = m.p[r * m.s0 + c * m.s1]
+            a[r * nx + c] = m.p[(r0 + r) * m.s0 + c * m.s1]
         for i in range(j.n0):
             for k in range(3):
-                a[r * nx + nv + 3 * i + k] = -j.p[i * j.s0 + k * j.s1 + r * j.s2]
+                a[r * nx + nv + 3 * i + k] = -j.p[i * j.s0 + k * j.s1 + (r0 + r) * j.s2]
+    return out
+
+
+def floating_base(M, Jf, h, Py_ssize_t nx):
+    """(A, b) of FloatingBaseDynamics.compute: [M_u, -J_{c,u}^T] and -h_u."""
+    cdef Arr hv = _arr(h, 1)
+    A = _dynamics_rows(M, Jf, 0, 6, nx)
+    b = _empty1(6)
+    cdef double *bp = _d(b)
+    cdef Py_ssize_t r
+    for r in range(6):
         bp[r] = -hv.p[r * hv.s0]
     return A, b
 
 
 def actuated_matrix(M, Jf, Py_ssize_t nx):
     """T = [M_a, -J_{c,a}^T] of eq (5) (control.tasks.torque_limits._actuated_matrix)."""
-    cdef Arr m = _arr(M, 2), j = _arr(Jf, 3)
-    cdef Py_ssize_t nv = m.n1, nu = m.n0 - 6, r, c, i, k
-    T = _zeros2(nu, nx, 0)
-    cdef double *t = _d(T)
-    for r in range(nu):
-        for c in range(nv):
-            t[r * nx + c] = m.p[(6 + r) * m.s0 + c * m.s1]
-        for i in range(j.n0):
-            for k in range(3):
-                t[r * nx + nv + 3 * i + k] = -j.p[i * j.s0 + k * j.s1 + (6 + r) * j.s2]
-    return T
+    return _dynamics_rows(M, Jf, 6, (<cnp.ndarray?>M).shape[0], nx)
 
 
 def torque_limits(T, t0, effort, double margin):
@@ -152,7 +168,7 @@ def torque_limits(T, t0, effort, double margin):
 def contact(Jf, drift, velocity, stance, double kd, Py_ssize_t nx):
     """(A, b) of StanceContact.compute: J_i vdot = -Jdot_i v - K_d J_i v for a stance foot, lambda_i = 0 else."""
     cdef Arr j = _arr(Jf, 3), dr = _arr(drift, 2), ve = _arr(velocity, 2)
-    cdef Py_ssize_t n = j.n0, nv = j.n2, i, k, c
+    cdef Py_ssize_t n = j.n0, nv = j.n2, i, k
     cdef bint st[MAX_CONTACTS]
     _flags(stance, n, st)
     A = _zeros2(3 * n, nx, 0)
@@ -160,10 +176,10 @@ def contact(Jf, drift, velocity, stance, double kd, Py_ssize_t nx):
     cdef double *a = _d(A)
     cdef double *bp = _d(b)
     for i in range(n):
+        if st[i]:
+            _foot_rows(j, i, a, nx)
         for k in range(3):
             if st[i]:
-                for c in range(nv):
-                    a[(3 * i + k) * nx + c] = j.p[i * j.s0 + k * j.s1 + c * j.s2]
                 bp[3 * i + k] = -dr.p[i * dr.s0 + k * dr.s1] - kd * ve.p[i * ve.s0 + k * ve.s1]
             else:
                 a[(3 * i + k) * nx + nv + 3 * i + k] = 1.0
@@ -173,6 +189,7 @@ def contact(Jf, drift, velocity, stance, double kd, Py_ssize_t nx):
 def friction_cone(stance, load, double mu, double f_min, double f_max, double mass, Py_ssize_t nv, Py_ssize_t nx):
     """(C, d) of FrictionCone.compute: the pyramid's four faces and the normal-force bounds of each stance foot,
     the upper bound capped by the foot's load factor below 1."""
+    load = _float_array(load)
     cdef Arr lo = _arr(load, 1)
     cdef Py_ssize_t n = lo.n0, i, row, col
     cdef bint st[MAX_CONTACTS]
@@ -234,7 +251,7 @@ def swing_feet(Jf, drift, positions, velocities, stance, target_p, target_v, tar
     writes each foot's position error into ``last_error`` (0 in stance)."""
     cdef Arr j = _arr(Jf, 3), dr = _arr(drift, 2), fp = _arr(positions, 2), fv = _arr(velocities, 2)
     cdef Arr tp = _arr(target_p, 2), tv = _arr(target_v, 2), ta = _arr(target_a, 2), le = _arr(last_error, 1)
-    cdef Py_ssize_t n = j.n0, nv = j.n2, i, k, c
+    cdef Py_ssize_t n = j.n0, nv = j.n2, i, k
     cdef bint st[MAX_CONTACTS]
     cdef double e[3]
     cdef double acc
@@ -250,11 +267,10 @@ def swing_feet(Jf, drift, positions, velocities, stance, target_p, target_v, tar
         for k in range(3):
             e[k] = tp.p[i * tp.s0 + k * tp.s1] - fp.p[i * fp.s0 + k * fp.s1]
         le.p[i * le.s0] = sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+        _foot_rows(j, i, a, nx)
         for k in range(3):
             acc = (ta.p[i * ta.s0 + k * ta.s1] + kp * e[k]) \
                 + kd * (tv.p[i * tv.s0 + k * tv.s1] - fv.p[i * fv.s0 + k * fv.s1])
-            for c in range(nv):
-                a[(3 * i + k) * nx + c] = j.p[i * j.s0 + k * j.s1 + c * j.s2]
             bp[3 * i + k] = acc - dr.p[i * dr.s0 + k * dr.s1]
     return A, b
 
@@ -280,6 +296,7 @@ def posture(reference, q, v, dofs, double kp, double kd):
 def force_regularization(stance, load, double mass):
     """b of ForceRegularization.compute: (0, 0, m g l_i / sum_j l_j) for each stance foot, l clipped to [0, 1]
     (an even share when no stance foot carries load), 0 for swing feet."""
+    load = _float_array(load)
     cdef Arr lo = _arr(load, 1)
     cdef Py_ssize_t n = lo.n0, i
     cdef bint st[MAX_CONTACTS]

@@ -26,10 +26,7 @@ class ForceRegularization(Task):
         A = _force_rows(nv, ws.robot.nx)
         k = native(ws)
         if k is not None:
-            load = self.load
-            if type(load) is not np.ndarray or load.dtype != np.float64:
-                load = np.asarray(load, dtype=float)
-            return TaskRows(A=A, b=k.force_regularization(ws.stance, load, ws.robot.mass))
+            return TaskRows(A=A, b=k.force_regularization(ws.stance, self.load, ws.robot.mass))
         b = np.zeros(3 * n)
         share = np.where(ws.stance, np.clip(self.load, 0.0, 1.0), 0.0)
         total = float(share.sum())

@@ -37,10 +37,7 @@ class FrictionCone(Task):
         nv, n = ws.robot.nv, ws.robot.ncontact
         k = native(ws)
         if k is not None:
-            load = self.load
-            if type(load) is not np.ndarray or load.dtype != np.float64:
-                load = np.asarray(load, dtype=float)
-            C, d = k.friction_cone(ws.stance, load, self.mu, self.f_min, self.f_max, ws.robot.mass, nv, ws.robot.nx)
+            C, d = k.friction_cone(ws.stance, self.load, self.mu, self.f_min, self.f_max, ws.robot.mass, nv, ws.robot.nx)
             return TaskRows(C=C, d=d)
         face = np.array([[1.0, 0.0, -self.mu], [-1.0, 0.0, -self.mu], [0.0, 1.0, -self.mu], [0.0, -1.0, -self.mu],
                          [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]])
