@@ -239,7 +239,6 @@ class WholeBodyController:
         self.robot = RobotDescription.build(robot)
         self.ws = Workspace.create(self.robot)
         self.ws.native = bool(self.config.native)
-        self._level_names: dict[tuple[str, ...], str] = {}
         r, c = self.robot, self.config
         stand = models.standing_qpos(r.params, arm=c.arm_posture)
         self.tasks: dict[str, Task] = {
@@ -468,11 +467,8 @@ class WholeBodyController:
                     pass
             if parts is None:
                 parts = stack_rows(rows, scales)
-            label = self._level_names.get(names)
-            if label is None:
-                label = self._level_names[names] = "+".join(names)
             # its entries are checked for NaN and inf as the solver reads them
-            out.append(hqp.Level.stacked(*parts, name=label))
+            out.append(hqp.Level.stacked(*parts, name="+".join(names)))
         return out
 
     def _level_tasks(self, names: tuple[str, ...]) -> list[Task]:

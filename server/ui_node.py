@@ -13,8 +13,8 @@ active plan from the bus in grey.
 
 Controls: play / pause / step / reset / speed (``cmd/sim``), gripper open/close, a red E-STOP in its own
 floating panel (and the Esc hotkey), readouts of the mode, real-time factor, controller status and missed
-deadlines (the count, and the share of the last 10 s of ticks: :class:`LateTicks`), recent events, uPlot plots, and a timeline slider while a playback publishes
-``quadmanip/{r}/playback`` (seeking with ``cmd/playback``).
+deadlines (the count, and the share of the last 10 s of ticks: :class:`LateTicks`), recent events, uPlot plots,
+and a timeline slider while a playback publishes ``quadmanip/{r}/playback`` (seeking with ``cmd/playback``).
 
 Keypoints: an editor (:class:`KeypointEditor`) holds the base and gripper keypoints; every keypoint is a
 shared transform gizmo. Keypoint ``i`` ends segment ``i`` whose duration, interpolation mode and time scaling

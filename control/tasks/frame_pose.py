@@ -112,19 +112,18 @@ class FramePose(Task):
 
     def desired_acceleration(self, ws: Workspace) -> np.ndarray:
         """a* = a_ff + Kp e + Kd (twist_ff - twist) (+ the integral term), world-aligned."""
-        e = self._error(ws)
-        self.last_error = e
-        gains = self._gains()
-        kp, kd = gains[0], gains[1]
+        e, kp, kd, term = self._feedback(ws)
         a = self.accel + kp * e + kd * (self.twist - ws.frame_twist(self.frame))
-        term = self._integral_term(ws, e, gains)
         return a if term is None else a + term
 
-    def _integral_term(self, ws: Workspace, e: np.ndarray, gains: tuple) -> np.ndarray | None:
-        """K_i integral(e) dt, clamped to ``integral_limit`` (anti-windup: the integral keeps what the clamp
-        lets through), after adding e over the time since the last tick (at most 10 ms); None without an
-        integral gain."""
-        _, _, ki, integrating, on, ki_div = gains
+    def _feedback(self, ws: Workspace) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """(e, Kp, Kd, integral term) of this tick, keeping e as ``last_error`` and advancing the integral: the
+        integral term is K_i integral(e) dt, clamped to ``integral_limit`` (anti-windup: the integral keeps what
+        the clamp lets through), after adding e over the time since the last tick (at most 10 ms); None without
+        an integral gain."""
+        e = self._error(ws)
+        self.last_error = e
+        kp, kd, ki, integrating, on, ki_div = self._gains()
         term = None
         if integrating:
             dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
@@ -133,7 +132,7 @@ class FramePose(Task):
             term = np.minimum(np.maximum(ki * self.integral, -lim), lim)  # np.clip's values, without its overhead
             self.integral = np.where(on, term / ki_div, 0.0)
         self.last_time = ws.t
-        return term
+        return e, kp, kd, term
 
     def _error(self, ws: Workspace) -> np.ndarray:
         """pose_error of the frame against the target (read-only), computed once per workspace update for tasks
@@ -167,12 +166,9 @@ class FramePose(Task):
         J = ws.frame_jacobian(self.frame)
         k = native(ws)
         if k is not None:  # desired_acceleration's terms, each row built in the kernel
-            e = self._error(ws)
-            self.last_error = e
-            gains = self._gains()
-            term = self._integral_term(ws, e, gains)
+            e, kp, kd, term = self._feedback(ws)
             A, b = k.frame_pose(J, ws.frame_drift(self.frame), self.accel, self.twist, ws.frame_twist(self.frame), e,
-                                gains[0], gains[1], term, self.directions, ws.robot.nx)
+                                kp, kd, term, self.directions, ws.robot.nx)
             return TaskRows(A=A, b=b)
         b = self.desired_acceleration(ws) - ws.frame_drift(self.frame)
         if self.directions != ALL_DIRECTIONS:
