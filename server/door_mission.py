@@ -1276,11 +1276,12 @@ class DoorMission:
     # ---- outputs -----------------------------------------------------------------------------------------
     def tracked(self) -> dict[str, np.ndarray]:
         """Measured base and gripper poses re-timed onto the plan's clock (per phase: plan start + time since the
-        phase's last attempt started, clamped to the phase's planned duration), for Fig. 3."""
+        phase's last attempt started, clamped to the phase's planned duration), for Fig. 3, with the states'
+        tracking errors (``base_error``, ``gripper_error``, m) at the same times."""
         last: dict[str, PhaseResult] = {}
         for p in self.phases:
             last[p.name] = p
-        t_out, base, grip = [], [], []
+        t_out, base, grip, base_err, grip_err = [], [], [], [], []
         order = sorted(last.values(), key=lambda p: p.t_start)
         for s in self.states:
             ph = None
@@ -1293,10 +1294,14 @@ class DoorMission:
             t_out.append(ph.plan_start + min(s.t - ph.t_start, dur))
             base.append(_matrix(s.base))
             grip.append(_matrix(s.gripper))
-        return {"t": np.array(t_out), "base": np.array(base), "gripper": np.array(grip)}
+            base_err.append(s.base_error)
+            grip_err.append(s.gripper_error)
+        return {"t": np.array(t_out), "base": np.array(base).reshape(-1, 4, 4),
+                "gripper": np.array(grip).reshape(-1, 4, 4), "base_error": np.array(base_err),
+                "gripper_error": np.array(grip_err)}
 
     def plot(self, path: str) -> Path:
-        """Fig. 3: the planned and the tracked base and gripper trajectories."""
+        """Fig. 3: the planned and the tracked base and gripper trajectories, and their tracking errors."""
         from planner.plot import plot_plan
 
         return plot_plan(self.plan, path, tracked=self.tracked())

@@ -223,6 +223,10 @@ def test_plot_of_planned_and_tracked(standing_push, tmp_path):
     assert len(kept) == len(tr["t"]) > 100
     np.testing.assert_allclose(tr["base"][:, :3, 3], [st.base.position for st in kept], atol=1e-12)
     np.testing.assert_allclose(tr["gripper"][:, :3, 3], [st.gripper.position for st in kept], atol=1e-12)
+    # the third row's tracking errors are the states' own, at the same times
+    assert tr["base_error"].tolist() == [st.base_error for st in kept]
+    assert tr["gripper_error"].tolist() == [st.gripper_error for st in kept]
+    assert tr["gripper_error"].max() > 0.0
     assert tr["t"][0] >= -1e-9 and tr["t"][-1] <= mission.plan.duration + 1e-9
     out = mission.plot(str(tmp_path / "fig3.png"))
     assert out.stat().st_size > 10_000
