@@ -129,6 +129,11 @@ def main() -> int:
         wait(lambda: ui.scene_ready.is_set(), timeout=60, what="the UI scene")
         time.sleep(1.0)
         out["ui_no_browser"] = phase(watch, a.seconds)
+        if not os.path.exists(CHROMIUM):  # the browser phases need it, as the browser tests do
+            out["ui_two_browsers"] = {"skipped": f"needs Debian's chromium at {CHROMIUM} (apt-get install chromium)"}
+            out["targets"] = {"rtf_two_browsers>=0.98": None, "ui_cpu_share<=0.20": None,
+                              "drag_to_plan_on_screen<=100ms": None}
+            return 0
 
         from playwright.sync_api import sync_playwright
 
@@ -203,7 +208,7 @@ def main() -> int:
         if node is not None:
             node.stop()
             sim_thread.join(10)
-    print(json.dumps(out))
+        print(json.dumps(out))
     return 0
 
 
