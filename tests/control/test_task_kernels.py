@@ -19,7 +19,7 @@ from control.tasks.base import NATIVE_AVAILABLE, TaskRows, native
 from control.wbc import WbcConfig, WholeBodyController, stack_rows
 from planner import Trajectory
 
-from .tasks.conftest import random_state
+from .tasks.helpers import random_state
 
 
 @pytest.fixture(scope="module")
