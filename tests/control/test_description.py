@@ -8,14 +8,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control.description import RobotDescription, Workspace
+from control.description import Workspace
 from control.tasks import actuated_rows
 from tests.control.tasks.helpers import WORLD, random_state
-
-
-@pytest.fixture(scope="module")
-def robot() -> RobotDescription:
-    return RobotDescription.build()
 
 
 def test_the_description_is_immutable_down_to_its_limits(robot):

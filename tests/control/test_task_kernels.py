@@ -12,7 +12,7 @@ import pytest
 
 import models
 from control import _task_kernels as kernels  # no skip: an install that did not build them must fail here
-from control.description import RobotDescription, Workspace
+from control.description import Workspace
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits, Posture,
                            StanceContact, SwingFoot, TorqueLimits, actuated_rows)
 from control.tasks.base import NATIVE_AVAILABLE, TaskRows, native
@@ -20,11 +20,6 @@ from control.wbc import WbcConfig, WholeBodyController, stack_rows
 from planner import Trajectory
 
 from .tasks.helpers import random_state
-
-
-@pytest.fixture(scope="module")
-def robot() -> RobotDescription:
-    return RobotDescription.build()
 
 
 def same_bits(a: np.ndarray | None, b: np.ndarray | None) -> bool:

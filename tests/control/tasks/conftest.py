@@ -5,13 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.description import RobotDescription, Workspace
+from control.description import Workspace
 from tests.control.tasks.helpers import random_state
-
-
-@pytest.fixture(scope="module")
-def robot() -> RobotDescription:
-    return RobotDescription.build()
 
 
 @pytest.fixture(params=[(seed, native) for seed in (0, 1, 2) for native in (True, False)],
