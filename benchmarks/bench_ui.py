@@ -37,6 +37,7 @@ from server import bus
 from server.ui_node import UiNode
 
 CHROMIUM = "/usr/bin/chromium"
+TARGETS = ("rtf_two_browsers>=0.98", "ui_cpu_share<=0.20", "drag_to_plan_on_screen<=100ms")  # issue 7's goals
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
 
@@ -131,8 +132,7 @@ def main() -> int:
         out["ui_no_browser"] = phase(watch, a.seconds)
         if not os.path.exists(CHROMIUM):  # the browser phases need it, as the browser tests do
             out["ui_two_browsers"] = {"skipped": f"needs Debian's chromium at {CHROMIUM} (apt-get install chromium)"}
-            out["targets"] = {"rtf_two_browsers>=0.98": None, "ui_cpu_share<=0.20": None,
-                              "drag_to_plan_on_screen<=100ms": None}
+            out["targets"] = dict.fromkeys(TARGETS)
             return 0
 
         from playwright.sync_api import sync_playwright
@@ -188,11 +188,11 @@ def main() -> int:
                                           "lost": len(plan_ms) - len(ok)}
             out["planner_redraw_ms_median"] = round(float(np.median(list(ui.timings))), 2)
             br.close()
-        out["targets"] = {
-            "rtf_two_browsers>=0.98": out["ui_two_browsers"]["rtf"] >= 0.98,
-            "ui_cpu_share<=0.20": (out["ui_node_cpu_share_two_browsers"] <= 0.20) if not a.same_process else None,
-            "drag_to_plan_on_screen<=100ms": out["drag_to_scene_ms"]["median"] <= 100.0,
-        }
+        out["targets"] = dict(zip(TARGETS, (
+            out["ui_two_browsers"]["rtf"] >= 0.98,
+            (out["ui_node_cpu_share_two_browsers"] <= 0.20) if not a.same_process else None,
+            out["drag_to_scene_ms"]["median"] <= 100.0,
+        )))
         out["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
     finally:
         if ui is not None:

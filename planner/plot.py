@@ -115,7 +115,7 @@ def plot_plan(door_plan: DoorPlan, path: str | Path, tracked: Any = None, sample
             ax_r.plot(t, np.degrees(rpy(X)[:, i]), color=c, label=f"{lab} plan")
         if track is not None:
             tt = track.t
-            Y = track.base if frame == "base" else track.gripper
+            Y = getattr(track, frame)
             if Y is not None:
                 for i, (lab, c) in enumerate(zip("xyz", _COLORS)):
                     ax_p.plot(tt, Y[:, i, 3], color=c, ls="--", lw=1.0, label=f"{lab} tracked")
@@ -132,7 +132,7 @@ def plot_plan(door_plan: DoorPlan, path: str | Path, tracked: Any = None, sample
         panels = [ax_p, ax_r]
         if rows == 3:
             ax_e = axes[2, col]
-            e = track.base_error if frame == "base" else track.gripper_error
+            e = getattr(track, f"{frame}_error")
             if e is not None and len(e):
                 ax_e.plot(track.t, e * 1e3, color="k", lw=1.0, label=f"{frame} error")
                 ax_e.set_title(f"{frame} tracking error: RMS {np.sqrt(np.mean(e ** 2)) * 1e3:.1f} mm, "
