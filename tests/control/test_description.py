@@ -13,6 +13,15 @@ from control.tasks import actuated_rows
 from tests.control.tasks.helpers import WORLD, random_state
 
 
+def _frames(robot, q, v) -> pin.Data:
+    """Pinocchio's own frame placements, Jacobians and velocities at (q, v), vdot = 0, on data of their own."""
+    data = robot.model.createData()
+    pin.forwardKinematics(robot.model, data, q, v, np.zeros(robot.nv))
+    pin.computeJointJacobians(robot.model, data, q)
+    pin.updateFramePlacements(robot.model, data)
+    return data
+
+
 def test_the_description_is_immutable_down_to_its_limits(robot):
     with pytest.raises(dataclasses.FrozenInstanceError):
         robot.mass = 1.0
@@ -38,9 +47,7 @@ def test_workspace_dynamics_are_pinocchios(robot):
     np.testing.assert_array_equal(w.M, w.M.T)
     h = pin.rnea(robot.model, data, q, v, np.zeros(robot.nv)) + robot.model.damping * v - tau_ext
     np.testing.assert_allclose(w.h, h, atol=1e-10)
-    pin.forwardKinematics(robot.model, data, q, v, np.zeros(robot.nv))
-    pin.computeJointJacobians(robot.model, data, q)
-    pin.updateFramePlacements(robot.model, data)
+    data = _frames(robot, q, v)
     for i, fid in enumerate(robot.foot_frames):
         J = pin.getFrameJacobian(robot.model, data, fid, WORLD)[:3]
         np.testing.assert_allclose(w.foot_jacobians[i], J, atol=1e-12)
@@ -64,10 +71,7 @@ def test_workspace_frame_terms_are_kept_per_update_read_only_and_renewed(robot):
         assert not arr.flags.writeable
         with pytest.raises(ValueError):
             arr[0] = 1.0
-    data = robot.model.createData()  # independent Pinocchio evaluation of the same terms
-    pin.forwardKinematics(robot.model, data, q, v, np.zeros(robot.nv))
-    pin.computeJointJacobians(robot.model, data, q)
-    pin.updateFramePlacements(robot.model, data)
+    data = _frames(robot, q, v)  # independent Pinocchio evaluation of the same terms
     np.testing.assert_allclose(X, data.oMf[g].homogeneous, atol=1e-12)
     np.testing.assert_allclose(J, pin.getFrameJacobian(robot.model, data, g, WORLD), atol=1e-12)
     np.testing.assert_allclose(tw, pin.getFrameVelocity(robot.model, data, g, WORLD).vector, atol=1e-12)
