@@ -23,7 +23,7 @@ from control._arrays cimport _d, _empty1, _zeros1, _zeros2
 
 cnp.import_array()
 
-cdef double GRAVITY = 9.81  # control.tasks.friction_cone.GRAVITY and force_regularization.GRAVITY
+cdef double GRAVITY = 9.81  # control.description.GRAVITY
 
 
 ctypedef struct Arr:

@@ -18,6 +18,8 @@ import models
 from models import figures as F
 
 WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+GRAVITY = 9.81
+"""Gravity the controller assumes (m/s^2): the weight tasks' m g and the capture point's sqrt(h / g)."""
 
 
 @dataclass(frozen=True)

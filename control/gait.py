@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from control.description import GRAVITY
 from models import figures as robot_figures
 from models.robot import RobotParams
 from planner.se3 import rigid_transform_errors
@@ -38,8 +39,6 @@ LEGS: tuple[str, str, str, str] = ("FL", "FR", "RL", "RR")
 GAITS: tuple[str, str, str] = ("stand", "crawl", "trot")
 """Gait names accepted by :attr:`GaitScheduler.force_gait`."""
 
-GRAVITY = 9.81
-"""Gravity used in the capture-point correction sqrt(h / g), m/s^2."""
 HIP_X = robot_figures.HIP_ORIGIN[0]
 """Hip joint x from the trunk centre (Aliengo), m."""
 HIP_Y = robot_figures.HIP_ORIGIN[1]

@@ -11,10 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.description import Workspace
+from control.description import GRAVITY, Workspace
 from control.tasks.base import Task, TaskRows, native
-
-GRAVITY = 9.81
 
 
 @dataclass

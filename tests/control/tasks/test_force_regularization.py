@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from control.description import GRAVITY
 from control.tasks import ForceRegularization
-from control.tasks.force_regularization import GRAVITY
 
 
 def test_force_regularisation_shares_the_weight(ws):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from control.description import GRAVITY
 from control.tasks import FrictionCone
-from control.tasks.friction_cone import GRAVITY
 
 
 def _feasible(ws, rows, forces) -> bool:
