@@ -448,17 +448,18 @@ def weld_force(model, data, index: DoorIndex | None = None) -> float:
 
 def weld_rows(model, data, index: DoorIndex | None = None) -> np.ndarray:
     """Indices of the ``grasp`` weld's rows in data.efc_* (empty when the weld is off): 3 force, 3 torque."""
-    import mujoco
-
     eq = model.equality(GRASP_WELD).id if index is None else index.weld
     if not data.eq_active[eq] or not data.nefc:
         return np.zeros(0, dtype=int)
-    # MuJoCo puts the equality rows first (data.ne of them, then friction, limit and contact rows): a dozen ids,
-    # cheaper as a Python list than as numpy masks over every row (this runs every physics step while grasped)
-    eq_type = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
-    ne = data.ne
-    return np.array([i for i, (t, k) in enumerate(zip(data.efc_type[:ne].tolist(), data.efc_id[:ne].tolist()))
-                     if t == eq_type and k == eq], dtype=int)
+    # MuJoCo puts the equality rows first (data.ne of them, then friction, limit and contact rows), each active
+    # constraint's rows together: the weld's are the run of its id among a dozen ids, found in a Python list
+    # (cheaper than numpy masks over every row; this runs every physics step while grasped)
+    ids = data.efc_id[:data.ne].tolist()
+    try:
+        start = ids.index(eq)
+    except ValueError:  # active, but not in these rows yet (engaged since the last step)
+        return np.zeros(0, dtype=int)
+    return np.arange(start, start + ids.count(eq))
 
 
 def grasp_force(model, data) -> float:

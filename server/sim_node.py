@@ -225,6 +225,7 @@ class Simulation:
         self._grip_site = self.model.site("gripper").id
         self._floor = self.model.geom("floor").id
         self._feet = [self.model.geom(f).id for f in models.FEET]
+        self._foot_of = {g: leg for leg, g in enumerate(self._feet)}  # foot geom id -> leg index, FL FR RL RR
         self._hand_geoms = self._subtree_geoms(self.model.site_bodyid[self._grip_site])
         self._robot_geoms = self._subtree_geoms(self._trunk)
         # per geom id: hand geom? robot geom? (lists: the per-step hand force loops over a dozen contacts in
@@ -790,15 +791,17 @@ class Simulation:
     def _foot_forces(self) -> list[float]:
         """The normal contact force (N) of each foot on the floor, FL FR RL RR."""
         feet = [0.0] * 4
+        d = self.data
+        if not d.ncon:
+            return feet
+        floor, foot_of = self._floor, self._foot_of
         f6 = np.zeros(6)
-        for i in range(self.data.ncon):
-            c = self.data.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if self._floor in (g1, g2):
-                other = g2 if g1 == self._floor else g1
-                if other in self._feet:
-                    mujoco.mj_contactForce(self.model, self.data, i, f6)
-                    feet[self._feet.index(other)] += abs(float(f6[0]))
+        for i, (g1, g2) in enumerate(zip(d.contact.geom1.tolist(), d.contact.geom2.tolist())):
+            if g1 == floor or g2 == floor:
+                leg = foot_of.get(g2 if g1 == floor else g1)
+                if leg is not None:
+                    mujoco.mj_contactForce(self.model, d, i, f6)
+                    feet[leg] += abs(float(f6[0]))
         return feet
 
     def _hand_force(self) -> float:
