@@ -3,6 +3,11 @@
 Prints one JSON object:
 - ``mission``: the default door from the default start (outcome, the phase it reached, sim s, wall s,
   realtime factor (goal >= 3), HQP median/p99 ms);
+- ``tick``: where that run's control ticks went, every tick counted: the mean and the median tick, and the
+  mean microseconds a tick of each stage of ``WholeBodyController.compute`` (``control.wbc.STAGES``, from
+  ``WbcStatus.stage_ms``), of the simulation's own handling of the tick around it (``sim_control``), and of
+  everything between two ticks (``physics_and_sim``: MuJoCo's two steps, the contacts, the grasp and the hand
+  force, the 100 Hz state and the mission's checks); the parts add up to the wall time a tick;
 - ``standing``: the part that needs no walking (start at the stance; grasp, turn, push to 15 deg standing);
 - ``bus_lockstep``: the same mission on the bus against a ``quadmanip sim`` process, in lock step
   (``quadmanip mission door --connect``): its wall time, ``same_as_embedded`` (every figure of the report
@@ -60,6 +65,41 @@ def _on_the_bus(*options: str) -> dict:
         stop_process(sim)
 
 
+def _with_tick_parts(run) -> tuple[dict, dict]:
+    """``run()``'s report, and where its control ticks went (the ``tick`` figures of the module docstring).
+    Each tick is timed around ``Simulation._control``, which costs well under a microsecond a tick."""
+    import numpy as np
+
+    from control.wbc import STAGES
+    from server.sim_node import Simulation
+
+    ticks: list[tuple[float, float, dict]] = []  # (wall at the tick's start, at its end, its stages)
+    control = Simulation._control
+
+    def timed(self: Simulation) -> None:
+        start = time.perf_counter()
+        control(self)
+        ticks.append((start, time.perf_counter(), getattr(self.last_status, "stage_ms", None) or {}))
+
+    Simulation._control = timed
+    try:
+        rep = run()
+    finally:
+        Simulation._control = control
+    n = len(ticks) - 1  # each tick with the time up to the next one
+    if n < 1:
+        return rep, {}
+    whole = np.array([ticks[i + 1][0] - ticks[i][0] for i in range(n)]) * 1e6
+    inside = np.array([ticks[i][1] - ticks[i][0] for i in range(n)]) * 1e6
+    stages = {k: np.array([ticks[i][2].get(k, 0.0) for i in range(n)]) * 1e3 for k in STAGES}
+    controller = sum(stages.values())
+    parts = {k: float(v.mean()) for k, v in stages.items()}
+    parts["sim_control"] = float((inside - controller).mean())
+    parts["physics_and_sim"] = float((whole - inside).mean())
+    return rep, {"ticks": n, "mean_us": float(whole.mean()), "median_us": float(np.median(whole)),
+                 "goal_3x_us": 2000.0 / 3.0, "parts_mean_us": parts}
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--sweep", type=int, default=int(os.environ.get("QUADMANIP_BENCH_SWEEP", "0")))
@@ -73,7 +113,7 @@ def main() -> int:
     t0 = time.perf_counter()
     out["standing"] = _summary(DoorMission(start=STANCE_DEFAULT, standing_push=math.radians(15.0)).run())
     if not a.skip_mission:
-        rep = DoorMission().run()
+        rep, out["tick"] = _with_tick_parts(DoorMission().run)
         out["mission"] = _summary(rep)
         out["sweep_40_estimate_s"] = rep["wall_s"] * 40 / 2
         if not a.skip_bus:

@@ -189,6 +189,16 @@ class WbcStatus:
     vdot: np.ndarray = field(default_factory=lambda: np.zeros(0))
     forces: np.ndarray = field(default_factory=lambda: np.zeros((4, 3)))
     tau_demand: np.ndarray = field(default_factory=lambda: np.zeros(0))  # eq (5)'s torques before the clip
+    # wall time (ms) of each stage of the tick, STAGES in order; they add up to tick_ms
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+STAGES = ("state", "workspace", "gait", "targets", "rows", "hqp", "torques")
+"""The stages of :meth:`WholeBodyController.compute` timed in :attr:`WbcStatus.stage_ms`: the state's checks and
+conversion to Pinocchio's conventions; Pinocchio's terms (:meth:`Workspace.update`); the gait scheduler's
+update (0 without walking); the rest up to the rows: the base and gripper targets (trajectory samples, the
+gait's base shift and feet, the hand-load offset); the tasks' rows stacked into levels; eq (4), the HQP; eq (5),
+the torques, their clip and this status."""
 
 
 def stack_rows(rows: list[TaskRows], scales: list[float]) -> tuple[np.ndarray | None, ...]:
@@ -502,10 +512,14 @@ class WholeBodyController:
         if not (np.isfinite(q).all() and np.isfinite(v).all()):
             status.ok, status.message = False, "state contains NaN or inf"
             return np.zeros(self.robot.nu), status
+        t_state = time.perf_counter()
         planned = self.base_target(t)
         Xb, tb, ab = planned
+        t_gait = t_workspace = 0.0  # the two stages' durations (s)
         if stance is None and self.walking:
+            t_mark = time.perf_counter()
             self.ws.update(q, v, self.stance, t)
+            t_workspace = time.perf_counter() - t_mark
             Xm = self.ws.frame_pose(self.robot.base_frame)
             measured = self.ws.frame_twist(self.robot.base_frame)
             if foot_contact is None:  # no touch sensing: a foot within contact_height of the ground touches it
@@ -516,8 +530,10 @@ class WholeBodyController:
                     raise ValueError(f"foot_contact must give one flag per foot ({self.robot.ncontact}), "
                                      f"got shape {contact.shape}")
             self.gait.set_load_offset(self._load_offset(), checked=True)
+            t_mark = time.perf_counter()
             cmd = self.gait.update(t, Xm, tb, self.ws.foot_positions, contact, base_twist_measured=measured,
                                    checked=self._targets_checked)
+            t_gait = time.perf_counter() - t_mark
             self.last_gait = cmd
             self.stance = np.asarray(cmd.contact, dtype=bool)
             self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc, checked=True)
@@ -537,7 +553,9 @@ class WholeBodyController:
             self.ws.stance = self.stance  # the Pinocchio terms of this state are already in ws
             self._bypass_feet = None
         else:
+            t_mark = time.perf_counter()
             self.ws.update(q, v, self.stance, t)
+            t_workspace = time.perf_counter() - t_mark
             if self._bypass_feet is None:  # without the gait a foot out of stance stays where it was
                 self._bypass_feet = self.ws.foot_positions.copy()
                 self.tasks["swing_feet"].set_targets(self._bypass_feet, np.zeros((4, 3)), np.zeros((4, 3)))
@@ -547,8 +565,11 @@ class WholeBodyController:
         Xg, tg, ag = self.gripper_target(t, planned)
         grip.set_target(Xg, tg, ag, checked=self._targets_checked)
         self.tasks["gripper_orientation"].share_target(grip)
+        t_rows = time.perf_counter()
         levels = self.levels()
+        t_hqp = time.perf_counter()
         x, qp_status = self.solver.solve(levels)
+        t_torques = time.perf_counter()
         status.solve_ms = qp_status.solve_ms
         status.level_costs = list(qp_status.level_costs)
         status.relaxed = [lv.name for lv, r in zip(levels, qp_status.relaxed) if r]
@@ -579,5 +600,10 @@ class WholeBodyController:
         xy_err = self.tasks["base_xy"].last_error
         status.base_error = float(np.linalg.norm([xy_err[0], xy_err[1], base_err[2]]))
         status.gripper_error = 0.0 if self.arm_stowed else grip.error()
-        status.tick_ms = (time.perf_counter() - start) * 1e3
+        end = time.perf_counter()
+        status.tick_ms = (end - start) * 1e3
+        status.stage_ms = {
+            "state": (t_state - start) * 1e3, "workspace": t_workspace * 1e3, "gait": t_gait * 1e3,
+            "targets": (t_rows - t_state - t_workspace - t_gait) * 1e3, "rows": (t_hqp - t_rows) * 1e3,
+            "hqp": (t_torques - t_hqp) * 1e3, "torques": (end - t_torques) * 1e3}
         return tau, status

@@ -10,7 +10,7 @@ import pinocchio as pin
 import pytest
 
 import models
-from control.wbc import DEFAULT_PRIORITIES, WbcConfig, WholeBodyController, compose_relative
+from control.wbc import DEFAULT_PRIORITIES, STAGES, WbcConfig, WholeBodyController, compose_relative
 from planner import Trajectory
 from tests.control.sim import run, setup
 
@@ -373,6 +373,21 @@ def test_a_sideways_pull_at_the_hand_is_leant_against_when_measured(balance: flo
         assert -0.035 < c.load_offset[1] < -0.025
         assert d.qpos[1] - y0 == pytest.approx(-c.load_offset[1], abs=0.01)
         assert min(left) > 40.0, min(left)
+
+
+@pytest.mark.parametrize("forced_stance", [False, True])
+def test_the_stages_of_a_tick_add_up_to_its_time(forced_stance: bool):
+    """WbcStatus.stage_ms times every stage of the tick, each once: they add up to tick_ms; the gait's is zero
+    when a forced stance bypasses it, and the HQP's is the solver's own solve time and a little more."""
+    m, d, c = setup()
+    for k in range(3):
+        tau, st = c.compute(0.002 * k, d.qpos, d.qvel, stance=[True] * 4 if forced_stance else None)
+    assert st.ok and list(st.stage_ms) == list(STAGES)
+    assert all(v >= 0.0 for v in st.stage_ms.values())
+    assert sum(st.stage_ms.values()) == pytest.approx(st.tick_ms, rel=1e-9)
+    assert (st.stage_ms["gait"] == 0.0) == forced_stance
+    assert st.stage_ms["workspace"] > 0.0 and st.stage_ms["rows"] > 0.0
+    assert st.solve_ms <= st.stage_ms["hqp"] < st.solve_ms + 1.0
 
 
 def test_nan_state_gives_zero_torque_and_error_status():
