@@ -32,7 +32,7 @@ from control.description import GRAVITY
 from models import figures as robot_figures
 from models.robot import RobotParams
 from planner.se3 import rigid_transform_errors
-from planner.trajectory import Trajectory
+from planner.trajectory import is_planned_sampler
 
 LEGS: tuple[str, str, str, str] = ("FL", "FR", "RL", "RR")
 """Leg order of every per-leg array."""
@@ -742,10 +742,9 @@ class GaitScheduler:
         if base_at is not None and not callable(base_at):
             raise ValueError("base_at must be callable or None")
         self._base_at = base_at
-        # a planner Trajectory's own sample() returns fresh, checked arrays: its samples (a dozen a tick, for the
+        # a planner trajectory's own sample() returns fresh, checked arrays: its samples (a dozen a tick, for the
         # lookahead) skip the checks a user's callback gets (9 of the 13 us each)
-        self._base_at_checked = (getattr(base_at, "__func__", None) is Trajectory.sample
-                                 and isinstance(getattr(base_at, "__self__", None), Trajectory))
+        self._base_at_checked = is_planned_sampler(base_at)
         self._choice_t = -math.inf
         self._cache_t = math.nan
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.eye(4), np.zeros(6), np.zeros(6))

@@ -518,6 +518,20 @@ def _nnls(E: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, float]:
     return y, rnorm
 
 
+_NO_ROWS = np.zeros(0)
+_NO_ROWS.flags.writeable = False
+_NO_ROW_MATRICES: dict[int, np.ndarray] = {}
+
+
+def _no_rows(r: int) -> np.ndarray:
+    """A read-only (0, r) matrix, one per r: a level without rows of one kind (five levels a tick ask)."""
+    out = _NO_ROW_MATRICES.get(r)
+    if out is None:
+        out = _NO_ROW_MATRICES[r] = np.zeros((0, r))
+        out.flags.writeable = False
+    return out
+
+
 class _Lv:
     """One level's data of eq (4) in the coordinates u of ``x = x̄* + Z u``, with cached scales.
 
@@ -533,11 +547,10 @@ class _Lv:
         self._factor = factor or _factor  # _factor or its compiled twin
         self.AZ = self.r0 = self._dec = self._dec_args = None
         self.full = False  # whether dec gives the kernel of A Z (every level but the last)
-        self.CZo = self.CZh = np.zeros((0, r))
-        self.h_own = self.h_hi = np.zeros(0)
+        self.CZo = self.CZh = _no_rows(r)  # until the level's rows are set
+        self.h_own = self.h_hi = self.crow = _NO_ROWS  # crow: max_j |C̄_ij| of the higher rows (not projected)
         self._rowh = self._rowo = self._sc = self._live = None
         self._aA = self._aCo = self._aCh = None
-        self.crow = np.zeros(0)  # max_j |C̄_ij| of the higher rows (original, not projected)
 
     def factor(self, rtol: float, atol: float, full: bool, scale: float) -> None:
         """How :attr:`dec` is computed (:func:`_factor`'s arguments). A level that passes its kernel down

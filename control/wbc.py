@@ -77,7 +77,7 @@ from control.description import RobotDescription, Workspace
 from control.gait import (HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, load_zmp_offset,
                           trot_schedule)
 from planner.se3 import level_pose
-from planner.trajectory import QueuedTrajectory, Trajectory
+from planner.trajectory import PLANNED
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TaskRows, TorqueLimits, actuated_rows)
 from control.tasks.base import native as task_kernels
@@ -362,8 +362,7 @@ class WholeBodyController:
         self.base_trajectory = base
         self.gripper_trajectory = gripper
         self.gripper_in_base = gripper_in_base
-        self._targets_checked = all(traj is None or isinstance(traj, (Trajectory, QueuedTrajectory))
-                                    for traj in (base, gripper))
+        self._targets_checked = all(traj is None or isinstance(traj, PLANNED) for traj in (base, gripper))
         if gripper is not None:
             self.arm_stowed = False  # a gripper trajectory is a pose to track again
         self.gait.set_base_trajectory(base.sample if base is not None else None)
@@ -598,7 +597,8 @@ class WholeBodyController:
         status.forces = x[self.robot.nv:].reshape(-1, 3)
         base_err = self.tasks["base"].last_error
         xy_err = self.tasks["base_xy"].last_error
-        status.base_error = float(np.linalg.norm([xy_err[0], xy_err[1], base_err[2]]))
+        e = np.array([xy_err[0], xy_err[1], base_err[2]])
+        status.base_error = math.sqrt(e.dot(e))
         status.gripper_error = 0.0 if self.arm_stowed else grip.error()
         end = time.perf_counter()
         status.tick_ms = (end - start) * 1e3

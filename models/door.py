@@ -443,7 +443,10 @@ def weld_force(model, data, index: DoorIndex | None = None) -> float:
     """|f| (N) of the ``grasp`` weld's translational constraint force: the first three of its equality rows
     in data.efc_force (0 when the weld is off)."""
     rows = weld_rows(model, data, index)
-    return float(np.linalg.norm(data.efc_force[rows[:3]])) if len(rows) else 0.0
+    if not len(rows):
+        return 0.0
+    f = data.efc_force[rows[:3]]
+    return math.sqrt(f.dot(f))  # np.linalg.norm's sum, without its checks (this runs every physics step)
 
 
 def weld_rows(model, data, index: DoorIndex | None = None) -> np.ndarray:

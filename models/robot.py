@@ -10,7 +10,7 @@ import functools
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -332,7 +332,8 @@ def to_pinocchio(model: mujoco.MjModel | None, qpos: np.ndarray, qvel: np.ndarra
         raise ValueError(f"the robot's state needs {NQ} qpos and {NV} qvel entries from its root joint, got "
                          f"{qr.shape[0]} and {vr.shape[0]}")
     q = qr.copy()
-    norm = np.linalg.norm(qr[3:7])
+    quat = qr[3:7]
+    norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's sum, without its checks
     if not norm > 1e-9:  # also NaN
         raise ValueError(f"the base quaternion {qr[3:7].tolist()} is zero or not finite")
     quat = qr[3:7] / norm

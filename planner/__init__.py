@@ -2,6 +2,6 @@
 
 from .se3 import interpolate, interpolate_rates
 from .timescaling import cubic, quintic
-from .trajectory import QueuedTrajectory, Trajectory
+from .trajectory import HoldTrajectory, QueuedTrajectory, Trajectory
 
-__all__ = ["Trajectory", "QueuedTrajectory", "interpolate", "interpolate_rates", "cubic", "quintic"]
+__all__ = ["Trajectory", "QueuedTrajectory", "HoldTrajectory", "interpolate", "interpolate_rates", "cubic", "quintic"]

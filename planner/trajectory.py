@@ -529,6 +529,18 @@ class Trajectory:
                 f"modes={sorted(set(self.modes))})")
 
 
+class HoldTrajectory:
+    """A constant pose: ``sample(t) = (X, 0, 0)`` for every t (what holding a pose means to the controller)."""
+
+    def __init__(self, X: np.ndarray) -> None:
+        self.X = check_pose(X, "hold pose").copy()
+        self.duration = 0.0
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X, zero twist, zero acceleration), fresh arrays."""
+        return self.X.copy(), np.zeros(6), np.zeros(6)
+
+
 class QueuedTrajectory:
     """Plans queued behind a running one: ``parts[0]`` until ``switches[0]``, then ``parts[1]`` until
     ``switches[1]``, and so on; each queued part is the previous one's ``replan(switch, times, poses, ...)``,
@@ -618,3 +630,15 @@ class QueuedTrajectory:
 
     def __repr__(self) -> str:
         return f"QueuedTrajectory({len(self.parts)} parts, switches at {[round(t, 6) for t in self.switches]})"
+
+
+PLANNED = (Trajectory, QueuedTrajectory, HoldTrajectory)
+"""The planner's trajectories: their ``sample(t)`` gives fresh arrays, a rigid pose and finite rates, so a
+controller may take those samples without checking them again (a user's own ``sample`` is checked)."""
+
+
+def is_planned_sampler(fn: object) -> bool:
+    """Whether ``fn`` is the ``sample`` method of one of the :data:`PLANNED` trajectories, as they define it
+    (not a subclass's override)."""
+    owner = getattr(fn, "__self__", None)
+    return isinstance(owner, PLANNED) and any(getattr(fn, "__func__", None) is cls.sample for cls in PLANNED)

@@ -26,7 +26,6 @@ import asyncio
 import bisect
 import collections
 import copy
-import json
 import logging
 import math
 import time
@@ -39,6 +38,7 @@ import numpy as np
 
 import models
 from planner.se3 import level_pose
+from planner.trajectory import HoldTrajectory
 from server import bus
 
 log = logging.getLogger("quadmanip.sim")
@@ -77,18 +77,6 @@ def _homogeneous(pos: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 MAX_QUEUED = 32  # keypoint commands with a later start queued behind a running plan, at most
-
-
-class HoldTrajectory:
-    """A constant pose: ``sample(t) = (X, 0, 0)`` for every t (what holding a pose means to the controller)."""
-
-    def __init__(self, X: np.ndarray) -> None:
-        self.X = np.array(X, dtype=float)
-        self.duration = 0.0
-
-    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(X, zero twist, zero acceleration)."""
-        return self.X.copy(), np.zeros(6), np.zeros(6)
 
 
 class JointHoldController:
@@ -821,7 +809,8 @@ class Simulation:
             if f6 is None:
                 f6 = np.zeros(6)
             mujoco.mj_contactForce(self.model, d, i, f6)
-            grip += float(np.linalg.norm(f6[:3]))
+            f = f6[:3]
+            grip += math.sqrt(f.dot(f))  # np.linalg.norm's sum, without its checks
         return grip
 
     def _gripper_force_peak(self, now: float) -> float:

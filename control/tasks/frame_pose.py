@@ -12,6 +12,7 @@ clamped to ``integral_limit`` (anti-windup).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -180,4 +181,7 @@ class FramePose(Task):
 
     def error(self) -> float:
         sel = [d for d in self.directions if d < 3]
-        return float(np.linalg.norm(self.last_error[sel])) if sel else 0.0
+        if not sel:
+            return 0.0
+        e = self.last_error[sel]
+        return math.sqrt(e.dot(e))

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner import QueuedTrajectory, Trajectory
-from planner.trajectory import _ppoly_eval
+from planner import HoldTrajectory, QueuedTrajectory, Trajectory
+from planner.trajectory import _ppoly_eval, is_planned_sampler
 
 from .helpers import angular_velocity_fd, assert_rotations, keypoint_sets, pose_from
 
@@ -448,3 +448,35 @@ def test_segments_shorter_than_a_microsecond_are_refused() -> None:
         Trajectory.from_keypoints([0.0, 1e-9], [X0, X0])
     with pytest.raises(ValueError, match="shorter than"):
         Trajectory.from_keypoints([0.0, 1.0], [X0, X0]).replan(0.5, [0.5 + 1e-12], [X0])
+
+
+def test_a_hold_gives_its_pose_at_rest_as_fresh_arrays_and_refuses_a_pose_that_is_not_rigid() -> None:
+    X = pose_from(np.array([0.1, 0.4, -0.2]), np.array([0.3, -0.2, 0.5]))
+    hold = HoldTrajectory(X)
+    X1, tw, acc = hold.sample(3.0)
+    assert np.array_equal(X1, X) and not tw.any() and not acc.any()
+    X1[0, 3] = 9.0  # a caller's change to one sample is not in the next
+    assert np.array_equal(hold.sample(-1.0)[0], X)
+    X[0, 3] = 7.0  # nor a change to the pose it was given
+    assert hold.sample(0.0)[0][0, 3] == pytest.approx(0.3)
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.1
+    with pytest.raises(ValueError, match="hold pose"):
+        HoldTrajectory(sheared)
+
+
+def test_only_the_planners_own_samplers_count_as_checked() -> None:
+    """What a controller may take unchecked: the sample method of a Trajectory, a QueuedTrajectory or a
+    HoldTrajectory, not a subclass's override or any other callable."""
+    traj = Trajectory.from_keypoints([0.0, 1.0], [np.eye(4), pose_from(np.zeros(3), np.array([0.1, 0.0, 0.0]))])
+
+    class Shifted(Trajectory):
+        def sample(self, t):
+            X, tw, acc = super().sample(t)
+            return X, tw, acc
+
+    shifted = Shifted.from_keypoints([0.0, 1.0], [np.eye(4), np.eye(4)])
+    assert is_planned_sampler(traj.sample) and is_planned_sampler(HoldTrajectory(np.eye(4)).sample)
+    assert is_planned_sampler(QueuedTrajectory(traj, 0.5, [1.5], [np.eye(4)]).sample)
+    assert not is_planned_sampler(shifted.sample)
+    assert not is_planned_sampler(lambda t: traj.sample(t)) and not is_planned_sampler(None)
