@@ -442,27 +442,33 @@ def sync_lever_contacts(model, data) -> None:
 def weld_force(model, data, index: DoorIndex | None = None) -> float:
     """|f| (N) of the ``grasp`` weld's translational constraint force: the first three of its equality rows
     in data.efc_force (0 when the weld is off)."""
-    rows = weld_rows(model, data, index)
-    if not len(rows):
+    start, stop = weld_row_range(model, data, index)
+    if start == stop:
         return 0.0
-    f = data.efc_force[rows[:3]]
+    f = data.efc_force[start:start + 3]
     return math.sqrt(f.dot(f))  # np.linalg.norm's sum, without its checks (this runs every physics step)
 
 
 def weld_rows(model, data, index: DoorIndex | None = None) -> np.ndarray:
     """Indices of the ``grasp`` weld's rows in data.efc_* (empty when the weld is off): 3 force, 3 torque."""
+    return np.arange(*weld_row_range(model, data, index))
+
+
+def weld_row_range(model, data, index: DoorIndex | None = None) -> tuple[int, int]:
+    """(start, stop) of the ``grasp`` weld's rows in data.efc_* (start == stop when the weld is off).
+
+    MuJoCo puts the equality rows first (data.ne of them, then friction, limit and contact rows), each active
+    constraint's rows together: the weld's are the run of its id among a dozen ids, found in a Python list
+    (cheaper than numpy masks over every row; this runs every physics step while grasped)."""
     eq = model.equality(GRASP_WELD).id if index is None else index.weld
     if not data.eq_active[eq] or not data.nefc:
-        return np.zeros(0, dtype=int)
-    # MuJoCo puts the equality rows first (data.ne of them, then friction, limit and contact rows), each active
-    # constraint's rows together: the weld's are the run of its id among a dozen ids, found in a Python list
-    # (cheaper than numpy masks over every row; this runs every physics step while grasped)
+        return 0, 0
     ids = data.efc_id[:data.ne].tolist()
     try:
         start = ids.index(eq)
     except ValueError:  # active, but not in these rows yet (engaged since the last step)
-        return np.zeros(0, dtype=int)
-    return np.arange(start, start + ids.count(eq))
+        return 0, 0
+    return start, start + ids.count(eq)
 
 
 def grasp_force(model, data) -> float:

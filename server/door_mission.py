@@ -282,10 +282,10 @@ class DoorSimulation(Simulation):
             return  # nothing to sense on the control path
         m, d = self.model, self.data
         full = np.zeros(m.nv)
-        rows = models.door.weld_rows(m, d, self.door_index)
-        if len(rows):
+        start, stop = models.door.weld_row_range(m, d, self.door_index)
+        if stop > start:
             vec = np.zeros(d.nefc)
-            vec[rows] = d.efc_force[rows]
+            vec[start:stop] = d.efc_force[start:stop]
             mujoco.mj_mulJacTVec(m, d, full, vec)
         dt = self.control_every / self.physics_hz
         if balance is not None:

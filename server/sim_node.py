@@ -60,13 +60,12 @@ def _mat_to_quat(R: np.ndarray) -> list[float]:
     """Rotation matrix -> unit quaternion [w, x, y, z] with w >= 0 (MuJoCo's mju_mat2Quat)."""
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).ravel())
-    if q[0] < 0:
-        q = -q
-    return [float(x) for x in q]
+    out = q.tolist()
+    return [-x for x in out] if out[0] < 0 else out
 
 
 def _pose(pos: np.ndarray, R: np.ndarray) -> bus.Pose:
-    return bus.Pose(position=[float(x) for x in pos], quaternion=_mat_to_quat(R))
+    return bus.Pose(position=np.asarray(pos, dtype=float).tolist(), quaternion=_mat_to_quat(R))
 
 
 def _homogeneous(pos: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -826,6 +825,7 @@ class Simulation:
         feet, grip = self._contact_forces()
         st = self.last_status
         demand = self._tau_demand(st)
+        fingers = d.qpos[7 + models.NU - 2:7 + models.NU].tolist()
         progress = 0.0
         if self.plan is not None and self.plan.duration > 0:
             progress = float(min(1.0, max(0.0, 1.0 - (self.plan_end - self.t) / max(self.plan.duration, 1e-9))))
@@ -835,9 +835,9 @@ class Simulation:
             gripper=_pose(d.site_xpos[self._grip_site], d.site_xmat[self._grip_site]),
             door_angle=door_angle, handle_angle=handle_angle,
             q=d.qpos.tolist(), v=d.qvel.tolist(), mode=self.mode, estop=self.estop,
-            gripper_width=float(2.0 * (d.qpos[7 + models.NU - 2:7 + models.NU].mean() - _FINGER.lower)),
+            gripper_width=2.0 * ((fingers[0] + fingers[1]) / 2 - _FINGER.lower),
             gripper_force=grip, gripper_force_peak=self._gripper_force_peak(grip), foot_forces=feet,
-            body_poses=np.hstack([d.xpos, d.xquat]).ravel().tolist(),
+            body_poses=np.concatenate((d.xpos, d.xquat), axis=1).ravel().tolist(),
             base_error=float(getattr(st, "base_error", 0.0) or 0.0),
             gripper_error=float(getattr(st, "gripper_error", 0.0) or 0.0),
             controller=bus.ControllerStatus(ok=bool(getattr(st, "ok", True)) and not self.damping,
