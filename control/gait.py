@@ -1100,7 +1100,7 @@ class GaitScheduler:
         swing_phase = np.zeros(4)
         sched = self._sched
         clearance = p.crawl_clearance if self._gait == "crawl" else p.trot_clearance
-        for i in np.flatnonzero(self._in_swing):
+        for i in [i for i, swinging in enumerate(self._in_swing.tolist()) if swinging]:
             T_sw = sched.swing_duration  # type: ignore[union-attr]
             s = max(0.0, (t - self._t_lo[i]) / T_sw)
             swing_phase[i] = min(1.0, s)
@@ -1127,7 +1127,7 @@ class GaitScheduler:
         sched = self._sched
         phase = sched.phase(t, self._t0) if sched is not None else None
         anyone_swinging = bool(self._in_swing.any())
-        for i in np.flatnonzero(contact):
+        for i in [i for i, down in enumerate(contact.tolist()) if down]:
             up = (t - self._t_touch[i]) / ramp
             down = math.inf
             if sched is not None and not anyone_swinging and not (self._stopping and self._done[i]):

@@ -582,7 +582,7 @@ class WholeBodyController:
         status.tau_demand = tau
         if (np.abs(tau) > limit * 1.001).any():
             status.message = "torque clipped to the limits"
-        tau = np.clip(tau, -limit, limit)
+        tau = np.minimum(np.maximum(tau, -limit), limit)  # np.clip's values, without its overhead
         # Only a failed solve of the physics levels or of the motion tasks fails the tick: a level below them
         # that piqp left inaccurate (or at u = 0) still keeps every higher level's rows, so the torques are
         # physically consistent and only that level's tracking is degraded for one tick (measured: three such
