@@ -315,10 +315,11 @@ def load_zmp_offset(force: np.ndarray, point: np.ndarray, com: np.ndarray, mass:
         c = _array("com", com, (3,))
         w = _scalar("mass", mass) * _scalar("gravity", gravity)
         gz = _scalar("ground_z", ground_z)
-    if w - f[2] <= 0.0:
-        raise ValueError(f"the external force's vertical part {f[2]:.1f} N lifts the robot (weight {w:.1f} N)")
-    h = pt[2] - gz
-    return (h * f[:2] + f[2] * (c[:2] - pt[:2])) / (w - f[2])
+    (fx, fy, fz), (px, py, pz), (cx, cy, _) = f.tolist(), pt.tolist(), c.tolist()  # floats: numpy's operations
+    if w - fz <= 0.0:
+        raise ValueError(f"the external force's vertical part {fz:.1f} N lifts the robot (weight {w:.1f} N)")
+    h = pz - gz
+    return np.array([(h * fx + fz * (cx - px)) / (w - fz), (h * fy + fz * (cy - py)) / (w - fz)])
 
 
 def raibert_foothold(X_td: np.ndarray, twist_td: np.ndarray, nominal_xy: np.ndarray, t_stance: float,
