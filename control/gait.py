@@ -315,7 +315,7 @@ def load_zmp_offset(force: np.ndarray, point: np.ndarray, com: np.ndarray, mass:
         c = _array("com", com, (3,))
         w = _scalar("mass", mass) * _scalar("gravity", gravity)
         gz = _scalar("ground_z", ground_z)
-    (fx, fy, fz), (px, py, pz), (cx, cy, _) = f.tolist(), pt.tolist(), c.tolist()  # floats: numpy's operations
+    (fx, fy, fz), (px, py, pz), (cx, cy, _) = f.tolist(), pt.tolist(), c.tolist()  # numpy's operations on floats
     if w - fz <= 0.0:
         raise ValueError(f"the external force's vertical part {fz:.1f} N lifts the robot (weight {w:.1f} N)")
     h = pz - gz
@@ -1101,7 +1101,9 @@ class GaitScheduler:
         swing_phase = np.zeros(4)
         sched = self._sched
         clearance = p.crawl_clearance if self._gait == "crawl" else p.trot_clearance
-        for i in [i for i, swinging in enumerate(self._in_swing.tolist()) if swinging]:
+        for i, swinging in enumerate(self._in_swing.tolist()):
+            if not swinging:
+                continue
             T_sw = sched.swing_duration  # type: ignore[union-attr]
             s = max(0.0, (t - self._t_lo[i]) / T_sw)
             swing_phase[i] = min(1.0, s)
@@ -1128,7 +1130,9 @@ class GaitScheduler:
         sched = self._sched
         phase = sched.phase(t, self._t0) if sched is not None else None
         anyone_swinging = bool(self._in_swing.any())
-        for i in [i for i, down in enumerate(contact.tolist()) if down]:
+        for i, stance in enumerate(contact.tolist()):
+            if not stance:
+                continue
             up = (t - self._t_touch[i]) / ramp
             down = math.inf
             if sched is not None and not anyone_swinging and not (self._stopping and self._done[i]):

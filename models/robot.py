@@ -335,8 +335,8 @@ def to_pinocchio(model: mujoco.MjModel | None, qpos: np.ndarray, qvel: np.ndarra
     quat = qr[3:7]
     norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's sum, without its checks
     if not norm > 1e-9:  # also NaN
-        raise ValueError(f"the base quaternion {qr[3:7].tolist()} is zero or not finite")
-    quat = qr[3:7] / norm
+        raise ValueError(f"the base quaternion {quat.tolist()} is zero or not finite")
+    quat = quat / norm
     q[3:7] = [quat[1], quat[2], quat[3], quat[0]]
     rot = pin.Quaternion(quat[0], quat[1], quat[2], quat[3]).toRotationMatrix()
     v = vr.copy()
