@@ -73,18 +73,21 @@ def sim_step(model: mujoco.MjModel, data: mujoco.MjData, nstep: int = 1, index: 
         mujoco.mj_step(model, data)
 
 
-def foot_contact_forces(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-    """Normal force (N) of the floor on each foot, FL FR RL RR."""
-    out = np.zeros(4)
-    floor = model.geom("floor").id
-    feet = [model.geom(f"{leg}_foot").id for leg in F.LEGS]
+def foot_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, floor: int | None = None,
+                        feet: dict[int, int] | None = None) -> np.ndarray:
+    """Normal force (N) of the floor on each foot, FL FR RL RR. ``floor`` (its geom id) and ``feet`` (foot geom
+    id -> leg index) are looked up by name when None; a loop that asks every control tick passes its own."""
+    floor = model.geom("floor").id if floor is None else floor
+    if feet is None:
+        feet = {model.geom(f"{leg}_foot").id: k for k, leg in enumerate(F.LEGS)}
+    out = [0.0] * 4
+    if not data.ncon:
+        return np.array(out)
     force = np.zeros(6)
-    for i in range(data.ncon):
-        c = data.contact[i]
-        pair = (c.geom1, c.geom2)
-        if floor in pair:
-            other = pair[1] if pair[0] == floor else pair[0]
-            if other in feet:
+    for i, (g1, g2) in enumerate(zip(data.contact.geom1.tolist(), data.contact.geom2.tolist())):
+        if g1 == floor or g2 == floor:
+            leg = feet.get(g2 if g1 == floor else g1)
+            if leg is not None:
                 mujoco.mj_contactForce(model, data, i, force)
-                out[feet.index(other)] += abs(force[0])
-    return out
+                out[leg] += abs(float(force[0]))
+    return np.array(out)

@@ -776,20 +776,8 @@ class Simulation:
         return self._foot_forces(), self._hand_force()
 
     def _foot_forces(self) -> list[float]:
-        """The normal contact force (N) of each foot on the floor, FL FR RL RR."""
-        feet = [0.0] * 4
-        d = self.data
-        if not d.ncon:
-            return feet
-        floor, foot_of = self._floor, self._foot_of
-        f6 = np.zeros(6)
-        for i, (g1, g2) in enumerate(zip(d.contact.geom1.tolist(), d.contact.geom2.tolist())):
-            if g1 == floor or g2 == floor:
-                leg = foot_of.get(g2 if g1 == floor else g1)
-                if leg is not None:
-                    mujoco.mj_contactForce(self.model, d, i, f6)
-                    feet[leg] += abs(float(f6[0]))
-        return feet
+        """The normal contact force (N) of each foot on the floor, FL FR RL RR (:func:`models.foot_contact_forces`)."""
+        return models.foot_contact_forces(self.model, self.data, self._floor, self._foot_of).tolist()
 
     def _hand_force(self) -> float:
         """The magnitude of the force on the hand from anything but the robot and the floor, summed over its
