@@ -1051,7 +1051,7 @@ class GaitScheduler:
                 if m != self._slot:
                     self._new_slot(m, t)
                 slot_ready = m == self._slot
-            others_swinging = bool(self._in_swing.any())  # a leg lifts only once the others are down
+            others_swinging = any(self._in_swing.tolist())  # a leg lifts only once the others are down
             slip = 0.0
             for i in range(4):
                 if self._in_swing[i] or (self._stopping and self._done[i]) or not slot_ready or others_swinging:
@@ -1129,7 +1129,7 @@ class GaitScheduler:
             return load
         sched = self._sched
         phase = sched.phase(t, self._t0) if sched is not None else None
-        anyone_swinging = bool(self._in_swing.any())
+        anyone_swinging = any(self._in_swing.tolist())
         for i, stance in enumerate(contact.tolist()):
             if not stance:
                 continue

@@ -508,7 +508,7 @@ class WholeBodyController:
                 raise ValueError(f"stance must give one flag per foot ({self.robot.ncontact}), got shape {st.shape}")
             self.stance = st
         q, v = models.to_pinocchio(None, qpos, qvel)
-        if not (np.isfinite(q).all() and np.isfinite(v).all()):
+        if not (models.all_finite(q) and models.all_finite(v)):
             status.ok, status.message = False, "state contains NaN or inf"
             return np.zeros(self.robot.nu), status
         t_state = time.perf_counter()
@@ -538,7 +538,7 @@ class WholeBodyController:
             self.tasks["swing_feet"].set_targets(cmd.foot_pos, cmd.foot_vel, cmd.foot_acc, checked=True)
             self.tasks["friction_cone"].load = cmd.load
             self.tasks["force_regularization"].load = cmd.load
-            if np.any(cmd.base_shift):
+            if any(cmd.base_shift.tolist()):  # np.any's answer, in a fifth of its time
                 Xb = Xb.copy()
                 Xb[:2, 3] += cmd.base_shift[:2]
                 tb = tb.copy()
@@ -572,7 +572,7 @@ class WholeBodyController:
         status.solve_ms = qp_status.solve_ms
         status.level_costs = list(qp_status.level_costs)
         status.relaxed = [lv.name for lv, r in zip(levels, qp_status.relaxed) if r]
-        if not np.isfinite(x).all():
+        if not models.all_finite(x):
             status.ok, status.message = False, "QP returned a non-finite solution"
             return np.zeros(self.robot.nu), status
         self.last_x = x

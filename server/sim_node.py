@@ -726,13 +726,13 @@ class Simulation:
             self._enter_damping(f"controller raised {type(e).__name__}: {e}")
             return
         self.last_status = status
-        if tau.shape != (models.NU,) or not np.isfinite(tau).all():
+        if tau.shape != (models.NU,) or not models.all_finite(tau):
             self._enter_damping(f"controller returned {'a non-finite' if tau.shape == (models.NU,) else 'a wrong-sized'} torque")
             return
         demand = getattr(status, "tau_demand", None)
         if demand is not None and len(demand) == models.NU:
             a = np.abs(np.asarray(demand, dtype=float))
-            if np.isfinite(a).all():
+            if models.all_finite(a):
                 self._tau_window.add(a)
         if not getattr(status, "ok", True):
             self.failed_ticks += 1
@@ -757,7 +757,7 @@ class Simulation:
             self.steps += 1
             self._grip_window.add(self._hand_force())
             bad = int(self.data.warning[self._warn_badqacc].number)
-            if bad != self._bad_qacc or not np.isfinite(self.data.qacc).all():
+            if bad != self._bad_qacc or not models.all_finite(self.data.qacc):
                 # physics blew up (MuJoCo resets the data by itself on a bad qacc): restart from the stand
                 self._bad_qacc = bad
                 self.event("error", "physics diverged", "non-finite accelerations; the world was reset to the stand")

@@ -49,12 +49,19 @@ class JointLimits(Task):
         """(q_min + margin, q_max - margin) of the actuated joints (read-only), kept until the robot or the margin
         change: the positions this task lets them reach."""
         cached = getattr(self, "_range_cache", None)
-        if cached is None or cached[0] is not robot or not np.array_equal(cached[1], self.margin):
-            margin = np.array(self.margin, dtype=float)  # a copy: a margin array changed in place is seen
-            qmin, qmax = robot.q_lower + margin, robot.q_upper - margin
-            qmin.flags.writeable = qmax.flags.writeable = False
-            cached = self._range_cache = (robot, margin, qmin, qmax)
-        return cached[2], cached[3]
+        if cached is not None and cached[0] is robot:
+            given = self.margin
+            if given.__class__ is float and cached[4] is not None:  # the usual float margin, compared without numpy
+                if given == cached[4]:
+                    return cached[2], cached[3]
+            elif np.array_equal(cached[1], given):
+                return cached[2], cached[3]
+        margin = np.array(self.margin, dtype=float)  # a copy: a margin array changed in place is seen
+        qmin, qmax = robot.q_lower + margin, robot.q_upper - margin
+        qmin.flags.writeable = qmax.flags.writeable = False
+        scalar = self.margin if self.margin.__class__ is float else None
+        self._range_cache = (robot, margin, qmin, qmax, scalar)
+        return qmin, qmax
 
     def compute(self, ws: Workspace) -> TaskRows:
         k = native(ws)

@@ -35,6 +35,12 @@ def test_joint_limits_keep_the_joints_inside_over_the_horizon(ws):
     fresh = JointLimits(horizon=0.05, velocity_horizon=0.02, margin=per_joint.copy()).bounds(ws)
     for a, b in zip(task.bounds(ws), fresh):
         np.testing.assert_array_equal(a, b)
+    # and back from a margin per joint to one float, and to another
+    for margin in (0.2, 0.05):
+        task.margin = margin
+        fresh = JointLimits(horizon=0.05, velocity_horizon=0.02, margin=margin).bounds(ws)
+        for a, b in zip(task.bounds(ws), fresh):
+            np.testing.assert_array_equal(a, b)
     # what the task keeps is derived from the robot's limits, which cannot change: the description is immutable
     with pytest.raises(ValueError, match="read-only"):
         ws.robot.q_upper[0] = 1.0
