@@ -185,7 +185,7 @@ class GaitSchedule:
 
     def swing_window(self, leg: int, t: float, t0: float = 0.0) -> tuple[int, float, float] | None:
         """If leg is scheduled to swing at t: (cycle n, lift-off time, touchdown time); else None."""
-        u = float(self._u(t, t0)[leg])
+        u = (t - t0) / self.period + self.offsets[leg]  # _u's entry, in float arithmetic
         n = math.floor(u)
         if u - n < self.duty:
             return None
@@ -815,12 +815,14 @@ class GaitScheduler:
         self._hold = np.zeros((4, 3))
         self._lo_pos = np.zeros((4, 3))
         self._foothold = np.zeros((4, 3))
-        self._t_lo = np.zeros(4)
-        self._t_td = np.zeros(4)
-        self._swing_cycle = np.full(4, -(10**9), dtype=np.int64)
+        # per leg, Python lists of floats and ints: the update loops read them one leg at a time, where a
+        # numpy scalar costs several times a float (the same IEEE doubles either way)
+        self._t_lo = [0.0] * 4
+        self._t_td = [0.0] * 4
+        self._swing_cycle = [-(10**9)] * 4
         self._early = np.zeros(4, dtype=bool)
         self._late = np.zeros(4, dtype=bool)
-        self._t_touch = np.full(4, -math.inf)
+        self._t_touch = [-math.inf] * 4
         self._slot = -(10**9)
         self._c_prev = np.zeros(2)
         self._c_target = np.zeros(2)
@@ -923,7 +925,7 @@ class GaitScheduler:
         self._t0 = t
         self._stopping = False
         self._done[:] = False
-        self._swing_cycle[:] = -(10**9)
+        self._swing_cycle = [-(10**9)] * 4
         if name == "crawl":
             P = self._com(t)[0]
             self._c_prev = P + shift
