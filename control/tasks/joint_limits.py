@@ -50,17 +50,17 @@ class JointLimits(Task):
         change: the positions this task lets them reach."""
         cached = getattr(self, "_range_cache", None)
         if cached is not None and cached[0] is robot:
-            given = self.margin
-            if given.__class__ is float and cached[4] is not None:  # the usual float margin, compared without numpy
-                if given == cached[4]:
-                    return cached[2], cached[3]
-            elif np.array_equal(cached[1], given):
+            kept, given = cached[1], self.margin
+            if given.__class__ is float:  # the usual margin, compared as a float (np.array_equal costs 5 us)
+                same = kept.ndim == 0 and given == float(kept)
+            else:
+                same = np.array_equal(kept, given)
+            if same:
                 return cached[2], cached[3]
         margin = np.array(self.margin, dtype=float)  # a copy: a margin array changed in place is seen
         qmin, qmax = robot.q_lower + margin, robot.q_upper - margin
         qmin.flags.writeable = qmax.flags.writeable = False
-        scalar = self.margin if self.margin.__class__ is float else None
-        self._range_cache = (robot, margin, qmin, qmax, scalar)
+        self._range_cache = (robot, margin, qmin, qmax)
         return qmin, qmax
 
     def compute(self, ws: Workspace) -> TaskRows:
