@@ -5,7 +5,7 @@ gives validation (:func:`decode`), encoding (:func:`encode`) and the JSON Schema
 channels carry. Key expressions are functions of the robot name ``r`` (default ``aliengo``):
 
 ==================================  ===========  ==========================================
-``quadmanip/{r}/state``             publisher    :class:`State`, 100 Hz
+``quadmanip/{r}/state``             publisher    :class:`State`, 100 Hz (10 Hz while paused)
 ``quadmanip/{r}/plan``              publisher    :class:`Plan`, on change
 ``quadmanip/{r}/cmd/keypoints``     subscriber   :class:`KeypointsCmd`
 ``quadmanip/{r}/cmd/gripper``       subscriber   :class:`GripperCmd`
@@ -18,6 +18,7 @@ channels carry. Key expressions are functions of the robot name ``r`` (default `
 ``quadmanip/{r}/q/status``          queryable    :class:`Status`
 ``quadmanip/{r}/q/model``           queryable    :class:`ModelDescription`
 ``quadmanip/{r}/q/plan``            queryable    :class:`Plan` (the active one; empty when none)
+``quadmanip/{r}/q/body_spheres``    queryable    :class:`BodySpheres` (the door world's trunk and legs)
 ``quadmanip/{r}/playback``          publisher    :class:`PlaybackStatus` (``quadmanip play``, 10 Hz)
 ``quadmanip/{r}/cmd/playback``      subscriber   :class:`PlaybackCmd` (``quadmanip play``)
 ``quadmanip/{r}/alive/**``          liveliness   ``alive/sim``, ``alive/operator/<id>``, ``alive/mission/<id>``
