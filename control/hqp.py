@@ -43,7 +43,9 @@ How each level's QP is solved (the answer is the optimum of eq (4) either way; o
   once, then ``update`` + ``solve`` on preallocated arrays. Its active set is then *polished* by the same closed
   form and certificate (machine-precision answer; piqp's own is kept if the certificate fails). If piqp fails
   (status not solved: "infeasible" can only be numerical here), it retries once with its cost scaling on; if
-  that fails too, the level keeps ``u = 0`` (the higher levels' solution) and is flagged ``fallback``.
+  that fails too, the level keeps ``u = 0`` (the higher levels' solution) and is flagged ``fallback``; an answer
+  piqp left at its iteration limit that keeps the higher levels' rows (to 1e-6 relative) is kept instead,
+  flagged ``piqp_inaccurate``.
 
 piqp (an interior-point method) cannot start from a given point, so the warm start across ticks is the reuse of
 its allocations plus the active-set hot start above. ``hot_start=False`` gives the plain piqp path (piqp for every
