@@ -27,13 +27,28 @@ import pinocchio as pin
 
 RELATCH_MAX = 0.1  # rad: a latch bolt catches the strike plate in the last few degrees of closing
 
+# What the simulated door world is built for, per DoorParams field: (lowest, highest, unit). Real doors and the
+# sweep's ranges lie well inside; outside, the model stops making sense or breaks (a 1e300 m leaf overflows the
+# planner, a 1e300 N m/rad spring turns the simulation to NaN at its first step, a door 1e6 m away plans a
+# walk of 4e6 s, one 0.01 m away starts the robot inside the leaf).
+DOOR_RANGES: dict[str, tuple[float, float, str]] = {
+    "width": (0.5, 2.0, "m"), "height": (1.5, 3.0, "m"), "thickness": (0.01, 0.15, "m"),
+    "mass": (1.0, 200.0, "kg"), "distance": (0.6, 3.0, "m"),
+    "hinge_preload": (0.0, 30.0, "N m"), "hinge_stiffness": (0.0, 60.0, "N m/rad"),
+    "hinge_damping": (0.0, 30.0, "N m s/rad"),
+    "handle_length": (0.05, 0.3, "m"), "handle_height": (0.5, 1.5, "m"), "handle_inset": (0.0, 0.3, "m"),
+    "handle_standoff": (0.02, 0.15, "m"), "handle_radius": (0.005, 0.05, "m"),
+    "handle_preload": (0.0, 5.0, "N m"), "handle_stiffness": (0.0, 20.0, "N m/rad"),
+    "handle_damping": (0.0, 1.0, "N m s/rad"), "handle_max": (0.1, math.pi / 2, "rad"),
+}
+
 
 @dataclass(frozen=True)
 class DoorParams:
     """Door parameters. Field names are the keys of a ``--door FILE.toml``.
 
     The defaults are DESIGN's (width, height, mass, distance, the hinge's and the handle's springs, damping,
-    stop and unlatch angle). The others are model assumptions, since neither DESIGN nor the building codes of
+    stop and unlatch angle). Each field must lie in its :data:`DOOR_RANGES` entry. The others are model assumptions, since neither DESIGN nor the building codes of
     robot-figures.md give them: a 40 mm leaf; the leaf's stop at 2 rad (115 deg) past closed; the lever 60 mm
     off the leaf, 22 mm thick, with 0.02 N·m·s/rad of damping; the latch catching again within 0.01 rad of
     closed. In ``add_door`` the lever's mass (0.3 kg), its rose and the frame's walls are assumptions too.
@@ -65,8 +80,12 @@ class DoorParams:
             value = getattr(self, f.name)
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 raise ValueError(f"DoorParams.{f.name} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"DoorParams.{f.name} must be finite, got {value!r}")
+            try:
+                finite = math.isfinite(value)
+            except OverflowError:  # an integer beyond any float (a TOML file may hold one)
+                finite = False
+            if not finite:
+                raise ValueError(f"DoorParams.{f.name} must be finite, got {value!r:.40}")
         positive = ("width", "height", "thickness", "mass", "distance", "handle_length", "handle_height",
                     "handle_standoff", "handle_radius", "handle_max", "unlatch_angle", "hinge_max", "relatch_angle")
         for name in positive:
@@ -77,6 +96,11 @@ class DoorParams:
         for name in non_negative:
             if getattr(self, name) < 0:
                 raise ValueError(f"DoorParams.{name} must not be negative, got {getattr(self, name)!r}")
+        for name, (lo, hi, unit) in DOOR_RANGES.items():
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise ValueError(f"DoorParams.{name} = {value!r} is outside {lo:g}..{hi:g} {unit}, the range the "
+                                 f"simulated door world is built for")
         if self.handle_height >= self.height:
             raise ValueError(f"DoorParams.handle_height {self.handle_height} must be below the leaf's height {self.height}")
         if self.handle_inset + self.handle_length >= self.width:
@@ -95,7 +119,8 @@ class DoorParams:
 
     @classmethod
     def from_toml(cls, path: str) -> "DoorParams":
-        """Read a door from a TOML file whose keys are this dataclass's field names."""
+        """Read a door from a TOML file whose keys are this dataclass's field names, at the top level or all in a
+        ``[door]`` table (not both: keys beside the table would be ignored, so they are refused)."""
         import tomllib
 
         with open(path, "rb") as fh:
@@ -103,6 +128,10 @@ class DoorParams:
                 data = tomllib.load(fh)
             except tomllib.TOMLDecodeError as e:
                 raise ValueError(f"{path} is not valid TOML: {e}") from None
+        if "door" in data and len(data) > 1:
+            others = ", ".join(sorted(k for k in data if k != "door"))
+            raise ValueError(f"{path}: give the door's fields in its [door] table or at the top level, not both "
+                             f"(found {others} beside [door])")
         data = data.get("door", data)
         if not isinstance(data, dict):
             raise ValueError(f"{path}: 'door' must be a table of DoorParams fields, got {type(data).__name__}")

@@ -38,8 +38,10 @@ zenoh-python has no asyncio API; its callbacks run on Zenoh's threads and must n
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import socket
+from collections.abc import Sequence
 from typing import Annotated, Any, Callable, Literal, TypeVar, Union
 
 import msgspec
@@ -600,6 +602,9 @@ MAX_COORD = 100.0  # m: no position further than this from the origin
 BASE_Z_RANGE = (0.2, 0.6)  # m: base (trunk centre) height
 BASE_TILT_MAX = math.radians(30.0)  # rad: a base keypoint's roll and pitch together (its z axis off the vertical)
 BASE_SPEED_MAX = 1.0  # m/s: the base's mean speed between consecutive keypoints (from its position now, if known)
+BASE_TURN_RATE_MAX = 1.5  # rad/s: the base's mean turn between consecutive keypoints (from its orientation now)
+GRIPPER_SPEED_MAX = 1.0  # m/s: the gripper's mean speed in the world between consecutive keypoints (from its pose now)
+GRIPPER_TURN_RATE_MAX = math.pi  # rad/s: the gripper's mean turn, at most what one arm joint at its limit gives
 GRIPPER_Z_MIN = 0.0  # m: no gripper keypoint below the floor
 GRIPPER_REACH = 0.95  # m: the gripper no further than this from the base centre (the ViperX chain from the
 # shoulder is about 0.78 m to the gripper site, the shoulder 0.24 m from the trunk centre: 1.0 m at full stretch;
@@ -692,20 +697,33 @@ def validate_keypoint_structure(cmd: KeypointsCmd, now: float | None = None) -> 
     return cmd
 
 
-def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None) -> KeypointsCmd:
+def _turn(q0: Sequence[float], q1: Sequence[float]) -> float:
+    """The angle (rad, 0..pi) of the rotation from unit quaternion q0 to q1 ([w, x, y, z]): 2 acos |q0 . q1|."""
+    dot = abs(q0[0] * q1[0] + q0[1] * q1[1] + q0[2] * q1[2] + q0[3] * q1[3])
+    return 2.0 * math.acos(min(1.0, dot))
+
+
+def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None,
+                       base_quaternion: Sequence[float] | None = None,
+                       gripper_position: np.ndarray | None = None,
+                       gripper_quaternion: Sequence[float] | None = None) -> KeypointsCmd:
     """Check a :class:`KeypointsCmd` in place (quaternions normalised) or raise :class:`CommandError`.
 
     Workspace: every base keypoint's height within :data:`BASE_Z_RANGE`, its tilt within :data:`BASE_TILT_MAX`
-    and its mean speed from the previous one within :data:`BASE_SPEED_MAX`; no gripper keypoint below the
-    floor; every gripper keypoint within
+    and its mean speed and turn rate from the previous one within :data:`BASE_SPEED_MAX` and
+    :data:`BASE_TURN_RATE_MAX`; no gripper keypoint below the floor; every gripper keypoint within
     :data:`GRIPPER_REACH` of the base position at that time (linear interpolation of the base keypoints,
-    starting from ``base_position`` when given); no coordinate beyond :data:`MAX_COORD`.
+    starting from ``base_position`` when given), and its mean speed and turn rate from the previous one within
+    :data:`GRIPPER_SPEED_MAX` and :data:`GRIPPER_TURN_RATE_MAX`; no coordinate beyond :data:`MAX_COORD`.
+    The first keypoint's rates are counted from the pose now (``base_position``, ``base_quaternion``,
+    ``gripper_position``, ``gripper_quaternion``, each when given; world frame, [w, x, y, z]).
     ``start``, when a number, must be finite, not before ``now - 0.5`` s and not more than
     :data:`MAX_DURATION` ahead when ``now`` is given.
     """
     validate_keypoint_structure(cmd, now)
     lo, hi = BASE_Z_RANGE
     prev_t, prev_p = (0.0, np.asarray(base_position, dtype=float)) if base_position is not None else (None, None)
+    prev_tq, prev_q = (0.0, list(base_quaternion)) if base_quaternion is not None else (None, None)
     for i, k in enumerate(cmd.base):
         z = k.position[2]
         if not lo <= z <= hi:
@@ -722,14 +740,37 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
                 where = "its position now" if i == 0 else f"base[{i - 1}]"
                 raise CommandError(f"base[{i}] is {speed:.2f} m/s from {where}: faster than the base's "
                                    f"{BASE_SPEED_MAX:g} m/s")
+        if prev_q is not None:
+            rate = _turn(prev_q, k.quaternion) / (k.t - prev_tq)
+            if rate > BASE_TURN_RATE_MAX:
+                where = "its orientation now" if i == 0 else f"base[{i - 1}]"
+                raise CommandError(f"base[{i}] turns at {rate:.2f} rad/s from {where}: faster than the base's "
+                                   f"{BASE_TURN_RATE_MAX:g} rad/s")
         prev_t, prev_p = k.t, p
+        prev_tq, prev_q = k.t, k.quaternion
     bases = _base_positions_at([k.t for k in cmd.gripper], cmd.base, base_position) if cmd.gripper else None
+    prev_t, prev_p = (0.0, np.asarray(gripper_position, dtype=float)) if gripper_position is not None else (None, None)
+    prev_tq, prev_q = (0.0, list(gripper_quaternion)) if gripper_quaternion is not None else (None, None)
     for i, k in enumerate(cmd.gripper):
         if k.position[2] < GRIPPER_Z_MIN:
             raise CommandError(f"gripper[{i}].position z = {k.position[2]:.3f} m is below the floor")
+        p = np.asarray(k.position, dtype=float)
+        where = "its pose now" if i == 0 else f"gripper[{i - 1}]"
+        if prev_p is not None:
+            speed = float(np.linalg.norm(p - prev_p)) / (k.t - prev_t)
+            if speed > GRIPPER_SPEED_MAX:
+                raise CommandError(f"gripper[{i}] is {speed:.2f} m/s from {where}: faster than the gripper's "
+                                   f"{GRIPPER_SPEED_MAX:g} m/s")
+        if prev_q is not None:
+            rate = _turn(prev_q, k.quaternion) / (k.t - prev_tq)
+            if rate > GRIPPER_TURN_RATE_MAX:
+                raise CommandError(f"gripper[{i}] turns at {rate:.2f} rad/s from {where}: faster than the "
+                                   f"gripper's {GRIPPER_TURN_RATE_MAX:.2f} rad/s")
+        prev_t, prev_p = k.t, p
+        prev_tq, prev_q = k.t, k.quaternion
         if bases is None:
             continue
-        d = float(np.linalg.norm(np.asarray(k.position) - bases[i]))
+        d = float(np.linalg.norm(p - bases[i]))
         if d > GRIPPER_REACH:
             raise CommandError(f"gripper[{i}] is {d:.2f} m from the base: out of reach (at most {GRIPPER_REACH} m)")
     return cmd
@@ -778,17 +819,46 @@ def validate_controller(cmd: ControllerCmd) -> ControllerCmd:
     return cmd
 
 
+def _refuse_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``object_pairs_hook`` of :func:`json.loads` that refuses an object naming a key twice."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise CommandError(f"the key {key!r} appears twice in one object")
+        out[key] = value
+    return out
+
+
 def parse_command(kind: str, data: bytes | bytearray | memoryview | str,
-                  base_position: np.ndarray | None = None, now: float | None = None) -> Command:
-    """Bytes from ``cmd/{kind}`` -> a validated typed command, or :class:`CommandError` naming the problem."""
+                  base_position: np.ndarray | None = None, now: float | None = None,
+                  base_quaternion: Sequence[float] | None = None, gripper_position: np.ndarray | None = None,
+                  gripper_quaternion: Sequence[float] | None = None) -> Command:
+    """Bytes from ``cmd/{kind}`` -> a validated typed command, or :class:`CommandError` naming the problem.
+
+    The bytes must be UTF-8 (JSON's encoding; msgspec alone would pass invalid bytes inside strings it skips,
+    such as an unknown field of ``cmd/estop``). An ``estop`` command that names a key twice is refused too
+    (JSON parsers keep either value; for an e-stop "engage" then "clear" must not read as a clear). The robot's
+    pose now (``base_position``, ``base_quaternion``, ``gripper_position``, ``gripper_quaternion``) goes to
+    :func:`validate_keypoints`."""
     typ = COMMAND_TYPES.get(kind)
     if typ is None:
         raise CommandError(f"unknown command kind {kind!r}; expected one of {sorted(COMMAND_TYPES)}")
     if isinstance(data, str):
         data = data.encode("utf-8", errors="surrogatepass")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise CommandError(f"{kind} command must be bytes or text, got {type(data).__name__}")
     data = bytes(data)
     if len(data) > MAX_PAYLOAD:
         raise CommandError(f"{kind} command of {len(data)} bytes is larger than the limit of {MAX_PAYLOAD} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise CommandError(f"{kind} command is not UTF-8 text: {e}") from None
+    if kind == "estop":
+        try:
+            json.loads(text, object_pairs_hook=_refuse_duplicate_keys)
+        except (json.JSONDecodeError, RecursionError):  # not JSON (or nested too deep): msgspec's decode names it
+            pass
     try:
         cmd = decode(data, typ)
     except msgspec.ValidationError as e:
@@ -798,7 +868,7 @@ def parse_command(kind: str, data: bytes | bytearray | memoryview | str,
     except Exception as e:  # pragma: no cover - defensive: never let decoding raise anything else
         raise CommandError(f"{kind} command could not be decoded: {type(e).__name__}: {e}") from None
     if isinstance(cmd, KeypointsCmd):
-        return validate_keypoints(cmd, base_position, now)
+        return validate_keypoints(cmd, base_position, now, base_quaternion, gripper_position, gripper_quaternion)
     if isinstance(cmd, GripperCmd):
         return validate_gripper(cmd)
     if isinstance(cmd, SimCmd):

@@ -726,7 +726,7 @@ class DoorMission:
             self.remote.send(kind, cmd)
             return
         core = self.core
-        typed = bus.parse_command(kind, bus.encode(cmd), base_position=core.data.xpos[core._trunk].copy(), now=core.t)
+        typed = bus.parse_command(kind, bus.encode(cmd), now=core.t, **core.pose_now())
         self.sim.apply(typed)
         core.pop_events()
 
@@ -1584,6 +1584,8 @@ def main(args: argparse.Namespace) -> int:
                 raise ValueError(f"{', '.join(ignored)} cannot be used with --sweep (a sweep writes a table, a CSV "
                                  f"and a PNG of success against the parameters; run one door for these)")
             prefix = str(Path(args.report).with_suffix("")) if args.report else "door_sweep"
+            mission_mod.check_distinct_paths({"--door": getattr(args, "door", None), "the sweep's CSV": f"{prefix}.csv",
+                                              "the sweep's PNG": f"{prefix}.png", "--report": args.report})
             for path in (f"{prefix}.csv", f"{prefix}.png") + ((args.report,) if args.report else ()):
                 mission_mod.prepare_output(path, "--report" if args.report else "the sweep's output")
         else:
@@ -1591,6 +1593,8 @@ def main(args: argparse.Namespace) -> int:
                 raise ValueError("--seed is the random seed of --sweep; give --sweep N too")
             if jobs is not None:
                 raise ValueError("--jobs is the number of processes of --sweep; give --sweep N too")
+            mission_mod.check_distinct_paths({f"--{flag}": getattr(args, flag, None)
+                                              for flag in ("door", "report", "record", "plot")})
             for flag in ("report", "record", "plot"):
                 if getattr(args, flag, None):
                     mission_mod.prepare_output(getattr(args, flag), f"--{flag}")

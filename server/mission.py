@@ -56,6 +56,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 import tomllib
 import uuid
@@ -157,9 +158,35 @@ class Mission:
                    timeout=timeout)
 
 
+def _finite_number(x: Any) -> bool:
+    """Whether x is an int or float that is finite as a float (an integer beyond 1.8e308 is not)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
+def _check_numbers(x: Any, where: str) -> None:
+    """Refuse a NaN, an infinity or an integer beyond float range anywhere in a step's table (TOML allows all
+    three; a NaN would reach the bus as JSON null), naming the field."""
+    if isinstance(x, bool):
+        return
+    if isinstance(x, (int, float)):
+        if not _finite_number(x):
+            raise ValueError(f"{where}: {x!r:.40} is not a finite number")
+    elif isinstance(x, dict):
+        for k, v in x.items():
+            _check_numbers(v, f"{where}.{k}")
+    elif isinstance(x, list):
+        for j, v in enumerate(x):
+            _check_numbers(v, f"{where}[{j}]")
+
+
 def _positive(x: Any, what: str) -> float:
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x <= 0:
-        raise ValueError(f"{what} must be a positive number of seconds, got {x!r}")
+    if not _finite_number(x) or x <= 0:
+        raise ValueError(f"{what} must be a positive number of seconds, got {x!r:.40}")
     return float(x)
 
 
@@ -175,6 +202,7 @@ def _parse_step(s: Any, i: int) -> Step:
     where = f"step {i + 1}"
     if not isinstance(s, dict):
         raise ValueError(f"{where}: a step must be a table")
+    _check_numbers(s, where)
     unknown = sorted(set(s) - STEP_KEYS)
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {', '.join(unknown)}; a step has one of {', '.join(ACTIONS)}")
@@ -428,7 +456,7 @@ class EmbeddedBackend:
             raise MissionError(f"sim {cmd.action} has no meaning in an embedded mission (it steps the sim itself, as "
                                "fast as it can); run it against a sim node with --connect")
         try:
-            typed = bus.parse_command(kind, bus.encode(cmd), base_position=np.asarray(self._state.base.position), now=core.t)
+            typed = bus.parse_command(kind, bus.encode(cmd), now=core.t, **core.pose_now())
         except bus.CommandError as e:
             core.refuse(kind, str(e))
             self._drain()
@@ -592,7 +620,11 @@ class Progress:
             self.stream.flush()
 
     def done(self, ok: bool, msg: str) -> None:
+        """The outcome line; without the bar (``enabled`` False) only a failure's, so that none is silent."""
         if not self.enabled:
+            if not ok:
+                self.stream.write(f"mission FAILED: {msg}\n")
+                self.stream.flush()
             return
         if self.tty:
             self.stream.write("\n")
@@ -720,7 +752,35 @@ def prepare_output(path: str | os.PathLike, flag: str, folder: bool = False) -> 
         raise ValueError(f"{flag} {path}: the folder {where} is not writable")
     if not folder and out.exists() and not os.access(out, os.W_OK):
         raise ValueError(f"{flag} {path}: the file exists and is not writable")
+    # os.access answers yes to root for anything, /proc included: open the file (or one in the folder) to know
+    try:
+        if folder:
+            fd, probe = tempfile.mkstemp(dir=where, prefix=".quadmanip-probe-")
+            os.close(fd)
+            os.unlink(probe)
+        elif out.exists():
+            with open(out, "ab"):  # appending nothing: its contents stay as they are
+                pass
+        else:
+            with open(out, "xb"):
+                pass
+            out.unlink()
+    except OSError as e:
+        raise ValueError(f"{flag} {path}: cannot be written: {e.strerror or e}") from None
     return out
+
+
+def check_distinct_paths(paths: dict[str, str | os.PathLike | None]) -> None:
+    """Refuse two options that name the same file (``paths``: option -> path, None for one not given), such as a
+    report written over the mission file or the recording it reads: ValueError naming both."""
+    seen: dict[Path, str] = {}
+    for flag, path in paths.items():
+        if not path:
+            continue
+        key = Path(path).resolve()
+        if key in seen:
+            raise ValueError(f"{flag} {path} is the same file as {seen[key]}: it would be overwritten")
+        seen[key] = f"{flag} {path}"
 
 
 def check_duration(duration: float | None, flag: str = "--duration") -> None:
@@ -853,6 +913,9 @@ def main(args: argparse.Namespace) -> int:
             import models
 
             models.DoorParams.from_toml(args.door)  # refused now, not after the sim is built
+        check_distinct_paths({"the mission file": args.name if os.path.isfile(args.name) else None,
+                              "--door": getattr(args, "door", None), "--report": args.report,
+                              "--record": getattr(args, "record", None)})
         for flag in ("report", "record"):
             if getattr(args, flag, None):
                 prepare_output(getattr(args, flag), f"--{flag}")

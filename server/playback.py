@@ -816,7 +816,7 @@ def add_arguments(parser: Any) -> None:
                         help="playback speed (x real time, default 1)")
     parser.add_argument("--verify", action="store_true",
                         help="re-simulate from the recorded initial state and commands and compare (no bus)")
-    parser.add_argument("--tolerance", type=float, default=0.0,
+    parser.add_argument("--tolerance", type=float, default=None,
                         help="largest accepted |q, v| divergence for --verify (default 0: bit-exact)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--paused", action="store_true", help="start paused at the first state")
@@ -837,6 +837,14 @@ def main(args: Any = None) -> int:
         bus.add_bus_arguments(p)
         add_arguments(p)
         args = p.parse_args(args)
+    tolerance = getattr(args, "tolerance", None)
+    if tolerance is not None and not args.verify:
+        print("quadmanip play: --tolerance is the accepted divergence of --verify; give --verify too", file=sys.stderr)
+        return 2
+    if args.verify and getattr(args, "export_viser", None):
+        print("quadmanip play: --verify and --export-viser are two runs: give one of them", file=sys.stderr)
+        return 2
+    args.tolerance = 0.0 if tolerance is None else tolerance
     if not os.path.exists(args.file):
         print(f"quadmanip play: no such file: {args.file}", file=sys.stderr)
         return 2
@@ -871,7 +879,10 @@ def main(args: Any = None) -> int:
     if getattr(args, "export_viser", None):
         from server.mission import prepare_output
 
+        from server.mission import check_distinct_paths
+
         try:
+            check_distinct_paths({"the recording": args.file, "--export-viser": args.export_viser})
             prepare_output(args.export_viser, "--export-viser")
             n = export_viser(recording, args.export_viser)
         except (ValueError, OSError) as e:

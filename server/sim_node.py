@@ -423,11 +423,18 @@ class Simulation:
         self.event("error", f"refused {kind} command", reason + (f" [id {cid}]" if cid else ""))
         self.log_applied(kind, cmd, accepted=False, detail=reason)
 
+    def pose_now(self) -> dict[str, Any]:
+        """Where a new plan starts, for the checks of :func:`server.bus.validate_keypoints`: the base's measured
+        position, and the orientations and the gripper position of the references the plan starts from."""
+        base, grip = bus.pose_from_matrix(self._reference("base")), bus.pose_from_matrix(self._reference("gripper"))
+        return {"base_position": self.data.xpos[self._trunk].copy(), "base_quaternion": base.quaternion,
+                "gripper_position": np.asarray(grip.position), "gripper_quaternion": grip.quaternion}
+
     def submit(self, kind: str, payload: bytes | str) -> bool:
         """Parse, validate and apply raw command bytes from ``cmd/{kind}``. A refusal becomes an error event
         naming the problem (never an exception); returns whether the command was applied."""
         try:
-            cmd = bus.parse_command(kind, payload, base_position=self.data.xpos[self._trunk].copy(), now=self.t)
+            cmd = bus.parse_command(kind, payload, now=self.t, **self.pose_now())
         except bus.CommandError as e:
             self.refuse(kind, str(e))
             if kind == "estop" and not self.estop:  # fail-safe: whoever sent something to cmd/estop wants it

@@ -274,7 +274,7 @@ def test_defaults_are_the_design_figures() -> None:
     ({"handle_length": None}, "handle_length"),
     ({"distance": True}, "distance"),
     ({"hinge_max": 4.0}, "hinge_max"),
-    ({"width": 0.15}, "handle_inset"),
+    ({"width": 0.5, "handle_inset": 0.3, "handle_length": 0.25}, "handle_inset"),
     ({"hinge_stiffness": 0.0}, "hinge_preload needs hinge_stiffness"),
     ({"handle_stiffness": 0.0}, "handle_preload needs handle_stiffness"),
     ({"relatch_angle": 1.0}, "relatch_angle"),
@@ -322,6 +322,25 @@ def test_from_toml_refuses_unknown_and_bad_fields(tmp_path: Path) -> None:
     path.write_text("mass = = 3\n")
     with pytest.raises(ValueError):
         DoorParams.from_toml(str(path))
+    path.write_text("width = 0.8\n[door]\nmass = 20.0\n")  # keys beside the table would be dropped
+    with pytest.raises(ValueError, match=r"not both \(found width beside \[door\]\)"):
+        DoorParams.from_toml(str(path))
+    path.write_text(f"width = 1{'0' * 400}\n")  # an integer beyond float range, as TOML allows
+    with pytest.raises(ValueError, match="width must be finite"):
+        DoorParams.from_toml(str(path))
+
+
+@pytest.mark.parametrize("name", sorted(models.door.DOOR_RANGES))
+def test_every_field_is_refused_outside_the_range_the_world_is_built_for(name: str) -> None:
+    """Just outside either end of DOOR_RANGES (and at 1e300, which overflowed the planner or turned the
+    simulation to NaN before) the door is refused, naming the field; the ends themselves are accepted where
+    the other checks allow."""
+    lo, hi, unit = models.door.DOOR_RANGES[name]
+    for bad in (hi * 1.01 + 1e-9, 1e300) + ((lo * 0.99 - 1e-9,) if lo > 0 else ()):
+        with pytest.raises(ValueError, match=rf"DoorParams\.{name} = .* is outside .* {unit}"):
+            DoorParams(**{name: bad})
+    default = getattr(DoorParams(), name)
+    assert lo <= default <= hi  # DESIGN's defaults lie inside
 
 
 def test_leaf_inertia_is_a_plate_of_its_thickness_width_and_height() -> None:

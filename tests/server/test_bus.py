@@ -119,7 +119,8 @@ K = lambda t=1.0, pos=(0.1, 0.0, 0.38), q=(1, 0, 0, 0): {"t": t, "position": lis
 
 REFUSALS = [
     ("keypoints", b"not json", "not valid JSON"),
-    ("keypoints", b"\xff\xfe", "not valid JSON"),
+    ("keypoints", b"\xff\xfe", "not UTF-8"),
+    ("keypoints", b'{"base": [], "mode": "\xed\xa0\x80"}', "not UTF-8"),  # a lone surrogate, in a string
     ("keypoints", b"[1, 2]", "wrong field"),
     ("keypoints", json.dumps({"base": "x"}).encode(), "wrong field"),
     ("keypoints", json.dumps({"base": [{"t": "1", "position": [0, 0, 0.4], "quaternion": [1, 0, 0, 0]}]}).encode(), "wrong field"),
@@ -158,6 +159,10 @@ REFUSALS = [
     ("sim", b'{"action": "speed", "speed": 0}', "out of range"),
     ("sim", b'{"action": "step", "n": 1.5}', "wrong field"),
     ("estop", b'{"action": "maybe"}', "wrong field"),
+    # msgspec skips an unknown field's bytes unread, and keeps the last of two values: neither may read as a clear
+    ("estop", b'{"action": "clear", "reason": "\xff\xfe"}', "not UTF-8"),
+    ("estop", b'{"action": "engage", "action": "clear"}', "appears twice"),
+    ("estop", b'{"action": "clear", "why": {"a": 1, "a": 2}}', "appears twice"),
     ("estop", b'{"action": true}', "wrong field"),
     ("controller", b'{}', "sets nothing"),
     ("controller", b'{"gait": "gallop"}', "wrong field"),
@@ -204,6 +209,42 @@ def test_gripper_reach_follows_the_base_keypoints():
     early = {"base": [K(t=2.0, pos=(0.5, 0, 0.38))], "gripper": [K(t=0.2, pos=(1.2, 0, 0.5))]}
     with pytest.raises(bus.CommandError, match="out of reach"):
         bus.parse_command("keypoints", json.dumps(early).encode(), base_position=np.array([0.0, 0.0, 0.38]))
+
+
+def test_base_turns_and_gripper_moves_faster_than_the_robot_can_are_refused():
+    """Mean rates between consecutive keypoints, and from the pose now when it is given: the base turns at most
+    BASE_TURN_RATE_MAX, the gripper moves at most GRIPPER_SPEED_MAX and turns at most GRIPPER_TURN_RATE_MAX."""
+    def yaw(a: float) -> tuple[float, float, float, float]:
+        return (math.cos(a / 2), 0.0, 0.0, math.sin(a / 2))
+
+    base = np.array([0.0, 0.0, 0.38])
+    now = {"base_position": base, "base_quaternion": [1.0, 0.0, 0.0, 0.0],
+           "gripper_position": np.array([0.3, 0.0, 0.6]), "gripper_quaternion": [1.0, 0.0, 0.0, 0.0]}
+
+    def parse(cmd: dict, **pose) -> bus.KeypointsCmd:
+        return bus.parse_command("keypoints", json.dumps(cmd).encode(), **pose)
+
+    turn = bus.BASE_TURN_RATE_MAX
+    parse({"base": [K(t=1.0, pos=base, q=yaw(0.99 * turn))]}, **now)  # just under the limit, from now
+    with pytest.raises(bus.CommandError, match=r"base\[0\] turns at .* from its orientation now"):
+        parse({"base": [K(t=1.0, pos=base, q=yaw(1.01 * turn))]}, **now)
+    two = {"base": [K(t=1.0, pos=base), K(t=1.5, pos=base, q=yaw(0.6 * turn))]}  # 1.2x the limit in the second
+    with pytest.raises(bus.CommandError, match=r"base\[1\] turns at 1\.80 rad/s from base\[0\]"):
+        parse(two)
+    parse({"base": [K(t=1.0, pos=base, q=yaw(math.pi))]})  # a half turn in 1 s, from an unknown orientation
+    speed = bus.GRIPPER_SPEED_MAX
+    parse({"gripper": [K(t=0.5, pos=(0.3, 0.5 * 0.99 * speed, 0.6))]}, **now)
+    with pytest.raises(bus.CommandError, match=r"gripper\[0\] is 1\.01 m/s from its pose now"):
+        parse({"gripper": [K(t=0.5, pos=(0.3, 0.5 * 1.01 * speed, 0.6))]}, **now)
+    zigzag = {"gripper": [K(t=0.001 * (i + 1), pos=(0.3, 0.4 * (i % 2), 0.6)) for i in range(4)]}
+    with pytest.raises(bus.CommandError, match=r"gripper\[1\] is 400\.00 m/s from gripper\[0\]"):
+        parse(zigzag)
+    spin = bus.GRIPPER_TURN_RATE_MAX
+    parse({"gripper": [K(t=1.0, pos=(0.3, 0.0, 0.6), q=yaw(0.99 * spin))]}, **now)
+    with pytest.raises(bus.CommandError, match=r"gripper\[0\] turns at .* from its pose now"):
+        parse({"gripper": [K(t=0.5, pos=(0.3, 0.0, 0.6), q=yaw(0.6 * spin))]}, **now)
+    # the turn is the rotation's angle whichever sign the quaternion has
+    parse({"gripper": [K(t=1.0, pos=(0.3, 0.0, 0.6), q=(-1.0, 0.0, 0.0, 0.0))]}, **now)
 
 
 def test_quaternions_are_normalised():

@@ -43,7 +43,15 @@ def test_door_mission_refuses_bad_outputs_and_options_before_it_runs(capsys, fil
     assert "--jobs needs at least 1 process" in refused(capsys, ["mission", "door", "--sweep", "2", "--jobs", "0",
                                                                  "--report", str(f / "s.json")])
     assert "--jobs is the number of processes of --sweep" in refused(capsys, ["mission", "door", "--jobs", "2"])
-    assert "cannot plan this door" in refused(capsys, ["mission", "door", "--door", str(f / "narrow.toml")])
+    assert "DoorParams.width = 0.3 is outside 0.5..2 m" in refused(capsys, ["mission", "door", "--door",
+                                                                          str(f / "narrow.toml")])
+    # an output that is also an input, or that cannot be opened although os.access says yes (root, /proc)
+    (f / "d.toml").write_text("mass = 20.0\n")
+    err = refused(capsys, ["mission", "door", "--door", str(f / "d.toml"), "--report", str(f / "d.toml")])
+    assert "--report" in err and "is the same file as --door" in err and (f / "d.toml").read_text() == "mass = 20.0\n"
+    assert "the same file as --report" in refused(capsys, ["mission", "door", "--report", str(f / "p"),
+                                                           "--plot", str(f / "p")])
+    assert "cannot be written" in refused(capsys, ["mission", "door", "--report", "/proc/quadmanip-x.json"])
     assert "must be a table" in refused(capsys, ["mission", "door", "--door", str(f / "int.toml")])
     err = refused(capsys, ["mission", "door", "--door", str(f / "syntax.toml")])
     assert "syntax.toml is not valid TOML" in err
@@ -61,6 +69,16 @@ def test_other_commands_refuse_bad_arguments_with_a_message(capsys, files):
     assert "robot name" in refused(capsys, ["sim", "--headless", "--robot", "a/b"])
     assert "a port must be within 1..65535" in refused(capsys, ["ui", "--port", "99999"])
     assert "is not an MCAP file" in refused(capsys, ["play", str(f / "not.mcap")])
+    assert "give --verify too" in refused(capsys, ["play", str(f / "not.mcap"), "--tolerance", "1"])
+    assert "give one of them" in refused(capsys, ["play", str(f / "not.mcap"), "--verify", "--export-viser",
+                                                  str(f / "x.viser")])
+    mission = f / "m.toml"
+    mission.write_text("[[step]]\nwait = 0.05\n")
+    err = refused(capsys, ["mission", str(mission), "--report", str(mission)])
+    assert "is the same file as the mission file" in err and mission.read_text() == "[[step]]\nwait = 0.05\n"
+    assert "the same file as --report" in refused(capsys, ["mission", str(mission), "--report", str(f / "o"),
+                                                           "--record", str(f / "o")])
+    assert "cannot be written" in refused(capsys, ["record", "-o", "/proc/quadmanip-x.mcap", "--duration", "1"])
     assert "--output" in refused(capsys, ["record", "--output", str(f / "afile" / "x.mcap")])
     assert "no benchmark named nosuch" in refused(capsys, ["bench", "--only", "nosuch"])
     assert "--duration must be a positive" in refused(capsys, ["sim", "--headless", "--duration", "nan"])

@@ -103,6 +103,12 @@ def write(tmp_path, text: str):
     ("[[step]]\nfly = 1", "unknown key"),
     ("[[step]]\nwait_until = 'door_angle >'", "ends too early"),
     ("[[step]]\nwait = -1", "positive"),
+    (f"[[step]]\nwait = 1{'0' * 400}", "step 1.wait: 1000.* is not a finite number"),  # beyond float range
+    (f"timeout = 1{'0' * 400}\n[[step]]\nwait = 1", "timeout must be a positive number"),
+    ("[[step]]\nkeypoints = { base = [ { t = nan, position = [0, 0, 0.4] } ] }",
+     r"step 1.keypoints.base\[0\].t: nan is not a finite number"),
+    ("[[step]]\nkeypoints = { gripper = [ { t = 1.0, position = [0.1, inf, 0.5] } ] }",
+     r"gripper\[0\].position\[1\]: inf is not a finite number"),
     ("[[step]]\ngripper = 'squeeze'", "step 1"),
     ("[[step]]\nkeypoints = { base = [ { t = 1 } ] }", "needs t and position"),
     ("[[step]]\nkeypoints = { bases = [] }", "unknown keypoints field"),
@@ -239,7 +245,9 @@ def test_cli_mission_with_the_real_controller_writes_a_report(tmp_path, capsys):
     assert r["success"] and r["mission"] == "dip" and r["hqp_ms_median"] > 0
     assert r["min_base_height_m"] == pytest.approx(0.35, abs=0.006)
     bad = write(tmp_path, "[[step]]\nexpect = 'base.position[2] > 1'")
+    capsys.readouterr()
     assert cli.main(["mission", str(bad), "--no-progress"]) == 1
+    assert "mission FAILED" in capsys.readouterr().err  # without the bar, a failure still says why
     assert cli.main(["mission", "no_such", "--no-progress"]) == 2
 
 

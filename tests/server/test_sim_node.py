@@ -117,6 +117,18 @@ def test_tau_demand_peak_sees_every_control_tick_between_states(sim, monkeypatch
     assert max(sim.state().controller.tau_demand_peak) < 60.0
 
 
+def test_an_engaged_estop_stays_engaged_on_a_clear_it_cannot_read_for_sure(sim):
+    """A clear whose bytes are not UTF-8 (msgspec would skip the bad string unread) or that names its action twice
+    is refused, and the e-stop stays engaged; a plain clear then clears it."""
+    assert sim.submit("estop", b'{"action": "engage"}')
+    for hostile in (b'{"action": "clear", "reason": "\xff\xfe"}', b'{"action": "engage", "action": "clear"}',
+                    b'{"action": "clear", "note": {"k": 1, "k": 2}}'):
+        assert sim.submit("estop", hostile) is False
+        assert sim.estop and sim.mode == "estop"
+    assert sim.submit("estop", b'{"action": "clear"}')
+    assert not sim.estop
+
+
 def test_no_torque_demand_from_before_an_estop_reaches_a_state_after_it(sim, monkeypatch):
     """After ``estop clear`` the state has no demand from before the stop (the last tick's status was the old one)."""
     compute = sim.controller.compute
@@ -204,23 +216,35 @@ malformed = st.one_of(
               st.floats(-10, 0.009) | st.floats(100.1, 1e9)),
     st.builds(lambda a: ("estop", json.dumps({"action": a}).encode()), st.text(max_size=6).filter(
         lambda a: a not in ("engage", "clear"))),
+    # a clear that is not UTF-8 or names its action twice engages instead
+    st.sampled_from([("estop", b'{"action": "clear", "reason": "\xff\xfe"}'),
+                     ("estop", b'{"action": "engage", "action": "clear"}')]),
+    # a base half turn in 10 ms where the trunk is, and a gripper 0.3 m up from where it is in 10 ms (faster than
+    # bus.BASE_TURN_RATE_MAX and bus.GRIPPER_SPEED_MAX from the pose now)
+    st.sampled_from([("keypoints", ("turn the trunk", math.pi, 0.01)), ("keypoints", ("lift the gripper", 0.3, 0.01))]),
 )
 
 
-def payload_at(payload: bytes | tuple, trunk: np.ndarray) -> bytes:
+def payload_at(payload: bytes | tuple, trunk: np.ndarray, gripper: np.ndarray | None = None) -> bytes:
     """A corpus payload's bytes: a ("from the trunk", d, angle) example becomes a gripper keypoint d m from the
-    trunk's position ``trunk``, horizontally."""
+    trunk's position ``trunk``, horizontally; ("turn the trunk", angle, t) a base keypoint at the trunk turned
+    by angle about the vertical t s from now; ("lift the gripper", dz, t) a gripper keypoint dz above
+    ``gripper`` t s from now."""
     if not isinstance(payload, tuple):
         return payload
-    _, d, a = payload
-    return kp_bytes(gripper=[K(pos=(trunk[0] + d * math.cos(a), trunk[1] + d * math.sin(a), 0.38))])
+    what, x, y = payload
+    if what == "turn the trunk":
+        return kp_bytes(base=[K(t=y, pos=tuple(trunk), q=(math.cos(x / 2), 0.0, 0.0, math.sin(x / 2)))])
+    if what == "lift the gripper":
+        return kp_bytes(gripper=[K(t=y, pos=(gripper[0], gripper[1], gripper[2] + x))])
+    return kp_bytes(gripper=[K(pos=(trunk[0] + x * math.cos(y), trunk[1] + x * math.sin(y), 0.38))])
 
 
 @settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 @given(cmd=malformed)
 def test_malformed_commands_are_refused_with_error_events_and_time_advances(sim, cmd):
     kind, payload = cmd
-    payload = payload_at(payload, sim.data.xpos[sim.model.body("trunk").id])
+    payload = payload_at(payload, sim.data.xpos[sim.model.body("trunk").id], sim.gripper_matrix()[:3, 3])
     t0, n0 = sim.t, sim.refused
     sim.pop_events()
     assert sim.submit(kind, payload) is False
