@@ -603,8 +603,11 @@ BASE_Z_RANGE = (0.2, 0.6)  # m: base (trunk centre) height
 BASE_TILT_MAX = math.radians(30.0)  # rad: a base keypoint's roll and pitch together (its z axis off the vertical)
 BASE_SPEED_MAX = 1.0  # m/s: the base's mean speed between consecutive keypoints (from its position now, if known)
 BASE_TURN_RATE_MAX = 1.5  # rad/s: the base's mean turn between consecutive keypoints (from its orientation now)
-GRIPPER_SPEED_MAX = 1.0  # m/s: the gripper's mean speed in the world between consecutive keypoints (from its pose now)
-GRIPPER_TURN_RATE_MAX = math.pi  # rad/s: the gripper's mean turn, at most what one arm joint at its limit gives
+# the gripper's mean speed (m/s) and turn rate (rad/s) in the world between consecutive keypoints (from its pose
+# now): twice what the door mission's own plan asks (up to 1.2 m/s and 5 rad/s, its wrist joints' pi rad/s
+# adding up), far below what made the robot fall (a gripper sent 0.5 m in 1 ms)
+GRIPPER_SPEED_MAX = 2.5
+GRIPPER_TURN_RATE_MAX = 10.0
 GRIPPER_Z_MIN = 0.0  # m: no gripper keypoint below the floor
 GRIPPER_REACH = 0.95  # m: the gripper no further than this from the base centre (the ViperX chain from the
 # shoulder is about 0.78 m to the gripper site, the shoulder 0.24 m from the trunk centre: 1.0 m at full stretch;

@@ -233,18 +233,27 @@ def test_base_turns_and_gripper_moves_faster_than_the_robot_can_are_refused():
         parse(two)
     parse({"base": [K(t=1.0, pos=base, q=yaw(math.pi))]})  # a half turn in 1 s, from an unknown orientation
     speed = bus.GRIPPER_SPEED_MAX
-    parse({"gripper": [K(t=0.5, pos=(0.3, 0.5 * 0.99 * speed, 0.6))]}, **now)
-    with pytest.raises(bus.CommandError, match=r"gripper\[0\] is 1\.01 m/s from its pose now"):
-        parse({"gripper": [K(t=0.5, pos=(0.3, 0.5 * 1.01 * speed, 0.6))]}, **now)
+    parse({"gripper": [K(t=0.2, pos=(0.3, 0.2 * 0.99 * speed, 0.6))]}, **now)
+    with pytest.raises(bus.CommandError, match=rf"gripper\[0\] is {1.01 * speed:.2f} m/s from its pose now"):
+        parse({"gripper": [K(t=0.2, pos=(0.3, 0.2 * 1.01 * speed, 0.6))]}, **now)
     zigzag = {"gripper": [K(t=0.001 * (i + 1), pos=(0.3, 0.4 * (i % 2), 0.6)) for i in range(4)]}
     with pytest.raises(bus.CommandError, match=r"gripper\[1\] is 400\.00 m/s from gripper\[0\]"):
         parse(zigzag)
     spin = bus.GRIPPER_TURN_RATE_MAX
-    parse({"gripper": [K(t=1.0, pos=(0.3, 0.0, 0.6), q=yaw(0.99 * spin))]}, **now)
+    parse({"gripper": [K(t=0.25, pos=(0.3, 0.0, 0.6), q=yaw(0.25 * 0.99 * spin))]}, **now)  # turns under pi
     with pytest.raises(bus.CommandError, match=r"gripper\[0\] turns at .* from its pose now"):
-        parse({"gripper": [K(t=0.5, pos=(0.3, 0.0, 0.6), q=yaw(0.6 * spin))]}, **now)
+        parse({"gripper": [K(t=0.25, pos=(0.3, 0.0, 0.6), q=yaw(0.25 * 1.01 * spin))]}, **now)
     # the turn is the rotation's angle whichever sign the quaternion has
-    parse({"gripper": [K(t=1.0, pos=(0.3, 0.0, 0.6), q=(-1.0, 0.0, 0.0, 0.0))]}, **now)
+    parse({"gripper": [K(t=0.01, pos=(0.3, 0.0, 0.6), q=(-1.0, 0.0, 0.0, 0.0))]}, **now)
+    # the door mission's own key poses, all in one command as the browser's door preset sends them, pass
+    import models
+    from planner import door as door_planner
+    from server.door_mission import MISSION_PLAN
+    from server.ui_node import _door_plan_to_command
+
+    for door in (models.DoorParams(), models.DoorParams(width=1.0, handle_height=0.95)):
+        preset = _door_plan_to_command(door_planner.door_plan(models.door_geometry(door), **MISSION_PLAN))
+        bus.parse_command("keypoints", bus.encode(preset))
 
 
 def test_quaternions_are_normalised():
