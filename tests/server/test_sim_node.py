@@ -795,7 +795,7 @@ def test_hypothesis_corpus_over_the_real_bus_is_refused_with_error_events(bus_no
     st = c.wait_state()
     t0 = st.t
     since = c.event_count
-    c.publish_raw(kind, payload_at(payload, st.base.position))
+    c.publish_raw(kind, payload_at(payload, st.base.position, st.gripper.position))
     ev = c.wait_event(lambda e: e.level == "error", since=since, timeout=5)
     assert ev.what == f"refused {kind} command" and ev.detail
     assert node.sim.refused == n0 + 1
