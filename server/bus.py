@@ -719,13 +719,19 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
     starting from ``base_position`` when given), and its mean speed and turn rate from the previous one within
     :data:`GRIPPER_SPEED_MAX` and :data:`GRIPPER_TURN_RATE_MAX`; no coordinate beyond :data:`MAX_COORD`.
     The first keypoint's rates are counted from the pose now (``base_position``, ``base_quaternion``,
-    ``gripper_position``, ``gripper_quaternion``, each when given; world frame, [w, x, y, z]).
+    ``gripper_position``, ``gripper_quaternion``, each when given; world frame, [w, x, y, z]), unless ``start``
+    is a later sim time than ``now``: that plan starts wherever the running one is then.
     ``start``, when a number, must be finite, not before ``now - 0.5`` s and not more than
     :data:`MAX_DURATION` ahead when ``now`` is given.
     """
     validate_keypoint_structure(cmd, now)
     lo, hi = BASE_Z_RANGE
-    prev_t, prev_p = (0.0, np.asarray(base_position, dtype=float)) if base_position is not None else (None, None)
+    if isinstance(cmd.start, float) and now is not None and cmd.start > now + MIN_KEYPOINT_GAP:
+        base_quaternion = gripper_position = gripper_quaternion = None  # where the robot will be is not known
+        from_now = None
+    else:
+        from_now = base_position
+    prev_t, prev_p = (0.0, np.asarray(from_now, dtype=float)) if from_now is not None else (None, None)
     prev_tq, prev_q = (0.0, list(base_quaternion)) if base_quaternion is not None else (None, None)
     for i, k in enumerate(cmd.base):
         z = k.position[2]

@@ -232,6 +232,11 @@ def test_base_turns_and_gripper_moves_faster_than_the_robot_can_are_refused():
     with pytest.raises(bus.CommandError, match=r"base\[1\] turns at 1\.80 rad/s from base\[0\]"):
         parse(two)
     parse({"base": [K(t=1.0, pos=base, q=yaw(math.pi))]})  # a half turn in 1 s, from an unknown orientation
+    # with a later start the plan begins where the running one will be then: no rates from the pose now
+    later = {"base": [K(t=0.1, pos=(0.3, 0.0, 0.38), q=yaw(math.pi))], "start": 5.0}
+    parse(later, now=1.0, **now)
+    with pytest.raises(bus.CommandError, match="from its position now"):
+        parse({**later, "start": "now"}, now=1.0, **now)
     speed = bus.GRIPPER_SPEED_MAX
     parse({"gripper": [K(t=0.2, pos=(0.3, 0.2 * 0.99 * speed, 0.6))]}, **now)
     with pytest.raises(bus.CommandError, match=rf"gripper\[0\] is {1.01 * speed:.2f} m/s from its pose now"):
