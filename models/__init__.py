@@ -1,6 +1,6 @@
 """The robot and the world: published figures, the MJCF built in code, the door."""
 
-from models.arrays import all_finite
+from models.arrays import all_finite, finite_number
 from models.door import (FRAME_GEOMS, GRASP_WELD, DoorGeometry, DoorIndex, DoorParams, door_angles, door_geometry,
                          engage_grasp, frame_boxes, grasp_check, grasp_engaged, grasp_force, latch_engaged,
                          release_grasp, update_latch, weld_force)
@@ -10,7 +10,7 @@ from models.robot import (ARM_JOINTS, FEET, FINGER_JOINTS, LEG_JOINTS, NQ, NU, N
 from models.scene import build_scene, foot_contact_forces, reset_to_stand, scene_spec, sim_step
 
 __all__ = [
-    "ARM_JOINTS", "FEET", "all_finite", "FRAME_GEOMS", "GRASP_WELD", "engage_grasp", "grasp_check", "grasp_engaged",
+    "ARM_JOINTS", "FEET", "all_finite", "finite_number", "FRAME_GEOMS", "GRASP_WELD", "engage_grasp", "grasp_check", "grasp_engaged",
     "grasp_force", "release_grasp", "FINGER_JOINTS", "LEG_JOINTS", "NQ", "NU", "NV", "ROBOT_JOINTS", "DoorGeometry",
     "DoorIndex", "DoorParams", "RobotParams", "build_pinocchio", "build_scene", "door_angles", "door_geometry",
     "effort_limits", "foot_contact_forces", "frame_boxes", "from_pinocchio_velocity", "latch_engaged",

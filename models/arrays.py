@@ -1,10 +1,23 @@
-"""Checks on the float64 arrays of the control loop, cheaper than numpy's general ones at these sizes."""
+"""Numeric checks: whether a number read from a file is finite, and whether the float64 arrays of the control
+loop are (cheaper than numpy's general check at these sizes)."""
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
+
+
+def finite_number(x: Any) -> bool:
+    """Whether ``x`` is an int or a float (not a bool) that is finite as a float: a NaN, an infinity or an
+    integer beyond float range (about 1.8e308, which TOML allows) is not."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(x)
+    except OverflowError:  # an integer too large for a float
+        return False
 
 
 def all_finite(x: np.ndarray) -> bool:

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from models.arrays import finite_number
+
 
 RELATCH_MAX = 0.1  # rad: a latch bolt catches the strike plate in the last few degrees of closing
 
@@ -80,11 +82,7 @@ class DoorParams:
             value = getattr(self, f.name)
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 raise ValueError(f"DoorParams.{f.name} must be a number, got {value!r}")
-            try:
-                finite = math.isfinite(value)
-            except OverflowError:  # an integer beyond any float (a TOML file may hold one)
-                finite = False
-            if not finite:
+            if not finite_number(value):
                 raise ValueError(f"DoorParams.{f.name} must be finite, got {value!r:.40}")
         positive = ("width", "height", "thickness", "mass", "distance", "handle_length", "handle_height",
                     "handle_standoff", "handle_radius", "handle_max", "unlatch_angle", "hinge_max", "relatch_angle")

@@ -706,6 +706,32 @@ def _turn(q0: Sequence[float], q1: Sequence[float]) -> float:
     return 2.0 * math.acos(min(1.0, dot))
 
 
+_Rates = tuple[float, "np.ndarray | None", "Sequence[float] | None"]  # (t, position, quaternion) of the pose before
+
+
+def _check_rates(body: str, i: int, k: Keypoint, before: _Rates, speed_max: float, turn_max: float,
+                 now: tuple[str, str]) -> _Rates:
+    """Refuse keypoint ``body[i]`` if its mean speed or turn rate from the pose before (the previous keypoint,
+    or the pose now for i = 0, whose parts may be unknown: None) is above ``speed_max`` (m/s) or ``turn_max``
+    (rad/s); ``now`` names the pose now in the speed's and the turn's messages. Returns ``k`` as the next
+    keypoint's pose before."""
+    t0, p0, q0 = before
+    p = np.asarray(k.position, dtype=float)
+    if p0 is not None:
+        speed = float(np.linalg.norm(p - p0)) / (k.t - t0)
+        if speed > speed_max:
+            where = now[0] if i == 0 else f"{body}[{i - 1}]"
+            raise CommandError(f"{body}[{i}] is {speed:.2f} m/s from {where}: faster than the {body}'s "
+                               f"{speed_max:g} m/s")
+    if q0 is not None:
+        rate = _turn(q0, k.quaternion) / (k.t - t0)
+        if rate > turn_max:
+            where = now[1] if i == 0 else f"{body}[{i - 1}]"
+            raise CommandError(f"{body}[{i}] turns at {rate:.2f} rad/s from {where}: faster than the {body}'s "
+                               f"{turn_max:g} rad/s")
+    return k.t, p, k.quaternion
+
+
 def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = None, now: float | None = None,
                        base_quaternion: Sequence[float] | None = None,
                        gripper_position: np.ndarray | None = None,
@@ -726,13 +752,13 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
     """
     validate_keypoint_structure(cmd, now)
     lo, hi = BASE_Z_RANGE
-    if isinstance(cmd.start, float) and now is not None and cmd.start > now + MIN_KEYPOINT_GAP:
-        base_quaternion = gripper_position = gripper_quaternion = None  # where the robot will be is not known
-        from_now = None
-    else:
-        from_now = base_position
-    prev_t, prev_p = (0.0, np.asarray(from_now, dtype=float)) if from_now is not None else (None, None)
-    prev_tq, prev_q = (0.0, list(base_quaternion)) if base_quaternion is not None else (None, None)
+    def pose_now(position: np.ndarray | None, quaternion: Sequence[float] | None) -> _Rates:
+        if isinstance(cmd.start, float) and now is not None and cmd.start > now + MIN_KEYPOINT_GAP:
+            return 0.0, None, None  # a later start: where the robot will be then is not known
+        return (0.0, None if position is None else np.asarray(position, dtype=float),
+                None if quaternion is None else list(quaternion))
+
+    before = pose_now(base_position, base_quaternion)
     for i, k in enumerate(cmd.base):
         z = k.position[2]
         if not lo <= z <= hi:
@@ -742,44 +768,18 @@ def validate_keypoints(cmd: KeypointsCmd, base_position: np.ndarray | None = Non
         if tilt > BASE_TILT_MAX:
             raise CommandError(f"base[{i}] is tilted {math.degrees(tilt):.1f} deg from level: more than "
                                f"{math.degrees(BASE_TILT_MAX):.0f} deg of roll and pitch")
-        p = np.asarray(k.position, dtype=float)
-        if prev_p is not None:
-            speed = float(np.linalg.norm(p - prev_p)) / (k.t - prev_t)
-            if speed > BASE_SPEED_MAX:
-                where = "its position now" if i == 0 else f"base[{i - 1}]"
-                raise CommandError(f"base[{i}] is {speed:.2f} m/s from {where}: faster than the base's "
-                                   f"{BASE_SPEED_MAX:g} m/s")
-        if prev_q is not None:
-            rate = _turn(prev_q, k.quaternion) / (k.t - prev_tq)
-            if rate > BASE_TURN_RATE_MAX:
-                where = "its orientation now" if i == 0 else f"base[{i - 1}]"
-                raise CommandError(f"base[{i}] turns at {rate:.2f} rad/s from {where}: faster than the base's "
-                                   f"{BASE_TURN_RATE_MAX:g} rad/s")
-        prev_t, prev_p = k.t, p
-        prev_tq, prev_q = k.t, k.quaternion
+        before = _check_rates("base", i, k, before, BASE_SPEED_MAX, BASE_TURN_RATE_MAX,
+                              ("its position now", "its orientation now"))
     bases = _base_positions_at([k.t for k in cmd.gripper], cmd.base, base_position) if cmd.gripper else None
-    prev_t, prev_p = (0.0, np.asarray(gripper_position, dtype=float)) if gripper_position is not None else (None, None)
-    prev_tq, prev_q = (0.0, list(gripper_quaternion)) if gripper_quaternion is not None else (None, None)
+    before = pose_now(gripper_position, gripper_quaternion)
     for i, k in enumerate(cmd.gripper):
         if k.position[2] < GRIPPER_Z_MIN:
             raise CommandError(f"gripper[{i}].position z = {k.position[2]:.3f} m is below the floor")
-        p = np.asarray(k.position, dtype=float)
-        where = "its pose now" if i == 0 else f"gripper[{i - 1}]"
-        if prev_p is not None:
-            speed = float(np.linalg.norm(p - prev_p)) / (k.t - prev_t)
-            if speed > GRIPPER_SPEED_MAX:
-                raise CommandError(f"gripper[{i}] is {speed:.2f} m/s from {where}: faster than the gripper's "
-                                   f"{GRIPPER_SPEED_MAX:g} m/s")
-        if prev_q is not None:
-            rate = _turn(prev_q, k.quaternion) / (k.t - prev_tq)
-            if rate > GRIPPER_TURN_RATE_MAX:
-                raise CommandError(f"gripper[{i}] turns at {rate:.2f} rad/s from {where}: faster than the "
-                                   f"gripper's {GRIPPER_TURN_RATE_MAX:.2f} rad/s")
-        prev_t, prev_p = k.t, p
-        prev_tq, prev_q = k.t, k.quaternion
+        before = _check_rates("gripper", i, k, before, GRIPPER_SPEED_MAX, GRIPPER_TURN_RATE_MAX,
+                              ("its pose now", "its pose now"))
         if bases is None:
             continue
-        d = float(np.linalg.norm(p - bases[i]))
+        d = float(np.linalg.norm(before[1] - bases[i]))
         if d > GRIPPER_REACH:
             raise CommandError(f"gripper[{i}] is {d:.2f} m from the base: out of reach (at most {GRIPPER_REACH} m)")
     return cmd

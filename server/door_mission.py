@@ -726,7 +726,7 @@ class DoorMission:
             self.remote.send(kind, cmd)
             return
         core = self.core
-        typed = bus.parse_command(kind, bus.encode(cmd), now=core.t, **core.pose_now())
+        typed = core.parse_command(kind, bus.encode(cmd))
         self.sim.apply(typed)
         core.pop_events()
 

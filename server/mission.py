@@ -65,6 +65,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from models.arrays import finite_number
 from server import bus
 from server.client import Condition
 
@@ -158,23 +159,13 @@ class Mission:
                    timeout=timeout)
 
 
-def _finite_number(x: Any) -> bool:
-    """Whether x is an int or float that is finite as a float (an integer beyond 1.8e308 is not)."""
-    if isinstance(x, bool) or not isinstance(x, (int, float)):
-        return False
-    try:
-        return math.isfinite(x)
-    except OverflowError:
-        return False
-
-
 def _check_numbers(x: Any, where: str) -> None:
     """Refuse a NaN, an infinity or an integer beyond float range anywhere in a step's table (TOML allows all
     three; a NaN would reach the bus as JSON null), naming the field."""
     if isinstance(x, bool):
         return
     if isinstance(x, (int, float)):
-        if not _finite_number(x):
+        if not finite_number(x):
             raise ValueError(f"{where}: {x!r:.40} is not a finite number")
     elif isinstance(x, dict):
         for k, v in x.items():
@@ -185,7 +176,7 @@ def _check_numbers(x: Any, where: str) -> None:
 
 
 def _positive(x: Any, what: str) -> float:
-    if not _finite_number(x) or x <= 0:
+    if not finite_number(x) or x <= 0:
         raise ValueError(f"{what} must be a positive number of seconds, got {x!r:.40}")
     return float(x)
 
@@ -456,7 +447,7 @@ class EmbeddedBackend:
             raise MissionError(f"sim {cmd.action} has no meaning in an embedded mission (it steps the sim itself, as "
                                "fast as it can); run it against a sim node with --connect")
         try:
-            typed = bus.parse_command(kind, bus.encode(cmd), now=core.t, **core.pose_now())
+            typed = core.parse_command(kind, bus.encode(cmd))
         except bus.CommandError as e:
             core.refuse(kind, str(e))
             self._drain()

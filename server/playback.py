@@ -877,9 +877,7 @@ def main(args: Any = None) -> int:
         print(f"quadmanip play: {args.file} has no recorded states of robot {recording.robot!r}{why}", file=sys.stderr)
         return 2
     if getattr(args, "export_viser", None):
-        from server.mission import prepare_output
-
-        from server.mission import check_distinct_paths
+        from server.mission import check_distinct_paths, prepare_output
 
         try:
             check_distinct_paths({"the recording": args.file, "--export-viser": args.export_viser})

@@ -423,18 +423,22 @@ class Simulation:
         self.event("error", f"refused {kind} command", reason + (f" [id {cid}]" if cid else ""))
         self.log_applied(kind, cmd, accepted=False, detail=reason)
 
-    def pose_now(self) -> dict[str, Any]:
-        """Where a new plan starts, for the checks of :func:`server.bus.validate_keypoints`: the base's measured
-        position, and the orientations and the gripper position of the references the plan starts from."""
-        base, grip = bus.pose_from_matrix(self._reference("base")), bus.pose_from_matrix(self._reference("gripper"))
-        return {"base_position": self.data.xpos[self._trunk].copy(), "base_quaternion": base.quaternion,
-                "gripper_position": np.asarray(grip.position), "gripper_quaternion": grip.quaternion}
+    def parse_command(self, kind: str, payload: bytes | str) -> bus.Command:
+        """:func:`server.bus.parse_command` at this sim time; a keypoints command is checked against where a new
+        plan starts: the base's measured position, and the orientations and the gripper position of the
+        references the plan starts from. Raises :class:`server.bus.CommandError`."""
+        if kind != "keypoints":
+            return bus.parse_command(kind, payload, now=self.t)
+        base, grip = self._reference("base"), self._reference("gripper")
+        return bus.parse_command(kind, payload, now=self.t, base_position=self.data.xpos[self._trunk].copy(),
+                                 base_quaternion=_mat_to_quat(base[:3, :3]), gripper_position=grip[:3, 3].copy(),
+                                 gripper_quaternion=_mat_to_quat(grip[:3, :3]))
 
     def submit(self, kind: str, payload: bytes | str) -> bool:
         """Parse, validate and apply raw command bytes from ``cmd/{kind}``. A refusal becomes an error event
         naming the problem (never an exception); returns whether the command was applied."""
         try:
-            cmd = bus.parse_command(kind, payload, now=self.t, **self.pose_now())
+            cmd = self.parse_command(kind, payload)
         except bus.CommandError as e:
             self.refuse(kind, str(e))
             if kind == "estop" and not self.estop:  # fail-safe: whoever sent something to cmd/estop wants it
