@@ -34,6 +34,14 @@ from models.robot import RobotParams
 from planner.se3 import rigid_transform_errors
 from planner.trajectory import is_planned_sampler
 
+try:  # the compiled twin of the per-tick arithmetic (control/_gait_kernels.pyx, built on install)
+    from control import _gait_kernels as _kernels
+except ImportError:  # pragma: no cover - a source tree whose extension was not built
+    _kernels = None
+
+NATIVE_AVAILABLE = _kernels is not None
+"""Whether the compiled gait arithmetic (control._gait_kernels) is importable."""
+
 LEGS: tuple[str, str, str, str] = ("FL", "FR", "RL", "RR")
 """Leg order of every per-leg array."""
 GAITS: tuple[str, str, str] = ("stand", "crawl", "trot")
@@ -296,6 +304,47 @@ def _swing_trajectory(p0: np.ndarray, pf: np.ndarray, clearance: float, duration
     return p, v, a
 
 
+def swing_outputs(hold: np.ndarray, lo_pos: np.ndarray, foothold: np.ndarray, in_swing: Sequence[bool],
+                  t_lo: Sequence[float], t: float, swing_duration: float, clearance: float,
+                  touchdown_speed: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The scheduler's foot targets at t: (foot_pos, foot_vel, foot_acc, foothold (4, 3), swing_phase (4,)).
+
+    A stance leg holds ``hold[i]`` at rest (its foothold is its hold point, its phase 0); a swing leg i follows
+    :func:`swing_trajectory` from ``lo_pos[i]`` to ``foothold[i]`` at s = max(0, (t - t_lo[i]) / T_swing), its
+    phase min(1, s). Checked float inputs (the scheduler's own); ``control._gait_kernels.swing_outputs`` is its
+    compiled twin."""
+    foot_pos = hold.copy()
+    foot_vel = np.zeros((4, 3))
+    foot_acc = np.zeros((4, 3))
+    targets = hold.copy()
+    swing_phase = np.zeros(4)
+    for i in range(4):
+        if not in_swing[i]:
+            continue
+        s = max(0.0, (t - t_lo[i]) / swing_duration)
+        swing_phase[i] = min(1.0, s)
+        foot_pos[i], foot_vel[i], foot_acc[i] = _swing_trajectory(lo_pos[i], foothold[i], clearance,
+                                                                  swing_duration, s, touchdown_speed)
+        targets[i] = foothold[i]
+    return foot_pos, foot_vel, foot_acc, targets, swing_phase
+
+
+def planned_com(X: np.ndarray, twist: np.ndarray, accel: np.ndarray, cx: float,
+                cy: float) -> tuple[float, float, float, float, float, float]:
+    """Ground point of a centre of mass c_b = (cx, cy) (trunk xy) on the base (X, twist, accel), by rigid-body
+    point kinematics: r = R [cx, cy, 0], P = p + r, P' = v + w x r, P'' = a + alpha x r + w x (w x r).
+    Returns the xy of each, (P_x, P_y, P'_x, P'_y, P''_x, P''_y), in Python floats (r as
+    r_i = R_i0 cx + R_i1 cy: no BLAS, whose rounding varies with the CPU); ``control._gait_kernels.planned_com``
+    is its compiled twin."""
+    (x00, x01, _, px), (x10, x11, _, py), (x20, x21, _, _), _ = X.tolist()
+    v0, v1, _, w0, w1, w2 = twist.tolist()
+    a0, a1, _, al0, al1, al2 = accel.tolist()
+    r0, r1, r2 = x00 * cx + x01 * cy, x10 * cx + x11 * cy, x20 * cx + x21 * cy
+    wr0, wr1, wr2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+    return (px + r0, py + r1, v0 + wr0, v1 + wr1, a0 + (al1 * r2 - al2 * r1) + (w1 * wr2 - w2 * wr1),
+            a1 + (al2 * r0 - al0 * r2) + (w2 * wr0 - w0 * wr2))
+
+
 # -------------------------------------------------------------------------------------------- footholds
 def load_zmp_offset(force: np.ndarray, point: np.ndarray, com: np.ndarray, mass: float,
                     ground_z: float = 0.0, gravity: float = GRAVITY, checked: bool = False) -> np.ndarray:
@@ -331,12 +380,16 @@ def raibert_foothold(X_td: np.ndarray, twist_td: np.ndarray, nominal_xy: np.ndar
     p_hip = p_td + r, v_hip = v_td + omega_td x r (the hip point's velocity at touchdown), and
     foothold_xy = p_hip + v_hip T_stance / 2 + k (v_measured - v_desired) sqrt(h / g) (xy components only).
     """
-    R = X_td[:3, :3]
-    r = R @ np.array([nominal_xy[0], nominal_xy[1], 0.0])
-    p_hip = X_td[:3, 3] + r
-    v_hip = np.asarray(twist_td[:3]) + _cross(twist_td[3:6], r)
-    dv = np.asarray(v_measured, dtype=float)[:2] - np.asarray(v_desired, dtype=float)[:2]
-    return p_hip[:2] + v_hip[:2] * (0.5 * t_stance) + capture_gain * dv * math.sqrt(height / GRAVITY)
+    (x00, x01, _, px), (x10, x11, _, py), (x20, x21, _, _) = np.asarray(X_td, dtype=float)[:3].tolist()
+    nx, ny = float(nominal_xy[0]), float(nominal_xy[1])
+    r0, r1, r2 = x00 * nx + x01 * ny, x10 * nx + x11 * ny, x20 * nx + x21 * ny  # R [x_nom, y_nom, 0]
+    v0, v1, _, w0, w1, w2 = np.asarray(twist_td, dtype=float)[:6].tolist()
+    vh0, vh1 = v0 + (w1 * r2 - w2 * r1), v1 + (w2 * r0 - w0 * r2)
+    vm0, vm1 = np.asarray(v_measured, dtype=float)[:2].tolist()
+    vd0, vd1 = np.asarray(v_desired, dtype=float)[:2].tolist()
+    half, root = 0.5 * t_stance, math.sqrt(height / GRAVITY)
+    return np.array([px + r0 + vh0 * half + capture_gain * (vm0 - vd0) * root,
+                     py + r1 + vh1 * half + capture_gain * (vm1 - vd1) * root])
 
 
 def constrain_foothold(p_xy: np.ndarray, center_xy: np.ndarray, reach: float, others_xy: np.ndarray,
@@ -403,6 +456,32 @@ def keep_out_of(p_xy: np.ndarray, boxes: np.ndarray, margin: float) -> tuple[np.
         if not inside:
             break
     return q, bool(np.linalg.norm(q - p) > 1e-12)
+
+
+def foothold_xy(X_td: np.ndarray, twist_td: np.ndarray, nom_x: float, nom_y: float, err_x: float, err_y: float,
+                t_stance: float, twist_measured: np.ndarray, twist_desired: np.ndarray, position_gain: float,
+                height: float, capture_gain: float, reach: float, hold: np.ndarray, foothold: np.ndarray, leg: int,
+                in_swing: Sequence[bool], stale: Sequence[bool], min_separation: float,
+                boxes: Sequence[Sequence[float]], margin: float) -> tuple[float, float]:
+    """The scheduler's foothold xy for swing leg ``leg`` (see :meth:`GaitScheduler._plan_foothold`): with the
+    planned base (X_td, twist_td) at touchdown moved by the tracking error e = (err_x, err_y, 0),
+    :func:`raibert_foothold` of the nominal foot point (nom_x, nom_y) with v_des' = v_des - position_gain e,
+    then :func:`constrain_foothold` to the reach disc around that point under the hip and away from the other
+    feet (stance legs at ``hold``, swing legs at ``foothold`` unless ``stale``), then :func:`keep_out_of` the
+    ``boxes``. ``control._gait_kernels.foothold_xy`` is its compiled twin."""
+    e = np.array([err_x, err_y, 0.0])
+    X = np.array(X_td, dtype=float)
+    X[:3, 3] += e
+    xy = raibert_foothold(X, twist_td, (nom_x, nom_y), t_stance, twist_measured[:3],
+                          twist_desired[:3] - position_gain * e, height, capture_gain)
+    (x00, x01, _, _), (x10, x11, _, _) = X[:2].tolist()
+    center = np.array([x00 * nom_x + x01 * nom_y, x10 * nom_x + x11 * nom_y]) + X[:2, 3]  # (R n)_xy + p_xy
+    others = [hold[j, :2] if not in_swing[j] else foothold[j, :2]
+              for j in range(4) if j != leg and not (in_swing[j] and stale[j])]
+    xy, _ = constrain_foothold(xy, center, reach, np.array(others).reshape(-1, 2), min_separation)
+    if boxes:
+        xy, _ = keep_out_of(xy, np.asarray(boxes), margin)
+    return float(xy[0]), float(xy[1])
 
 
 # ------------------------------------------------------------------------------------- polygons, support
@@ -725,11 +804,13 @@ class GaitScheduler:
     the feet (both ends are inset points of triangles of those feet), so the margin holds throughout.
     """
 
-    def __init__(self, params: GaitParams | None = None, base_at: BaseAt | None = None) -> None:
+    def __init__(self, params: GaitParams | None = None, base_at: BaseAt | None = None, native: bool = True) -> None:
         self.params = params if params is not None else GaitParams()
         if not isinstance(self.params, GaitParams):
             raise ValueError("params must be a GaitParams")
+        self.native = native
         self._base_at: BaseAt | None = None
+        self._nominal_of: GaitParams | None = None  # see _nominal_array
         self.set_base_trajectory(base_at)
         self._force: str | None = None
         self._precise = bool(self.params.precise)
@@ -747,8 +828,20 @@ class GaitScheduler:
         # lookahead) skip the checks a user's callback gets (9 of the 13 us each)
         self._base_at_checked = is_planned_sampler(base_at)
         self._choice_t = -math.inf
-        self._cache_t = math.nan
-        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.eye(4), np.zeros(6), np.zeros(6))
+        # this tick's samples of base_at by time (emptied by update: the plan may change between ticks), read-only
+        # by convention: the base at t, at each swing leg's touchdown, the look-ahead's
+        self._samples: dict[float, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    @property
+    def native(self) -> bool:
+        """Whether the per-tick arithmetic (the planned COM, the footholds, the swing targets) runs in the compiled
+        twin ``control._gait_kernels`` (True by default where it is built) or in this module's Python, the
+        reference: the same answers bit for bit."""
+        return self._native
+
+    @native.setter
+    def native(self, value: bool) -> None:
+        self._native = bool(value) and _kernels is not None
 
     @property
     def force_gait(self) -> str | None:
@@ -834,7 +927,7 @@ class GaitScheduler:
         self._choice_speed = 0.0
         self._X_now = np.eye(4)
         self._twist_now = np.zeros(6)
-        self._err_xy = np.zeros(2)
+        self._err_xy = (0.0, 0.0)  # the base's tracking error in xy (m), clipped to max_position_error
         self._load_offset = np.zeros(2)
 
     @property
@@ -862,30 +955,49 @@ class GaitScheduler:
             X = self._X_now.copy()
             X[:3, 3] += self._twist_now[:3] * (t - self._t_last)
             return X, self._twist_now.copy(), np.zeros(6)
-        if t == self._cache_t:
-            return self._cache
+        out = self._samples.get(t)
+        if out is not None:
+            return out
         out = self._base_at(t)
         if self._base_at_checked:
-            self._cache_t, self._cache = t, out
+            self._samples[t] = out
             return out
         if not isinstance(out, (tuple, list)) or len(out) < 2:
             raise ValueError("base_at(t) must return (X, twist) or (X, twist, accel)")
         X = _pose("base_at(t) pose", out[0])
         tw = _array("base_at(t) twist", out[1], (6,))
         acc = _array("base_at(t) accel", out[2], (6,)) if len(out) > 2 and out[2] is not None else np.zeros(6)
-        self._cache_t, self._cache = t, (X, tw, acc)
+        self._samples[t] = X, tw, acc
         return X, tw, acc
 
-    def _com(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Planned COM ground projection P(t) = p + R c_b and its rates (rigid-body point kinematics):
-        P' = v + w x r, P'' = a + alpha x r + w x (w x r), r = R [c_b, 0]; xy components."""
+    def _com(self, t: float) -> tuple[float, float, float, float, float, float]:
+        """Planned COM ground projection P(t) = p + R c_b and its rates, xy (:func:`planned_com`):
+        (P_x, P_y, P'_x, P'_y, P''_x, P''_y)."""
         X, tw, acc = self._base(t)
-        r = X[:3, :3] @ np.array([self.params.com_offset_b[0], self.params.com_offset_b[1], 0.0])
-        w = tw[3:]
-        P = X[:3, 3] + r
-        dP = tw[:3] + _cross(w, r)
-        ddP = acc[:3] + _cross(acc[3:], r) + _cross(w, _cross(w, r))
-        return P[:2], dP[:2], ddP[:2]
+        cx, cy = self.params.com_offset_b
+        k = _kernels if self._native else None
+        return (k.planned_com if k is not None else planned_com)(X, tw, acc, float(cx), float(cy))
+
+    def _nominal_array(self) -> np.ndarray:
+        """``params.nominal_xy`` (4, 2), kept while ``params`` is the same object (a frozen dataclass)."""
+        if self._nominal_of is not self.params:
+            self._nominal_of = self.params
+            self._nominal_xy = self.params.nominal_xy
+            self._nominal_xy.flags.writeable = False
+            self._nominal_list = [tuple(row) for row in self._nominal_xy.tolist()]
+            n = int(self.params.lookahead_samples)
+            self._taus = np.linspace(0.0, self.params.lookahead, n).tolist() if n > 1 else [float(self.params.lookahead)]
+        return self._nominal_xy
+
+    def _nominal(self) -> list[tuple[float, float]]:
+        """``params.nominal_xy`` as Python floats, leg by leg."""
+        self._nominal_array()
+        return self._nominal_list
+
+    def _lookahead_taus(self) -> list[float]:
+        """The look-ahead's sample times from now: ``lookahead_samples`` from 0 to ``lookahead`` (np.linspace's)."""
+        self._nominal_array()
+        return self._taus
 
     def _speed(self, tw: np.ndarray) -> float:
         return float(math.hypot(tw[0], tw[1]) + abs(tw[5]) * self.params.turn_radius)
@@ -894,13 +1006,11 @@ class GaitScheduler:
     def _choose(self, t: float, feet: np.ndarray) -> str:
         """Automatic gait choice (see GaitParams); updates the cached (within, speed) too."""
         p = self.params
-        sup_xy, sup_yaw = support_pose(feet, p.nominal_xy)
+        sup_xy, sup_yaw = support_pose(feet, self._nominal_array())
         within = True
         speed = self._speed(self._twist_now)
-        n = int(p.lookahead_samples)
-        taus = np.linspace(0.0, p.lookahead, n) if n > 1 else np.array([p.lookahead])
-        for tau in taus:
-            X, tw, _ = self._base(t + float(tau))
+        for tau in self._lookahead_taus():
+            X, tw, _ = self._base(t + tau)
             if (np.hypot(*(X[:2, 3] - sup_xy)) > p.stand_position_tol
                     or abs(_wrap(_yaw(X[:3, :3]) - sup_yaw)) > p.stand_yaw_tol):
                 within = False
@@ -927,8 +1037,7 @@ class GaitScheduler:
         self._done[:] = False
         self._swing_cycle = [-(10**9)] * 4
         if name == "crawl":
-            P = self._com(t)[0]
-            self._c_prev = P + shift
+            self._c_prev = np.array(self._com(t)[:2]) + shift
             self._c_target = self._c_prev.copy()
             self._slot = -(10**9)
             self._ret = None
@@ -972,16 +1081,17 @@ class GaitScheduler:
         k (v - v_des) sqrt(h/g) of the footholds (no correction when None).
         Raises ValueError on NaN/inf, wrong shapes, or t earlier than the previous call.
         ``checked``: the arrays are already float arrays of these shapes, finite, the pose rigid and the contacts
-        bools (the whole-body controller's own, from a state it checked); they are copied, not checked again.
+        bools (the whole-body controller's own, from a state it checked); they are neither checked nor copied
+        (the scheduler reads them during this call only).
         """
         p = self.params
         t = _scalar("t", t)
         if t < self._t_last:
             raise ValueError(f"t went backwards: {t} < {self._t_last} (call reset() to restart)")
         if checked:
-            X_now, tw_des, feet = base_pose.copy(), base_twist_desired.copy(), foot_positions.copy()
-            cm_arr = np.array(contact_measured, dtype=bool)
-            tw_meas = tw_des if base_twist_measured is None else base_twist_measured.copy()
+            X_now, tw_des, feet = base_pose, base_twist_desired, foot_positions
+            cm_arr = contact_measured
+            tw_meas = tw_des if base_twist_measured is None else base_twist_measured
         else:
             X_now = _pose("base_pose", base_pose)
             tw_des = _array("base_twist_desired", base_twist_desired, (6,))
@@ -998,13 +1108,16 @@ class GaitScheduler:
             self._hold = feet.copy()
             self._initialised = True
         self._X_now, self._twist_now = X_now, tw_des
-        self._cache_t = math.nan  # base_at may have been replanned since the last tick
+        self._samples.clear()  # base_at may have been replanned since the last tick
         if self._base_at is not None:  # tracking error of the base xy (measured - planned, crawl shift included)
-            e = X_now[:2, 3] - (self._base(t)[0][:2, 3] + self._last_shift - self._load_offset)
-            n = float(np.hypot(e[0], e[1]))
-            self._err_xy = e if n <= p.max_position_error else e * (p.max_position_error / n)
+            (mx, my), (bx, by) = X_now[:2, 3].tolist(), self._base(t)[0][:2, 3].tolist()
+            (sx, sy), (ox, oy) = self._last_shift.tolist(), self._load_offset.tolist()
+            ex, ey = mx - (bx + sx - ox), my - (by + sy - oy)
+            n = math.hypot(ex, ey)
+            self._err_xy = (ex, ey) if n <= p.max_position_error else (ex * (p.max_position_error / n),
+                                                                        ey * (p.max_position_error / n))
         else:
-            self._err_xy = np.zeros(2)
+            self._err_xy = (0.0, 0.0)
         self._t_last = t
 
         # --- gait choice and transitions
@@ -1028,8 +1141,8 @@ class GaitScheduler:
                     self._ret = (t, self._last_shift.copy())
                 self._start(desired, t)
 
-        touchdown = np.zeros(4, dtype=bool)
-        liftoff = np.zeros(4, dtype=bool)
+        touchdown = [False] * 4
+        liftoff = [False] * 4
         sched = self._sched
         if sched is not None:
             T_sw = sched.swing_duration
@@ -1077,7 +1190,7 @@ class GaitScheduler:
             if self._phase_slip and slip > 0.0 and not sched.is_static:
                 self._t0 += slip  # the late pair's window now starts when it lifted: later windows follow it
             # footholds of swing legs
-            stale = liftoff.copy()
+            stale = liftoff.copy()  # a list: the foothold kernel reads it leg by leg
             for i in range(4):
                 if not self._in_swing[i]:
                     continue
@@ -1096,29 +1209,20 @@ class GaitScheduler:
         shift, dshift, ddshift = self._current_shift(t)
         self._last_shift = shift
         contact = ~self._in_swing
-        foot_pos = self._hold.copy()
-        foot_vel = np.zeros((4, 3))
-        foot_acc = np.zeros((4, 3))
-        foothold = self._hold.copy()
-        swing_phase = np.zeros(4)
         sched = self._sched
         clearance = p.crawl_clearance if self._gait == "crawl" else p.trot_clearance
-        for i, swinging in enumerate(self._in_swing.tolist()):
-            if not swinging:
-                continue
-            T_sw = sched.swing_duration  # type: ignore[union-attr]
-            s = max(0.0, (t - self._t_lo[i]) / T_sw)
-            swing_phase[i] = min(1.0, s)
-            foot_pos[i], foot_vel[i], foot_acc[i] = _swing_trajectory(  # floats: Python's power, as checked
-                self._lo_pos[i], self._foothold[i], float(clearance), float(T_sw), float(s), float(p.touchdown_speed))
-            foothold[i] = self._foothold[i]
+        k = _kernels if self._native else None
+        foot_pos, foot_vel, foot_acc, foothold, swing_phase = (  # floats: Python's power, as checked
+            k.swing_outputs if k is not None else swing_outputs)(
+            self._hold, self._lo_pos, self._foothold, self._in_swing.tolist(), self._t_lo, t,
+            float(sched.swing_duration) if sched is not None else 1.0, float(clearance), float(p.touchdown_speed))
         load = self._load(t, contact)
-        com = self._com(t)[0] + shift
+        com = np.array(self._com(t)[:2]) + shift
         return GaitCommand(
             t=t, gait=self._gait, gait_desired=desired, contact=contact, swing_phase=swing_phase,
             foot_pos=foot_pos, foot_vel=foot_vel, foot_acc=foot_acc, foothold=foothold,
             base_shift=shift - self._load_offset, base_shift_vel=dshift, base_shift_acc=ddshift, com_target=com,
-            support=self._hold[contact, :2], touchdown=touchdown, liftoff=liftoff,
+            support=self._hold[contact, :2], touchdown=np.array(touchdown), liftoff=np.array(liftoff),
             early_touchdown=self._early.copy(), late_touchdown=self._late.copy(), stopping=self._stopping,
             swing_duration=sched.swing_duration if sched is not None else 0.0,
             stance_duration=sched.stance_duration if sched is not None else 0.0, load=load)
@@ -1130,7 +1234,6 @@ class GaitScheduler:
         if ramp <= 0.0:
             return load
         sched = self._sched
-        phase = sched.phase(t, self._t0) if sched is not None else None
         anyone_swinging = any(self._in_swing.tolist())
         for i, stance in enumerate(contact.tolist()):
             if not stance:
@@ -1139,10 +1242,11 @@ class GaitScheduler:
             down = math.inf
             if sched is not None and not anyone_swinging and not (self._stopping and self._done[i]):
                 win = sched.swing_window(i, t, self._t0)
+                phase = ((t - self._t0) / sched.period + sched.offsets[i]) % 1.0  # GaitSchedule.phase, in floats
                 if win is not None and win[0] != self._swing_cycle[i]:  # due to lift now (late)
                     t_lift = t
-                elif phase[i] < sched.duty:  # type: ignore[index]
-                    t_lift = t + (sched.duty - phase[i]) * sched.period  # type: ignore[index]
+                elif phase < sched.duty:
+                    t_lift = t + (sched.duty - phase) * sched.period
                 else:
                     t_lift = math.inf
                 down = (max(t_lift, self._t_ready(i)) - t) / ramp
@@ -1155,7 +1259,7 @@ class GaitScheduler:
         return max(others) + self.params.load_ramp
 
     # ------------------------------------------------------------------ internals
-    def _plan_foothold(self, i: int, tw_meas: np.ndarray, tw_des: np.ndarray, stale: np.ndarray) -> np.ndarray:
+    def _plan_foothold(self, i: int, tw_meas: np.ndarray, tw_des: np.ndarray, stale: list[bool]) -> np.ndarray:
         """Foothold of swing leg i: Raibert + capture point at its touchdown time, clipped to the reach disc
         around the nominal foot point under the hip at touchdown, and kept away from the other feet (stance
         feet where they stand, other swing legs at their footholds unless ``stale``, i.e. not planned yet).
@@ -1170,19 +1274,16 @@ class GaitScheduler:
         sched = self._sched
         assert sched is not None
         X_td, tw_td, _ = self._base(float(self._t_td[i]))
-        e = np.array([self._err_xy[0], self._err_xy[1], 0.0])
-        X_td = X_td.copy()
-        X_td[:3, 3] += e
-        nom = p.nominal_xy[i]
-        xy = raibert_foothold(X_td, tw_td, nom, sched.stance_duration, tw_meas[:3], tw_des[:3] - p.position_gain * e,
-                              p.stand_height, p.capture_gain)
-        center = (X_td[:3, :3] @ np.array([nom[0], nom[1], 0.0]))[:2] + X_td[:2, 3]
-        others = [self._hold[j, :2] if not self._in_swing[j] else self._foothold[j, :2]
-                  for j in range(4) if j != i and not (self._in_swing[j] and stale[j])]
-        xy, _ = constrain_foothold(xy, center, p.reach_radius, np.array(others).reshape(-1, 2),
-                                   p.min_foot_separation)
-        if p.keep_out:
-            xy, _ = keep_out_of(xy, np.asarray(p.keep_out), p.keep_out_margin)
+        ex, ey = self._err_xy
+        nom_x, nom_y = self._nominal()[i]
+        args = (X_td, tw_td, nom_x, nom_y, ex, ey, float(sched.stance_duration), tw_meas, tw_des,
+                float(p.position_gain), float(p.stand_height), float(p.capture_gain), float(p.reach_radius),
+                self._hold, self._foothold, i, self._in_swing.tolist(), stale, float(p.min_foot_separation),
+                p.keep_out, float(p.keep_out_margin))
+        k = _kernels if self._native else None
+        xy = k.foothold_xy(*args) if k is not None else None
+        if xy is None:  # the reference (or its grid, where the kernel's rounds do not settle)
+            xy = foothold_xy(*args)
         return np.array([xy[0], xy[1], p.foot_z])
 
     def _support_feet(self) -> np.ndarray:
@@ -1197,7 +1298,8 @@ class GaitScheduler:
         m, tau = sched.slot(t, self._t0)
         if m != self._slot:
             self._new_slot(m, t)
-        P, dP, ddP = self._com(t)
+        Px, Py, dPx, dPy, ddPx, ddPy = self._com(t)
+        P, dP, ddP = np.array([Px, Py]), np.array([dPx, dPy]), np.array([ddPx, ddPy])
         s = sched.shift_fraction
         T_slot = sched.period / 4.0
         if m == self._slot and s > 0.0 and tau < s:
@@ -1226,6 +1328,6 @@ class GaitScheduler:
         T_slot = sched.period / 4.0
         t_slot = self._t0 + m * T_slot
         t_mid = t_slot + (sched.shift_fraction + 0.5 * (1.0 - sched.shift_fraction)) * T_slot
-        P_mid = self._com(t_mid)[0]
+        P_mid = np.array(self._com(t_mid)[:2])
         inset, inc, r = inset_triangle(self._hold[others, :2], self.params.crawl_margin)
         self._c_target = project_to_polygon(P_mid, inset) if r > self.params.crawl_margin else inc

@@ -148,8 +148,9 @@ class WbcConfig:
     # without it)
     hand_load_balance: float = 0.5
     hand_load_max_offset: float = 0.12
-    # the compiled kernels of the HQP (control._hqp_kernels) and of the task rows (control._task_kernels) where
-    # they are built; False: the Python reference of both (the same rows bit for bit, the same solution to rounding)
+    # the compiled kernels of the HQP (control._hqp_kernels), of the task rows (control._task_kernels) and of the
+    # gait (control._gait_kernels) where they are built; False: the Python reference of all three (the same rows
+    # and gait bit for bit, the same solution to rounding)
     native: bool = True
 
     def __post_init__(self) -> None:
@@ -245,6 +246,11 @@ class WholeBodyController:
     """Tracks base and gripper trajectories with a strict-priority QP over [vdot; lambda], torques by eq (5)."""
 
     def __init__(self, robot: models.RobotParams | None = None, config: WbcConfig | None = None) -> None:
+        if robot is not None and not isinstance(robot, models.RobotParams):
+            raise TypeError(f"robot must be a models.RobotParams or None, got {type(robot).__name__}"
+                            + (" (pass the controller's options as config=)" if isinstance(robot, WbcConfig) else ""))
+        if config is not None and not isinstance(config, WbcConfig):
+            raise TypeError(f"config must be a WbcConfig or None, got {type(config).__name__}")
         self.config = config or WbcConfig()
         self.robot = RobotDescription.build(robot)
         self.ws = Workspace.create(self.robot)
@@ -320,7 +326,8 @@ class WholeBodyController:
                                         stand_yaw_tol=c.stand_yaw_tol, hip_y=c.stance_half_width,
                                         keep_out=tuple(c.foothold_keep_out), keep_out_margin=c.foothold_margin,
                                         position_gain=c.foothold_position_gain,
-                                        trot=trot_schedule(c.trot_period, c.trot_duty)))
+                                        trot=trot_schedule(c.trot_period, c.trot_duty)),
+                             native=c.native)
 
     # ---- targets ---------------------------------------------------------------------------------
     def reset(self, qpos: np.ndarray, qvel: np.ndarray) -> None:

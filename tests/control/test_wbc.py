@@ -259,6 +259,10 @@ def test_bad_inputs_to_the_controller_are_refused_and_leave_it_working():
 
 
 def test_bad_configuration_refused():
+    with pytest.raises(TypeError, match="config="):  # the options passed where the robot goes
+        WholeBodyController(WbcConfig())
+    with pytest.raises(TypeError, match="config must be a WbcConfig"):
+        WholeBodyController(config={"native": False})
     with pytest.raises(ValueError, match="unknown task"):
         WholeBodyController(config=WbcConfig(priorities=(("floating_base", "nonsense"),)))
     with pytest.raises(ValueError, match="more than once"):
