@@ -77,7 +77,7 @@ from control.description import RobotDescription, Workspace
 from control.gait import (HIP_OFFSET, HIP_Y, GaitCommand, GaitParams, GaitScheduler, _cross, load_zmp_offset,
                           trot_schedule)
 from planner.se3 import level_pose
-from planner.trajectory import PLANNED
+from planner.trajectory import PLANNED, shared_sampler
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits,
                            Posture, StanceContact, SwingFoot, Task, TaskRows, TorqueLimits, actuated_rows)
 from control.tasks.base import native as task_kernels
@@ -356,6 +356,25 @@ class WholeBodyController:
         self.stance = np.ones(4, dtype=bool)
         self._bypass_feet = None
 
+    @property
+    def base_trajectory(self):
+        """The base's trajectory (``sample(t) -> (X, twist, accel)``, world) or None to hold ``base_hold``."""
+        return self._base_trajectory
+
+    @base_trajectory.setter
+    def base_trajectory(self, traj) -> None:
+        # a planner trajectory's samples go to the gait and the tasks as it keeps them, read-only (sample_shared)
+        self._base_trajectory, self._base_sample = traj, None if traj is None else shared_sampler(traj)
+
+    @property
+    def gripper_trajectory(self):
+        """The gripper's trajectory (in the base frame with ``gripper_in_base``) or None to hold ``gripper_hold``."""
+        return self._gripper_trajectory
+
+    @gripper_trajectory.setter
+    def gripper_trajectory(self, traj) -> None:
+        self._gripper_trajectory, self._gripper_sample = traj, None if traj is None else shared_sampler(traj)
+
     def set_targets(self, base=None, gripper=None, gripper_in_base: bool = True) -> None:
         """Base and gripper trajectories (planner.Trajectory or None to hold).
 
@@ -372,7 +391,7 @@ class WholeBodyController:
         self._targets_checked = all(traj is None or isinstance(traj, PLANNED) for traj in (base, gripper))
         if gripper is not None:
             self.arm_stowed = False  # a gripper trajectory is a pose to track again
-        self.gait.set_base_trajectory(base.sample if base is not None else None)
+        self.gait.set_base_trajectory(self._base_sample)
 
     def stow_arm(self) -> None:
         """Stop tracking a gripper pose: the gripper's position and orientation tasks add no rows; in their
@@ -413,8 +432,9 @@ class WholeBodyController:
         if force is None:
             self.hand_force = None
             return
-        f = np.asarray(force, dtype=float).reshape(-1)
-        if f.shape != (3,) or not np.isfinite(f).all():
+        f = force if type(force) is np.ndarray and force.dtype == np.float64 and force.shape == (3,) else \
+            np.asarray(force, dtype=float).reshape(-1)  # the simulation's own low-passed force, every tick: as it is
+        if f.shape != (3,) or not models.all_finite(f):
             raise ValueError(f"hand force must be 3 finite numbers (world, N), got shape {np.shape(force)}")
         self.hand_force = f
 
@@ -449,11 +469,11 @@ class WholeBodyController:
         self.tasks["fingers"].reference = np.clip(self.robot.q_lower[dofs] + width / 2.0, qmin[dofs], qmax[dofs])
 
     def base_target(self, t: float):
-        """(X, twist, accel) of the base at time t."""
+        """(X, twist, accel) of the base at time t (read-only arrays where they are a planner trajectory's own
+        samples, :meth:`planner.Trajectory.sample_shared`: copy them to change them)."""
         if self.base_trajectory is None:
             return self.base_hold, np.zeros(6), np.zeros(6)
-        X, tw, acc = self.base_trajectory.sample(t)
-        return X, tw, acc
+        return self._base_sample(t)
 
     def gripper_target(self, t: float, base=None):
         """(X, twist, accel) of the gripper in the world at time t (``base``: base_target(t) if known)."""
@@ -461,7 +481,7 @@ class WholeBodyController:
         if self.gripper_trajectory is None:
             return compose_relative(base, self.gripper_hold) if self.gripper_in_base else (
                 self.gripper_hold, np.zeros(6), np.zeros(6))
-        X, tw, acc = self.gripper_trajectory.sample(t)
+        X, tw, acc = self._gripper_sample(t)
         if self.gripper_in_base:  # a trajectory in the base frame, carried by the moving base
             return compose_relative(base, X, tw, acc)
         return X, tw, acc

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
@@ -469,8 +469,21 @@ class Trajectory:
         A[outside] = 0.0
         return X, V, A
 
+    def sample_shared(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`sample` at one time t, as read-only arrays that the trajectory keeps and hands out again for the
+        same t: a control loop's several samples of one tick, without the copies. Copy them to change them."""
+        tf = float(t)
+        if not math.isfinite(tf):
+            raise ValueError("sample times contain NaN or infinity")
+        return self._sample_recent(tf)
+
     def _sample_cached(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Copies of :meth:`_sample_one` at the finite time tf, which keeps the last two scalar samples."""
+        """Copies of :meth:`_sample_recent` at the finite time tf."""
+        X0, V0, A0 = self._sample_recent(tf)
+        return X0.copy(), V0.copy(), A0.copy()
+
+    def _sample_recent(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_sample_one` at the finite time tf, read-only, keeping the last two scalar samples."""
         recent = self._recent
         for k, (tk, out) in enumerate(recent):
             if tk == tf:
@@ -479,10 +492,11 @@ class Trajectory:
                 break
         else:
             out = self._sample_one(tf)
+            for a in out:
+                a.flags.writeable = False
             recent.insert(0, (tf, out))
             del recent[2:]
-        X0, V0, A0 = out
-        return X0.copy(), V0.copy(), A0.copy()
+        return out
 
     def _sample_one(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X, twist, accel) at one finite time tf (end poses held outside [t0, t_end])."""
@@ -533,12 +547,29 @@ class HoldTrajectory:
     """A constant pose: ``sample(t) = (X, 0, 0)`` for every t (what holding a pose means to the controller)."""
 
     def __init__(self, X: np.ndarray) -> None:
-        self.X = check_pose(X, "hold pose").copy()
+        self.X = X
         self.duration = 0.0
+
+    @property
+    def X(self) -> np.ndarray:
+        """The pose held (read-only: assign a new one to change it)."""
+        return self._X
+
+    @X.setter
+    def X(self, value: np.ndarray) -> None:
+        X = check_pose(value, "hold pose").copy()
+        X.flags.writeable = False
+        zero = np.zeros(6)
+        zero.flags.writeable = False
+        self._X, self._shared = X, (X, zero, zero)
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X, zero twist, zero acceleration), fresh arrays."""
-        return self.X.copy(), np.zeros(6), np.zeros(6)
+        return self._X.copy(), np.zeros(6), np.zeros(6)
+
+    def sample_shared(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`sample` as read-only arrays, the same ones at every t (see :meth:`Trajectory.sample_shared`)."""
+        return self._shared
 
 
 class QueuedTrajectory:
@@ -623,6 +654,13 @@ class QueuedTrajectory:
             X[sel], V[sel], A[sel] = self.parts[k].sample(ta[sel])
         return X, V, A
 
+    def sample_shared(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`Trajectory.sample_shared` of the part that holds at time t."""
+        tf = float(t)
+        if not math.isfinite(tf):
+            raise ValueError("sample times contain NaN or infinity")
+        return self.part_at(tf).sample_shared(tf)
+
     def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> Trajectory:
         """A new plan from the pose and twist at ``t_now`` (the parts queued after ``t_now`` are dropped)."""
@@ -634,11 +672,21 @@ class QueuedTrajectory:
 
 PLANNED = (Trajectory, QueuedTrajectory, HoldTrajectory)
 """The planner's trajectories: their ``sample(t)`` gives fresh arrays, a rigid pose and finite rates, so a
-controller may take those samples without checking them again (a user's own ``sample`` is checked)."""
+controller may take those samples without checking them again (a user's own ``sample`` is checked); their
+``sample_shared(t)`` the same values, read-only and not copied."""
 
 
 def is_planned_sampler(fn: object) -> bool:
-    """Whether ``fn`` is the ``sample`` method of one of the :data:`PLANNED` trajectories, as they define it
-    (not a subclass's override)."""
+    """Whether ``fn`` is the ``sample`` or ``sample_shared`` method of one of the :data:`PLANNED` trajectories, as
+    they define it (not a subclass's override)."""
     owner = getattr(fn, "__self__", None)
-    return isinstance(owner, PLANNED) and any(getattr(fn, "__func__", None) is cls.sample for cls in PLANNED)
+    func = getattr(fn, "__func__", None)
+    return isinstance(owner, PLANNED) and any(func is cls.sample or func is cls.sample_shared for cls in PLANNED)
+
+
+def shared_sampler(traj: object) -> Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``traj.sample_shared`` where ``traj`` is one of the :data:`PLANNED` trajectories whose ``sample`` is the
+    planner's own (read-only samples, not copied), else ``traj.sample`` (a subclass's override, a user's object)."""
+    if is_planned_sampler(getattr(traj, "sample", None)) and is_planned_sampler(getattr(traj, "sample_shared", None)):
+        return traj.sample_shared  # type: ignore[attr-defined]
+    return traj.sample  # type: ignore[attr-defined]

@@ -53,6 +53,8 @@ class JointLimits(Task):
             kept, given = cached[1], self.margin
             if given.__class__ is float:  # the usual margin, compared as a float (np.array_equal costs 5 us)
                 same = kept.ndim == 0 and given == float(kept)
+            elif given.__class__ is np.ndarray and given.dtype == kept.dtype and given.shape == kept.shape:
+                same = given.tobytes() == kept.tobytes()  # the controller's per-joint margin: equal bytes, 0.3 us
             else:
                 same = np.array_equal(kept, given)
             if same:

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner import HoldTrajectory, QueuedTrajectory, Trajectory
-from planner.trajectory import _ppoly_eval, is_planned_sampler
+from planner.trajectory import _ppoly_eval, is_planned_sampler, shared_sampler
 
 from .helpers import angular_velocity_fd, assert_rotations, keypoint_sets, pose_from
 
@@ -480,3 +480,37 @@ def test_only_the_planners_own_samplers_count_as_checked() -> None:
     assert is_planned_sampler(QueuedTrajectory(traj, 0.5, [1.5], [np.eye(4)]).sample)
     assert not is_planned_sampler(shifted.sample)
     assert not is_planned_sampler(lambda t: traj.sample(t)) and not is_planned_sampler(None)
+    # the shared samples of the planner's own, a subclass's override of sample() where it has one
+    assert is_planned_sampler(traj.sample_shared) and shared_sampler(traj) == traj.sample_shared
+    assert shared_sampler(shifted) == shifted.sample
+
+
+def test_shared_samples_are_the_samples_read_only_and_kept_for_the_same_time() -> None:
+    """sample_shared(t): the same values as sample(t), bit for bit, before, inside and after the motion, for a
+    trajectory, a queue and a hold; arrays that refuse changes; the same arrays for the same t, while sample()
+    still gives fresh, writable copies."""
+    X1 = pose_from(np.array([0.2, -0.1, 0.4]), np.array([0.3, 0.1, -0.2]))
+    traj = Trajectory.from_keypoints([0.0, 1.0, 2.0], [np.eye(4), X1, np.eye(4)], mode="smooth")
+    queued = QueuedTrajectory(traj, 1.5, [2.5], [X1])
+    for plan in (traj, queued, HoldTrajectory(X1)):
+        for t in (-0.5, 0.0, 0.37, 1.0, 1.5, 1.71, 2.0, 3.0):
+            shared = plan.sample_shared(t)
+            for a, b in zip(shared, plan.sample(t)):
+                assert a.tobytes() == b.tobytes() and b.flags.writeable
+                assert not a.flags.writeable and not np.shares_memory(a, b)
+            with pytest.raises(ValueError, match="read-only"):
+                shared[0][0, 3] = 1.0
+            assert all(a is b for a, b in zip(plan.sample_shared(t), shared))
+        with pytest.raises(ValueError, match="NaN or infinity"):
+            plan.sample_shared(math.nan) if not isinstance(plan, HoldTrajectory) else traj.sample_shared(math.inf)
+
+
+def test_a_hold_pose_is_replaced_not_changed() -> None:
+    hold = HoldTrajectory(np.eye(4))
+    with pytest.raises(ValueError, match="read-only"):
+        hold.X[0, 3] = 1.0
+    X1 = pose_from(np.zeros(3), np.array([0.5, 0.0, 0.0]))
+    hold.X = X1
+    assert np.array_equal(hold.sample_shared(0.0)[0], X1) and np.array_equal(hold.sample(0.0)[0], X1)
+    with pytest.raises(ValueError, match="hold pose"):
+        hold.X = np.full((4, 4), np.nan)
