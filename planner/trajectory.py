@@ -37,6 +37,15 @@ from .se3 import MODES as _SE3_MODES
 from .se3 import Segment, check_pose, check_poses
 from .timescaling import SCALINGS, get_scaling
 
+try:  # the compiled twin of the single-time samples (planner/_trajectory_kernels.pyx, built on install)
+    from planner import _trajectory_kernels as _kernels
+except ImportError:  # pragma: no cover - a source tree whose extension was not built
+    _kernels = None
+
+NATIVE_AVAILABLE = _kernels is not None
+"""Whether the compiled single-time samples (planner._trajectory_kernels) are importable: a trajectory built
+while they are evaluates its decoupled, screw and smooth pieces with them (see ``evaluate_one``)."""
+
 MODES = (*_SE3_MODES, "smooth")
 _ZERO_TWIST_TOL = 1e-12
 MIN_SEGMENT = 1e-6  # s: the shortest segment (a cubic over T has accelerations ~ 1/T^2)
@@ -64,14 +73,23 @@ class _InterpPiece:
         self.t0, self.t1 = float(t0), float(t1)
         self.segment = Segment(X0, X1, mode, checked=True)
         self.scaling = get_scaling(scaling)
+        self._kernel = None if _kernels is None else _kernels.InterpKernel(
+            self.t0, self.t1, scaling, _kernels.SegmentKernel(self.segment))
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         s, sd, sdd = self.scaling(self.t0, self.t1, t)
         return self.segment.evaluate(s, sd, sdd)
 
     def evaluate_one(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`evaluate` at one time: (4, 4), (6,), (6,). The time scaling runs in scalar arithmetic on a float
-        t, with the same bits as on an array."""
+        """:meth:`evaluate` at one time: (4, 4), (6,), (6,); compiled where built, the same to rounding as
+        :meth:`evaluate_one_reference`."""
+        if self._kernel is not None:
+            return self._kernel.evaluate(float(t))
+        return self.evaluate_one_reference(t)
+
+    def evaluate_one_reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` at one time in numpy, the reference: the time scaling runs in scalar arithmetic on a
+        float t, with the same bits as on an array."""
         s, sd, sdd = self.scaling(self.t0, self.t1, float(t))
         return self.segment.evaluate_one(s, sd, sdd)
 
@@ -224,9 +242,19 @@ class _SplinePiece:
             self._rc, self._rx = spline.interpolator.c, spline.interpolator.x
             self._rx_list = self._rx.tolist()
             self._R = spline.rotations.as_matrix()
+        self._kernel = None if _kernels is None or self.rot is not None else _kernels.SplineKernel(
+            self.t0, self.t1, self._pc, self._px, self._rc, self._rx, self._R, _HLOG3_MIN_ANGLE, _HLOG3_MAX_ANGLE)
 
     def evaluate_one(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`evaluate` at one time: (4, 4), (6,), (6,), the same arithmetic without the stacks' overhead."""
+        """:meth:`evaluate` at one time: (4, 4), (6,), (6,); compiled where built (three or more keypoints), the
+        same to rounding as :meth:`evaluate_one_reference`."""
+        if self._kernel is not None:
+            return self._kernel.evaluate(float(t))
+        return self.evaluate_one_reference(t)
+
+    def evaluate_one_reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`evaluate` at one time in numpy, the reference: the same arithmetic as a stack of few samples,
+        without the stacks' overhead."""
         t = min(max(t, self.t0), self.t1)
         if self.rot is not None:
             Xs, Vs, As = self.evaluate(np.array([t]))

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner import HoldTrajectory, QueuedTrajectory, Trajectory
+import planner.trajectory as trajectory_module
 from planner.trajectory import _ppoly_eval, is_planned_sampler, shared_sampler
 
 from .helpers import angular_velocity_fd, assert_rotations, keypoint_sets, pose_from
@@ -179,10 +180,12 @@ def test_vectorised_sample_equals_scalar_samples() -> None:
 @pytest.mark.parametrize("mode", ["decoupled", "screw", "smooth"])
 @pytest.mark.parametrize("scaling", ["cubic", "quintic"])
 @pytest.mark.parametrize("replanned", [False, True])
-def test_scalar_sample_is_the_vectorised_one_bit_for_bit(mode, scaling, replanned) -> None:
+def test_scalar_sample_is_the_vectorised_one_bit_for_bit(mode, scaling, replanned, monkeypatch) -> None:
     """The controller samples one time per tick (a path without stacks); a plot of the same plan samples
-    arrays. Both must give the very same numbers, keypoints and the held ends included; also for a replan that
-    starts in motion (its first segment a Hermite blend or a smooth run with a start velocity)."""
+    arrays. In numpy both must give the very same numbers, keypoints and the held ends included; also for a
+    replan that starts in motion (its first segment a Hermite blend or a smooth run with a start velocity). (The
+    compiled single samples are the same to rounding: tests/planner/test_trajectory_kernels.py.)"""
+    monkeypatch.setattr(trajectory_module, "_kernels", None)
     rng = np.random.default_rng(7)
     poses = [pose_from(rng.uniform(-1, 1, 3), rng.uniform(-2, 2, 3)) for _ in range(4)]
     traj = Trajectory.from_keypoints([0.0, 0.7, 1.9, 2.5], poses, mode=mode, scaling=scaling)
