@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml setup.py control/_hqp_kernels.pyx control/_task_kernels.pyx control/_gait_kernels.pyx planner/_trajectory_kernels.pyx control/_arrays.pxd
+$(STAMP): pyproject.toml setup.py control/_hqp_kernels.pyx control/_task_kernels.pyx control/_gait_kernels.pyx planner/_trajectory_kernels.pyx models/_arrays.pxd
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test]'

@@ -16,27 +16,13 @@ from libc.math cimport hypot, pow, sqrt
 
 import numpy as np
 
-from control._arrays cimport _d, _zeros1, _zeros2
+from models._arrays cimport _contiguous as _c, _d, _zeros1, _zeros2
 
 cnp.import_array()
 
 cdef double GRAVITY = 9.81  # control.description.GRAVITY
 cdef int CONSTRAIN_ROUNDS = 20  # control.gait.constrain_foothold's rounds before its grid
 cdef int KEEP_OUT_ROUNDS = 4  # control.gait.keep_out_of's rounds
-
-
-cdef object _c(object a, Py_ssize_t n):
-    """``a`` as a C-contiguous float64 numpy array of n entries: itself when it is one (the scheduler's own
-    arrays and the planner's samples), else a contiguous copy."""
-    cdef cnp.ndarray x
-    if type(a) is np.ndarray:
-        x = <cnp.ndarray>a
-        if cnp.PyArray_TYPE(x) == cnp.NPY_DOUBLE and cnp.PyArray_IS_C_CONTIGUOUS(x) and cnp.PyArray_SIZE(x) == n:
-            return x
-    x = np.ascontiguousarray(a, dtype=np.float64)
-    if cnp.PyArray_SIZE(x) != n:
-        raise ValueError(f"expected an array of {n} entries, got shape {np.shape(a)}")
-    return x
 
 
 cdef inline const double* _p(object a) noexcept:

@@ -20,7 +20,7 @@ from libc.string cimport memcpy, memset
 import numpy as np
 import scipy.linalg.cython_lapack as _cython_lapack
 
-from control._arrays cimport _d, _empty1, _empty2, _iempty, _zeros1, _zeros2
+from models._arrays cimport _d, _empty1, _empty2, _iempty, _zeros1, _zeros2
 
 cnp.import_array()
 

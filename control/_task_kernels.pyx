@@ -19,7 +19,7 @@ from libc.math cimport isnan, sqrt
 
 import numpy as np
 
-from control._arrays cimport _d, _empty1, _zeros1, _zeros2
+from models._arrays cimport _d, _empty1, _zeros1, _zeros2
 
 cnp.import_array()
 

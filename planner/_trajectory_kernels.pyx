@@ -16,29 +16,14 @@ from libc.math cimport cos, sin, sqrt
 import numpy as np
 import pinocchio as pin
 
+from models._arrays cimport _contiguous as _c, _d, _empty1 as _vec
+
 cnp.import_array()
 
 cdef object _exp3 = pin.exp3
 cdef object _exp6 = pin.exp6
 cdef object _jexp3 = pin.Jexp3
 cdef object _hlog3 = pin.Hlog3
-
-
-cdef object _c(object a, Py_ssize_t n):
-    """``a`` as a C-contiguous float64 array of n entries: itself when it is one, else a contiguous copy."""
-    cdef cnp.ndarray x
-    if type(a) is np.ndarray:
-        x = <cnp.ndarray>a
-        if cnp.PyArray_TYPE(x) == cnp.NPY_DOUBLE and cnp.PyArray_IS_C_CONTIGUOUS(x) and cnp.PyArray_SIZE(x) == n:
-            return x
-    x = np.ascontiguousarray(a, dtype=np.float64)
-    if cnp.PyArray_SIZE(x) != n:
-        raise ValueError(f"expected an array of {n} entries, got shape {np.shape(a)}")
-    return x
-
-
-cdef inline double* _d(object a) noexcept:
-    return <double*>cnp.PyArray_DATA(<cnp.ndarray>a)
 
 
 cdef void _load(object a, double *out, Py_ssize_t n) except *:
@@ -48,11 +33,6 @@ cdef void _load(object a, double *out, Py_ssize_t n) except *:
     cdef Py_ssize_t k
     for k in range(n):
         out[k] = p[k]
-
-
-cdef inline object _vec(Py_ssize_t n):
-    cdef cnp.npy_intp d = n
-    return cnp.PyArray_EMPTY(1, &d, cnp.NPY_DOUBLE, 0)
 
 
 cdef inline object _pose():
