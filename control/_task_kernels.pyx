@@ -18,12 +18,14 @@ cimport numpy as cnp
 from libc.math cimport isnan, sqrt
 
 import numpy as np
+import pinocchio as pin
 
-from models._arrays cimport _d, _empty1, _zeros1, _zeros2
+from models._arrays cimport _d, _empty1, _empty2, _zeros1, _zeros2
 
 cnp.import_array()
 
 cdef double GRAVITY = 9.81  # control.description.GRAVITY
+cdef object _log3 = pin.log3
 
 
 ctypedef struct Arr:
@@ -319,6 +321,28 @@ def force_regularization(stance, load, double mass):
         if st[i]:
             bp[3 * i + 2] = mass * GRAVITY * share[i] / total
     return b
+
+
+def pose_error(X, X_des):
+    """control.tasks.frame_pose.pose_error: [p_d - p; R log3(R^T R_d)], Pinocchio's log3, the products summed in
+    index order as the reference sums them."""
+    cdef Arr x = _arr(X, 2), xd = _arr(X_des, 2)
+    cdef Py_ssize_t i, j
+    rel = _empty2(3, 3, 0)
+    cdef double *m = _d(rel)
+    for i in range(3):
+        for j in range(3):
+            m[3 * i + j] = (x.p[i * x.s1] * xd.p[j * xd.s1] + x.p[x.s0 + i * x.s1] * xd.p[xd.s0 + j * xd.s1]
+                            + x.p[2 * x.s0 + i * x.s1] * xd.p[2 * xd.s0 + j * xd.s1])
+    w = _log3(rel)
+    cdef Arr wv = _arr(w, 1)
+    cdef double w0 = wv.p[0], w1 = wv.p[wv.s0], w2 = wv.p[2 * wv.s0]
+    e = _empty1(6)
+    cdef double *ep = _d(e)
+    for i in range(3):
+        ep[i] = xd.p[i * xd.s0 + 3 * xd.s1] - x.p[i * x.s0 + 3 * x.s1]
+        ep[3 + i] = x.p[i * x.s0] * w0 + x.p[i * x.s0 + x.s1] * w1 + x.p[i * x.s0 + 2 * x.s1] * w2
+    return e
 
 
 def frame_pose(J, drift, accel, twist, frame_twist, e, kp, kd, term, tuple directions, Py_ssize_t nx):

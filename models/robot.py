@@ -336,9 +336,9 @@ def to_pinocchio(model: mujoco.MjModel | None, qpos: np.ndarray, qvel: np.ndarra
     norm = math.sqrt(quat.dot(quat))  # np.linalg.norm's sum, without its checks
     if not norm > 1e-9:  # also NaN
         raise ValueError(f"the base quaternion {quat.tolist()} is zero or not finite")
-    quat = quat / norm
-    q[3:7] = [quat[1], quat[2], quat[3], quat[0]]
-    rot = pin.Quaternion(quat[0], quat[1], quat[2], quat[3]).toRotationMatrix()
+    w, x, y, z = (quat / norm).tolist()
+    q[3:7] = (x, y, z, w)
+    rot = pin.Quaternion(w, x, y, z).toRotationMatrix()
     v = vr.copy()
     v[:3] = rot.T @ vr[:3]
     return q, v

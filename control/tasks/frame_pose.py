@@ -39,12 +39,18 @@ def _rows_of(directions: tuple[int, ...]) -> slice | list[int]:
 
 
 def pose_error(X: np.ndarray, X_des: np.ndarray) -> np.ndarray:
-    """[p_d - p; R log3(R^T R_d)] in the world frame (Pinocchio's log)."""
-    rot = pin.log6(pin.SE3(X).actInv(pin.SE3(X_des))).angular
-    e = np.empty(6)
-    np.subtract(X_des[:3, 3], X[:3, 3], out=e[:3])
-    e[3:] = X[:3, :3] @ rot
-    return e
+    """[p_d - p; R log3(R^T R_d)] in the world frame (Pinocchio's log3 of the relative rotation).
+
+    R^T R_d and R log3(.) are summed in index order in Python floats, where numpy's BLAS would round its own way,
+    so that the compiled twin ``control._task_kernels.pose_error`` gives the same bits."""
+    (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz) = X[:3].tolist()
+    (d00, d01, d02, qx), (d10, d11, d12, qy), (d20, d21, d22, qz) = X_des[:3].tolist()
+    rel = np.array([[r00 * d00 + r10 * d10 + r20 * d20, r00 * d01 + r10 * d11 + r20 * d21, r00 * d02 + r10 * d12 + r20 * d22],
+                    [r01 * d00 + r11 * d10 + r21 * d20, r01 * d01 + r11 * d11 + r21 * d21, r01 * d02 + r11 * d12 + r21 * d22],
+                    [r02 * d00 + r12 * d10 + r22 * d20, r02 * d01 + r12 * d11 + r22 * d21, r02 * d02 + r12 * d12 + r22 * d22]])
+    w0, w1, w2 = pin.log3(rel).tolist()
+    return np.array([qx - px, qy - py, qz - pz, r00 * w0 + r01 * w1 + r02 * w2, r10 * w0 + r11 * w1 + r12 * w2,
+                     r20 * w0 + r21 * w1 + r22 * w2])
 
 
 @dataclass
@@ -142,7 +148,8 @@ class FramePose(Task):
         hit = ws.cache.get(key)
         if hit is not None and hit[0] is self.target:
             return hit[1]
-        e = pose_error(ws.frame_pose(self.frame), self.target)
+        k = native(ws)
+        e = (k.pose_error if k is not None else pose_error)(ws.frame_pose(self.frame), self.target)
         e.flags.writeable = False
         ws.cache[key] = (self.target, e)
         return e

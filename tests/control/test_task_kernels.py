@@ -14,7 +14,7 @@ import models
 from control import _task_kernels as kernels  # no skip: an install that did not build them must fail here
 from control.description import Workspace
 from control.tasks import (FloatingBaseDynamics, ForceRegularization, FramePose, FrictionCone, JointLimits, Posture,
-                           StanceContact, SwingFoot, TorqueLimits, actuated_rows)
+                           StanceContact, SwingFoot, TorqueLimits, actuated_rows, pose_error)
 from control.tasks.base import NATIVE_AVAILABLE, TaskRows, native
 from control.wbc import WbcConfig, WholeBodyController, stack_rows
 from planner import Trajectory
@@ -249,3 +249,20 @@ def test_controller_levels_are_the_references_in_closed_loop() -> None:
     assert captured[True][-1][2].A.shape[0] == 4 + 5 + 12 + 2  # the stowed arm's five joints in the gripper's place
     assert d.qpos[2] > 0.3 and d.qpos[0] > 0.15  # upright, and it went forward
     assert worst < 1e-9  # N m (6.6e-13 measured)
+
+
+def test_pose_error_bit_for_bit_and_the_reference_is_the_se3_log() -> None:
+    """The frame tasks' error [p_d - p; R log3(R^T R_d)]: the kernel's bits are the reference's, and the
+    reference is Pinocchio's log6 of X^-1 X_des turned into the world, to rounding."""
+    for seed in range(300):
+        rng = np.random.default_rng(seed)
+        X, Xd = np.eye(4), np.eye(4)
+        X[:3, :3], Xd[:3, :3] = pin.exp3(rng.normal(size=3)), pin.exp3(rng.normal(scale=0.3 if seed % 2 else 2.0, size=3))
+        X[:3, 3], Xd[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+        if seed % 7 == 0:
+            Xd = X.copy()  # no error: zeros
+        want = pose_error(X, Xd)
+        assert same_bits(kernels.pose_error(X, Xd), want)
+        assert same_bits(kernels.pose_error(X.T.copy().T, Xd[:, :]), want)  # strided (Fortran-order) input too
+        log = pin.log6(pin.SE3(X).actInv(pin.SE3(Xd)))
+        np.testing.assert_allclose(want, np.r_[Xd[:3, 3] - X[:3, 3], X[:3, :3] @ log.angular], atol=1e-13)
