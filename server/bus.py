@@ -572,12 +572,9 @@ def pose_from_matrix(X: np.ndarray) -> Pose:
     import pinocchio as pin
 
     X = np.asarray(X, dtype=float)
-    q = pin.Quaternion(X[:3, :3])  # coeffs() is [x, y, z, w]
-    c = q.coeffs()
-    quat = [float(c[3]), float(c[0]), float(c[1]), float(c[2])]
-    if quat[0] < 0:
-        quat = [-x for x in quat]
-    return Pose(position=[float(x) for x in X[:3, 3]], quaternion=quat)
+    x, y, z, w = pin.Quaternion(X[:3, :3]).coeffs().tolist()  # coeffs() is [x, y, z, w]
+    quat = [-w, -x, -y, -z] if w < 0 else [w, x, y, z]
+    return Pose(position=X[:3, 3].tolist(), quaternion=quat)
 
 
 def matrix_from_pose(position: list[float], quaternion: list[float]) -> np.ndarray:
