@@ -345,6 +345,36 @@ def pose_error(X, X_des):
     return e
 
 
+def frame_integral(integral, e, double dt, ki, double limit, on, ki_div):
+    """FramePose._feedback's integral step: integral += e dt (in place), term = min(max(K_i integral, -limit),
+    limit), and the integral kept, where(on, term / ki_div, 0). Returns (term, the new integral); numpy's
+    maximum and minimum keep a NaN as the reference does."""
+    cdef Arr ig = _arr(integral, 1), ev = _arr(e, 1), kv = _arr(ki, 1), dv = _arr(ki_div, 1)
+    if ig.n0 != 6 or ev.n0 != 6 or kv.n0 != 6 or dv.n0 != 6:
+        raise TypeError("expected 6-vectors")
+    if not cnp.PyArray_ISWRITEABLE(<cnp.ndarray>integral):
+        raise TypeError("the integral is read-only")
+    cdef bint flags[MAX_CONTACTS]
+    _flags(on, 6, flags)
+    term = _empty1(6)
+    kept = _empty1(6)
+    cdef double *tp = _d(term)
+    cdef double *kp = _d(kept)
+    cdef double x
+    cdef Py_ssize_t i
+    for i in range(6):
+        ig.p[i * ig.s0] = ig.p[i * ig.s0] + ev.p[i * ev.s0] * dt
+    for i in range(6):
+        x = kv.p[i * kv.s0] * ig.p[i * ig.s0]
+        if not (x >= -limit or isnan(x)):
+            x = -limit
+        if not (x <= limit or isnan(x)):
+            x = limit
+        tp[i] = x
+        kp[i] = x / dv.p[i * dv.s0] if flags[i] else 0.0
+    return term, kept
+
+
 def frame_pose(J, drift, accel, twist, frame_twist, e, kp, kd, term, tuple directions, Py_ssize_t nx):
     """(A, b) of FramePose.compute: rows ``directions`` of J vdot = a* - Jdot v, with
     a* = a_ff + K_p e + K_d (twist_ff - twist) (+ the integral ``term`` when not None)."""

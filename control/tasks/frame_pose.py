@@ -134,10 +134,20 @@ class FramePose(Task):
         term = None
         if integrating:
             dt = 0.0 if self.last_time is None else min(max(ws.t - self.last_time, 0.0), 0.01)
-            self.integral += e * dt
             lim = self.integral_limit
-            term = np.minimum(np.maximum(ki * self.integral, -lim), lim)  # np.clip's values, without its overhead
-            self.integral = np.where(on, term / ki_div, 0.0)
+            k = native(ws)
+            out = None
+            if k is not None:
+                try:
+                    out = k.frame_integral(self.integral, e, dt, ki, float(lim), on, ki_div)
+                except TypeError:  # an integral other than a float64 6-vector: numpy's arithmetic converts it
+                    pass
+            if out is not None:
+                term, self.integral = out
+            else:
+                self.integral += e * dt
+                term = np.minimum(np.maximum(ki * self.integral, -lim), lim)  # np.clip's values, without its overhead
+                self.integral = np.where(on, term / ki_div, 0.0)
         self.last_time = ws.t
         return e, kp, kd, term
 

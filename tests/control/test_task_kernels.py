@@ -266,3 +266,31 @@ def test_pose_error_bit_for_bit_and_the_reference_is_the_se3_log() -> None:
         assert same_bits(kernels.pose_error(X.T.copy().T, Xd[:, :]), want)  # strided (Fortran-order) input too
         log = pin.log6(pin.SE3(X).actInv(pin.SE3(Xd)))
         np.testing.assert_allclose(want, np.r_[Xd[:3, 3] - X[:3, 3], X[:3, :3] @ log.angular], atol=1e-13)
+
+
+def test_frame_integral_step_bit_for_bit_with_clamping_and_nan() -> None:
+    """The gripper's integral step: the same term and kept integral as numpy's, clamped entries, entries whose
+    gain is off, and a NaN error (kept as NaN, as np.maximum and np.minimum keep it)."""
+    rng = np.random.default_rng(11)
+    ki = np.repeat([4000.0, 0.0], 3)
+    on = ki > 0
+    ki_div = np.where(on, ki, 1.0)
+    for k in range(200):
+        integral = rng.normal(scale=0.02, size=6)
+        e = rng.normal(scale=0.05, size=6)
+        if k % 10 == 0:
+            e[k % 6] = np.nan
+        dt, lim = float(rng.uniform(0.0, 0.01)), 60.0
+        ref_integral = integral.copy()
+        ref_integral += e * dt
+        term = np.minimum(np.maximum(ki * ref_integral, -lim), lim)
+        kept = np.where(on, term / ki_div, 0.0)
+        got_term, got_kept = kernels.frame_integral(integral, e, dt, ki, lim, on, ki_div)
+        assert same_bits(got_term, term) and same_bits(got_kept, kept) and same_bits(integral, ref_integral)
+    big = np.full(6, 1.0)  # K_i integral = 4000: clamped to the limit
+    t, _ = kernels.frame_integral(big, np.zeros(6), 0.0, ki, 60.0, on, ki_div)
+    assert t[:3].tolist() == [60.0] * 3 and t[3:].tolist() == [0.0] * 3
+    frozen = np.zeros(6)
+    frozen.flags.writeable = False
+    with pytest.raises(TypeError, match="read-only"):
+        kernels.frame_integral(frozen, np.zeros(6), 0.0, ki, 60.0, on, ki_div)
