@@ -248,6 +248,8 @@ def swing_outputs(hold, lo_pos, foothold, object in_swing, object t_lo, double t
     stance legs at their hold points at rest, each swing leg i on its swing trajectory at
     s = max(0, (t - t_lo[i]) / T_swing) from lo_pos[i] to foothold[i] (arrays (4, 3); in_swing and t_lo
     sequences of 4)."""
+    if not swing_duration > 0.0:
+        raise ValueError(f"swing duration must be > 0, got {swing_duration!r}")
     hold, lo_pos, foothold = _c(hold, 12), _c(lo_pos, 12), _c(foothold, 12)
     cdef const double *hp = _p(hold)
     cdef const double *lp = _p(lo_pos)

@@ -327,6 +327,8 @@ def pose_error(X, X_des):
     """control.tasks.frame_pose.pose_error: [p_d - p; R log3(R^T R_d)], Pinocchio's log3, the products summed in
     index order as the reference sums them."""
     cdef Arr x = _arr(X, 2), xd = _arr(X_des, 2)
+    if x.n0 != 4 or x.n1 != 4 or xd.n0 != 4 or xd.n1 != 4:
+        raise ValueError(f"pose_error takes two 4x4 poses, got shapes {np.shape(X)} and {np.shape(X_des)}")
     cdef Py_ssize_t i, j
     rel = _empty2(3, 3, 0)
     cdef double *m = _d(rel)

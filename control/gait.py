@@ -1,6 +1,7 @@
 """Gait scheduler for the quadruped: contact schedules, swing-foot trajectories, footholds, gait choice.
 
-Pure numpy; no dynamics. The whole-body controller calls :meth:`GaitScheduler.update` once per control tick
+Kinematics only, no dynamics; numpy and Python floats, with the per-tick arithmetic also compiled
+(control/_gait_kernels.pyx, the same bits). The whole-body controller calls :meth:`GaitScheduler.update` once per control tick
 and gets a :class:`GaitCommand`:
 
 - ``contact[i]`` True: leg i is a stance leg. The controller gives it the contact and friction-cone tasks
@@ -313,6 +314,8 @@ def swing_outputs(hold: np.ndarray, lo_pos: np.ndarray, foothold: np.ndarray, in
     :func:`swing_trajectory` from ``lo_pos[i]`` to ``foothold[i]`` at s = max(0, (t - t_lo[i]) / T_swing), its
     phase min(1, s). Checked float inputs (the scheduler's own); ``control._gait_kernels.swing_outputs`` is its
     compiled twin."""
+    if not swing_duration > 0.0:
+        raise ValueError(f"swing duration must be > 0, got {swing_duration!r}")
     foot_pos = hold.copy()
     foot_vel = np.zeros((4, 3))
     foot_acc = np.zeros((4, 3))
@@ -683,12 +686,16 @@ class GaitParams:
                 raise ValueError(f"GaitParams.{name} must lie in [0, 1], got {v!r}")
             if name in ("touchdown_min_phase", "late_liftoff_tolerance") and v == 0.0:
                 raise ValueError(f"GaitParams.{name} must be > 0 (at 0 a leg {'never swings' if name[0] == 't' else 'lifts only on a tick exactly at its lift-off time'})")
-        _array("GaitParams.com_offset_b", self.com_offset_b, (2,))
+        com = _array("GaitParams.com_offset_b", self.com_offset_b, (2,))
+        object.__setattr__(self, "com_offset_b", (float(com[0]), float(com[1])))  # kept as floats, not a list
+        boxes = []
         for k, box in enumerate(self.keep_out):
             b = _array(f"GaitParams.keep_out[{k}]", box, (4,))
             if not (b[0] < b[1] and b[2] < b[3]):
                 raise ValueError(f"GaitParams.keep_out[{k}] must be (x_min, x_max, y_min, y_max) with min < max, "
                                  f"got {tuple(box)!r}")
+            boxes.append(tuple(float(x) for x in b))
+        object.__setattr__(self, "keep_out", tuple(boxes))  # e.g. an array of boxes: a tuple of float 4-tuples
         if (isinstance(self.lookahead_samples, bool) or not isinstance(self.lookahead_samples, (int, np.integer))
                 or self.lookahead_samples < 1):
             raise ValueError(f"GaitParams.lookahead_samples must be an integer >= 1, got {self.lookahead_samples!r}")
@@ -841,6 +848,8 @@ class GaitScheduler:
 
     @native.setter
     def native(self, value: bool) -> None:
+        if not isinstance(value, (bool, np.bool_)):
+            raise ValueError(f"native must be True or False, got {value!r}")
         self._native = bool(value) and _kernels is not None
 
     @property

@@ -67,6 +67,8 @@ cdef class SegmentKernel:
     cdef bint decoupled
 
     def __init__(self, segment) -> None:
+        if not all(hasattr(segment, name) for name in ("X0", "X1", "omega_dir", "w", "mode")):
+            raise TypeError(f"SegmentKernel takes a planner.se3.Segment, got {type(segment).__name__}")
         _load(segment.X0, self.X0, 16)
         _load(segment.X1, self.X1, 16)
         _load(segment.omega_dir, self.om, 3)
@@ -143,10 +145,14 @@ cdef class InterpKernel:
     def __init__(self, double t0, double t1, str scaling, SegmentKernel segment) -> None:
         if scaling not in ("cubic", "quintic"):
             raise ValueError(f"unknown time scaling {scaling!r}")
+        if not t1 > t0 or not (t1 - t0) < float("inf"):
+            raise ValueError(f"the time scaling needs finite t1 > t0, got t0={t0!r}, t1={t1!r}")
         self.t0, self.t1, self.quintic, self.segment = t0, t1, scaling == "quintic", segment
 
     def evaluate(self, double t) -> tuple:
         """(X, twist, accel) at time t (the scaling holds outside [t0, t1] with zero rates)."""
+        if not (t - t) == 0.0:  # NaN or infinity
+            raise ValueError("time scaling: t contains NaN or infinity")
         cdef double T = self.t1 - self.t0
         cdef double tau = (t - self.t0) / T
         cdef bint inside = 0.0 <= tau <= 1.0
@@ -231,9 +237,11 @@ cdef class SplineKernel:
         self.rc, self.rx = np.ascontiguousarray(rc, dtype=np.float64), np.ascontiguousarray(rx, dtype=np.float64)
         self.R = np.ascontiguousarray(R, dtype=np.float64)
         if (self.pc.ndim != 3 or self.pc.shape[0] != 4 or self.pc.shape[2] != 3 or self.rc.ndim != 3
+                or self.px.ndim != 1 or self.rx.ndim != 1 or len(self.px) < 2 or len(self.rx) < 2 or not t1 > t0
                 or self.rc.shape[0] != 4 or self.rc.shape[2] != 3 or self.pc.shape[1] != len(self.px) - 1
                 or self.rc.shape[1] != len(self.rx) - 1 or self.R.shape != (len(self.rx), 3, 3)):
-            raise ValueError("spline kernel: coefficients (4, m, 3), m + 1 breakpoints and m + 1 rotations expected")
+            raise ValueError("spline kernel: coefficients (4, m, 3), m + 1 >= 2 breakpoints, m + 1 rotations and "
+                             "t1 > t0 expected")
         self.pm, self.rm = self.pc.shape[1], self.rc.shape[1]
         self.npx, self.nrx = len(self.px), len(self.rx)
         self.t0, self.t1, self.min_angle, self.max_angle = t0, t1, min_angle, max_angle

@@ -44,7 +44,8 @@ except ImportError:  # pragma: no cover - a source tree whose extension was not 
 
 NATIVE_AVAILABLE = _kernels is not None
 """Whether the compiled single-time samples (planner._trajectory_kernels) are importable: a trajectory built
-while they are evaluates its decoupled, screw and smooth pieces with them (see ``evaluate_one``)."""
+while they are evaluates its decoupled and screw pieces and its smooth runs of three or more keypoints with them
+(see ``evaluate_one``; a two-keypoint run and the blend that starts a replan in motion stay in numpy)."""
 
 MODES = (*_SE3_MODES, "smooth")
 _ZERO_TWIST_TOL = 1e-12
@@ -320,6 +321,18 @@ class _SplinePiece:
         return X, twist, accel
 
 
+def _one_time(t: object) -> float:
+    """t as a finite float (a ``sample_shared`` time), or ValueError naming the problem."""
+    try:
+        tf = float(t)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"sample_shared takes one time (a number), got {type(t).__name__} "
+                         f"{np.shape(t) if isinstance(t, np.ndarray) else ''}".rstrip()) from None
+    if not math.isfinite(tf):
+        raise ValueError("sample times contain NaN or infinity")
+    return tf
+
+
 def _check_times(times: Sequence[float] | np.ndarray, what: str = "times") -> np.ndarray:
     t = np.asarray(times, dtype=float)
     if t.ndim != 1:
@@ -498,12 +511,16 @@ class Trajectory:
         return X, V, A
 
     def sample_shared(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`sample` at one time t, as read-only arrays that the trajectory keeps and hands out again for the
-        same t: a control loop's several samples of one tick, without the copies. Copy them to change them."""
-        tf = float(t)
-        if not math.isfinite(tf):
-            raise ValueError("sample times contain NaN or infinity")
-        return self._sample_recent(tf)
+        """:meth:`sample` at one time t, as read-only arrays that the trajectory keeps (for the last two times
+        sampled) and hands out again for the same t: a control loop's several samples of one tick, without the
+        copies. Copy them to change them."""
+        return self._sample_recent(_one_time(t))
+
+    def __getstate__(self) -> dict:
+        """A copy or a pickle leaves the kept samples behind (they are read-only, and copies would not be)."""
+        state = self.__dict__.copy()
+        state["_recent"] = []
+        return state
 
     def _sample_cached(self, tf: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Copies of :meth:`_sample_recent` at the finite time tf."""
@@ -597,7 +614,12 @@ class HoldTrajectory:
 
     def sample_shared(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`sample` as read-only arrays, the same ones at every t (see :meth:`Trajectory.sample_shared`)."""
+        _one_time(t)
         return self._shared
+
+    def __reduce__(self) -> tuple:
+        """A copy or a pickle is a hold of the same pose, built again (its arrays read-only)."""
+        return type(self), (self._X.copy(),)
 
 
 class QueuedTrajectory:
@@ -684,10 +706,8 @@ class QueuedTrajectory:
 
     def sample_shared(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`Trajectory.sample_shared` of the part that holds at time t."""
-        tf = float(t)
-        if not math.isfinite(tf):
-            raise ValueError("sample times contain NaN or infinity")
-        return self.part_at(tf).sample_shared(tf)
+        tf = _one_time(t)
+        return shared_sampler(self.part_at(tf))(tf)  # a part's own sample(), where a subclass overrides it
 
     def replan(self, t_now: float, times: Sequence[float] | np.ndarray, poses: Sequence[np.ndarray] | np.ndarray,
                mode: str | Sequence[str] = "decoupled", scaling: str | Sequence[str] = "cubic") -> Trajectory:

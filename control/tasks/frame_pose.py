@@ -43,6 +43,9 @@ def pose_error(X: np.ndarray, X_des: np.ndarray) -> np.ndarray:
 
     R^T R_d and R log3(.) are summed in index order in Python floats, where numpy's BLAS would round its own way,
     so that the compiled twin ``control._task_kernels.pose_error`` gives the same bits."""
+    X, X_des = np.asarray(X, dtype=float), np.asarray(X_des, dtype=float)
+    if X.shape != (4, 4) or X_des.shape != (4, 4):
+        raise ValueError(f"pose_error takes two 4x4 poses, got shapes {X.shape} and {X_des.shape}")
     (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz) = X[:3].tolist()
     (d00, d01, d02, qx), (d10, d11, d12, qy), (d20, d21, d22, qz) = X_des[:3].tolist()
     rel = np.array([[r00 * d00 + r10 * d10 + r20 * d20, r00 * d01 + r10 * d11 + r20 * d21, r00 * d02 + r10 * d12 + r20 * d22],

@@ -193,3 +193,24 @@ def test_scheduler_native_and_reference_give_the_same_commands(force, params, dr
                      "base_shift_vel", "base_shift_acc", "com_target", "support", "load"):
             assert same_bits(getattr(a, name), getattr(b, name)), (a.t, name)
         assert (a.gait, a.gait_desired, a.stopping) == (b.gait, b.gait_desired, b.stopping)
+
+
+def test_bad_input_is_refused_by_name() -> None:
+    with pytest.raises(ValueError, match="native must be True or False"):
+        GaitScheduler(native="no")
+    hold = np.zeros((4, 3))
+    for fn in (swing_outputs, kernels.swing_outputs):
+        with pytest.raises(ValueError, match="swing duration must be > 0"):
+            fn(hold, hold, hold, [True] * 4, [0.0] * 4, 0.1, 0.0, 0.05, 0.0)
+    with pytest.raises(ValueError, match="12 entries"):
+        kernels.swing_outputs(np.zeros((3, 3)), hold, hold, [True] * 4, [0.0] * 4, 0.1, 0.2, 0.05, 0.0)
+
+
+def test_keep_out_boxes_and_com_offset_given_as_arrays_or_lists_are_kept_as_float_tuples() -> None:
+    """GaitParams(keep_out=an array of boxes) used to pass its checks and fail at the first foothold (the truth
+    value of an array); a list com_offset_b could be changed in place under the scheduler's caches."""
+    params = GaitParams(keep_out=np.array([[-0.5, 0.5, -1.0, -0.19]]), com_offset_b=[0.01, -0.02])
+    assert params.keep_out == ((-0.5, 0.5, -1.0, -0.19),) and params.com_offset_b == (0.01, -0.02)
+    cmds = _walk(True, params, _turning(0.1, 0.0), 1.0, np.array([0.0, -0.2, 0, 0, 0, 0]), np.zeros(2), "trot")
+    right = [c.foothold[i, 1] for c in cmds for i in (1, 3) if not c.contact[i]]
+    assert right and min(right) >= -0.14 - 1e-9  # kept off the wall, as test_gait's tuple of boxes is

@@ -266,6 +266,9 @@ def test_pose_error_bit_for_bit_and_the_reference_is_the_se3_log() -> None:
         assert same_bits(kernels.pose_error(X.T.copy().T, Xd[:, :]), want)  # strided (Fortran-order) input too
         log = pin.log6(pin.SE3(X).actInv(pin.SE3(Xd)))
         np.testing.assert_allclose(want, np.r_[Xd[:3, 3] - X[:3, 3], X[:3, :3] @ log.angular], atol=1e-13)
+    for fn in (pose_error, kernels.pose_error):  # a 3x3 rotation is not a pose: refused, not read past its end
+        with pytest.raises(ValueError, match="two 4x4 poses"):
+            fn(np.eye(3), np.eye(3))
 
 
 def test_frame_integral_step_bit_for_bit_with_clamping_and_nan() -> None:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import modern_robotics as mr
 import numpy as np
@@ -504,8 +506,27 @@ def test_shared_samples_are_the_samples_read_only_and_kept_for_the_same_time() -
             with pytest.raises(ValueError, match="read-only"):
                 shared[0][0, 3] = 1.0
             assert all(a is b for a, b in zip(plan.sample_shared(t), shared))
-        with pytest.raises(ValueError, match="NaN or infinity"):
-            plan.sample_shared(math.nan) if not isinstance(plan, HoldTrajectory) else traj.sample_shared(math.inf)
+        for bad in (math.nan, math.inf):
+            with pytest.raises(ValueError, match="NaN or infinity"):
+                plan.sample_shared(bad)
+        with pytest.raises(ValueError, match="one time"):
+            plan.sample_shared(np.array([0.1, 0.2]))
+
+
+def test_a_queue_shares_the_samples_of_its_parts_own_sample_methods() -> None:
+    """A queued part whose class overrides sample(): the queue's shared sampler gives what its sample() gives."""
+    class Shifted(Trajectory):
+        def sample(self, t):
+            X, tw, acc = super().sample(t)
+            X[0, 3] += 1.0
+            return X, tw, acc
+
+    running = Shifted.from_keypoints([0.0, 1.0], [np.eye(4), np.eye(4)])
+    queued = QueuedTrajectory(running, 2.0, [3.0], [pose_from(np.zeros(3), np.array([0.5, 0.0, 0.0]))])
+    for t in (0.5, 2.5):
+        for a, b in zip(shared_sampler(queued)(t), queued.sample(t)):
+            assert np.array_equal(a, b)
+    assert shared_sampler(queued)(0.5)[0][0, 3] == 1.0
 
 
 def test_a_hold_pose_is_replaced_not_changed() -> None:
@@ -517,3 +538,5 @@ def test_a_hold_pose_is_replaced_not_changed() -> None:
     assert np.array_equal(hold.sample_shared(0.0)[0], X1) and np.array_equal(hold.sample(0.0)[0], X1)
     with pytest.raises(ValueError, match="hold pose"):
         hold.X = np.full((4, 4), np.nan)
+    for other in (copy.deepcopy(hold), pickle.loads(pickle.dumps(hold))):  # the copies' arrays read-only too
+        assert np.array_equal(other.X, X1) and not any(a.flags.writeable for a in other.sample_shared(0.0))

@@ -78,19 +78,35 @@ def test_a_spline_through_near_half_turns_takes_the_rate_term_branch_as_the_refe
     assert max(angles) > trajectory_module._HLOG3_MAX_ANGLE and min(angles) < trajectory_module._HLOG3_MIN_ANGLE
 
 
-def test_trajectories_with_kernels_copy_and_pickle() -> None:
-    """The simulation keeps a pristine deep copy of its controller, and sweeps send work to other processes."""
-    traj = random_plan(np.random.default_rng(3), "smooth", "cubic", True)
+@pytest.mark.parametrize("mode", ["decoupled", "screw", "smooth"])
+def test_trajectories_with_kernels_copy_and_pickle(mode: str) -> None:
+    """The simulation keeps a pristine deep copy of its controller, and sweeps send work to other processes: the
+    copies sample the same, and their shared samples stay read-only."""
+    traj = random_plan(np.random.default_rng(3), mode, "cubic", True)
+    traj.sample_shared(0.95)  # a kept sample, read-only, that the copies must not carry over as writeable
     for other in (copy.deepcopy(traj), pickle.loads(pickle.dumps(traj))):
         for t in (0.1, 0.95, 2.2):
             for a, b in zip(other.sample(t), traj.sample(t)):
                 assert np.array_equal(a, b)
+            assert not any(a.flags.writeable for a in other.sample_shared(t))
 
 
 def test_kernels_refuse_what_they_cannot_evaluate() -> None:
     seg = Trajectory.from_keypoints([0.0, 1.0], [np.eye(4), pose_from(np.ones(3), np.zeros(3))])._pieces[0].segment
     with pytest.raises(ValueError, match="unknown time scaling"):
         kernels.InterpKernel(0.0, 1.0, "septic", kernels.SegmentKernel(seg))
-    with pytest.raises(ValueError, match="spline kernel"):
+    for t0, t1 in ((1.0, 1.0), (1.0, 0.5), (0.0, np.inf)):
+        with pytest.raises(ValueError, match="t1 > t0"):
+            kernels.InterpKernel(t0, t1, "cubic", kernels.SegmentKernel(seg))
+    interp = kernels.InterpKernel(0.0, 1.0, "cubic", kernels.SegmentKernel(seg))
+    for t in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="NaN or infinity"):
+            interp.evaluate(t)
+    with pytest.raises(TypeError, match="Segment"):
+        kernels.SegmentKernel(object())
+    with pytest.raises(ValueError, match="spline kernel"):  # coefficients of 2 pieces, 3 breakpoints, 4 rotations
         kernels.SplineKernel(0.0, 1.0, np.zeros((4, 2, 3)), np.arange(3.0), np.zeros((4, 2, 3)), np.arange(4.0),
                              np.zeros((3, 3, 3)), 1e-2, 3.0)
+    with pytest.raises(ValueError, match="spline kernel"):  # one breakpoint: no piece to evaluate
+        kernels.SplineKernel(0.0, 1.0, np.zeros((4, 0, 3)), np.zeros(1), np.zeros((4, 0, 3)), np.zeros(1),
+                             np.zeros((1, 3, 3)), 1e-2, 3.0)
