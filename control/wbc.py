@@ -432,8 +432,7 @@ class WholeBodyController:
         if force is None:
             self.hand_force = None
             return
-        f = force.copy() if type(force) is np.ndarray and force.dtype == np.float64 and force.shape == (3,) else \
-            np.array(force, dtype=float).reshape(-1)  # a copy: the caller's array may change after the check
+        f = np.array(force, dtype=float).reshape(-1)  # a copy: the caller's array may change after the check
         if f.shape != (3,) or not models.all_finite(f):
             raise ValueError(f"hand force must be 3 finite numbers (world, N), got shape {np.shape(force)}")
         self.hand_force = f
